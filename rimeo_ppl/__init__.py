@@ -1,0 +1,51 @@
+"""rimeo_ppl: online inverse reinforcement learning from noisy demonstrations with a
+learned observation model (RIMEO; Arora, Doshi & Banerjee, CoRL 2022), in PyTorch and Pyro.
+"""
+
+from .data import (
+    DataValidationError,
+    NoisyTrajectory,
+    Trajectory,
+    load_trajectories,
+    save_trajectories,
+    validate_trajectories,
+)
+from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
+from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp, rollout
+from .planning import (
+    ConvergenceError,
+    SoftSolution,
+    feature_expectations,
+    occupancy,
+    optimal_policy,
+    policy_values,
+    soft_bellman,
+    soft_policy,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ConvergenceError",
+    "DataValidationError",
+    "FactoredMDP",
+    "MDPValidationError",
+    "MaxEntIRLResult",
+    "NoisyTrajectory",
+    "SoftSolution",
+    "TabularMDP",
+    "Trajectory",
+    "empirical_feature_expectations",
+    "factored_mdp",
+    "feature_expectations",
+    "load_trajectories",
+    "maxent_irl",
+    "occupancy",
+    "optimal_policy",
+    "policy_values",
+    "rollout",
+    "save_trajectories",
+    "soft_bellman",
+    "soft_policy",
+    "validate_trajectories",
+]

@@ -1,0 +1,291 @@
+"""Trajectory data: ground-truth and noisy (observed) demonstrations, with validation and I/O.
+
+A trajectory is the sequence of pairs ``(s_0, a_0), ..., (s_{T-1}, a_{T-1})``.  A
+:class:`NoisyTrajectory` is what the learner's perception reports: observed pairs and a
+confidence score ``c(<s, a>) in (0, 1]`` per step (the paper's Fig. 2 and Eq. 7).
+
+Files: JSON Lines (one object per trajectory, human readable) or ``.npz`` (compact,
+ragged lengths kept through an offsets array).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .mdp import DTYPE, MDPValidationError, TabularMDP
+
+__all__ = [
+    "DataValidationError",
+    "NoisyTrajectory",
+    "Trajectory",
+    "as_index_batch",
+    "load_trajectories",
+    "save_trajectories",
+    "validate_trajectories",
+]
+
+FORMAT_VERSION = 1
+
+
+class DataValidationError(MDPValidationError):
+    """Invalid trajectory data, naming the field, the trajectory/step and the value."""
+
+
+def _long_vector(x, field: str) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x)
+    if t.dim() != 1:
+        raise DataValidationError(field, "expected a 1-D sequence", value=tuple(t.shape))
+    if t.is_floating_point():
+        if not torch.isfinite(t).all() or not torch.equal(t, t.round()):
+            raise DataValidationError(field, "expected integer indices")
+    elif t.dtype == torch.bool:
+        raise DataValidationError(field, "expected integer indices, got booleans")
+    return t.to(torch.long)
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A ground-truth trajectory: ``states[t]``, ``actions[t]`` (LongTensors of length T)."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+
+    def __post_init__(self):
+        s = _long_vector(self.states, "states")
+        a = _long_vector(self.actions, "actions")
+        if s.shape != a.shape:
+            raise DataValidationError("actions", "must have the same length as states",
+                                      value=(len(s), len(a)))
+        if len(s) == 0:
+            raise DataValidationError("states", "a trajectory needs at least one step")
+        object.__setattr__(self, "states", s)
+        object.__setattr__(self, "actions", a)
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+    def __eq__(self, other) -> bool:
+        return (type(self) is type(other) and torch.equal(self.states, other.states)
+                and torch.equal(self.actions, other.actions))
+
+    def pairs(self) -> list[tuple[int, int]]:
+        return list(zip(self.states.tolist(), self.actions.tolist()))
+
+    def feature_counts(self, mdp: TabularMDP) -> torch.Tensor:
+        """Discounted feature count ``f(xi) = sum_t gamma^t phi(s_t, a_t)`` (Section 3)."""
+        disc = mdp.discount ** torch.arange(len(self), dtype=mdp.dtype)
+        return (disc[:, None] * mdp.reward_features[self.states, self.actions]).sum(0)
+
+    def to_dict(self) -> dict:
+        return {"states": self.states.tolist(), "actions": self.actions.tolist()}
+
+
+@dataclass(frozen=True, eq=False)
+class NoisyTrajectory(Trajectory):
+    """Observed pairs with perception confidence scores ``c`` in ``(0, 1]`` per step."""
+
+    confidence: torch.Tensor = None  # type: ignore[assignment]
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.confidence is None:
+            raise DataValidationError("confidence", "is required for a NoisyTrajectory")
+        c = torch.as_tensor(np.asarray(self.confidence) if not torch.is_tensor(self.confidence)
+                            else self.confidence).to(DTYPE)
+        if c.dim() != 1 or c.shape[0] != len(self):
+            raise DataValidationError("confidence", f"expected {len(self)} scores",
+                                      value=tuple(c.shape))
+        bad = ~torch.isfinite(c) | (c <= 0) | (c > 1)
+        if bad.any():
+            t = int(bad.nonzero()[0, 0])
+            raise DataValidationError("confidence", "must be finite and in (0, 1]", t,
+                                      float(c[t]))
+        object.__setattr__(self, "confidence", c)
+
+    def __eq__(self, other) -> bool:
+        return super().__eq__(other) and torch.equal(self.confidence, other.confidence)
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        d["confidence"] = self.confidence.tolist()
+        return d
+
+
+def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
+                          field: str = "trajectories", allow_disallowed: bool = False) -> None:
+    """Check index ranges and allowed actions of every trajectory against ``mdp``.
+
+    Raises a :class:`DataValidationError` naming the trajectory and step.  Observed pairs
+    of a NoisyTrajectory may be disallowed pairs only if ``allow_disallowed`` is set.
+    """
+    if isinstance(trajectories, Trajectory):
+        raise DataValidationError(field, "expected a list of trajectories, got one trajectory")
+    if len(trajectories) == 0:
+        raise DataValidationError(field, "empty: a session needs at least one trajectory")
+    S, A = mdp.num_states, mdp.num_actions
+    for n, tr in enumerate(trajectories):
+        if not isinstance(tr, Trajectory):
+            raise DataValidationError(field, "expected a Trajectory", n, type(tr).__name__)
+        s, a = tr.states, tr.actions
+        bad = (s < 0) | (s >= S)
+        if bad.any():
+            t = int(bad.nonzero()[0, 0])
+            raise DataValidationError(f"{field}[{n}].states", f"state index out of range "
+                                      f"[0, {S})", t, int(s[t]))
+        bad = (a < 0) | (a >= A)
+        if bad.any():
+            t = int(bad.nonzero()[0, 0])
+            raise DataValidationError(f"{field}[{n}].actions", f"action index out of range "
+                                      f"[0, {A})", t, int(a[t]))
+        if not allow_disallowed:
+            bad = ~mdp.allowed[s, a]
+            if bad.any():
+                t = int(bad.nonzero()[0, 0])
+                raise DataValidationError(
+                    f"{field}[{n}]", "action not allowed in its state", t,
+                    (mdp.state_names[int(s[t])], mdp.action_names[int(a[t])]))
+
+
+@dataclass(frozen=True)
+class IndexBatch:
+    """Padded index form of a trajectory list, for vectorized inference.
+
+    ``states``, ``actions`` ``[N, T]`` (padded with 0), ``mask`` ``[N, T]`` bool,
+    ``lengths`` ``[N]``, ``confidence`` ``[N, T]`` (1 where padded or absent).
+    """
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    mask: torch.Tensor
+    lengths: torch.Tensor
+    confidence: torch.Tensor
+
+
+def as_index_batch(trajectories: Sequence[Trajectory]) -> IndexBatch:
+    """Stack ragged trajectories into padded ``[N, T]`` tensors with a mask."""
+    N = len(trajectories)
+    lengths = torch.tensor([len(t) for t in trajectories], dtype=torch.long)
+    T = int(lengths.max())
+    states = torch.zeros(N, T, dtype=torch.long)
+    actions = torch.zeros(N, T, dtype=torch.long)
+    conf = torch.ones(N, T, dtype=DTYPE)
+    for n, tr in enumerate(trajectories):
+        L = len(tr)
+        states[n, :L] = tr.states
+        actions[n, :L] = tr.actions
+        c = getattr(tr, "confidence", None)
+        if c is not None:
+            conf[n, :L] = c
+    mask = torch.arange(T)[None, :] < lengths[:, None]
+    return IndexBatch(states, actions, mask, lengths, conf)
+
+
+# ---------------------------------------------------------------------- I/O
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_trajectories(path: str | os.PathLike, trajectories: Iterable[Trajectory]) -> None:
+    """Save trajectories to ``.jsonl`` (JSON Lines) or ``.npz``, chosen by the suffix.
+
+    Writes atomically (a temporary file renamed into place).
+    """
+    path = Path(path)
+    trajs = list(trajectories)
+    noisy = [isinstance(t, NoisyTrajectory) for t in trajs]
+    if trajs and any(noisy) != all(noisy):
+        raise DataValidationError("trajectories", "cannot mix Trajectory and NoisyTrajectory")
+    if path.suffix == ".jsonl":
+        def write(fh):
+            for t in trajs:
+                fh.write((json.dumps(t.to_dict()) + "\n").encode())
+        _atomic_write(path, write)
+    elif path.suffix == ".npz":
+        lengths = np.array([len(t) for t in trajs], dtype=np.int64)
+        arrays = {
+            "format_version": np.array(FORMAT_VERSION),
+            "lengths": lengths,
+            "states": np.concatenate([t.states.numpy() for t in trajs]) if trajs
+            else np.zeros(0, np.int64),
+            "actions": np.concatenate([t.actions.numpy() for t in trajs]) if trajs
+            else np.zeros(0, np.int64),
+        }
+        if trajs and all(noisy):
+            arrays["confidence"] = np.concatenate([t.confidence.numpy() for t in trajs])
+        _atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    else:
+        raise DataValidationError("path", "expected a .jsonl or .npz file", value=str(path))
+
+
+def load_trajectories(path: str | os.PathLike) -> list[Trajectory]:
+    """Load trajectories saved by :func:`save_trajectories`.
+
+    Returns NoisyTrajectory objects when confidences are present.  Raises a
+    :class:`DataValidationError` naming the file and line (or array) on malformed input.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DataValidationError("path", "file not found", value=str(path))
+    out: list[Trajectory] = []
+    if path.suffix == ".jsonl":
+        with open(path, encoding="utf-8") as fh:
+            for lineno, line in enumerate(fh, start=1):
+                if not line.strip():
+                    continue
+                try:
+                    d = json.loads(line)
+                    if not isinstance(d, dict) or "states" not in d or "actions" not in d:
+                        raise ValueError("expected an object with 'states' and 'actions'")
+                    if "confidence" in d:
+                        out.append(NoisyTrajectory(d["states"], d["actions"], d["confidence"]))
+                    else:
+                        out.append(Trajectory(d["states"], d["actions"]))
+                except (ValueError, TypeError) as exc:
+                    raise DataValidationError(f"{path.name} line {lineno}",
+                                              f"malformed trajectory: {exc}") from exc
+    elif path.suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                version = int(z["format_version"])
+                if version != FORMAT_VERSION:
+                    raise ValueError(f"unsupported format_version {version}")
+                lengths = z["lengths"]
+                states, actions = z["states"], z["actions"]
+                conf = z["confidence"] if "confidence" in z.files else None
+        except (OSError, KeyError, ValueError) as exc:
+            raise DataValidationError(path.name, f"malformed trajectory file: {exc}") from exc
+        if lengths.sum() != len(states) or len(states) != len(actions) or (
+                conf is not None and len(conf) != len(states)):
+            raise DataValidationError(path.name, "array lengths do not match 'lengths'")
+        offsets = np.concatenate([[0], np.cumsum(lengths)])
+        for i in range(len(lengths)):
+            sl = slice(offsets[i], offsets[i + 1])
+            try:
+                if conf is not None:
+                    out.append(NoisyTrajectory(states[sl], actions[sl], conf[sl]))
+                else:
+                    out.append(Trajectory(states[sl], actions[sl]))
+            except DataValidationError as exc:
+                raise DataValidationError(f"{path.name} trajectory {i}", str(exc)) from exc
+    else:
+        raise DataValidationError("path", "expected a .jsonl or .npz file", value=str(path))
+    return out

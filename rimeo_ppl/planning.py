@@ -1,0 +1,345 @@
+"""Planning: soft-optimal (maximum causal entropy) and hard-optimal policies, occupancy.
+
+Conventions (shared by every module):
+
+* A trajectory is ``(s_0, a_0, ..., s_{H-1}, a_{H-1})``; its discounted feature count is
+  ``f(xi) = sum_t gamma^t phi(s_t, a_t)`` (Section 3 of the paper); ``r = phi @ theta``.
+* Finite horizon ``H``: policies are time-indexed, ``[H, S, A]``.  Infinite horizon
+  (``mdp.horizon is None``): stationary, ``[S, A]``.  A leading batch dimension ``B``
+  is allowed everywhere (``theta [B, K]`` gives policies ``[B, H, S, A]`` / ``[B, S, A]``).
+* Disallowed actions get probability exactly 0 (their Q-values are ``-inf``).
+
+Everything is log-space and float64, and stays finite for ``|r|`` up to at least 1e4.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .mdp import MDPValidationError, TabularMDP
+
+__all__ = [
+    "ConvergenceError",
+    "SoftSolution",
+    "feature_expectations",
+    "occupancy",
+    "optimal_policy",
+    "policy_values",
+    "soft_bellman",
+    "soft_policy",
+    "trajectory_feature_scale",
+]
+
+#: Relative tolerance of the infinite-horizon fixed points (sup norm of the Bellman residual
+#: divided by ``1 + max |V|``).
+INFINITE_HORIZON_TOL = 1e-12
+#: Iteration cap of soft / hard policy iteration; exceeding it raises ConvergenceError.
+MAX_POLICY_ITERATIONS = 500
+
+
+class ConvergenceError(RuntimeError):
+    """An iterative solver did not reach its documented tolerance within its cap."""
+
+
+@dataclass(frozen=True)
+class SoftSolution:
+    """The soft-optimal solution for one (or a batch of) reward vector(s).
+
+    Attributes:
+        policy: ``pi = exp(Q - V)``; ``[H, S, A]`` (finite) or ``[S, A]`` (infinite).
+        log_policy: ``Q - V`` (``-inf`` on disallowed actions).
+        q: soft Q-values, same shape as ``policy``.
+        v: soft values ``V(s) = logsumexp_a Q(s, a)``; ``[H, S]`` or ``[S]``.
+        log_partition: ``sum_s p0(s) V_0(s)``, the log-partition of the causal MaxEnt
+            distribution (its gradient in theta is the feature expectation).
+        iterations: policy-iteration steps used (0 for the finite horizon).
+    """
+
+    policy: torch.Tensor
+    log_policy: torch.Tensor
+    q: torch.Tensor
+    v: torch.Tensor
+    log_partition: torch.Tensor
+    iterations: int
+
+
+def _masked(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    return q.masked_fill(~allowed, float("-inf"))
+
+
+def _policy_matrix_dense(mdp: TabularMDP, policy: torch.Tensor) -> torch.Tensor:
+    """``P_pi[s, s'] = sum_a pi(a | s) T(s' | s, a)``, batched: ``[..., S, S]``."""
+    T = mdp.dense_transitions()
+    return torch.einsum("...sa,sap->...sp", policy, T)
+
+
+def _policy_matrix_sparse(mdp: TabularMDP, policy: torch.Tensor):
+    """Scipy CSR ``P_pi`` for one stationary policy ``[S, A]`` of a sparse MDP."""
+    import scipy.sparse as sp
+
+    A = mdp.num_actions
+    idx = mdp._T_flat.indices()
+    vals = mdp._T_flat.values() * policy.reshape(-1)[idx[0]]
+    S = mdp.num_states
+    return sp.csr_matrix((vals.detach().numpy(), ((idx[0] // A).numpy(), idx[1].numpy())),
+                         shape=(S, S))
+
+
+def _solve_flow(mdp: TabularMDP, policy: torch.Tensor, rhs: torch.Tensor,
+                transpose: bool) -> torch.Tensor:
+    """Solve ``(I - gamma P_pi) x = rhs`` (or the transposed system), batched.
+
+    Dense MDPs use ``torch.linalg.solve`` (differentiable); sparse MDPs a sparse LU
+    factorization per batch element (not differentiable).
+    """
+    S = mdp.num_states
+    gamma = mdp.discount
+    if not mdp.is_sparse:
+        P = _policy_matrix_dense(mdp, policy)
+        if transpose:
+            P = P.transpose(-1, -2)
+        eye = torch.eye(S, dtype=policy.dtype)
+        return torch.linalg.solve(eye - gamma * P, rhs.unsqueeze(-1)).squeeze(-1)
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    if policy.requires_grad or rhs.requires_grad:
+        raise NotImplementedError("autograd through the infinite-horizon solve is only "
+                                  "available for dense MDPs")
+    batch = policy.shape[:-2]
+    pol = policy.reshape(-1, S, mdp.num_actions)
+    b = rhs.reshape(-1, S).expand(pol.shape[0], S)
+    out = np.empty((pol.shape[0], S))
+    eye = sp.identity(S, format="csc")
+    for i in range(pol.shape[0]):
+        P = _policy_matrix_sparse(mdp, pol[i])
+        M = (eye - gamma * (P.T if transpose else P)).tocsc()
+        out[i] = spla.splu(M).solve(b[i].numpy())
+    return torch.from_numpy(out).reshape(*batch, S).to(policy.dtype)
+
+
+def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = None,
+                 tol: float = INFINITE_HORIZON_TOL,
+                 max_iter: int = MAX_POLICY_ITERATIONS) -> SoftSolution:
+    """Soft (maximum causal entropy) Bellman solution for ``r = phi @ theta``.
+
+    Finite horizon ``H``: the backward recursion ``V_H = 0``,
+    ``Q_t(s, a) = r(s, a) + gamma sum_s' T(s' | s, a) V_{t+1}(s')``,
+    ``V_t(s) = logsumexp_{a allowed} Q_t(s, a)``, ``pi_t = exp(Q_t - V_t)``.
+
+    Infinite horizon: the unique fixed point of the same equation, found by soft policy
+    iteration (exact policy evaluation by a linear solve, then soft improvement), which
+    converges quadratically near the solution, unlike value iteration whose rate is
+    ``gamma``.  It stops when ``max |V_new - V| <= tol * (1 + max |V|)`` and raises
+    :class:`ConvergenceError` after ``max_iter`` steps.  The returned tensors are
+    differentiable in ``theta`` on dense MDPs: the last step is an implicit-function
+    step (policy held at the fixed point), which gives the exact gradient by the
+    envelope theorem, without backpropagating through the iterations.
+
+    Args:
+        init_policy: optional warm start for the infinite-horizon iteration.
+    """
+    theta = mdp.check_theta(theta)
+    r = mdp.rewards(theta)  # [..., S, A]
+    allowed = mdp.allowed
+    gamma = mdp.discount
+    if mdp.horizon is not None:
+        H = mdp.horizon
+        V = torch.zeros(r.shape[:-1], dtype=r.dtype)
+        qs, vs = [], []
+        for t in range(H):
+            Q = r if t == 0 else r + gamma * mdp.expected_next(V)
+            Q = _masked(Q, allowed)
+            V = torch.logsumexp(Q, dim=-1)
+            qs.append(Q)
+            vs.append(V)
+        q = torch.stack(qs[::-1], dim=-3)
+        v = torch.stack(vs[::-1], dim=-2)
+        log_pi = q - v.unsqueeze(-1)
+        log_pi = log_pi.masked_fill(~allowed, float("-inf"))
+        logZ = (v[..., 0, :] * mdp.initial).sum(-1)
+        return SoftSolution(log_pi.exp(), log_pi, q, v, logZ, 0)
+
+    r_d = r.detach()
+    if init_policy is not None:
+        pi = torch.as_tensor(init_policy, dtype=r.dtype).detach().expand_as(r_d).clone()
+        pi = pi.masked_fill(~allowed, 0.0)
+        pi = pi / pi.sum(-1, keepdim=True).clamp_min(1e-300)
+    else:
+        pi = allowed.to(r.dtype).expand_as(r_d) / allowed.sum(-1, keepdim=True)
+    log_pi = torch.where(allowed, pi.clamp_min(1e-300).log(), float("-inf"))
+    it = 0
+    with torch.no_grad():
+        while True:
+            it += 1
+            V = _evaluate_soft(mdp, r_d, pi, log_pi)
+            Q = _masked(r_d + gamma * mdp.expected_next(V), allowed)
+            V_new = torch.logsumexp(Q, dim=-1)
+            log_pi = Q - V_new.unsqueeze(-1)
+            pi = log_pi.exp()
+            resid = (V_new - V).abs().max()
+            scale = 1.0 + V_new.abs().max()
+            if resid <= tol * scale:
+                break
+            if it >= max_iter:
+                raise ConvergenceError(
+                    f"soft policy iteration: residual {float(resid):.3g} > tol "
+                    f"{tol * float(scale):.3g} after {max_iter} iterations")
+    # Implicit-function step: exact value and exact gradient at the fixed point.
+    V = _evaluate_soft(mdp, r, pi, log_pi)
+    Q = _masked(r + gamma * mdp.expected_next(V), allowed)
+    V = torch.logsumexp(Q, dim=-1)
+    log_pi = (Q - V.unsqueeze(-1)).masked_fill(~allowed, float("-inf"))
+    logZ = (V * mdp.initial).sum(-1)
+    return SoftSolution(log_pi.exp(), log_pi, Q, V, logZ, it)
+
+
+def _evaluate_soft(mdp: TabularMDP, r: torch.Tensor, pi: torch.Tensor,
+                   log_pi: torch.Tensor) -> torch.Tensor:
+    """Entropy-regularized value of ``pi``: ``(I - gamma P_pi)^-1 sum_a pi (r - log pi)``."""
+    term = torch.where(mdp.allowed, pi * (r - log_pi.masked_fill(~mdp.allowed, 0.0)), 0.0)
+    return _solve_flow(mdp, pi.detach() if not mdp.is_sparse else pi, term.sum(-1),
+                       transpose=False)
+
+
+def soft_policy(mdp: TabularMDP, theta, **kwargs) -> torch.Tensor:
+    """The maximum-causal-entropy soft-optimal policy (temperature 1) for ``phi @ theta``.
+
+    Returns ``[H, S, A]`` (finite horizon) or ``[S, A]`` (infinite), batched over a leading
+    dimension of ``theta``.  See :func:`soft_bellman` for the recursion and tolerances.
+    """
+    return soft_bellman(mdp, theta, **kwargs).policy
+
+
+def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.Tensor:
+    """A deterministic optimal policy (hard value iteration / policy iteration), one-hot.
+
+    Ties: among allowed actions whose Q-value is within ``tie_tol * (1 + |max Q|)`` of the
+    maximum, the lowest action index is chosen.  Finite horizon: backward induction,
+    ``[H, S, A]``.  Infinite horizon: exact policy iteration (policy evaluation by linear
+    solve), ``[S, A]``.
+    """
+    theta = mdp.check_theta(theta)
+    r = mdp.rewards(theta).detach()
+    allowed = mdp.allowed
+    gamma = mdp.discount
+
+    def greedy(Q):
+        Qm = _masked(Q, allowed)
+        best = Qm.max(-1, keepdim=True).values
+        near = Qm >= best - tie_tol * (1 + best.abs())
+        idx = near.to(torch.int8).argmax(-1)  # first True: lowest index
+        return torch.nn.functional.one_hot(idx, mdp.num_actions).to(r.dtype), best.squeeze(-1)
+
+    if mdp.horizon is not None:
+        V = torch.zeros(r.shape[:-1], dtype=r.dtype)
+        pols = []
+        for t in range(mdp.horizon):
+            Q = r if t == 0 else r + gamma * mdp.expected_next(V)
+            pi, V = greedy(Q)
+            pols.append(pi)
+        return torch.stack(pols[::-1], dim=-3)
+    pi, _ = greedy(r)
+    for _ in range(MAX_POLICY_ITERATIONS):
+        V = _solve_flow(mdp, pi, (pi * r.masked_fill(~allowed, 0.0)).sum(-1), transpose=False)
+        Q = _masked(r + gamma * mdp.expected_next(V), allowed)
+        # Keep the current action unless another is strictly better (no cycling on ties).
+        q_cur = (Q.masked_fill(~allowed, 0.0) * pi).sum(-1)
+        best = Q.max(-1).values
+        improve = best > q_cur + tie_tol * (1 + best.abs())
+        if not improve.any():
+            pi_final, _ = greedy(Q)
+            return pi_final
+        new_pi, _ = greedy(Q)
+        pi = torch.where(improve.unsqueeze(-1), new_pi, pi)
+    raise ConvergenceError(f"policy iteration did not converge in {MAX_POLICY_ITERATIONS}")
+
+
+def _check_policy(mdp: TabularMDP, policy: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    """Validate a policy's shape; returns it and whether it is time-indexed."""
+    pol = torch.as_tensor(policy, dtype=mdp.dtype) if not torch.is_tensor(policy) else policy
+    S, A = mdp.num_states, mdp.num_actions
+    if pol.shape[-2:] != (S, A):
+        raise MDPValidationError("policy", f"expected trailing dimensions [{S}, {A}]",
+                                 value=tuple(pol.shape))
+    if mdp.horizon is None:
+        if pol.dim() not in (2, 3):
+            raise MDPValidationError("policy", "infinite horizon: expected [S, A] or "
+                                     "[B, S, A]", value=tuple(pol.shape))
+        return pol, False
+    if pol.dim() == 2:
+        return pol, False
+    if pol.dim() in (3, 4) and pol.shape[-3] == mdp.horizon:
+        return pol, True
+    raise MDPValidationError("policy", f"finite horizon: expected [S, A], [H={mdp.horizon}, "
+                             "S, A] or [B, H, S, A]", value=tuple(pol.shape))
+
+
+def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
+    """Discounted state-action visitation ``rho(s, a) = sum_t gamma^t P(s_t = s, a_t = a)``.
+
+    Starts from ``mdp.initial``.  Finite horizon: the forward recursion over ``H`` steps
+    (``sum rho = (1 - gamma^H) / (1 - gamma)``, or ``H`` for ``gamma = 1``).  Infinite
+    horizon: the exact solution of the flow equations
+    ``d = p0 + gamma P_pi^T d``, ``rho = d * pi`` (``sum rho = 1 / (1 - gamma)``).
+    Returns ``[S, A]`` (or ``[B, S, A]``).
+    """
+    pol, timed = _check_policy(mdp, policy)
+    gamma = mdp.discount
+    p0 = mdp.initial
+    if mdp.horizon is None:
+        d = _solve_flow(mdp, pol, p0.expand(pol.shape[:-1]), transpose=True)
+        return d.unsqueeze(-1) * pol
+    H = mdp.horizon
+    batch = pol.shape[:-3] if timed else pol.shape[:-2]
+    d = p0.expand(*batch, mdp.num_states)
+    rho = None
+    for t in range(H):
+        pi_t = pol[..., t, :, :] if timed else pol
+        m = d.unsqueeze(-1) * pi_t
+        rho = m if rho is None else rho + (gamma ** t) * m
+        if t + 1 < H:
+            d = mdp.push_forward(m)
+    return rho
+
+
+def feature_expectations(mdp: TabularMDP, policy) -> torch.Tensor:
+    """``mu = sum_{s,a} rho(s, a) phi(s, a)``: the expected discounted feature count."""
+    rho = occupancy(mdp, policy)
+    return torch.einsum("...sa,sak->...k", rho, mdp.reward_features)
+
+
+def policy_values(mdp: TabularMDP, policy, reward: torch.Tensor) -> torch.Tensor:
+    """Expected discounted return ``V^pi(s)`` of a stationary policy for ``reward [S, A]``.
+
+    Infinite horizon: exact linear solve; finite horizon: backward evaluation (for a
+    stationary or time-indexed policy); returns ``V_0``, shape ``[S]``.
+    """
+    pol, timed = _check_policy(mdp, policy)
+    r = torch.as_tensor(reward, dtype=mdp.dtype).masked_fill(~mdp.allowed, 0.0)
+    if mdp.horizon is None:
+        return _solve_flow(mdp, pol, (pol * r).sum(-1), transpose=False)
+    V = torch.zeros(pol.shape[:-3] + (mdp.num_states,) if timed else
+                    pol.shape[:-2] + (mdp.num_states,), dtype=mdp.dtype)
+    for t in reversed(range(mdp.horizon)):
+        pi_t = pol[..., t, :, :] if timed else pol
+        V = (pi_t * (r + mdp.discount * mdp.expected_next(V))).sum(-1)
+    return V
+
+
+def trajectory_feature_scale(mdp: TabularMDP, lengths) -> torch.Tensor:
+    """Scale that puts a length-``L`` trajectory's discounted count on the model's scale.
+
+    Finite horizon: 1 (a demonstration should cover the horizon).  Infinite horizon:
+    ``(1 / (1 - gamma)) / sum_{t<L} gamma^t``, so a short demonstration's discounted
+    average is compared with the infinite-horizon expectation (whose total mass is
+    ``1 / (1 - gamma)``), as the normalized constraint of Lemma 2 does.
+    """
+    L = torch.as_tensor(lengths, dtype=mdp.dtype)
+    if mdp.horizon is not None:
+        return torch.ones_like(L)
+    g = mdp.discount
+    return (1.0 / (1.0 - g)) / ((1.0 - g ** L) / (1.0 - g))
