@@ -36,7 +36,19 @@ FORMAT_VERSION = 1
 
 
 class DataValidationError(MDPValidationError):
-    """Invalid trajectory data, naming the field, the trajectory/step and the value."""
+    """Invalid trajectory data, naming the field (with the trajectory), the step and the value.
+
+    Messages read ``"trajectories[3], step 2: action not allowed in its state (got ...)"``.
+    """
+
+    def __init__(self, field: str, message: str, index=None, value=None):
+        ValueError.__init__(self)
+        self.field, self.index, self.value = field, index, value
+        text = field if index is None else f"{field}, step {index}"
+        text += f": {message}"
+        if value is not None:
+            text += f" (got {value!r})"
+        self.args = (text,)
 
 
 def _long_vector(x, field: str) -> torch.Tensor:

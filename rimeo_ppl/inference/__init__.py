@@ -1,0 +1,1 @@
+"""Inference: exact ground-truth posteriors, Pyro MCMC, observation-model estimation."""
