@@ -24,6 +24,9 @@ import torch
 
 DTYPE = torch.float64
 PROB_TOL = 1e-8
+#: Looser tolerance for probabilities given in single (or lower) precision, which cannot
+#: sum to 1 within 1e-8; such inputs are renormalized after the check.
+PROB_TOL_LOW_PRECISION = 1e-6
 
 __all__ = [
     "DTYPE",
@@ -73,6 +76,16 @@ def as_tensor(x: Any, field: str, dtype: torch.dtype = DTYPE) -> torch.Tensor:
     if arr.dtype == object:
         raise MDPValidationError(field, "ragged or non-numeric array")
     return torch.as_tensor(arr).to(dtype)
+
+
+def _low_precision(x: Any) -> bool:
+    """Whether ``x`` holds floating-point data of less than double precision."""
+    dt = getattr(x, "dtype", None)
+    if dt is None:
+        return False
+    if torch.is_tensor(x):
+        return x.is_floating_point() and torch.finfo(x.dtype).bits < 64
+    return np.issubdtype(dt, np.floating) and np.finfo(dt).bits < 64
 
 
 def _check_finite(t: torch.Tensor, field: str) -> None:
@@ -127,6 +140,8 @@ class TabularMDP:
         reward_feature_names: Sequence[str] | None = None,
         obs_feature_names: Sequence[str] | None = None,
     ):
+        low_precision = _low_precision(transitions) or _low_precision(initial)
+        tol = PROB_TOL_LOW_PRECISION if low_precision else PROB_TOL
         T = as_tensor(transitions, "transitions")
         if T.dim() != 3:
             raise MDPValidationError("transitions", "expected 3 dimensions [S, A, S]",
@@ -169,7 +184,7 @@ class TabularMDP:
                 raise MDPValidationError("transitions", "must be non-negative", idx,
                                          float(T[idx]))
             row_sums = T.sum(dim=2)
-        bad_rows = allowed_t & ((row_sums - 1).abs() > PROB_TOL)
+        bad_rows = allowed_t & ((row_sums - 1).abs() > tol)
         if bad_rows.any():
             s, a = (int(i) for i in bad_rows.nonzero()[0])
             raise MDPValidationError("transitions", "row of an allowed action must sum to 1",
@@ -187,8 +202,16 @@ class TabularMDP:
         if (p0 < 0).any():
             s = int((p0 < 0).nonzero()[0, 0])
             raise MDPValidationError("initial", "must be non-negative", s, float(p0[s]))
-        if abs(float(p0.sum()) - 1) > PROB_TOL:
+        if abs(float(p0.sum()) - 1) > tol:
             raise MDPValidationError("initial", "must sum to 1", value=float(p0.sum()))
+        if low_precision:
+            p0 = p0 / p0.sum()
+            safe = torch.where(row_sums > 0, row_sums, torch.ones_like(row_sums))
+            if T.is_sparse:
+                i = T.indices()
+                T = torch.sparse_coo_tensor(i, T.values() / safe[i[0], i[1]], T.shape).coalesce()
+            else:
+                T = T / safe[..., None]
 
         try:
             gamma = float(discount)
@@ -292,7 +315,7 @@ class TabularMDP:
         return self._T_flat.reshape(self.num_states, self.num_actions, -1)
 
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
-        """``sum_s' T(s' | s, a) V(s')`` for ``V`` of shape ``[..., S]``; returns ``[..., S, A]``."""
+        """``sum_s' T(s' | s, a) V(s')`` for ``V`` ``[..., S]``; returns ``[..., S, A]``."""
         S, A = self.num_states, self.num_actions
         batch = values.shape[:-1]
         v = values.reshape(-1, S).t()  # [S, B]

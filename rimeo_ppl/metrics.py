@@ -1,0 +1,142 @@
+"""Evaluation metrics: LBA, KL of the learned observation model, ILE, EVD, LL trend.
+
+All metrics take plain tensors (policies ``[S, A]``), so any learner's output can be scored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from .mdp import MDPValidationError, TabularMDP, as_tensor
+from .planning import optimal_policy, policy_values
+
+__all__ = [
+    "LikelihoodTrend",
+    "expected_value_difference",
+    "inverse_learning_error",
+    "kl_reliability",
+    "learned_behavior_accuracy",
+    "log_likelihood_trend",
+]
+
+
+def _policy(x, field: str, S: int, A: int) -> torch.Tensor:
+    p = as_tensor(x, field)
+    if p.shape != (S, A):
+        raise MDPValidationError(field, f"expected a stationary policy [{S}, {A}]",
+                                 value=tuple(p.shape))
+    return p
+
+
+def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | None = None,
+                              *, states=None, tie_tol: float = 1e-9) -> float:
+    """LBA: the fraction of states where the learned policy's most probable action is the
+    expert's action (Section 6).
+
+    The expert's action is its most probable action (lowest index on ties; one-hot for a
+    deterministic expert).  Ties in the learned policy (actions within ``tie_tol`` of its
+    maximum probability) get fractional credit ``1 / (number tied)`` when the expert's
+    action is among them: the expected accuracy under uniform tie-breaking, so a uniform
+    (uninformed) policy is not credited with a perfect score.  ``states`` restricts the
+    average to a subset (default: all states); with ``mdp``, disallowed actions are
+    ignored.
+    """
+    learned = as_tensor(learned_policy, "learned_policy")
+    expert = as_tensor(expert_policy, "expert_policy")
+    if learned.dim() != 2 or learned.shape != expert.shape:
+        raise MDPValidationError("learned_policy", "expected [S, A] matching expert_policy",
+                                 value=(tuple(learned.shape), tuple(expert.shape)))
+    if mdp is not None:
+        learned = learned.masked_fill(~mdp.allowed, float("-inf"))
+        expert = expert.masked_fill(~mdp.allowed, float("-inf"))
+    expert_action = expert.argmax(-1)
+    best = learned.max(-1, keepdim=True).values
+    tied = learned >= best - tie_tol
+    credit = tied.gather(-1, expert_action[:, None]).squeeze(-1).to(torch.float64)
+    credit = credit / tied.sum(-1)
+    if states is not None:
+        credit = credit[torch.as_tensor(states, dtype=torch.long)]
+    return float(credit.mean())
+
+
+def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
+    """``KL(P || P*) = sum_j KL(Bern(p_j) || Bern(p*_j))`` over observation features.
+
+    ``0 log 0 = 0``; the estimate is clipped to ``[eps, 1 - eps]`` so that a feature the
+    truth says is noiseless (``p_j = 1``) and the estimate puts at exactly 1 contributes 0,
+    while an estimate of exactly 0 or 1 against a noisy truth stays finite (about
+    ``-log eps`` per feature).  This is the metric of Fig. 3 (left) and Fig. 4 (middle).
+    """
+    p = as_tensor(p_true, "p_true")
+    q = as_tensor(p_est, "p_est").clamp(eps, 1 - eps)
+    if p.shape != q.shape:
+        raise MDPValidationError("p_est", f"expected shape {tuple(p.shape)}",
+                                 value=tuple(q.shape))
+    if ((p < 0) | (p > 1) | ~torch.isfinite(p)).any():
+        raise MDPValidationError("p_true", "must lie in [0, 1]")
+    t1 = torch.where(p > 0, p * (p.clamp_min(1e-300).log() - q.log()), 0.0)
+    t0 = torch.where(p < 1, (1 - p) * ((1 - p).clamp_min(1e-300).log() - (1 - q).log()), 0.0)
+    return float((t1 + t0).sum(-1))
+
+
+def _true_reward(mdp: TabularMDP, true_theta) -> torch.Tensor:
+    return mdp.rewards(mdp.check_theta(as_tensor(true_theta, "true_theta"))).detach()
+
+
+def inverse_learning_error(mdp: TabularMDP, true_theta, learned_policy,
+                           expert_policy=None) -> float:
+    """ILE ``= ||V^{pi*} - V^{pi_L}||_1 / ||V^{pi*}||_1`` under the true reward.
+
+    ``pi*`` is the expert's optimal policy (computed from ``true_theta`` unless given);
+    ``pi_L`` is the learned policy as given (stochastic policies are evaluated as such).
+    """
+    S, A = mdp.num_states, mdp.num_actions
+    r = _true_reward(mdp, true_theta)
+    expert = (optimal_policy(mdp, true_theta) if expert_policy is None
+              else _policy(expert_policy, "expert_policy", S, A))
+    learned = _policy(learned_policy, "learned_policy", S, A)
+    v_star = policy_values(mdp, expert, r)
+    v_l = policy_values(mdp, learned, r)
+    return float((v_star - v_l).abs().sum() / v_star.abs().sum().clamp_min(1e-300))
+
+
+def expected_value_difference(mdp: TabularMDP, true_theta, learned_policy,
+                              expert_policy=None) -> float:
+    """EVD ``= E_{p0}[V^{pi*}] - E_{p0}[V^{pi_L}]`` under the true reward (>= 0 for the
+    optimal expert)."""
+    S, A = mdp.num_states, mdp.num_actions
+    r = _true_reward(mdp, true_theta)
+    expert = (optimal_policy(mdp, true_theta) if expert_policy is None
+              else _policy(expert_policy, "expert_policy", S, A))
+    learned = _policy(learned_policy, "learned_policy", S, A)
+    return float(mdp.initial @ (policy_values(mdp, expert, r) - policy_values(mdp, learned, r)))
+
+
+@dataclass(frozen=True)
+class LikelihoodTrend:
+    """The session log-likelihood sequence and its increments (Lemma 1).
+
+    Lemma 1 says the demonstration log-likelihood rises from session to session once the
+    cumulative data dominates a session's (``|Xi_{1:i-1}| >> |Xi_i|``).
+    ``monotone_from`` is the first session from which every increment is
+    ``>= -tol`` (``None`` if never).
+    """
+
+    values: tuple[float, ...]
+    increments: tuple[float, ...]
+    monotone_from: int | None
+
+
+def log_likelihood_trend(values: Sequence[float], tol: float = 1e-9) -> LikelihoodTrend:
+    vals = tuple(float(v) for v in values)
+    inc = tuple(b - a for a, b in zip(vals[:-1], vals[1:]))
+    start = None
+    for i in range(len(inc), -1, -1):
+        if all(d >= -tol for d in inc[i:]):
+            start = i
+        else:
+            break
+    return LikelihoodTrend(vals, inc, start)
