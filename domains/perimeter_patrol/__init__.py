@@ -1,0 +1,41 @@
+"""Perimeter patrol domain (tabular part): see :mod:`domains.perimeter_patrol.mdp`."""
+
+from .mdp import (
+    ACTIONS,
+    GRID,
+    HEADINGS,
+    NOISY_FEATURES,
+    OBS_FEATURES,
+    OPEN_CELLS,
+    PAPER_OBS_FEATURES,
+    REWARD_FEATURES,
+    cell_position,
+    expert_policy,
+    factored,
+    is_open,
+    mdp,
+    simulate,
+    state_pose,
+    true_reliability,
+    true_theta,
+)
+
+__all__ = [
+    "ACTIONS",
+    "GRID",
+    "HEADINGS",
+    "NOISY_FEATURES",
+    "OBS_FEATURES",
+    "OPEN_CELLS",
+    "PAPER_OBS_FEATURES",
+    "REWARD_FEATURES",
+    "cell_position",
+    "expert_policy",
+    "factored",
+    "is_open",
+    "mdp",
+    "simulate",
+    "state_pose",
+    "true_reliability",
+    "true_theta",
+]

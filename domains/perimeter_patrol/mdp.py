@@ -1,0 +1,228 @@
+"""Perimeter patrol (the paper's Section 6, second domain): the patroller's tabular MDP.
+
+A patroller robot moves through a U-shaped hallway (the map of the authors' code,
+17 rows x 9 columns); a learner robot must infer its preferences from noisy observations
+to slip past it.  Every choice and departure from the paper and the authors' code is
+documented in ``domains/README.md``.
+
+Geometry (kept as data for the simulator): :data:`GRID` (``1`` = open), :data:`OPEN_CELLS`
+(the 31 open ``(row, col)`` cells: rows 0 and 16 for columns 1-8, column 1 for rows
+1-15), :func:`cell_position` (cell index -> ``(row, col)``) and :func:`state_pose`
+(state index -> ``(row, col, heading)``).  Headings follow the authors' code:
+0 east (column + 1), 1 north (row - 1), 2 west (column - 1), 3 south (row + 1);
+``TurnLeft`` is ``heading + 1 mod 4``, ``TurnRight`` ``heading - 1 mod 4``.
+
+States ``(row, col, heading)``: 31 cells x 4 headings = 124.  Actions ``MoveForward``,
+``TurnLeft``, ``TurnRight``, ``Stop``, all allowed everywhere (496 pairs): the intended
+outcome with probability 0.95, else stay; moving into a wall (and ``Stop``) stays put.
+
+Public API: :func:`mdp`, :func:`factored`, :func:`true_theta`, :func:`expert_policy`,
+:func:`true_reliability`, :func:`simulate`.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping
+
+import torch
+
+from rimeo_ppl.data import NoisyTrajectory, Trajectory
+from rimeo_ppl.mdp import FactoredMDP, TabularMDP, factored_mdp
+from rimeo_ppl.planning import optimal_policy
+
+from ..common import check_identifiable, reliability_vector, sample_observations
+
+__all__ = [
+    "ACTIONS",
+    "DISCOUNT",
+    "GRID",
+    "HEADINGS",
+    "HEADING_DELTA",
+    "NOISY_FEATURES",
+    "NUM_COLS",
+    "NUM_ROWS",
+    "OBS_FEATURES",
+    "OPEN_CELLS",
+    "PAPER_OBS_FEATURES",
+    "REWARD_FEATURES",
+    "SUCCESS",
+    "TRUE_THETA",
+    "cell_position",
+    "expert_policy",
+    "factored",
+    "is_open",
+    "mdp",
+    "simulate",
+    "state_pose",
+    "true_reliability",
+    "true_theta",
+]
+
+NUM_ROWS, NUM_COLS = 17, 9
+#: The patroller's map (authors' code ``boyd2PatrollerMap``): ``GRID[row][col] == 1`` open.
+GRID = tuple(
+    tuple(1 if (r in (0, NUM_ROWS - 1) and c >= 1) or c == 1 else 0 for c in range(NUM_COLS))
+    for r in range(NUM_ROWS)
+)
+#: Open cells, row-major: the cell index used by :func:`cell_position`.
+OPEN_CELLS = tuple((r, c) for r in range(NUM_ROWS) for c in range(NUM_COLS) if GRID[r][c])
+
+HEADINGS = ("east", "north", "west", "south")
+#: ``(d_row, d_col)`` of one MoveForward step for each heading.
+HEADING_DELTA = ((0, 1), (-1, 0), (0, -1), (1, 0))
+ACTIONS = ("MoveForward", "TurnLeft", "TurnRight", "Stop")
+
+SUCCESS = 0.95
+DISCOUNT = 0.99
+
+#: Reward features phi (K = 6), in the order of the authors' code and true weights.
+REWARD_FEATURES = (
+    "Moved",                  # MoveForward into an open cell
+    "TurnInLongHallway",      # a turn with 1 <= row <= 15
+    "TurnAtCorner",           # a turn with (row <= 1 or row >= 15) and col <= 2
+    "TurnInCols2to3",         # a turn with 2 <= col <= 3
+    "TurnInCols4to5",         # a turn with 4 <= col <= 5
+    "TurnInCols6to8",         # a turn with 6 <= col <= 8
+)
+TRUE_THETA = (1.0, 0.0, 0.0, 0.0, 0.75, 0.0)
+
+#: The paper's 4 observation features (the code's TurnLeft replaced by TurnRight, as the
+#: paper says; the code's "column 0" test, never true on this map, as the hallway column).
+PAPER_OBS_FEATURES = ("MoveForward", "TurnRight", "InHallwayColumn", "InTopRow")
+#: Exact identification features (perceived perfectly): with them psi separates every
+#: valid pair (README: "Observation features").  Binary codes of heading, row and column.
+IDENTITY_OBS_FEATURES = (("Turning", "HeadingBit0", "HeadingBit1")
+                         + tuple(f"RowBit{i}" for i in range(5))
+                         + tuple(f"ColBit{i}" for i in range(4)))
+OBS_FEATURES = PAPER_OBS_FEATURES + IDENTITY_OBS_FEATURES
+#: The features the paper's Fig. 4 puts noise on.
+NOISY_FEATURES = ("MoveForward", "TurnRight")
+
+
+# ---------------------------------------------------------------------- geometry
+def is_open(row: int, col: int) -> bool:
+    """Whether ``(row, col)`` is an open (traversable) cell of the map."""
+    return 0 <= row < NUM_ROWS and 0 <= col < NUM_COLS and GRID[row][col] == 1
+
+
+def cell_position(cell: int) -> tuple[int, int]:
+    """``(row, col)`` of open cell number ``cell`` (an index into :data:`OPEN_CELLS`)."""
+    return OPEN_CELLS[cell]
+
+
+def state_pose(state: int) -> tuple[int, int, int]:
+    """``(row, col, heading)`` of MDP state index ``state``."""
+    return tuple(factored().states[state])
+
+
+def _ahead(s: dict) -> tuple[int, int]:
+    dr, dc = HEADING_DELTA[s["heading"]]
+    return s["row"] + dr, s["col"] + dc
+
+
+# ---------------------------------------------------------------------- the model
+def _outcome(s: dict, a: str) -> dict:
+    """The intended next state of ``a`` in ``s``."""
+    if a == "MoveForward":
+        r, c = _ahead(s)
+        return {**s, "row": r, "col": c} if is_open(r, c) else dict(s)
+    if a == "TurnLeft":
+        return {**s, "heading": (s["heading"] + 1) % 4}
+    if a == "TurnRight":
+        return {**s, "heading": (s["heading"] - 1) % 4}
+    if a == "Stop":
+        return dict(s)
+    raise ValueError(f"unknown action {a!r}")
+
+
+def _dynamics(s: dict, a: str) -> list[tuple[float, dict]]:
+    return [(SUCCESS, _outcome(s, a)), (1.0 - SUCCESS, dict(s))]
+
+
+def _reward_features(s: dict, a: str) -> list[float]:
+    r, c = s["row"], s["col"]
+    moved = a == "MoveForward" and is_open(*_ahead(s))
+    turn = a in ("TurnLeft", "TurnRight")
+    return [float(x) for x in (
+        moved,
+        turn and 1 <= r <= 15,
+        turn and (r <= 1 or r >= 15) and c <= 2,
+        turn and 2 <= c <= 3,
+        turn and 4 <= c <= 5,
+        turn and 6 <= c <= 8,
+    )]
+
+
+def _obs_features(s: dict, a: str) -> list[float]:
+    r, c, h = s["row"], s["col"], s["heading"]
+    return [float(x) for x in (
+        a == "MoveForward",
+        a == "TurnRight",
+        c == 1,
+        r == 0,
+        a in ("TurnLeft", "TurnRight"),
+        h & 1, (h >> 1) & 1,
+        *((r >> i) & 1 for i in range(5)),
+        *((c >> i) & 1 for i in range(4)),
+    )]
+
+
+@functools.lru_cache(maxsize=1)
+def factored() -> FactoredMDP:
+    """The patrol MDP with its state bookkeeping (cached)."""
+    fm = factored_mdp(
+        {"row": range(NUM_ROWS), "col": range(NUM_COLS), "heading": range(4)},
+        ACTIONS, _dynamics, _reward_features,
+        discount=DISCOUNT, horizon=None, obs_features=_obs_features,
+        valid=lambda s: is_open(s["row"], s["col"]), initial="uniform",
+        reward_feature_names=REWARD_FEATURES, obs_feature_names=OBS_FEATURES)
+    check_identifiable(fm.mdp)
+    return fm
+
+
+def mdp() -> TabularMDP:
+    """The patrol :class:`~rimeo_ppl.mdp.TabularMDP` (cached; do not modify)."""
+    return factored().mdp
+
+
+def true_theta() -> torch.Tensor:
+    """The patroller's true reward weights ``[K = 6]`` (the authors' code)."""
+    return torch.tensor(TRUE_THETA, dtype=mdp().dtype)
+
+
+@functools.lru_cache(maxsize=1)
+def _expert_policy() -> torch.Tensor:
+    return optimal_policy(mdp(), true_theta())
+
+
+def expert_policy() -> torch.Tensor:
+    """The deterministic optimal policy ``[S, A]`` under :func:`true_theta` (one-hot)."""
+    return _expert_policy().clone()
+
+
+def true_reliability(noise: float | Mapping[str, float] = 0.3) -> torch.Tensor:
+    """``[M]`` probabilities ``P(psi_j)`` that each observation feature is seen correctly.
+
+    A float puts that flip probability on :data:`NOISY_FEATURES` (the paper's Fig. 4:
+    MoveForward and TurnRight) and perfect perception on the others; a dict
+    ``{feature_name: flip probability}`` sets any features explicitly (others: 0).
+    """
+    return reliability_vector(OBS_FEATURES, NOISY_FEATURES, noise)
+
+
+def simulate(num_trajectories: int, length: int, noise: float | Mapping[str, float] = 0.3,
+             generator: torch.Generator | None = None, policy: torch.Tensor | None = None
+             ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
+    """Simulated observations of the patroller: ``(noisy observations, ground truth)``.
+
+    The ground truth is rolled out from ``policy`` (default: :func:`expert_policy`) from
+    the uniform initial distribution; each pair is then perceived through the Eq. 6
+    observation model with :func:`true_reliability` ``(noise)`` and carries the Eq. 6
+    kernel value as its confidence (see :mod:`domains.common`).
+    """
+    m = mdp()
+    pol = expert_policy() if policy is None else policy
+    truth = m.rollout(pol, num_trajectories, length, generator=generator)
+    noisy = sample_observations(m, truth, true_reliability(noise), generator=generator)
+    return noisy, truth

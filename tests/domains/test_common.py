@@ -1,0 +1,118 @@
+"""Tests for domains/common.py: the Eq. 6 kernel, P(o | g) and the observation sampler."""
+
+import itertools
+
+import pytest
+import torch
+
+from domains import onion_sorting
+from domains.common import (
+    check_identifiable,
+    feature_noise_kernel,
+    observation_matrix,
+    reliability_vector,
+    sample_observations,
+)
+from rimeo_ppl import MDPValidationError, Trajectory
+from rimeo_ppl.models.observation import FeatureNoise, pair_obs_features
+
+
+def brute_kernel(psi, p):
+    P, M = psi.shape
+    out = torch.empty(P, P, dtype=torch.float64)
+    for g, o in itertools.product(range(P), range(P)):
+        v = 1.0
+        for j in range(M):
+            v *= p[j] if psi[o, j] == psi[g, j] else 1 - p[j]
+        out[g, o] = v
+    return out
+
+
+def test_kernel_matches_brute_force_product():
+    gen = torch.Generator().manual_seed(0)
+    psi = (torch.rand(7, 4, generator=gen) < 0.5).double()
+    p = torch.tensor([0.9, 0.6, 1.0, 0.25], dtype=torch.float64)
+    k = feature_noise_kernel(psi, p)
+    torch.testing.assert_close(k, brute_kernel(psi, p), rtol=1e-12, atol=0)
+    torch.testing.assert_close(k, k.t())
+
+
+def test_observation_matrix_is_the_library_feature_noise_model():
+    m = onion_sorting.mdp()
+    p = onion_sorting.true_reliability({"BlemishedOnion": 0.3, "HandAtEye": 0.2,
+                                        "OnionToBin": 0.1})
+    ours = observation_matrix(m, p)
+    lib = FeatureNoise(reliability=p).matrix(m)
+    torch.testing.assert_close(ours, lib, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(ours.sum(-1), torch.ones(m.num_pairs, dtype=torch.float64))
+    brute = brute_kernel(pair_obs_features(m), p)
+    torch.testing.assert_close(ours, brute / brute.sum(-1, keepdim=True))
+
+
+def test_sampler_reproduces_one_row_of_the_observation_model():
+    m = onion_sorting.mdp()
+    fm = onion_sorting.factored()
+    s = fm.state_index(onion="eye", prediction="bad", ee="eye")
+    a = onion_sorting.ACTIONS.index("PlaceInBin")
+    g = int(m.pair_index[s, a])
+    p = onion_sorting.true_reliability(0.3)
+    row = observation_matrix(m, p)[g]
+    n = 20000
+    truth = [Trajectory(torch.full((n,), s), torch.full((n,), a))]
+    obs = sample_observations(m, truth, p, torch.Generator().manual_seed(3))[0]
+    o = m.pair_index[obs.states, obs.actions]
+    freq = torch.bincount(o, minlength=m.num_pairs).double() / n
+    sd = (row * (1 - row) / n).sqrt()
+    assert ((freq - row).abs() <= 5 * sd + 1e-12).all()
+    assert (freq[row == 0] == 0).all()
+    assert (row > 0).sum() == 4  # itself, blemish flip, bin/conveyor swap, both
+    # Confidence: the Eq. 6 kernel of the observed pair against the true one.
+    k = feature_noise_kernel(pair_obs_features(m), p)
+    torch.testing.assert_close(obs.confidence, k[g, o])
+
+
+def test_sampler_handles_ragged_lengths_and_is_deterministic():
+    m = onion_sorting.mdp()
+    truth = m.rollout(onion_sorting.expert_policy(), 3, 7, torch.Generator().manual_seed(1))
+    truth[1] = Trajectory(truth[1].states[:2], truth[1].actions[:2])
+    p = onion_sorting.true_reliability(0.4)
+    a = sample_observations(m, truth, p, torch.Generator().manual_seed(5))
+    b = sample_observations(m, truth, p, torch.Generator().manual_seed(5))
+    assert [len(t) for t in a] == [7, 2, 7]
+    assert a == b
+
+
+def test_reliability_vector_and_errors():
+    names = ["x", "y", "z"]
+    torch.testing.assert_close(reliability_vector(names, ["x", "z"], 0.25),
+                               torch.tensor([0.75, 1.0, 0.75], dtype=torch.float64))
+    torch.testing.assert_close(reliability_vector(names, ["x"], {"y": 0.5}),
+                               torch.tensor([1.0, 0.5, 1.0], dtype=torch.float64))
+    with pytest.raises(MDPValidationError, match="unknown observation feature"):
+        reliability_vector(names, ["x"], {"w": 0.1})
+    with pytest.raises(MDPValidationError, match="flip probability"):
+        reliability_vector(names, ["x"], 1.5)
+    with pytest.raises(MDPValidationError, match="float or a dict"):
+        reliability_vector(names, ["x"], "lots")
+    with pytest.raises(MDPValidationError, match="reliability"):
+        feature_noise_kernel(torch.zeros(2, 3), torch.ones(2))
+
+
+def test_impossible_observation_rows_are_reported():
+    # Flip every feature with certainty: the only candidate, the bitwise complement of
+    # psi(g), is not a valid pair, so the row has no mass.
+    m = onion_sorting.mdp()
+    with pytest.raises(MDPValidationError, match="no valid observation"):
+        observation_matrix(m, torch.zeros(m.num_obs_features, dtype=torch.float64))
+
+
+def test_check_identifiable_detects_shared_feature_vectors():
+    from rimeo_ppl import TabularMDP
+
+    T = torch.full((2, 2, 2), 0.5, dtype=torch.float64)
+    phi = torch.zeros(2, 2, 1)
+    psi = torch.tensor([[[0.0], [1.0]], [[1.0], [0.0]]])
+    twin = TabularMDP(T, phi, [0.5, 0.5], 0.9, obs_features=psi)
+    with pytest.raises(MDPValidationError, match="share an observation feature"):
+        check_identifiable(twin)
+    check_identifiable(onion_sorting.mdp())
