@@ -2,6 +2,7 @@
 
 from .mdp import (
     ACTIONS,
+    IDENTITY_OBS_FEATURES,
     NOISY_FEATURES,
     OBS_FEATURES,
     PAPER_OBS_FEATURES,
@@ -16,6 +17,7 @@ from .mdp import (
 
 __all__ = [
     "ACTIONS",
+    "IDENTITY_OBS_FEATURES",
     "NOISY_FEATURES",
     "OBS_FEATURES",
     "PAPER_OBS_FEATURES",

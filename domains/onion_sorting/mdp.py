@@ -23,7 +23,7 @@ to unknown); ``ClaimNewOnion`` -> a new onion on the conveyor, prediction unknow
 where it was.
 
 The state set is everything reachable from an onion on the conveyor (any prediction, the
-hand anywhere): 19 states, 33 valid state-action pairs.
+hand anywhere): 19 states, 29 valid state-action pairs.
 
 Public API: :func:`mdp`, :func:`factored`, :func:`true_theta`, :func:`expert_policy`,
 :func:`true_reliability`, :func:`simulate`.
@@ -46,6 +46,7 @@ __all__ = [
     "ACTIONS",
     "DISCOUNT",
     "EE_LOCATIONS",
+    "IDENTITY_OBS_FEATURES",
     "NOISY_FEATURES",
     "OBS_FEATURES",
     "ONION_LOCATIONS",

@@ -39,6 +39,7 @@ __all__ = [
     "GRID",
     "HEADINGS",
     "HEADING_DELTA",
+    "IDENTITY_OBS_FEATURES",
     "NOISY_FEATURES",
     "NUM_COLS",
     "NUM_ROWS",

@@ -86,7 +86,14 @@ def test_reward_features_spot_checks():
     assert f(idx("conveyor", "unknown", "bin"), "ClaimNewOnion") == {"ClaimNewOnion"}
     assert f(idx("home", "unknown", "home"), "Inspect") == {"InspectPickedOnion",
                                                             "NotStayingStill"}
-    assert "PickKnownBadOnion" in f(idx("conveyor", "bad", "home"), "Pick")
+    assert f(idx("conveyor", "bad", "home"), "Pick") == {
+        "BadNotPlacedOnConveyor", "PickKnownBadOnion", "NotStayingStill"}
+    assert f(idx("conveyor", "good", "eye"), "ClaimNewOnion") == {
+        "GoodNotPlacedInBin", "NotStayingStill", "ClaimNewOnion"}
+    assert f(idx("home", "good", "home"), "PlaceOnConveyor") == {
+        "GoodPlacedOnConveyor", "GoodNotPlacedInBin", "NotStayingStill"}
+    assert f(idx("placed", "unknown", "conveyor"), "ClaimNewOnion") == {"ClaimNewOnion",
+                                                                        "NotStayingStill"}
     # The list-variant features are identically zero.
     assert (phi[..., D.REWARD_FEATURES.index("CreateList")] == 0).all()
     assert (phi[..., D.REWARD_FEATURES.index("FinishList")] == 0).all()
