@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,8 +52,20 @@ class DataValidationError(MDPValidationError):
         self.args = (text,)
 
 
+def _numeric_tensor(x, field: str) -> torch.Tensor:
+    if torch.is_tensor(x):
+        return x
+    try:
+        arr = np.asarray(x)
+        if arr.dtype == object or arr.dtype.kind in "USV":
+            raise TypeError(f"non-numeric values of dtype {arr.dtype}")
+        return torch.as_tensor(arr)
+    except (TypeError, ValueError) as exc:
+        raise DataValidationError(field, f"expected a numeric sequence: {exc}") from exc
+
+
 def _long_vector(x, field: str) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x)
+    t = _numeric_tensor(x, field)
     if t.dim() != 1:
         raise DataValidationError(field, "expected a 1-D sequence", value=tuple(t.shape))
     if t.is_floating_point():
@@ -110,8 +123,7 @@ class NoisyTrajectory(Trajectory):
         super().__post_init__()
         if self.confidence is None:
             raise DataValidationError("confidence", "is required for a NoisyTrajectory")
-        c = torch.as_tensor(np.asarray(self.confidence) if not torch.is_tensor(self.confidence)
-                            else self.confidence).to(DTYPE)
+        c = _numeric_tensor(self.confidence, "confidence").to(DTYPE)
         if c.dim() != 1 or c.shape[0] != len(self):
             raise DataValidationError("confidence", f"expected {len(self)} scores",
                                       value=tuple(c.shape))
@@ -184,6 +196,8 @@ class IndexBatch:
 def as_index_batch(trajectories: Sequence[Trajectory]) -> IndexBatch:
     """Stack ragged trajectories into padded ``[N, T]`` tensors with a mask."""
     N = len(trajectories)
+    if N == 0:
+        raise DataValidationError("trajectories", "empty: need at least one trajectory")
     lengths = torch.tensor([len(t) for t in trajectories], dtype=torch.long)
     T = int(lengths.max())
     states = torch.zeros(N, T, dtype=torch.long)
@@ -223,6 +237,10 @@ def save_trajectories(path: str | os.PathLike, trajectories: Iterable[Trajectory
     """
     path = Path(path)
     trajs = list(trajectories)
+    for n, t in enumerate(trajs):
+        if not isinstance(t, Trajectory):
+            raise DataValidationError("trajectories", "expected a Trajectory", n,
+                                      type(t).__name__)
     noisy = [isinstance(t, NoisyTrajectory) for t in trajs]
     if trajs and any(noisy) != all(noisy):
         raise DataValidationError("trajectories", "cannot mix Trajectory and NoisyTrajectory")
@@ -259,11 +277,12 @@ def load_trajectories(path: str | os.PathLike) -> list[Trajectory]:
         raise DataValidationError("path", "file not found", value=str(path))
     out: list[Trajectory] = []
     if path.suffix == ".jsonl":
-        with open(path, encoding="utf-8") as fh:
-            for lineno, line in enumerate(fh, start=1):
-                if not line.strip():
-                    continue
+        with open(path, "rb") as fh:
+            for lineno, raw in enumerate(fh, start=1):
                 try:
+                    line = raw.decode("utf-8")
+                    if not line.strip():
+                        continue
                     d = json.loads(line)
                     if not isinstance(d, dict) or "states" not in d or "actions" not in d:
                         raise ValueError("expected an object with 'states' and 'actions'")
@@ -283,8 +302,17 @@ def load_trajectories(path: str | os.PathLike) -> list[Trajectory]:
                 lengths = z["lengths"]
                 states, actions = z["states"], z["actions"]
                 conf = z["confidence"] if "confidence" in z.files else None
-        except (OSError, KeyError, ValueError) as exc:
+        except (OSError, KeyError, ValueError, TypeError, EOFError,
+                zipfile.BadZipFile) as exc:
             raise DataValidationError(path.name, f"malformed trajectory file: {exc}") from exc
+        for name, arr in (("lengths", lengths), ("states", states), ("actions", actions),
+                          ("confidence", conf)):
+            if arr is not None and arr.ndim != 1:
+                raise DataValidationError(f"{path.name} {name}", "expected a 1-D array",
+                                          value=tuple(arr.shape))
+        if lengths.dtype.kind not in "iu" or (lengths < 1).any():
+            raise DataValidationError(f"{path.name} lengths", "expected positive integers",
+                                      value=lengths.tolist()[:10])
         if lengths.sum() != len(states) or len(states) != len(actions) or (
                 conf is not None and len(conf) != len(states)):
             raise DataValidationError(path.name, "array lengths do not match 'lengths'")

@@ -108,6 +108,9 @@ def maxent_irl(
             raise MDPValidationError("target_features", "must be finite")
     theta0 = (torch.zeros(mdp.num_reward_features, dtype=mdp.dtype) if init is None
               else mdp.check_theta(init).detach().clone())
+    if theta0.dim() != 1:
+        raise MDPValidationError("init", f"expected shape [{mdp.num_reward_features}]",
+                                 value=tuple(theta0.shape))
     param = torch.nn.Parameter(theta0)
     opt = torch.optim.LBFGS([param], lr=1.0, max_iter=max_iter, max_eval=max_iter * 2,
                             tolerance_grad=tol, tolerance_change=0.0,

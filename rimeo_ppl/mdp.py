@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import warnings
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -73,8 +74,8 @@ def as_tensor(x: Any, field: str, dtype: torch.dtype = DTYPE) -> torch.Tensor:
         arr = np.asarray(x)
     except Exception as exc:  # pragma: no cover - exotic inputs
         raise MDPValidationError(field, f"cannot convert to an array: {exc}") from exc
-    if arr.dtype == object:
-        raise MDPValidationError(field, "ragged or non-numeric array")
+    if arr.dtype.kind not in "biuf":
+        raise MDPValidationError(field, "ragged or non-numeric array", value=str(arr.dtype))
     return torch.as_tensor(arr).to(dtype)
 
 
@@ -270,12 +271,19 @@ class TabularMDP:
             idx, vals = idx[:, keep], vals[keep]
             flat_rows = idx[0] * A + idx[1]
             self._T_flat = torch.sparse_coo_tensor(
-                torch.stack([flat_rows, idx[2]]), vals, (S * A, S)).coalesce()
+                torch.stack([flat_rows, idx[2]]), vals, (S * A, S),
+                check_invariants=False).coalesce()
             self._T_flat_t = self._T_flat.t().coalesce()
+            # CSR copies for the products: an order of magnitude faster than COO on CPU.
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Sparse CSR tensor support")
+                self._T_csr = self._T_flat.to_sparse_csr()
+                self._T_csr_t = self._T_flat_t.to_sparse_csr()
             self.is_sparse = True
         else:
             self._T_flat = (T * mask[..., None]).reshape(S * A, S)
             self._T_flat_t = None
+            self._T_csr = self._T_csr_t = None
             self.is_sparse = False
         pairs = self.allowed.nonzero()
         self.valid_pairs = pairs  # [P, 2] (state, action), row-major order
@@ -320,7 +328,7 @@ class TabularMDP:
         batch = values.shape[:-1]
         v = values.reshape(-1, S).t()  # [S, B]
         if self.is_sparse:
-            out = torch.sparse.mm(self._T_flat, v)
+            out = self._T_csr @ v
         else:
             out = self._T_flat @ v
         return out.t().reshape(*batch, S, A)
@@ -331,7 +339,7 @@ class TabularMDP:
         batch = pair_mass.shape[:-2]
         m = pair_mass.reshape(-1, S * A)  # [B, SA]
         if self.is_sparse:
-            out = torch.sparse.mm(self._T_flat_t, m.t()).t()
+            out = (self._T_csr_t @ m.t()).t()
         else:
             out = m @ self._T_flat
         return out.reshape(*batch, S)
@@ -356,13 +364,21 @@ class TabularMDP:
     def fingerprint(self) -> str:
         """A SHA-256 digest of the arrays and constants that define this MDP."""
         h = hashlib.sha256()
-        for t in (self.dense_transitions() if self.num_states <= 2000 else self._T_flat,
-                  self.reward_features, self.initial, self.allowed,
+        # Transitions in one canonical form, whatever the storage (dense or sparse): the
+        # non-zero entries of the masked [S*A, S] matrix in row-major order.
+        if self.is_sparse:
+            flat = self._T_flat.coalesce()
+            idx, vals = flat.indices(), flat.values()
+            keep = vals != 0
+            idx, vals = idx[:, keep], vals[keep]
+        else:
+            idx = self._T_flat.nonzero().t()
+            vals = self._T_flat[idx[0], idx[1]]
+        h.update(str((self.num_states, self.num_actions)).encode())
+        h.update(idx.contiguous().numpy().tobytes())
+        h.update(vals.contiguous().numpy().tobytes())
+        for t in (self.reward_features, self.initial, self.allowed,
                   self.obs_features if self.obs_features is not None else torch.zeros(0)):
-            if t.is_sparse:
-                t = t.coalesce()
-                h.update(t.indices().numpy().tobytes())
-                t = t.values()
             h.update(str(tuple(t.shape)).encode())
             h.update(t.contiguous().numpy().tobytes())
         h.update(repr((self.discount, self.horizon)).encode())
@@ -416,6 +432,14 @@ def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length
                                  value=tuple(pol.shape))
     p0 = mdp.initial if initial is None else as_tensor(initial, "initial")
     T = mdp.dense_transitions() if not mdp.is_sparse else None
+    if T is None:
+        # Sparse MDP: sample the next state from the selected CSR rows only, padded to the
+        # largest row (never an [N, S] or [N, S, A] dense array).
+        crow = mdp._T_csr.crow_indices()
+        col = mdp._T_csr.col_indices()
+        val = mdp._T_csr.values()
+        width = max(int((crow[1:] - crow[:-1]).max()), 1)
+        offs = torch.arange(width)
     N = num_trajectories
     states = torch.empty(N, length, dtype=torch.long)
     actions = torch.empty(N, length, dtype=torch.long)
@@ -427,11 +451,16 @@ def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length
         if t + 1 < length:
             if T is not None:
                 nxt = T[s, a]
+                s = torch.multinomial(nxt, 1, generator=generator).squeeze(1)
             else:
-                onehot = torch.zeros(N, S, A, dtype=mdp.dtype)
-                onehot[torch.arange(N), s, a] = 1.0
-                nxt = mdp.push_forward(onehot)
-            s = torch.multinomial(nxt, 1, generator=generator).squeeze(1)
+                rows = s * A + a
+                start, stop = crow[rows], crow[rows + 1]
+                pos = start[:, None] + offs  # [N, width]
+                inside = pos < stop[:, None]
+                pos = torch.where(inside, pos, 0)
+                probs = torch.where(inside, val[pos], 0.0)
+                k = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+                s = col[pos[torch.arange(N), k]]
     return [Trajectory(states[i], actions[i]) for i in range(N)]
 
 

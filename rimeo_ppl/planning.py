@@ -92,8 +92,10 @@ def _solve_flow(mdp: TabularMDP, policy: torch.Tensor, rhs: torch.Tensor,
                 transpose: bool) -> torch.Tensor:
     """Solve ``(I - gamma P_pi) x = rhs`` (or the transposed system), batched.
 
-    Dense MDPs use ``torch.linalg.solve`` (differentiable); sparse MDPs a sparse LU
-    factorization per batch element (not differentiable).
+    Dense MDPs use ``torch.linalg.solve`` (differentiable); sparse MDPs GMRES with
+    iterative refinement to a residual of ``SPARSE_SOLVE_RTOL`` per batch element (not
+    differentiable), falling back to a sparse LU factorization if GMRES stalls (a direct
+    LU of a large, well-connected transition graph fills in and is very slow).
     """
     S = mdp.num_states
     gamma = mdp.discount
@@ -104,7 +106,6 @@ def _solve_flow(mdp: TabularMDP, policy: torch.Tensor, rhs: torch.Tensor,
         eye = torch.eye(S, dtype=policy.dtype)
         return torch.linalg.solve(eye - gamma * P, rhs.unsqueeze(-1)).squeeze(-1)
     import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
 
     if policy.requires_grad or rhs.requires_grad:
         raise NotImplementedError("autograd through the infinite-horizon solve is only "
@@ -113,12 +114,44 @@ def _solve_flow(mdp: TabularMDP, policy: torch.Tensor, rhs: torch.Tensor,
     pol = policy.reshape(-1, S, mdp.num_actions)
     b = rhs.reshape(-1, S).expand(pol.shape[0], S)
     out = np.empty((pol.shape[0], S))
-    eye = sp.identity(S, format="csc")
+    eye = sp.identity(S, format="csr")
     for i in range(pol.shape[0]):
         P = _policy_matrix_sparse(mdp, pol[i])
-        M = (eye - gamma * (P.T if transpose else P)).tocsc()
-        out[i] = spla.splu(M).solve(b[i].numpy())
+        M = (eye - gamma * (P.T if transpose else P)).tocsr()
+        out[i] = _sparse_solve(M, b[i].numpy().astype(np.float64))
     return torch.from_numpy(out).reshape(*batch, S).to(policy.dtype)
+
+
+#: Sparse solves stop when ``max |b - M x| <= SPARSE_SOLVE_RTOL * (max |b| + max |x|)``.
+SPARSE_SOLVE_RTOL = 1e-14
+
+
+def _sparse_solve(M, b: np.ndarray) -> np.ndarray:
+    """Solve ``M x = b`` for ``M = I - gamma P`` (scipy CSR) to near machine precision."""
+    import scipy.sparse.linalg as spla
+
+    S = b.shape[0]
+    nb = float(np.abs(b).max()) if S else 0.0
+    if nb == 0.0:
+        return np.zeros(S)
+    restart = min(S, 50)
+    x = np.zeros(S)
+    for _ in range(4):  # GMRES, then iterative refinement on the true residual
+        r = b - M @ x
+        if np.abs(r).max() <= SPARSE_SOLVE_RTOL * (nb + np.abs(x).max()):
+            return x
+        try:
+            d, _ = spla.gmres(M, r, rtol=1e-11, atol=0.0, restart=restart, maxiter=20)
+        except TypeError:  # pragma: no cover - scipy < 1.12 spells rtol "tol"
+            d, _ = spla.gmres(M, r, tol=1e-11, atol=0.0, restart=restart, maxiter=20)
+        if not np.all(np.isfinite(d)):
+            break
+        x = x + d
+    r = b - M @ x
+    if np.all(np.isfinite(x)) and np.abs(r).max() <= SPARSE_SOLVE_RTOL * (
+            nb + np.abs(x).max()):
+        return x
+    return spla.splu(M.tocsc()).solve(b)
 
 
 def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = None,
