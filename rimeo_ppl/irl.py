@@ -10,7 +10,9 @@ maximizes the concave dual
 
 whose gradient is ``phi_hat - mu(theta) - l2 theta`` (``mu`` = feature expectations of the
 soft policy, :func:`rimeo_ppl.feature_expectations`).  We minimize ``-g`` with
-``torch.optim.LBFGS`` (strong Wolfe line search), supplying the analytic gradient.
+``torch.optim.LBFGS`` (strong Wolfe line search), supplying the analytic gradient; if it
+stalls above ``tol`` (its line search compares objective values, whose rounding noise hides
+the decrease near the optimum), a few Newton steps that use gradients only finish the job.
 """
 
 from __future__ import annotations
@@ -131,6 +133,12 @@ def maxent_irl(
     sol = soft_bellman(mdp, theta, init_policy=cache["policy"])
     mu = feature_expectations(mdp, sol.policy)
     grad = mu - target + l2 * theta
+    if float(grad.abs().max()) > tol:
+        # L-BFGS's line search compares objective values, whose rounding noise (~1e-13
+        # relative) hides the decrease once the gradient is ~1e-7: it stalls there.
+        # Polish with Newton steps that use gradients only.
+        theta, sol, mu, grad = _newton_polish(mdp, target, l2, tol, theta, sol, mu, grad,
+                                              cache)
     objective = float(sol.log_partition - theta @ target + 0.5 * l2 * (theta @ theta))
     state = opt.state[opt._params[0]]
     gnorm = float(grad.abs().max())
@@ -146,3 +154,39 @@ def maxent_irl(
         function_evals=int(cache["evals"]),
         converged=gnorm <= 10 * tol,
     )
+
+
+def _newton_polish(mdp, target, l2, tol, theta, sol, mu, grad, cache, max_steps: int = 5):
+    """Newton steps on ``grad(theta) = mu(theta) - phi_hat + l2 theta = 0``.
+
+    The Jacobian ``d grad / d theta`` (the Hessian of the dual) is taken by central
+    differences of the gradient, which, unlike the objective, stays accurate near the
+    optimum; least squares handles linearly dependent features.  A step is kept only if
+    it lowers the sup norm of the gradient.
+    """
+
+    def evaluate(th):
+        s = soft_bellman(mdp, th, init_policy=cache["policy"])
+        m = feature_expectations(mdp, s.policy)
+        cache.update(policy=s.policy, evals=cache["evals"] + 1)
+        return s, m, m - target + l2 * th
+
+    K = theta.shape[0]
+    for _ in range(max_steps):
+        gnorm = float(grad.abs().max())
+        if gnorm <= tol:
+            break
+        h = 1e-5 * (1.0 + float(theta.abs().max()))
+        J = torch.empty(K, K, dtype=theta.dtype)
+        for k in range(K):
+            e = torch.zeros_like(theta)
+            e[k] = h
+            J[:, k] = (evaluate(theta + e)[2] - evaluate(theta - e)[2]) / (2 * h)
+        J = 0.5 * (J + J.T)
+        step = torch.linalg.lstsq(J, grad.unsqueeze(-1), rcond=1e-10).solution.squeeze(-1)
+        new = theta - step
+        s_new, m_new, g_new = evaluate(new)
+        if not torch.isfinite(g_new).all() or float(g_new.abs().max()) >= gnorm:
+            break
+        theta, sol, mu, grad = new, s_new, m_new, g_new
+    return theta, sol, mu, grad
