@@ -333,3 +333,30 @@ def test_run_mcmc_bad_inputs():
         draw_ground_truth(mdp, obs, theta=THETA, reliability=REL, num_draws=0)
     with pytest.raises(MDPValidationError, match=r"not priors"):
         draw_ground_truth(mdp, obs, theta=default_theta_prior(2), reliability=REL)
+
+
+def test_draws_match_exact_posterior_on_onion_sorting():
+    """Cross-check at domain size (29 pairs, M = 11, p_j = 1 on eight features, so
+    -inf emissions) against the exact forward-backward of rimeo_ppl.inference.posterior:
+    with n = 4000 draws a marginal over k likely pairs has E[TV] <= 0.5 sqrt(2 k / (pi n))
+    ~ 0.009 sqrt(k); these have k <= 4 (pairs above 1%), so we require TV < 0.03."""
+    import importlib
+
+    from rimeo_ppl.inference.posterior import ground_truth_posterior
+    from rimeo_ppl.models.observation import FeatureNoise
+
+    om = importlib.import_module("domains.onion_sorting.mdp")
+    mdp = om.mdp()
+    theta, rel = om.true_theta(), om.true_reliability(0.3)
+    noisy_obs, _ = om.simulate(2, 3, generator=torch.Generator().manual_seed(0))
+    exact = ground_truth_posterior(mdp, soft_policy(mdp, theta), FeatureNoise(None, rel),
+                                   noisy_obs).pair_marginals
+    torch.manual_seed(3)
+    n = 4000
+    draws = draw_ground_truth(mdp, noisy_obs, theta=theta, reliability=rel, num_draws=n)
+    for i in range(2):
+        for t in range(3):
+            emp = torch.bincount(draws.pairs[:, i, t], minlength=mdp.num_pairs) / n
+            assert tv(emp.numpy(), exact[i, t].numpy()) < 0.03
+            # Pairs impossible under the exact posterior are never drawn.
+            assert not bool((emp[exact[i, t] == 0] > 0).any())
