@@ -56,8 +56,8 @@ def noisy(mdp, pairs):
 
 
 # ---------------------------------------------------------------------- brute force
-def brute_obs_matrix(mdp, rel):
-    """Eq. 6 (normalized over valid pairs) by loops: O[g, o]."""
+def brute_obs_matrix(mdp, rel, normalized=True):
+    """Eq. 6 by loops: O[g, o] (normalized over valid pairs, or the raw kernel)."""
     vp = mdp.valid_pairs.tolist()
     psi = mdp.obs_features.numpy()
     p = np.asarray(rel, dtype=float)
@@ -66,15 +66,15 @@ def brute_obs_matrix(mdp, rel):
         for j, (so, ao) in enumerate(vp):
             for m in range(len(p)):
                 O[i, j] *= p[m] if psi[sg, ag, m] == psi[so, ao, m] else 1 - p[m]
-    return O / O.sum(1, keepdims=True)
+    return O / O.sum(1, keepdims=True) if normalized else O
 
 
-def brute_posterior(mdp, theta, rel, o):
+def brute_posterior(mdp, theta, rel, o, normalized=True):
     """Every ground-truth sequence for observation ``o`` with P(xi_g | xi_o) (Eq. 4)."""
     vp = mdp.valid_pairs.tolist()
     pol = soft_policy(mdp, theta).numpy()
     Tm, p0 = mdp.transitions.numpy(), mdp.initial.numpy()
-    O = brute_obs_matrix(mdp, rel)
+    O = brute_obs_matrix(mdp, rel, normalized)
 
     def pi(t, s, a):
         return pol[t, s, a] if pol.ndim == 3 else pol[s, a]
@@ -105,8 +105,8 @@ def tv(p, q):
 
 
 # ---------------------------------------------------------------------- infer_discrete
-@pytest.mark.parametrize("horizon", [None, 4])
-def test_infer_discrete_draws_match_exact_smoothing_marginals(horizon):
+@pytest.mark.parametrize("horizon,normalized", [(None, True), (4, True), (None, False)])
+def test_infer_discrete_draws_match_exact_smoothing_marginals(horizon, normalized):
     """6000 draws: for P = 9 categories E[TV] <= sqrt(P / (2 pi n)) / 2 * sqrt(2)
     ~ 0.016 per step; we require TV < 0.03 at every (trajectory, step), and a chi-square
     test of the joint of the two-step trajectory."""
@@ -114,7 +114,7 @@ def test_infer_discrete_draws_match_exact_smoothing_marginals(horizon):
     P, n = mdp.num_pairs, 6000
     torch.manual_seed(0)
     draws = draw_ground_truth(mdp, noisy(mdp, OBS_PAIRS), theta=THETA, reliability=REL,
-                              num_draws=n)
+                              num_draws=n, normalized=normalized)
     assert draws.pairs.shape == (n, 4, 4)
     assert torch.equal(draws.mask, observed_batch(mdp, noisy(mdp, OBS_PAIRS)).mask)
     assert not draws.pairs[:, ~draws.mask].any()  # padded steps are 0
@@ -123,14 +123,23 @@ def test_infer_discrete_draws_match_exact_smoothing_marginals(horizon):
     assert torch.equal(draws.states[:, m], vp[draws.pairs[:, m], 0])
     assert torch.equal(draws.actions[:, m], vp[draws.pairs[:, m], 1])
     g = draws.pairs.numpy()
+    stat, df, stat_other = 0.0, 0, 0.0
     for i, o in enumerate(OBS_PAIRS):
-        seqs, w = brute_posterior(mdp, THETA, REL, o)
+        seqs, w = brute_posterior(mdp, THETA, REL, o, normalized)
         exact = marginals(seqs, w, P)
+        other = marginals(*brute_posterior(mdp, THETA, REL, o, not normalized), P)
         for t in range(len(o)):
-            emp = np.bincount(g[:, i, t], minlength=P) / n
-            assert tv(emp, exact[t]) < 0.03, (i, t)
+            counts = np.bincount(g[:, i, t], minlength=P)
+            assert tv(counts / n, exact[t]) < 0.03, (i, t)
+            stat += ((counts - n * exact[t]) ** 2 / (n * exact[t])).sum()
+            stat_other += ((counts - n * other[t]) ** 2 / (n * other[t])).sum()
+            df += P - 1
+    # Pooled chi-square of the marginals (all expected counts > 5 here): accepts the
+    # right posterior and rejects the other reading of Eq. 6 (marginal TV ~ 0.025 apart).
+    assert stats.chi2.sf(stat, df) > 1e-3
+    assert stats.chi2.sf(stat_other, df) < 1e-6
     # Joint of trajectory 1 (81 cells), chi-square with sparse cells pooled.
-    seqs, w = brute_posterior(mdp, THETA, REL, OBS_PAIRS[1])
+    seqs, w = brute_posterior(mdp, THETA, REL, OBS_PAIRS[1], normalized)
     idx = g[:, 1, 0] * P + g[:, 1, 1]
     counts = np.bincount(idx, minlength=P * P)
     probs = np.zeros(P * P)
