@@ -86,49 +86,7 @@ _METHODS = ("auto", "log")
 _NEG_INF = float("-inf")
 
 
-# ---------------------------------------------------------------------- results
-@dataclass(frozen=True, eq=False)
-class FilterResult:
-    """Forward filtering of a batch of observed trajectories.
-
-    Attributes:
-        log_alpha: ``[N, T, P]`` ``log P(g_t = p, o_{0:t})`` (``-inf`` on padded steps).
-        filtered: ``[N, T, P]`` ``P(g_t = p | o_{0:t})`` (0 on padded steps).
-        log_normalizers: ``[N, T]`` ``log P(o_t | o_{0:t-1})`` (0 on padded steps); they
-            sum to ``log_likelihood``.
-        log_likelihood: ``[N]`` the exact marginal ``log P(xi_o)`` of each observed
-            trajectory: Eq. 3 summed over all ground truths, weighted by the pair chain.
-        mask: ``[N, T]`` True on real steps.
-        log_space: ``[N]`` True where the trajectory was computed by the log-space
-            recursion (``method="log"`` or the underflow fallback).
-    """
-
-    log_alpha: torch.Tensor
-    filtered: torch.Tensor
-    log_normalizers: torch.Tensor
-    log_likelihood: torch.Tensor
-    mask: torch.Tensor
-    log_space: torch.Tensor
-    _ops: _TransitionOps | None = field(default=None, repr=False)
-
-
-@dataclass(frozen=True, eq=False)
-class SmootherResult:
-    """Backward pass and smoothing marginals.
-
-    Attributes:
-        log_beta: ``[N, T, P]`` ``log P(o_{t+1:L-1} | g_t = p)`` (0 on the last real step
-            and on padded steps).
-        pair_marginals: ``[N, T, P]`` ``P(g_t = p | xi_o)`` (0 on padded steps).
-        log_space: ``[N]`` True where the log-space recursion was used.
-    """
-
-    log_beta: torch.Tensor
-    pair_marginals: torch.Tensor
-    log_space: torch.Tensor
-    _scaled_beta: torch.Tensor | None = field(default=None, repr=False)
-
-
+# ---------------------------------------------------------------------- samples
 @dataclass(frozen=True, eq=False)
 class PosteriorSamples:
     """Exact joint samples ``xi_g ~ P(xi_g | xi_o)`` (FFBS).
@@ -181,6 +139,8 @@ class FeatureExpectations:
 
 # ---------------------------------------------------------------------- checks
 def _check_log_tensor(t: torch.Tensor, name: str) -> None:
+    if bool((t < float("inf")).all()):  # one pass: False for NaN and +inf
+        return
     bad = torch.isnan(t) | (t == float("inf"))
     if bad.any():
         idx = tuple(int(i) for i in bad.nonzero()[0])
@@ -223,39 +183,69 @@ def _impossible_error(hmm: PairHMM, batch: ObservedBatch, n: int, t: int):
 # ---------------------------------------------------------------------- emissions
 @dataclass(frozen=True, eq=False)
 class _Emissions:
-    """Per-step emission log-likelihoods ``E[n, t, p] = log P(o_t^n | g_t = p)``.
+    """Per-step emissions of a batch, rescaled: ``P(o_t^n | g_t = p) / shift``.
 
-    Padded steps are 0 (no observation).  ``shift`` is the per-step maximum (0 where every
-    entry is ``-inf``) and ``scaled = exp(E - shift)`` has maximum 1.
+    The shift of an observation ``o`` is the column maximum ``max_g P(o | g)`` of the
+    emission matrix, so the rescaled emissions have maximum 1 at every real step; padded
+    steps are all ones (no observation).  ``cols`` is stored time-major and transposed,
+    ``[T, P, N]`` (the layout of the recursions); ``scaled`` is its ``[N, T, P]`` view.
+    ``log_shift`` is ``[N, T]`` (0 on padded steps and where no pair can emit the
+    observation: ``dead``).
     """
 
-    log: torch.Tensor
-    shift: torch.Tensor
-    scaled: torch.Tensor
-    dead: torch.Tensor  # [N, T] real steps whose observation no pair can emit
+    cols: torch.Tensor
+    log_shift: torch.Tensor
+    dead: torch.Tensor
+    log_emission: torch.Tensor
+    pairs: torch.Tensor
+    mask: torch.Tensor
+
+    @property
+    def scaled(self) -> torch.Tensor:
+        return self.cols.permute(2, 0, 1)
+
+    def log_rows(self, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``log P(o_t | g_t = p)`` ``[n, T, P]`` for the given rows (0 on padded steps)."""
+        pairs = self.pairs if rows is None else self.pairs[rows]
+        mask = self.mask if rows is None else self.mask[rows]
+        return self.log_emission.t()[pairs].masked_fill(~mask[..., None], 0.0)
 
 
 def _emissions(hmm: PairHMM, batch: ObservedBatch) -> _Emissions:
-    E = hmm.emission_log_probs(batch.pairs).masked_fill(~batch.mask[..., None], 0.0)
-    m = E.max(-1).values
-    dead = torch.isneginf(m) & batch.mask
-    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
-    return _Emissions(E, m, torch.exp(E - m[..., None]), dead)
+    LE = hmm.log_emission  # [P_g, P_o]
+    P = LE.shape[0]
+    col = LE.amax(0)  # [P_o]
+    dead_col = torch.isneginf(col)
+    shift_col = torch.where(dead_col, torch.zeros_like(col), col)
+    table = torch.exp(LE - shift_col.unsqueeze(0)).t()  # [P_o, P_g], max 1 per row
+    mask = batch.mask
+    idx = batch.pairs
+    if not bool(mask.all()):  # padded steps read an extra all-ones row
+        table = torch.cat([table, torch.ones(1, P, dtype=table.dtype)], 0)
+        shift_col = torch.cat([shift_col, shift_col.new_zeros(1)])
+        dead_col = torch.cat([dead_col, dead_col.new_zeros(1)])
+        idx = torch.where(mask, idx, P)
+    N, T = idx.shape
+    rows = table.contiguous().index_select(0, idx.t().reshape(-1))  # [T * N, P]
+    cols = rows.reshape(T, N, P).transpose(1, 2).contiguous()  # [T, P, N]
+    return _Emissions(cols, shift_col[idx], dead_col[idx], LE, batch.pairs, mask)
 
 
 # ---------------------------------------------------------------------- transitions
 class _TransitionOps:
-    """Rescaled transition operators ``exp(log_transition_t - shift_t)``, built lazily.
+    """Rescaled transition operators ``A_t = exp(log_transition_t - shift_t)``, lazily.
 
-    ``forward(t, x) = x @ A_t`` and ``backward(t, y) = y @ A_t^T`` for ``x, y [N, P]``,
-    where ``A_t`` maps step ``t`` to ``t + 1``; sparse CSR products when ``A_t`` is sparse
-    (and nothing needs gradients), dense matmuls otherwise.  A stationary chain builds its
-    operator once.
+    Column form (the recursions keep one column per trajectory): ``fwd(t, X) = A_t^T X``
+    and ``bwd(t, Y) = A_t Y`` for ``X, Y [P, N]``; row form ``forward(t, x) = x @ A_t``.
+    ``A_t`` maps step ``t`` to ``t + 1`` and ``shift_t`` is its largest log-entry.  Sparse
+    CSR products when ``A_t`` is sparse (and nothing needs gradients), dense matmuls
+    otherwise.  A stationary chain builds its operator once.
     """
 
     def __init__(self, hmm: PairHMM):
         self.hmm = hmm
         self._cache: dict[int, tuple] = {}
+        self._log_t: dict[int, torch.Tensor] = {}
 
     def _get(self, t: int):
         key = t if self.hmm.time_indexed else 0
@@ -264,32 +254,94 @@ class _TransitionOps:
             shift = LT.detach().max()
             if not torch.isfinite(shift):
                 shift = torch.zeros((), dtype=LT.dtype)
-            A = torch.exp(LT - shift)
-            P = A.shape[-1]
-            sparse = None
-            if P >= SPARSE_MIN_PAIRS and not A.requires_grad:
-                nnz = int((A != 0).sum())
-                if nnz <= SPARSE_MAX_DENSITY * P * P:
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore", UserWarning)  # CSR is "beta"
-                        sparse = (A.t().contiguous().to_sparse_csr(), A.to_sparse_csr())
+            P = LT.shape[-1]
+            A = sparse = None
+            if P >= SPARSE_MIN_PAIRS and not LT.requires_grad:
+                sparse = _sparse_pair(LT, shift)
+            if sparse is None:
+                A = torch.exp(LT - shift)
             self._cache[key] = (A, shift, sparse)
         return self._cache[key]
+
+    def matrix(self, t: int) -> torch.Tensor:
+        """The dense ``A_t``."""
+        A, shift, sparse = self._get(t)
+        if A is None:
+            key = t if self.hmm.time_indexed else 0
+            A = torch.exp(self.hmm.transition_at(t) - shift)
+            self._cache[key] = (A, shift, sparse)
+        return A
 
     def shift(self, t: int) -> torch.Tensor:
         return self._get(t)[1]
 
-    def forward(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        A, _, sparse = self._get(t)
-        if sparse is None:
-            return x @ A
-        return (sparse[0] @ x.t()).t()
+    def shifts(self, n: int) -> torch.Tensor:
+        """``[n]`` the shifts of ``A_0, ..., A_{n-1}``."""
+        if n == 0:
+            return torch.zeros(0, dtype=self.hmm.log_initial.dtype)
+        if not self.hmm.time_indexed:
+            return self.shift(0).expand(n)
+        return torch.stack([self.shift(t) for t in range(n)])
 
-    def backward(self, t: int, y: torch.Tensor) -> torch.Tensor:
+    def log_columns(self, t: int) -> torch.Tensor:
+        """``log_transition_t^T`` as a contiguous ``[P, P]`` (rows: the next pair)."""
+        key = t if self.hmm.time_indexed else 0
+        if key not in self._log_t:
+            self._log_t[key] = self.hmm.transition_at(t).detach().t().contiguous()
+        return self._log_t[key]
+
+    def fwd(self, t: int, X: torch.Tensor) -> torch.Tensor:
         A, _, sparse = self._get(t)
-        if sparse is None:
-            return y @ A.t()
-        return (sparse[1] @ y.t()).t()
+        return A.t() @ X if sparse is None else sparse[0] @ X
+
+    def bwd(self, t: int, Y: torch.Tensor) -> torch.Tensor:
+        A, _, sparse = self._get(t)
+        return A @ Y if sparse is None else sparse[1] @ Y
+
+    def forward(self, t: int, x: torch.Tensor) -> torch.Tensor:
+        return self.fwd(t, x.t()).t()
+
+
+def _sparse_pair(LT: torch.Tensor, shift: torch.Tensor):
+    """CSR forms of ``A^T`` and ``A`` (``A = exp(LT - shift)``) if ``A`` is sparse enough,
+    built straight from the finite entries of the log-matrix (no dense CSR conversion)."""
+    P = LT.shape[-1]
+    finite = LT > _NEG_INF
+    nnz = int(finite.sum())
+    if nnz > SPARSE_MAX_DENSITY * P * P:
+        return None
+    rows, cols = finite.nonzero(as_tuple=True)  # row-major order
+    vals = torch.exp(LT[rows, cols] - shift)
+    order = torch.argsort(cols * P + rows)  # column-major order: the rows of A^T
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # sparse CSR support is "beta"
+        a = torch.sparse_csr_tensor(_crow(rows, P), cols, vals, (P, P))
+        at = torch.sparse_csr_tensor(_crow(cols[order], P), rows[order], vals[order], (P, P))
+    return at, a
+
+
+def _crow(sorted_rows: torch.Tensor, P: int) -> torch.Tensor:
+    counts = torch.bincount(sorted_rows, minlength=P)
+    return torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+
+
+def _fast(*tensors: torch.Tensor) -> bool:
+    """In-place buffers are fine unless autograd has to see the recursion."""
+    return not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+
+
+def _ops_for(hmm: PairHMM, filtering: FilterResult | None) -> _TransitionOps:
+    if filtering is not None and filtering._ops is not None and filtering._ops.hmm is hmm:
+        return filtering._ops
+    return _TransitionOps(hmm)
+
+
+def _emissions_for(hmm: PairHMM, batch: ObservedBatch,
+                   filtering: FilterResult | None) -> _Emissions:
+    em = None if filtering is None else filtering._em
+    if em is not None and em.log_emission is hmm.log_emission and em.pairs is batch.pairs:
+        return em
+    return _emissions(hmm, batch)
 
 
 # ---------------------------------------------------------------------- log space
@@ -328,9 +380,89 @@ def _log_backward(hmm: PairHMM, E: torch.Tensor, mask: torch.Tensor) -> torch.Te
     return torch.stack(out[::-1], 1)
 
 
-def _log_marginals(log_alpha, log_beta, loglik, mask):
-    lg = log_alpha + log_beta - loglik.masked_fill(torch.isneginf(loglik), 0.0)[:, None, None]
-    return torch.exp(lg).masked_fill(~mask[..., None], 0.0)
+def _filter_from_log(log_alpha: torch.Tensor, mask: torch.Tensor):
+    """``filtered`` and ``log_normalizers`` from exact log-alphas (``-inf`` safe)."""
+    lse = torch.logsumexp(log_alpha, -1, keepdim=True)  # [n, T, 1]
+    gone = torch.isneginf(lse)
+    f = torch.exp(log_alpha - lse.masked_fill(gone, 0.0))
+    f = f.masked_fill(~mask[..., None] | gone, 0.0)
+    prev = torch.cat([torch.zeros_like(lse[:, :1]), lse[:, :-1]], 1)
+    lc = (lse - prev.masked_fill(torch.isneginf(prev), 0.0)).squeeze(-1)
+    lc = torch.where(mask, lc, torch.zeros_like(lc))
+    return f, lc
+
+
+# ---------------------------------------------------------------------- results
+@dataclass(frozen=True, eq=False)
+class FilterResult:
+    """Forward filtering of a batch of observed trajectories.
+
+    Attributes:
+        filtered: ``[N, T, P]`` ``P(g_t = p | o_{0:t})`` (0 on padded steps).
+        log_normalizers: ``[N, T]`` ``log P(o_t | o_{0:t-1})`` (0 on padded steps); they
+            sum to ``log_likelihood``.
+        log_likelihood: ``[N]`` the exact marginal ``log P(xi_o)`` of each observed
+            trajectory: Eq. 3 summed over all ground truths, weighted by the pair chain.
+        mask: ``[N, T]`` True on real steps.
+        log_space: ``[N]`` True where the trajectory was computed by the log-space
+            recursion (``method="log"`` or the underflow fallback).
+        log_alpha: ``[N, T, P]`` ``log P(g_t = p, o_{0:t})`` (``-inf`` on padded steps);
+            a lazily computed property.
+    """
+
+    filtered: torch.Tensor
+    log_normalizers: torch.Tensor
+    log_likelihood: torch.Tensor
+    mask: torch.Tensor
+    log_space: torch.Tensor
+    _log_alpha_rows: tuple | None = field(default=None, repr=False)
+    _ops: _TransitionOps | None = field(default=None, repr=False)
+    _em: _Emissions | None = field(default=None, repr=False)
+
+    @cached_property
+    def _log_alpha_time_major(self) -> torch.Tensor:
+        """``log_alpha`` as a contiguous ``[T, N, P]`` (for sampling), detached."""
+        return self.log_alpha.detach().transpose(0, 1).contiguous()
+
+    @cached_property
+    def log_alpha(self) -> torch.Tensor:
+        la = torch.log(self.filtered) + torch.cumsum(self.log_normalizers, 1).unsqueeze(-1)
+        la = la.masked_fill(~self.mask[..., None], _NEG_INF)
+        if self._log_alpha_rows is not None:
+            la = _put_rows(la, *self._log_alpha_rows)
+        return la
+
+
+@dataclass(frozen=True, eq=False)
+class SmootherResult:
+    """Backward pass and smoothing marginals.
+
+    Attributes:
+        pair_marginals: ``[N, T, P]`` ``P(g_t = p | xi_o)`` (0 on padded steps).
+        log_space: ``[N]`` True where the log-space recursion was used.
+        log_beta: ``[N, T, P]`` ``log P(o_{t+1:L-1} | g_t = p)`` (0 on the last real step
+            and on padded steps); a lazily computed property.
+    """
+
+    pair_marginals: torch.Tensor
+    log_space: torch.Tensor
+    mask: torch.Tensor = field(repr=False, default=None)  # type: ignore[assignment]
+    _beta: torch.Tensor | None = field(default=None, repr=False)  # max 1 per step
+    _log_beta_shift: torch.Tensor | None = field(default=None, repr=False)  # [N, T]
+    _log_beta_rows: tuple | None = field(default=None, repr=False)
+
+    @cached_property
+    def log_beta(self) -> torch.Tensor:
+        lb = torch.log(self._beta) + self._log_beta_shift.unsqueeze(-1)
+        lb = lb.masked_fill(~self.mask[..., None], 0.0)
+        if self._log_beta_rows is not None:
+            lb = _put_rows(lb, *self._log_beta_rows)
+        return lb
+
+
+def _put_rows(x: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Out-of-place ``x[rows] = values`` (keeps autograd intact)."""
+    return x.index_put((rows,), values)
 
 
 # ---------------------------------------------------------------------- forward
@@ -358,76 +490,78 @@ def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, method: str = "auto",
     _check_inputs(hmm, batch, method)
     em = _emissions(hmm, batch)
     ops = _TransitionOps(hmm)
-    mask = batch.mask
-    N, T = mask.shape
+    N, T = batch.mask.shape
     if method == "log":
+        filtered = torch.zeros(N, T, hmm.num_pairs, dtype=em.scaled.dtype)
+        log_c = torch.zeros(N, T, dtype=em.scaled.dtype)
         redo = torch.ones(N, dtype=torch.bool)
-        filtered = torch.zeros(N, T, hmm.num_pairs, dtype=em.log.dtype)
-        log_c = torch.zeros(N, T, dtype=em.log.dtype)
     else:
-        filtered, log_c, bad = _scaled_forward(hmm, em, mask, ops)
+        filtered, log_c, bad = _scaled_forward(hmm, em, batch.mask, ops)
         redo = bad | em.dead.any(1)
     return _finish_forward(hmm, batch, em, ops, filtered, log_c, redo, strict)
 
 
 def _scaled_forward(hmm: PairHMM, em: _Emissions, mask: torch.Tensor, ops: _TransitionOps):
+    """Rescaled forward pass: ``filtered [N, T, P]``, ``log c [N, T]``, bad rows ``[N]``.
+
+    One column per trajectory (``[P, N]`` per step).  Padded steps (all-ones emissions)
+    simply propagate the filter; columns are independent, so a trajectory whose normalizer
+    vanishes (possibly NaN afterwards) is flagged and replaced by the caller without
+    touching the others.
+    """
     N, T = mask.shape
+    E = em.cols  # [T, P, N]
     init_shift = hmm.log_initial.detach().max()
     if not torch.isfinite(init_shift):
-        init_shift = torch.zeros((), dtype=em.log.dtype)
-    a = torch.exp(hmm.log_initial - init_shift).unsqueeze(0) * em.scaled[:, 0]
-    bad = torch.zeros(N, dtype=torch.bool)
-    filt, logc = [], []
-    prev = None
-    for t in range(T):
-        if t > 0:
-            a = ops.forward(t - 1, prev) * em.scaled[:, t]
-            shift = ops.shift(t - 1)
-        else:
-            shift = init_shift
-        real = mask[:, t]
-        c = a.sum(-1)
-        ok = c.detach() > RESCALE_FLOOR
-        bad = bad | (real & ~ok)
-        keep = real & ok
-        c_safe = torch.where(keep, c, torch.ones_like(c))
-        a_hat = a / c_safe[:, None]
-        filt.append(torch.where(keep[:, None], a_hat, torch.zeros_like(a_hat)))
-        logc.append(torch.where(keep, torch.log(c_safe) + shift + em.shift[:, t],
-                                torch.zeros_like(c)))
-        prev = a_hat if prev is None else torch.where(keep[:, None], a_hat, prev)
-    return torch.stack(filt, 1), torch.stack(logc, 1), bad
+        init_shift = torch.zeros((), dtype=E.dtype)
+    init = torch.exp(hmm.log_initial - init_shift).unsqueeze(-1)  # [P, 1]
+    if _fast(hmm.log_initial, hmm.log_transition, E):
+        buf = torch.empty_like(E)
+        c = torch.empty(T, N, dtype=E.dtype)
+        for t in range(T):
+            f = buf[t]
+            torch.mul(init if t == 0 else ops.fwd(t - 1, buf[t - 1]), E[t], out=f)
+            torch.sum(f, 0, out=c[t])
+            f.div_(c[t])
+    else:
+        cols, norms = [], []
+        for t in range(T):
+            a = (init if t == 0 else ops.fwd(t - 1, cols[-1])) * E[t]
+            norms.append(a.sum(0))
+            cols.append(a / norms[-1])
+        buf, c = torch.stack(cols), torch.stack(norms)
+    c = c.t()  # [N, T]
+    shifts = torch.cat([init_shift.reshape(1), ops.shifts(T - 1)])
+    ok = c.detach() > RESCALE_FLOOR  # False for NaN
+    bad = (mask & ~ok).any(1)
+    keep = mask & ok
+    log_c = torch.where(keep, torch.log(torch.where(keep, c, torch.ones_like(c)))
+                        + shifts.unsqueeze(0) + em.log_shift, torch.zeros_like(c))
+    filtered = buf.permute(2, 0, 1)  # [N, T, P] view of [T, P, N]
+    if not bool(mask.all()):
+        filtered = torch.where(mask.unsqueeze(-1), filtered, torch.zeros_like(filtered))
+    return filtered, log_c, bad
 
 
 def _finish_forward(hmm, batch, em, ops, filtered, log_c, redo, strict) -> FilterResult:
+    """Replace the rows in ``redo`` by the log-space recursion; raise if impossible."""
     mask = batch.mask
-    log_alpha = torch.log(filtered) + torch.cumsum(log_c, 1)[..., None]
-    log_alpha = log_alpha.masked_fill(~mask[..., None], _NEG_INF)
-    loglik = log_c.sum(1)
+    rows_la = None
     if redo.any():
         rows = redo.nonzero().squeeze(1)
-        la, ll, first = _log_forward(hmm, em.log[rows], mask[rows])
+        la, ll, first = _log_forward(hmm, em.log_rows(rows), mask[rows])
         impossible = first >= 0
         if strict and impossible.any():
             i = int(impossible.nonzero()[0, 0])
             raise _impossible_error(hmm, batch, int(rows[i]), int(first[i]))
-        lse = torch.logsumexp(la, -1, keepdim=True)
-        f = torch.exp(la - lse.masked_fill(torch.isneginf(lse), 0.0))
-        f = f.masked_fill(~mask[rows][..., None] | torch.isneginf(lse), 0.0)
-        prev_lse = torch.cat([torch.zeros_like(lse[:, :1]), lse[:, :-1]], 1)
-        lc = (lse - prev_lse).squeeze(-1)
-        lc = torch.where(mask[rows], lc, torch.zeros_like(lc))
-        lc = lc.masked_fill(torch.isnan(lc), _NEG_INF)  # after the mass has vanished
-        log_alpha = _put_rows(log_alpha, rows, la)
+        f, lc = _filter_from_log(la, mask[rows])
         filtered = _put_rows(filtered, rows, f)
         log_c = _put_rows(log_c, rows, lc)
-        loglik = _put_rows(loglik, rows, ll)
-    return FilterResult(log_alpha, filtered, log_c, loglik, mask, redo.clone(), ops)
-
-
-def _put_rows(x: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-    """Out-of-place ``x[rows] = values`` (keeps autograd intact)."""
-    return x.index_put((rows,), values)
+        rows_la = (rows, la)
+        loglik = _put_rows(log_c.sum(1), rows, ll)
+    else:
+        loglik = log_c.sum(1)
+    return FilterResult(filtered, log_c, loglik, mask, redo.clone(), rows_la, ops, em)
 
 
 # ---------------------------------------------------------------------- backward
@@ -441,16 +575,15 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch,
     posterior ``P(xi_g | xi_o; theta) = eta P(xi_o | xi_g) P(xi_g; theta)`` of Eq. 4.
 
     ``filtering`` is the :func:`forward_filter` result for the same ``(hmm, batch)``
-    (computed when omitted).  Trajectories whose scaled backward pass would lose mass to
+    (computed when omitted).  Trajectories whose scaled backward pass could lose mass to
     underflow are recomputed in log space (module docs).
     """
     if filtering is None:
         filtering = forward_filter(hmm, batch, method=method)
     else:
         _check_inputs(hmm, batch, method)
-    em = _emissions(hmm, batch)
-    ops = filtering._ops if filtering._ops is not None and filtering._ops.hmm is hmm \
-        else _TransitionOps(hmm)
+    em = _emissions_for(hmm, batch, filtering)
+    ops = _ops_for(hmm, filtering)
     mask = batch.mask
     N, T = mask.shape
     P = hmm.num_pairs
@@ -458,64 +591,81 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch,
     if method == "log":
         redo[:] = True
     possible = ~torch.isneginf(filtering.log_likelihood)
-    if redo.all():
-        beta_s = torch.zeros(N, T, P, dtype=filtering.filtered.dtype)
-        log_beta = torch.zeros_like(beta_s)
-        marginals = torch.zeros_like(beta_s)
+    if bool(redo.all()):
+        beta = torch.ones(N, T, P, dtype=filtering.filtered.dtype)
+        shift = torch.zeros(N, T, dtype=beta.dtype)
+        marginals = torch.zeros_like(beta)
         bad = torch.zeros(N, dtype=torch.bool)
     else:
-        beta_s, log_beta, marginals, bad = _scaled_backward(em, mask, ops, filtering.filtered)
+        beta, shift, marginals, bad = _scaled_backward(em, mask, ops, filtering.filtered)
         bad = ~redo & possible & bad
         redo = redo | bad
+    rows_lb = None
     if redo.any():
         rows = redo.nonzero().squeeze(1)
-        E, m = em.log[rows], mask[rows]
+        E, m = em.log_rows(rows), mask[rows]
         if bad.any():  # recompute the filter of these rows in log space as well
             la, ll, _ = _log_forward(hmm, E, m)
         else:
             la, ll = filtering.log_alpha[rows], filtering.log_likelihood[rows]
         lb = _log_backward(hmm, E, m)
-        mg = _log_marginals(la, lb, ll, m)
-        mg = mg.masked_fill(torch.isneginf(ll)[:, None, None], 0.0)
-        log_beta = _put_rows(log_beta, rows, lb)
+        lg = la + lb - ll.masked_fill(torch.isneginf(ll), 0.0)[:, None, None]
+        mg = torch.exp(lg).masked_fill(~m[..., None] | torch.isneginf(ll)[:, None, None], 0.0)
         marginals = _put_rows(marginals, rows, mg)
-        beta_s = _put_rows(beta_s, rows, torch.zeros_like(beta_s[rows]))
-    marginals = marginals.masked_fill(~possible[:, None, None], 0.0)
-    return SmootherResult(log_beta, marginals, redo, beta_s)
+        beta = _put_rows(beta, rows, torch.ones_like(lb))
+        shift = _put_rows(shift, rows, torch.zeros_like(lb[..., 0]))
+        rows_lb = (rows, lb)
+    return SmootherResult(marginals, redo, mask, beta, shift, rows_lb)
 
 
 def _scaled_backward(em: _Emissions, mask: torch.Tensor, ops: _TransitionOps,
                      filtered: torch.Tensor):
+    """Rescaled backward pass (messages normalized to a maximum of 1) and marginals."""
     N, T = mask.shape
-    P = filtered.shape[-1]
-    ones = torch.ones(N, P, dtype=filtered.dtype)
-    b = ones
-    log_d = torch.zeros(N, dtype=filtered.dtype)
-    betas, log_ds = [b], [log_d]
-    bad = torch.zeros(N, dtype=torch.bool)
-    for t in range(T - 2, -1, -1):
-        real_next = mask[:, t + 1]
-        raw = ops.backward(t, em.scaled[:, t + 1] * b)
-        r = raw.max(-1).values
-        ok = r.detach() > RESCALE_FLOOR
-        bad = bad | (real_next & ~ok)
-        keep = real_next & ok
-        r_safe = torch.where(keep, r, torch.ones_like(r))
-        b = torch.where(keep[:, None], raw / r_safe[:, None], ones)
-        log_d = torch.where(keep, log_d + torch.log(r_safe) + ops.shift(t) + em.shift[:, t + 1],
-                            torch.zeros_like(log_d))
-        betas.append(b)
-        log_ds.append(log_d)
-    beta_s = torch.stack(betas[::-1], 1)  # [N, T, P], max 1 per step
-    log_beta = torch.log(beta_s) + torch.stack(log_ds[::-1], 1)[..., None]
-    log_beta = log_beta.masked_fill(~mask[..., None], 0.0)
-    prod = filtered * beta_s
-    s = prod.sum(-1)
+    E = em.cols  # [T, P, N]
+    P = E.shape[1]
+    ragged = not bool(mask.all())
+    reset = (torch.arange(T)[:, None] >= (mask.sum(1) - 1)[None, :]) if ragged else None
+    fast = _fast(ops.hmm.log_transition, E, filtered)
+    if fast:
+        buf = torch.empty_like(E)
+        buf[T - 1] = 1.0
+        r = torch.empty(max(T - 1, 0), N, dtype=E.dtype)
+        for t in range(T - 2, -1, -1):
+            raw = ops.bwd(t, E[t + 1] * buf[t + 1])
+            torch.amax(raw, 0, out=r[t])
+            torch.div(raw, r[t], out=buf[t])
+            if ragged:
+                buf[t].masked_fill_(reset[t], 1.0)
+    else:
+        ones = torch.ones(P, N, dtype=E.dtype)
+        cols, norms = [ones], []
+        for t in range(T - 2, -1, -1):
+            raw = ops.bwd(t, E[t + 1] * cols[-1])
+            norms.append(raw.amax(0))
+            b = raw / norms[-1]
+            cols.append(torch.where(reset[t], ones, b) if ragged else b)
+        buf = torch.stack(cols[::-1])
+        r = torch.stack(norms[::-1]) if T > 1 else torch.zeros(0, N, dtype=E.dtype)
+    beta = buf.permute(2, 0, 1)  # [N, T, P] view, max 1 per step
+    r = r.t()  # [N, T - 1]: normalizer of step t
+    nxt = mask[:, 1:]
+    ok = r.detach() > RESCALE_FLOOR
+    bad = (nxt & ~ok).any(1)
+    keep = nxt & ok
+    step = torch.where(keep, torch.log(torch.where(keep, r, torch.ones_like(r)))
+                       + ops.shifts(T - 1).unsqueeze(0) + em.log_shift[:, 1:],
+                       torch.zeros_like(r))
+    # log beta_t = log b_t + sum_{u >= t} step_u (a reverse cumulative sum)
+    shift = torch.flip(torch.cumsum(torch.flip(step, [1]), 1), [1])
+    shift = torch.cat([shift, torch.zeros(N, 1, dtype=shift.dtype)], 1)
+    prod = filtered.permute(1, 2, 0) * buf  # [T, P, N], the layout of the buffers
+    s = prod.sum(1).t()  # [N, T]
     ok = s.detach() > RESCALE_FLOOR
     bad = bad | (mask & ~ok).any(1)
-    s_safe = torch.where(ok, s, torch.ones_like(s))
-    marginals = (prod / s_safe[..., None]).masked_fill(~(mask & ok)[..., None], 0.0)
-    return beta_s, log_beta, marginals, bad
+    s_safe = torch.where(mask & ok, s, torch.ones_like(s)).t().unsqueeze(1)  # [T, 1, N]
+    marginals = (prod.div_(s_safe) if fast else prod / s_safe).permute(2, 0, 1)
+    return beta, shift, marginals, bad
 
 
 # ---------------------------------------------------------------------- two-slice
@@ -538,12 +688,16 @@ def pairwise_marginals(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResu
                             for s in range(T - 1)], 1)
     if not 0 <= t < T - 1:
         raise MDPValidationError("t", f"expected 0 <= t < {T - 1}", value=t)
-    em = _emissions(hmm, batch)
-    ll = filtering.log_likelihood.masked_fill(torch.isneginf(filtering.log_likelihood), 0.0)
-    lg = (filtering.log_alpha[:, t, :, None] + hmm.transition_at(t).unsqueeze(0)
-          + (em.log[:, t + 1] + smoothing.log_beta[:, t + 1]).unsqueeze(1)
-          - ll[:, None, None])
-    valid = mask[:, t + 1] & ~torch.isneginf(filtering.log_likelihood)
+    E = _emissions_for(hmm, batch, filtering).log_rows()
+    return _pairwise_log(hmm, E, filtering.log_alpha, smoothing.log_beta,
+                         filtering.log_likelihood, mask, t)
+
+
+def _pairwise_log(hmm, E, log_alpha, log_beta, loglik, mask, t):
+    ll = loglik.masked_fill(torch.isneginf(loglik), 0.0)
+    lg = (log_alpha[:, t, :, None] + hmm.transition_at(t).unsqueeze(0)
+          + (E[:, t + 1] + log_beta[:, t + 1]).unsqueeze(1) - ll[:, None, None])
+    valid = mask[:, t + 1] & ~torch.isneginf(loglik)
     return torch.exp(lg).masked_fill(~valid[:, None, None], 0.0)
 
 
@@ -553,43 +707,38 @@ def expected_transition_counts(hmm: PairHMM, batch: ObservedBatch, filtering: Fi
     """``C(p, q) = sum_n w_n sum_t P(g_t = p, g_{t+1} = q | xi_o^n)``, ``[P, P]``.
 
     The pairwise marginals summed over trajectories (optionally weighted, ``[N]``) and time
-    without materializing ``[N, T, P, P]``: on rescaled trajectories it is
-    ``A_t * (alpha_hat_t / Z_t)^T (E_hat_{t+1} beta_hat_{t+1})`` per step, a ``[P, N] @ [N, P]``
-    product; log-space trajectories go through :func:`pairwise_marginals`.
+    without materializing ``[N, T, P, P]``: on rescaled trajectories each step is
+    ``A_t * ((alpha_hat_t / Z_t)^T @ (E_hat_{t+1} beta_hat_{t+1}))``, one ``[P, N] @ [N, P]``
+    product; log-space trajectories use the log-space two-slice marginals.
     """
     mask = batch.mask
     N, T = mask.shape
     P = hmm.num_pairs
-    w = torch.ones(N, dtype=filtering.filtered.dtype) if weights is None else weights
+    dtype = filtering.filtered.dtype
+    w = torch.ones(N, dtype=dtype) if weights is None else torch.as_tensor(weights, dtype=dtype)
     possible = ~torch.isneginf(filtering.log_likelihood)
-    logsp = smoothing.log_space | filtering.log_space
-    em = _emissions(hmm, batch)
-    ops = filtering._ops if filtering._ops is not None and filtering._ops.hmm is hmm \
-        else _TransitionOps(hmm)
-    total = torch.zeros(P, P, dtype=filtering.filtered.dtype)
-    scaled_rows = ~logsp & possible
-    beta_s = smoothing._scaled_beta
+    logsp = (smoothing.log_space | filtering.log_space) & possible
+    scaled = ~logsp & possible
+    em = _emissions_for(hmm, batch, filtering)
+    ops = _ops_for(hmm, filtering)
+    total = torch.zeros(P, P, dtype=dtype)
+    if logsp.any():
+        rows = logsp.nonzero().squeeze(1)
+        E = em.log_rows(rows)
+        la, lb = filtering.log_alpha[rows], smoothing.log_beta[rows]
+        ll, m = filtering.log_likelihood[rows], mask[rows]
     for t in range(T - 1):
         valid = mask[:, t + 1]
-        if scaled_rows.any() and beta_s is not None:
-            rows = scaled_rows & valid
-            a = filtering.filtered[:, t] * (w * rows)[:, None]
-            v = em.scaled[:, t + 1] * beta_s[:, t + 1]
-            z = (ops.forward(t, filtering.filtered[:, t]) * v).sum(-1)
-            z = torch.where(rows & (z > 0), z, torch.ones_like(z))
-            A = ops._get(t)[0]
-            total = total + A * ((a / z[:, None]).t() @ v)
-        if (logsp & possible & valid).any():
-            rows = (logsp & possible & valid).nonzero().squeeze(1)
-            sub = ObservedBatch(batch.pairs[rows], mask[rows], batch.lengths[rows],
-                                batch.confidence[rows], batch.scale[rows])
-            f_sub = FilterResult(filtering.log_alpha[rows], filtering.filtered[rows],
-                                 filtering.log_normalizers[rows],
-                                 filtering.log_likelihood[rows], mask[rows],
-                                 filtering.log_space[rows])
-            s_sub = SmootherResult(smoothing.log_beta[rows], smoothing.pair_marginals[rows],
-                                   smoothing.log_space[rows])
-            xi = pairwise_marginals(hmm, sub, f_sub, s_sub, t)
+        if scaled.any():
+            use = scaled & valid
+            a = filtering.filtered[:, t]
+            v = em.scaled[:, t + 1] * smoothing._beta[:, t + 1]
+            z = (ops.forward(t, a) * v).sum(-1)
+            z = torch.where(use & (z > 0), z, torch.ones_like(z))
+            coef = torch.where(use, w / z, torch.zeros_like(z))
+            total = total + ops.matrix(t) * ((a * coef.unsqueeze(-1)).t() @ v)
+        if logsp.any():
+            xi = _pairwise_log(hmm, E, la, lb, ll, m, t)
             total = total + (xi * w[rows][:, None, None]).sum(0)
     return total
 
@@ -603,8 +752,9 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
     ``g_{L-1} ~ P(g_{L-1} | xi_o) = alpha_{L-1}``, then backwards
     ``g_t ~ P(g_t | g_{t+1}, o_{0:t}) ∝ alpha_t(g_t) P(g_{t+1} | g_t)``: joint draws from
     ``P(xi_g | xi_o; theta)`` of Eq. 4 (what the paper approximates with MCMC, Section 5.1).
-    Each step draws all ``M x N`` categorical variables at once by the Gumbel-max trick in
-    log space (no underflow); deterministic for a seeded ``generator``.
+    Each step draws all ``M x N`` categorical variables at once, by inverse-CDF search on
+    weights taken relative to their maximum in log space (one uniform per draw, no
+    underflow; :func:`_inverse_cdf`); deterministic for a seeded ``generator``.
     """
     if int(num_samples) <= 0:
         raise MDPValidationError("num_samples", "must be positive", value=num_samples)
@@ -613,23 +763,26 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
         raise DataValidationError(f"trajectories[{n}]", "cannot sample the posterior of an "
                                   "impossible observation sequence (log-likelihood -inf)")
     M = int(num_samples)
+    ops = _ops_for(hmm, filtering)
     mask = batch.mask
     N, T = mask.shape
     P = hmm.num_pairs
     lengths = mask.sum(1)
-    la = filtering.log_alpha.detach()
-    tiny = torch.finfo(la.dtype).tiny
+    la = filtering._log_alpha_time_major  # [T, N, P]
+    ragged = not bool(mask.all())
     out = torch.full((M, N, T), -1, dtype=torch.long)
     nxt = None
     for t in range(T - 1, -1, -1):
-        logw = la[:, t].unsqueeze(0).expand(M, N, P)
-        if nxt is not None:
-            cond = (t < lengths - 1)[None, :, None]
-            col = hmm.transition_at(t).detach().t()[nxt.clamp_min(0)]  # [M, N, P]
-            logw = torch.where(cond, logw + col, logw)
-        u = torch.rand(M, N, P, dtype=la.dtype, generator=generator).clamp_min(tiny)
-        g = torch.argmax(logw - torch.log(-torch.log(u)), dim=-1)
-        g = torch.where((t < lengths)[None, :], g, torch.full_like(g, -1))
+        if nxt is None:
+            logw = la[t].expand(M, N, P)
+        else:  # + log P(g_{t+1} | g_t), except at a trajectory's own last step
+            col = ops.log_columns(t)[nxt.clamp_min(0) if ragged else nxt]  # [M, N, P]
+            if ragged:
+                col = col.masked_fill((t >= lengths - 1)[None, :, None], 0.0)
+            logw = la[t] + col
+        g = _inverse_cdf(logw, torch.rand(M, N, 1, dtype=la.dtype, generator=generator))
+        if ragged:
+            g = g.masked_fill((t >= lengths)[None, :], -1)
         out[:, :, t] = g
         nxt = g
     pairs = hmm.pairs
@@ -637,6 +790,27 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
     states = torch.where(out >= 0, pairs[safe, 0], -1)
     actions = torch.where(out >= 0, pairs[safe, 1], -1)
     return PosteriorSamples(out, states, actions, lengths)
+
+
+def _inverse_cdf(logw: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """One categorical draw per row of unnormalized log-weights ``[..., P]`` by inverse-CDF
+    search with uniforms ``u [..., 1]``.
+
+    Weights are exponentiated relative to the row maximum (entries more than ~745 below it
+    have relative probability < 1e-323 and are dropped).  A zero-weight entry can never be
+    returned: the search returns the first index whose cumulative sum exceeds
+    ``u * total``, and a zero weight does not increase it; when rounding makes
+    ``u * total`` reach ``total``, the last positive-weight index is returned.  Rows that
+    are all ``-inf`` (padded steps) return an arbitrary index.
+    """
+    mx = logw.amax(-1, keepdim=True)
+    mx = torch.where(torch.isfinite(mx), mx, torch.zeros_like(mx))
+    cdf = torch.cumsum(torch.exp(logw - mx), -1)
+    total = cdf[..., -1:].contiguous()
+    g = torch.searchsorted(cdf, u * total, right=True)
+    last = torch.searchsorted(cdf, total, right=False)  # the last positive weight
+    P = logw.shape[-1]
+    return torch.where(g >= P, last, g).clamp_max_(P - 1).squeeze(-1)
 
 
 # ---------------------------------------------------------------------- Eq. 9
@@ -766,7 +940,7 @@ def posterior_from_hmm(hmm: PairHMM, batch: ObservedBatch, num_states: int,
     smoothing = backward_smoother(hmm, batch, filtering, method=method)
     extra = smoothing.log_space & ~filtering.log_space
     if extra.any():  # the backward pass fell back to log space: so does the filter there
-        filtering = _finish_forward(hmm, batch, _emissions(hmm, batch), filtering._ops,
+        filtering = _finish_forward(hmm, batch, filtering._em, filtering._ops,
                                     filtering.filtered, filtering.log_normalizers,
                                     smoothing.log_space, strict=True)
     return GroundTruthPosterior(hmm, batch, filtering, smoothing, int(num_states),

@@ -20,6 +20,7 @@ import torch
 from rimeo_ppl.data import DataValidationError, Trajectory
 from rimeo_ppl.inference.posterior import (
     RESCALE_FLOOR,
+    _inverse_cdf,
     _TransitionOps,
     backward_smoother,
     forward_filter,
@@ -277,7 +278,8 @@ def test_perfect_observation_is_a_point_mass():
     assert torch.allclose(post.feature_expectations().per_trajectory, emp, atol=TOL, rtol=0)
 
 
-def test_sparse_transition_operator_matches_log_space():
+@pytest.mark.parametrize("horizon", [None, 6])
+def test_sparse_transition_operator_matches_log_space(horizon):
     """P >= 128 and a sparse pair chain: the CSR path must agree with logsumexp."""
     S, A = 80, 2
     rng = np.random.default_rng(0)
@@ -287,8 +289,10 @@ def test_sparse_transition_operator_matches_log_space():
             nxt = rng.choice(S, size=2, replace=False)
             T[s, a, nxt] = [0.7, 0.3]
     psi = (rng.random((S, A, 3)) < 0.5).astype(float)
-    mdp = TabularMDP(T, rng.random((S, A, 2)), np.full(S, 1 / S), 0.95, obs_features=psi)
+    mdp = TabularMDP(T, rng.random((S, A, 2)), np.full(S, 1 / S), 0.95, horizon,
+                     obs_features=psi)
     policy = random_policy(mdp, 1)
+    assert policy.dim() == (2 if horizon is None else 3)
     obs = FeatureNoise(reliability=[0.8, 0.7, 1.0])
     trajs = simulate(mdp, policy, obs, [6, 3, 5], seed=1)
     hmm = pair_hmm(mdp, policy, obs)
@@ -300,6 +304,87 @@ def test_sparse_transition_operator_matches_log_space():
     assert torch.allclose(fast.pair_marginals, ref.pair_marginals, atol=TOL, rtol=0)
     assert torch.allclose(fast.expected_transition_counts(), ref.expected_transition_counts(),
                           atol=TOL, rtol=0)
+    assert torch.allclose(fast.smoothing.log_beta, ref.smoothing.log_beta, atol=1e-9, rtol=0)
+    assert torch.allclose(fast.pairwise(2), ref.pairwise(2), atol=TOL, rtol=0)
+    # FFBS on the sparse chain: every draw is a possible ground truth
+    draws = fast.sample(200, torch.Generator().manual_seed(0))
+    m = fast.batch.mask
+    got = fast.pair_marginals.unsqueeze(0).expand(200, -1, -1, -1).gather(
+        3, draws.pairs.clamp_min(0).unsqueeze(-1)).squeeze(-1)
+    assert torch.all(got[:, m] > 0)
+
+
+def test_inverse_cdf_never_returns_zero_weight():
+    ninf = float("-inf")
+    logw = torch.tensor([[0.0, ninf, 0.0, ninf]], dtype=torch.float64)
+    u = torch.tensor([[0.0], [0.5], [0.999999], [1.0]], dtype=torch.float64)
+    g = _inverse_cdf(logw.expand(4, 4), u)
+    assert g.tolist() == [0, 2, 2, 2]  # u = 0.5 sits on the boundary after a zero weight
+    g = _inverse_cdf(torch.tensor([[ninf, -1e3, ninf]], dtype=torch.float64),
+                     torch.tensor([[0.0]], dtype=torch.float64))
+    assert g.tolist() == [1]
+
+
+def random_hmm(P, T_steps=None, seed=0):
+    """Arbitrary log-potentials (rows not normalized, some -inf): the recursions must be
+    exact for any non-negative potentials, not only for stochastic matrices."""
+    g = torch.Generator().manual_seed(seed)
+
+    def logs(*shape):
+        x = torch.randn(*shape, generator=g, dtype=torch.float64) * 1.5
+        return x.masked_fill(torch.rand(*shape, generator=g) < 0.3, float("-inf"))
+
+    LT = logs(P, P) if T_steps is None else logs(T_steps - 1, P, P)
+    LE = logs(P, P)
+    LE.diagonal().copy_(torch.zeros(P, dtype=torch.float64))  # every pair can be seen
+    LI = logs(P)
+    LI[0] = 0.0
+    pairs = torch.stack([torch.arange(P), torch.zeros(P, dtype=torch.long)], 1)
+    feats = torch.randn(P, 2, generator=g, dtype=torch.float64)
+    return PairHMM(LI, LT, LE, pairs, feats, 0.8)
+
+
+def brute_force_hmm(hmm, obs):
+    P, L = hmm.num_pairs, len(obs)
+    seqs = torch.tensor(list(itertools.product(range(P), repeat=L)), dtype=torch.long)
+    lp = hmm.log_initial[seqs[:, 0]] + hmm.log_emission[seqs[:, 0], obs[0]]
+    for t in range(1, L):
+        lp = (lp + hmm.transition_at(t - 1)[seqs[:, t - 1], seqs[:, t]]
+              + hmm.log_emission[seqs[:, t], obs[t]])
+    ll = torch.logsumexp(lp, 0)
+    w = torch.exp(lp - ll)
+    marg = torch.zeros(L, P, dtype=torch.float64)
+    for t in range(L):
+        marg[t].index_add_(0, seqs[:, t], w)
+    return ll, marg
+
+
+@pytest.mark.parametrize("method,grad", [("auto", False), ("log", False), ("auto", True)])
+@pytest.mark.parametrize("timed", [False, True])
+def test_arbitrary_potentials_ragged_match_brute_force(timed, method, grad):
+    """``grad=True`` runs the autograd-friendly (no in-place buffers) recursion."""
+    P, lengths = 5, [4, 1, 3, 2]
+    hmm = random_hmm(P, 4 if timed else None, seed=21)
+    if grad:
+        hmm.log_transition.requires_grad_(True)
+    g = torch.Generator().manual_seed(3)
+    obs = [torch.randint(0, P, (L,), generator=g) for L in lengths]
+    mdp = TabularMDP(np.ones((P, 1, P)) / P, np.zeros((P, 1, 1)), np.ones(P) / P, 0.9)
+    batch = observed_batch(mdp, [Trajectory(o, torch.zeros_like(o)) for o in obs])
+    f = forward_filter(hmm, batch, method=method, strict=False)
+    sm = backward_smoother(hmm, batch, f, method=method)
+    for n, o in enumerate(obs):
+        with torch.no_grad():
+            ll, marg = brute_force_hmm(hmm, o)
+        if torch.isneginf(ll):
+            assert torch.isneginf(f.log_likelihood[n]) and torch.all(sm.pair_marginals[n] == 0)
+            continue
+        assert abs(float(f.log_likelihood[n].detach() - ll)) < TOL
+        assert torch.allclose(sm.pair_marginals[n, :len(o)].detach(), marg, atol=TOL, rtol=0)
+    assert int(torch.isfinite(f.log_likelihood).sum()) >= 3
+    if grad:  # the likelihood is differentiable in the potentials
+        f.log_likelihood[torch.isfinite(f.log_likelihood)].sum().backward()
+        assert torch.isfinite(hmm.log_transition.grad).all()
 
 
 def _chain_hmm(log_switch, log_emission):
