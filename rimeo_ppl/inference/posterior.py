@@ -24,15 +24,23 @@ exactly here, vectorized over trajectories (loops run over time steps only):
 
 Numerics ("auto" method, the default).  The recursions run in probability space with
 per-step rescaling (Rabiner scaling): the filter is renormalized to sum to one at every
-step, the backward messages to a maximum of one, and the emission, initial and transition
-log-matrices are shifted by their maxima before exponentiation, so nothing overflows and
-the log-likelihood is accumulated from the logs of the normalizers.  This turns each step
-into one (dense or sparse) matrix product instead of a ``logsumexp`` over ``[N, P, P]``,
-which is about two orders of magnitude faster (``benchmarks/posterior.py``).  It is exact
-as long as no normalizer becomes tiny: every trajectory for which a forward normalizer,
-a backward normalizer or a smoothing normalizer falls below ``RESCALE_FLOOR`` (1e-100;
-probability mass could then have been lost to underflow) is recomputed entirely in log
-space (``logsumexp``), which is also what ``method="log"`` does for every trajectory.
+step, the backward messages to a maximum of one, and the initial and transition
+log-matrices and each observation's emission column are shifted by their maxima before
+exponentiation, so nothing overflows and the log-likelihood is accumulated from the logs
+of the normalizers and shifts.  This turns each step into one matrix product (a sparse
+CSR product when the pair chain is sparse, as it is for real MDPs) instead of a
+``logsumexp`` over ``[N, P, P]``: one to three orders of magnitude faster
+(``benchmarks/posterior.py``).  The recursions keep one column per trajectory
+(``[P, N]`` per step, time-major buffers written in place); when gradients are needed
+(a policy or observation-model parameter with ``requires_grad``) the same recursion runs
+out of place, so the log-likelihood and marginals are differentiable.
+
+The rescaled path is exact as long as no normalizer becomes tiny: every trajectory for
+which a forward normalizer, a backward normalizer or a smoothing normalizer falls below
+``RESCALE_FLOOR`` (1e-100; probability could then have been lost to underflow) is
+recomputed entirely in log space (``logsumexp``), which is also what ``method="log"``
+does for every trajectory.  On the rescaled path, entries smaller than about 1e-308
+relative to their step's total are exact zeros (``-inf`` in ``log_alpha``/``log_beta``).
 Zero probabilities are ``-inf`` logs and exact zeros; no NaN is produced.  An
 observation sequence that is impossible under every ground truth raises a
 :class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the first step at
@@ -76,7 +84,8 @@ __all__ = [
 ]
 
 #: Below this a per-step normalizer of the scaled recursions triggers the exact log-space
-#: recomputation of that trajectory (mass lost to underflow is then at most ~1e-208 of it).
+#: recomputation of that trajectory (probability lost to underflow, entries below ~1e-308
+#: of a step total >= 1e-100, is then a relative ~P * 1e-208 at most).
 RESCALE_FLOOR = 1e-100
 #: Use a sparse (CSR) transition operator when at most this fraction of the ``[P, P]``
 #: entries is non-zero and ``P >= SPARSE_MIN_PAIRS``.
@@ -152,12 +161,16 @@ def _check_inputs(hmm: PairHMM, batch: ObservedBatch, method: str) -> None:
     if method not in _METHODS:
         raise MDPValidationError("method", f"expected one of {_METHODS}", value=method)
     P = hmm.num_pairs
-    for name in ("log_initial", "log_transition", "log_emission"):
-        _check_log_tensor(getattr(hmm, name).detach(), f"hmm.{name}")
-    if hmm.log_emission.dim() != 2:
-        raise MDPValidationError("hmm.log_emission", f"expected [{P}, {P}] (one observation "
-                                 "model, no batch dimension)",
-                                 value=tuple(hmm.log_emission.shape))
+    shapes = {"log_initial": ((P,),), "log_emission": ((P, P),),
+              "log_transition": ((P, P), (None, P, P))}
+    for name, allowed in shapes.items():
+        x = getattr(hmm, name)
+        if not any(x.dim() == len(a) and all(d is None or d == e for d, e in zip(a, x.shape))
+                   for a in allowed):
+            want = " or ".join(str(a).replace("None", "H - 1") for a in allowed)
+            raise MDPValidationError(f"hmm.{name}", f"expected shape {want} (no batch "
+                                     "dimensions)", value=tuple(x.shape))
+        _check_log_tensor(x.detach(), f"hmm.{name}")
     T = batch.max_length
     if hmm.time_indexed and hmm.log_transition.shape[0] < T - 1:
         raise MDPValidationError("hmm.log_transition", f"time-indexed transitions cover "
@@ -680,17 +693,16 @@ def pairwise_marginals(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResu
     """
     mask = batch.mask
     N, T = mask.shape
-    if t is None:
-        P = hmm.num_pairs
-        if T < 2:
-            return torch.zeros(N, 0, P, P, dtype=filtering.filtered.dtype)
-        return torch.stack([pairwise_marginals(hmm, batch, filtering, smoothing, s)
-                            for s in range(T - 1)], 1)
-    if not 0 <= t < T - 1:
+    if t is not None and not 0 <= t < T - 1:
         raise MDPValidationError("t", f"expected 0 <= t < {T - 1}", value=t)
     E = _emissions_for(hmm, batch, filtering).log_rows()
-    return _pairwise_log(hmm, E, filtering.log_alpha, smoothing.log_beta,
-                         filtering.log_likelihood, mask, t)
+    args = (hmm, E, filtering.log_alpha, smoothing.log_beta, filtering.log_likelihood, mask)
+    if t is not None:
+        return _pairwise_log(*args, t)
+    if T < 2:
+        P = hmm.num_pairs
+        return torch.zeros(N, 0, P, P, dtype=filtering.filtered.dtype)
+    return torch.stack([_pairwise_log(*args, s) for s in range(T - 1)], 1)
 
 
 def _pairwise_log(hmm, E, log_alpha, log_beta, loglik, mask, t):

@@ -588,6 +588,10 @@ def test_invalid_hmm_and_arguments():
         forward_filter(nan, batch)
     with pytest.raises(MDPValidationError, match="method"):
         forward_filter(hmm, batch, method="fast")
+    # a batch of observation models (reliability [B, M]) is not one pair-HMM
+    batched = pair_hmm(mdp, policy, FeatureNoise(reliability=[[0.9, 0.8, 0.7]] * 2))
+    with pytest.raises(MDPValidationError, match="log_emission"):
+        forward_filter(batched, batch)
     post = ground_truth_posterior(mdp, policy, obs, trajs)
     with pytest.raises(MDPValidationError):
         post.sample(0)

@@ -1,0 +1,203 @@
+"""Benchmark: exact ground-truth posterior vs Pyro's infer_discrete (one posterior draw).
+
+For an onion-sized (~50 valid pairs) and a patrol-sized (~500 pairs) random sparse MDP with
+a FeatureNoise observation model (Eq. 6; reliability 0.7 on some features, 1 on the
+others, as in the paper's Figs. 3-4), 100 observed trajectories of length 20 are drawn,
+then timed:
+
+* ``exact_ms``: :func:`rimeo_ppl.inference.posterior.posterior_from_hmm` (forward-backward,
+  marginals) plus the exact Eq. 9 feature expectations, from the same inputs
+  ``infer_discrete`` gets (the pair-HMM tensors and the observed pair indices);
+* ``end_to_end_ms``: the same through :func:`ground_truth_posterior` from the raw
+  trajectories (validation, :func:`observed_batch` and the pair-HMM build included);
+* ``filter_ms`` / ``ffbs_draw_ms``: the forward filter alone, one extra FFBS draw;
+* ``log_space_ms``: the posterior with ``method="log"`` (logsumexp throughout);
+* ``infer_discrete_draw_ms``: one posterior sample of the same data from
+  ``pyro.infer.infer_discrete(temperature=1)`` on an enumerated Pyro HMM (written below).
+
+Times are the minimum over ``--repeats`` runs (the machine is shared; medians are printed
+too).  ``speedup_vs_infer_discrete = infer_discrete_draw_ms / exact_ms`` (target >= 20)
+and the patrol-sized ``exact_ms`` (target < 50) are printed as one JSON line per case.
+
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/posterior.py [--threads 1]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+import pyro
+import pyro.distributions as dist
+import torch
+from pyro.ops.indexing import Vindex
+
+from rimeo_ppl.data import Trajectory
+from rimeo_ppl.inference.posterior import (
+    _TransitionOps,
+    forward_filter,
+    ground_truth_posterior,
+    posterior_from_hmm,
+)
+from rimeo_ppl.mdp import TabularMDP
+from rimeo_ppl.models.observation import FeatureNoise
+from rimeo_ppl.models.pair_hmm import observed_batch, pair_hmm
+from rimeo_ppl.planning import soft_policy
+
+CASES = {
+    # name: states, actions, allowed fraction, next states per (s, a), K, reliability
+    "onion": dict(S=22, A=5, allowed=0.45, succ=2, K=11, rel=[0.7, 0.7, 0.7, 1, 1, 1, 1, 1]),
+    "patrol": dict(S=124, A=4, allowed=1.0, succ=2, K=6, rel=[0.7, 0.7, 1, 1]),
+}
+
+
+def random_sparse_mdp(S, A, allowed, succ, K, M, seed):
+    rng = np.random.default_rng(seed)
+    allow = rng.random((S, A)) < allowed
+    allow[np.arange(S), rng.integers(A, size=S)] = True
+    T = np.zeros((S, A, S))
+    for s in range(S):
+        for a in range(A):
+            nxt = rng.choice(S, size=succ, replace=False)
+            T[s, a, nxt[0]] = 0.95  # intended outcome, else a random slip
+            T[s, a, nxt[1:]] = 0.05 / (succ - 1)
+    phi = (rng.random((S, A, K)) < 0.3).astype(float)
+    psi = (rng.random((S, A, M)) < 0.5).astype(float)
+    return TabularMDP(T, phi, np.full(S, 1.0 / S), 0.95, obs_features=psi, allowed=allow)
+
+
+def simulate(mdp, policy, obs, N, L, seed):
+    g = torch.Generator().manual_seed(seed)
+    truth = mdp.rollout(policy, N, L, generator=g)
+    O = obs.matrix(mdp)
+    out = []
+    for tr in truth:
+        o = torch.multinomial(O[mdp.pair_index[tr.states, tr.actions]], 1, generator=g)
+        pr = mdp.valid_pairs[o.squeeze(1)]
+        out.append(Trajectory(pr[:, 0], pr[:, 1]))
+    return out
+
+
+def pyro_hmm_model(obs, log_init, log_trans, log_emit):
+    """The pair-HMM as an enumerated Pyro model: one categorical ground truth per step."""
+    N, T = obs.shape
+    with pyro.plate("traj", N, dim=-1):
+        g = None
+        for t in pyro.markov(range(T)):
+            logits = log_init if g is None else Vindex(log_trans)[g]
+            g = pyro.sample(f"g_{t}", dist.Categorical(logits=logits),
+                            infer={"enumerate": "parallel"})
+            pyro.sample(f"o_{t}", dist.Categorical(logits=Vindex(log_emit)[g]), obs=obs[:, t])
+
+
+def infer_discrete_draw(obs, hmm):
+    sampler = pyro.infer.infer_discrete(pyro_hmm_model, first_available_dim=-2, temperature=1)
+    tr = pyro.poutine.trace(sampler).get_trace(obs, hmm.log_initial, hmm.log_transition,
+                                               hmm.log_emission)
+    return torch.stack([tr.nodes[f"g_{t}"]["value"] for t in range(obs.shape[1])], 1)
+
+
+def timed(fn, repeats):
+    """``(result, min ms, median ms)`` over ``repeats`` calls."""
+    out, times = None, []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, 1e3 * min(times), 1e3 * statistics.median(times)
+
+
+def run_case(name, cfg, N, L, repeats, id_repeats, seed, with_log):
+    mdp = random_sparse_mdp(cfg["S"], cfg["A"], cfg["allowed"], cfg["succ"], cfg["K"],
+                            len(cfg["rel"]), seed)
+    theta = torch.randn(cfg["K"], generator=torch.Generator().manual_seed(seed),
+                        dtype=torch.float64)
+    policy = soft_policy(mdp, theta)
+    obs = FeatureNoise(reliability=cfg["rel"])
+    trajs = simulate(mdp, policy, obs, N, L, seed)
+    hmm = pair_hmm(mdp, policy, obs)
+    batch = observed_batch(mdp, trajs)
+    S, A = mdp.num_states, mdp.num_actions
+
+    def exact():
+        post = posterior_from_hmm(hmm, batch, S, A)
+        return post, post.feature_expectations()
+
+    def end_to_end():
+        post = ground_truth_posterior(mdp, policy, obs, trajs)
+        return post, post.feature_expectations()
+
+    exact()  # warm-up
+    (post, fe), exact_ms, exact_med = timed(exact, repeats)
+    _, e2e_ms, e2e_med = timed(end_to_end, repeats)
+    _, filter_ms, _ = timed(lambda: forward_filter(hmm, batch), repeats)
+    gen = torch.Generator().manual_seed(seed)
+    _, ffbs_ms, _ = timed(lambda: post.sample(1, gen), repeats)
+    rec = {
+        "benchmark": "posterior", "case": name, "states": S, "actions": A,
+        "pairs": mdp.num_pairs, "trajectories": N, "length": L,
+        "transition_density": round(float((hmm.log_transition > float("-inf"))
+                                          .double().mean()), 4),
+        "sparse_operator": _TransitionOps(hmm)._get(0)[2] is not None,
+        "log_space_fallbacks": int(post.filtering.log_space.sum()),
+        "exact_ms": round(exact_ms, 3), "exact_median_ms": round(exact_med, 3),
+        "end_to_end_ms": round(e2e_ms, 3), "end_to_end_median_ms": round(e2e_med, 3),
+        "filter_ms": round(filter_ms, 3), "ffbs_draw_ms": round(ffbs_ms, 3),
+    }
+    if with_log:
+        post_log, log_ms, _ = timed(lambda: posterior_from_hmm(hmm, batch, S, A,
+                                                               method="log"), 1)
+        rec["log_space_ms"] = round(log_ms, 1)
+        rec["max_abs_marginal_diff_vs_log"] = float(
+            (post_log.pair_marginals - post.pair_marginals).abs().max())
+    # Pyro infer_discrete, one posterior draw of the same data (same pair-HMM tensors).
+    with torch.no_grad():
+        infer_discrete_draw(batch.pairs, hmm)  # warm-up
+        draw, id_ms, id_med = timed(lambda: infer_discrete_draw(batch.pairs, hmm), id_repeats)
+    # sanity: the draw is a possible ground truth under the exact posterior
+    ok = bool(torch.all(post.pair_marginals.gather(2, draw.unsqueeze(-1)) > 0))
+    rec.update({
+        "infer_discrete_draw_ms": round(id_ms, 1),
+        "infer_discrete_draw_median_ms": round(id_med, 1),
+        "infer_discrete_draw_has_positive_posterior": ok,
+        "speedup_vs_infer_discrete": round(id_ms / exact_ms, 1),
+        "end_to_end_speedup_vs_infer_discrete": round(id_ms / e2e_ms, 1),
+        "ffbs_speedup_vs_infer_discrete": round(id_ms / ffbs_ms, 1),
+        "target_speedup": 20, "meets_speedup": id_ms / exact_ms >= 20,
+        "feature_expectation_mean": [round(float(x), 6) for x in fe.mean],
+        "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "pyro": pyro.__version__, "cpu": platform.processor() or platform.machine(),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+    })
+    if name == "patrol":
+        rec["target_exact_ms"] = 50
+        rec["meets_exact_ms"] = exact_ms < 50
+        rec["end_to_end_meets_exact_ms"] = e2e_ms < 50
+    return rec
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--trajectories", type=int, default=100)
+    ap.add_argument("--length", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--infer-discrete-repeats", type=int, default=3)
+    ap.add_argument("--cases", nargs="*", default=list(CASES))
+    ap.add_argument("--no-log", action="store_true", help="skip the log-space reference")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    for name in args.cases:
+        rec = run_case(name, CASES[name], args.trajectories, args.length, args.repeats,
+                       args.infer_discrete_repeats, args.seed, not args.no_log)
+        print(json.dumps(rec), flush=True)
+
+
+if __name__ == "__main__":
+    main()
