@@ -424,6 +424,29 @@ def test_underflow_falls_back_to_log_space():
     assert abs(float(f2.log_likelihood[0] - ref.log_likelihood[0])) < 1e-10
 
 
+def test_backward_only_fallback_refreshes_the_filter():
+    """The filter is sure of pair 0 (prior odds 1e120 : 1), the 30 observations favour
+    pair 1 by 1e5 per step: no forward normalizer is tiny, but the smoothing normalizer at
+    t = 0 is ~1e-115, so the backward pass (and then the filter) go to log space."""
+    ninf = float("-inf")
+    LT = torch.tensor([[0.0, ninf], [ninf, 0.0]], dtype=torch.float64)  # no switching
+    LE = torch.tensor([[math.log1p(-1e-5), math.log(1e-5)], [ninf, 0.0]], dtype=torch.float64)
+    hmm = PairHMM(torch.tensor([0.0, math.log(1e-120)], dtype=torch.float64), LT, LE,
+                  torch.tensor([[0, 0], [1, 0]]), torch.eye(2, dtype=torch.float64), 0.9)
+    batch = _batch([[1] * 30])
+    f = forward_filter(hmm, batch)
+    assert not f.log_space.any()
+    post = posterior_from_hmm(hmm, batch, 2, 1)
+    assert post.smoothing.log_space.all() and post.filtering.log_space.all()
+    ref = posterior_from_hmm(hmm, batch, 2, 1, method="log")
+    exact = float(np.logaddexp(30 * math.log(1e-5), math.log(1e-120)))
+    assert abs(float(post.log_likelihood[0]) - exact) < 1e-9
+    assert torch.allclose(post.pair_marginals, ref.pair_marginals, atol=TOL, rtol=0)
+    assert torch.allclose(post.filtering.log_alpha, ref.filtering.log_alpha, atol=1e-9,
+                          rtol=0)
+    assert abs(float(post.pair_marginals[0, 0, 1]) - 1.0) < 1e-12
+
+
 # ---------------------------------------------------------------------- sampling
 def test_ffbs_frequencies_match_marginals_and_pairwise():
     mdp = random_mdp(S=3, A=2, seed=13)
