@@ -253,6 +253,12 @@ def test_fingerprint(make_mdp_arrays, sparse_coo):
         TabularMDP(arr["transitions"], *args,
                    allowed=arr["allowed"], obs_features=np.ones((5, 3, 1))),
     ]
+    T2 = arr["transitions"].copy()
+    s, a = np.argwhere(arr["allowed"])[0]
+    j = np.flatnonzero(T2[s, a])[:2]
+    T2[s, a, j] += [1e-10, -1e-10]
+    changed.append(TabularMDP(T2, *args, allowed=arr["allowed"]))
+    changed.append(TabularMDP(sparse_coo(T2), *args, allowed=arr["allowed"]))
     for m in changed:
         assert m.fingerprint() != fp
 
@@ -385,6 +391,20 @@ def test_rollout_seeded_and_matches_occupancy(make_mdp, make_theta, sparse):
     sigma = np.sqrt(np.maximum(var, 1e-4) / N)
     assert (np.abs(emp - rho) <= 5 * sigma).all()
     assert (emp[~mdp.allowed.numpy()] == 0).all()
+
+
+@pytest.mark.parametrize("sparse", [False, True])
+def test_rollout_follows_time_indexed_policy(make_mdp, sparse):
+    mdp = make_mdp(5, 3, 2, 4, 0.9, seed=23, disallow=0.3, sparse=sparse)
+    allowed = mdp.allowed.to(torch.int8)
+    first = allowed.argmax(-1)
+    last = 2 - allowed.flip(-1).argmax(-1)
+    onehot = torch.nn.functional.one_hot
+    pol = torch.stack([onehot(first if t % 2 == 0 else last, 3) for t in range(4)]).to(DTYPE)
+    assert not torch.equal(pol[0], pol[1])
+    for tr in rollout(mdp, pol, 300, 4, torch.Generator().manual_seed(5)):
+        for t, (s, a) in enumerate(tr.pairs()):
+            assert pol[t, s, a] == 1.0
 
 
 def test_rollout_stationary_policy_and_initial(make_mdp, make_theta):

@@ -452,6 +452,20 @@ def test_sparse_matches_dense(make_mdp, make_theta, horizon):
                                    atol=1e-12)
 
 
+def test_sparse_solver_accuracy_on_a_larger_slow_mixing_mdp(make_mdp, make_theta):
+    """S = 300, gamma = 0.99, 2 next states: the sparse iterative solves (GMRES with
+    restarts, iterative refinement) must agree with dense LU to near machine precision."""
+    kw = dict(S=300, A=3, K=3, horizon=None, discount=0.99, seed=31, branching=2)
+    dense, sparse = make_mdp(**kw), make_mdp(**kw, sparse=True)
+    theta = make_theta(3, 31)
+    a, b = soft_bellman(dense, theta), soft_bellman(sparse, theta)
+    torch.testing.assert_close(b.v, a.v, rtol=0, atol=1e-10)
+    torch.testing.assert_close(b.policy, a.policy, rtol=0, atol=1e-10)
+    rho_d, rho_s = occupancy(dense, a.policy), occupancy(sparse, a.policy)
+    torch.testing.assert_close(rho_s, rho_d, rtol=0, atol=1e-10)
+    assert abs(float(rho_s.sum()) - 100.0) < 1e-9
+
+
 # ---------------------------------------------------------------------- gradients
 @pytest.mark.parametrize("horizon", [3, None])
 def test_gradcheck_soft_policy_and_log_partition(make_mdp, make_theta, horizon):
