@@ -297,3 +297,23 @@ def test_jsonl_is_human_readable(tmp_path):
     save_trajectories(path, _noisy()[:1])
     assert [json.loads(x) for x in path.read_text().splitlines()] == [
         {"states": [0, 1], "actions": [1, 0], "confidence": [0.1, 1.0]}]
+
+
+def test_failed_save_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "d.jsonl"
+    save_trajectories(path, _plain())
+    before = path.read_bytes()
+    calls = {"n": 0}
+    real_dumps = json.dumps
+
+    def flaky(obj):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("disk on fire")
+        return real_dumps(obj)
+
+    monkeypatch.setattr("rimeo_ppl.data.json.dumps", flaky)
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        save_trajectories(path, _noisy())
+    assert path.read_bytes() == before  # the old file is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["d.jsonl"]  # no temporary left over

@@ -357,6 +357,15 @@ def test_optimal_policy_matches_brute_force_finite(make_mdp, make_theta, seed, H
     np.testing.assert_allclose(numpy_timed_policy_value(mdp, pi, r), best, rtol=0, atol=TOL)
 
 
+def test_optimal_policy_iteration_cap(make_mdp, make_theta, monkeypatch):
+    mdp = make_mdp(6, 3, 2, None, 0.95, seed=3)  # the myopic policy is not optimal here
+    theta = make_theta(2, 3, scale=3.0)
+    optimal_policy(mdp, theta)
+    monkeypatch.setattr("rimeo_ppl.planning.MAX_POLICY_ITERATIONS", 1)
+    with pytest.raises(ConvergenceError, match="policy iteration did not converge in 1"):
+        optimal_policy(mdp, theta)
+
+
 @pytest.mark.parametrize("horizon", [3, None])
 def test_optimal_policy_tie_break_lowest_index(make_mdp_arrays, horizon):
     arr = make_mdp_arrays(4, 3, 2, seed=5, disallow=0.0)
