@@ -302,6 +302,18 @@ def test_run_mcmc_structure_chains_and_determinism():
     assert d.samples["reliability"].shape == (5, 2)
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:DeprecationWarning")
+@pytest.mark.parametrize("enumerate", [False, True])
+def test_jit_compile_gives_the_same_samples(enumerate):
+    mdp = tiny_mdp()
+    kw = dict(theta=THETA, num_samples=6, warmup_steps=6, seed=2, enumerate=enumerate,
+              max_tree_depth=3)
+    a = run_mcmc(mdp, noisy(mdp, OBS_PAIRS), **kw)
+    b = run_mcmc(mdp, noisy(mdp, OBS_PAIRS), jit_compile=True, **kw)
+    torch.testing.assert_close(a.samples["reliability"], b.samples["reliability"],
+                               rtol=1e-10, atol=1e-12)
+
+
 def test_full_bayesian_irl_theta_latent():
     """theta ~ Normal(0, 1) with a fixed reliability: NUTS over theta only."""
     mdp = tiny_mdp()
