@@ -42,7 +42,10 @@ class DataValidationError(MDPValidationError):
     Messages read ``"trajectories[3], step 2: action not allowed in its state (got ...)"``.
     """
 
-    def __init__(self, field: str, message: str, index=None, value=None):
+    def __init__(self, field: str, message: str | None = None, index=None, value=None):
+        if message is None:  # rebuilt from its full message (pickle, pyro.poutine.trace)
+            MDPValidationError.__init__(self, field)
+            return
         ValueError.__init__(self)
         self.field, self.index, self.value = field, index, value
         text = field if index is None else f"{field}, step {index}"

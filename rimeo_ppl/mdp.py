@@ -41,9 +41,19 @@ __all__ = [
 
 
 class MDPValidationError(ValueError):
-    """Invalid input, naming the offending field, index and value."""
+    """Invalid input, naming the offending field, index and value.
 
-    def __init__(self, field: str, message: str, index: Any = None, value: Any = None):
+    ``MDPValidationError(text)`` with a single argument rebuilds an error from its full
+    message (what ``pickle`` and ``pyro.poutine.trace`` do); ``field``, ``index`` and
+    ``value`` are then ``None`` unless restored (pickle restores them).
+    """
+
+    def __init__(self, field: str, message: str | None = None, index: Any = None,
+                 value: Any = None):
+        if message is None:
+            ValueError.__init__(self, field)
+            self.field = self.index = self.value = None
+            return
         self.field = field
         self.index = index
         self.value = value

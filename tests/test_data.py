@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -317,3 +318,14 @@ def test_failed_save_is_atomic(tmp_path, monkeypatch):
         save_trajectories(path, _noisy())
     assert path.read_bytes() == before  # the old file is intact
     assert [p.name for p in tmp_path.iterdir()] == ["d.jsonl"]  # no temporary left over
+
+
+def test_data_error_pickles_and_rebuilds_from_message():
+    e = DataValidationError("trajectories[3]", "action not allowed", 2, ("y", "r"))
+    assert str(e) == "trajectories[3], step 2: action not allowed (got ('y', 'r'))"
+    back = pickle.loads(pickle.dumps(e))
+    assert type(back) is DataValidationError and str(back) == str(e)
+    assert (back.field, back.index, back.value) == ("trajectories[3]", 2, ("y", "r"))
+    again = type(e)(f"{e}\nshapes")
+    assert isinstance(again, DataValidationError) and str(again) == f"{e}\nshapes"
+    assert again.field is None

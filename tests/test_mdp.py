@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -208,6 +209,18 @@ def test_theta_errors():
     assert mdp.check_theta(torch.tensor([1, 2], dtype=torch.float32)).dtype == DTYPE
     torch.testing.assert_close(mdp.rewards(torch.tensor([1.0, 0.0], dtype=DTYPE)),
                                torch.as_tensor(phi[..., 0]))
+
+
+def test_validation_error_pickles_and_rebuilds_from_message():
+    e = MDPValidationError("transitions", "must be finite", (1, 2, 0), float("inf"))
+    assert str(e) == "transitions[1, 2, 0]: must be finite (got inf)"
+    back = pickle.loads(pickle.dumps(e))
+    assert type(back) is MDPValidationError and str(back) == str(e)
+    assert (back.field, back.index, back.value) == ("transitions", (1, 2, 0), float("inf"))
+    # what pyro.poutine.trace does to add shapes: type(e)(message)
+    again = type(e)(f"{e}\nTrace Shapes: ...")
+    assert isinstance(again, MDPValidationError) and str(again).startswith(str(e))
+    assert again.field is None and again.index is None and again.value is None
 
 
 # ---------------------------------------------------------------------- operators
