@@ -475,6 +475,20 @@ def test_sparse_solver_accuracy_on_a_larger_slow_mixing_mdp(make_mdp, make_theta
     assert abs(float(rho_s.sum()) - 100.0) < 1e-9
 
 
+def test_sparse_solver_falls_back_to_lu(make_mdp, make_theta, monkeypatch):
+    import scipy.sparse.linalg as spla
+
+    kw = dict(S=8, A=3, K=3, horizon=None, discount=0.9, seed=32, branching=3)
+    dense, sparse = make_mdp(**kw), make_mdp(**kw, sparse=True)
+    theta = make_theta(3, 32)
+    ref = soft_bellman(dense, theta)
+    monkeypatch.setattr(spla, "gmres", lambda M, b, **kw: (np.full_like(b, np.nan), 1))
+    sol = soft_bellman(sparse, theta)  # GMRES "fails": the sparse LU answers
+    torch.testing.assert_close(sol.v, ref.v, rtol=0, atol=1e-10)
+    torch.testing.assert_close(occupancy(sparse, ref.policy), occupancy(dense, ref.policy),
+                               rtol=0, atol=1e-10)
+
+
 # ---------------------------------------------------------------------- gradients
 @pytest.mark.parametrize("horizon", [3, None])
 def test_gradcheck_soft_policy_and_log_partition(make_mdp, make_theta, horizon):
