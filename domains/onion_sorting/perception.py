@@ -512,8 +512,9 @@ class Perceiver:
         ee_offset: calibrated offset from the hand's visible point to the grasp point.
         pixel_noise, depth_noise, rgb_noise: sensor noise (pixels, metres, [0, 1] units).
         tau: softness of the region rule (metres).
-        kappa_floor: floor of the "seen at the eye" evidence (a good onion may be known
-            without an inspection the learner saw).
+        kappa_floor: floor of the "seen at the eye" evidence: the expert may know an
+            onion's quality without an inspection the learner saw (a known-good onion on
+            the conveyor looks like an unclassified one); 0.2 balances calibration.
         eps: cue-mismatch floor of the action rule.
         min_pixels: fewer visible pixels count as "not visible".
     """
@@ -523,7 +524,7 @@ class Perceiver:
                  classifier: BlemishClassifier | None = None,
                  ee_offset: Sequence[float] = (0.0, 0.0, 0.0), pixel_noise: float = 0.7,
                  depth_noise: float = 0.05, rgb_noise: float = 0.02, tau: float = 0.025,
-                 kappa_floor: float = 0.1, eps: float = 0.05, min_pixels: int = 4):
+                 kappa_floor: float = 0.2, eps: float = 0.05, min_pixels: int = 4):
         self.camera, self.mdp, self.states = camera, mdp, list(states)
         self.onion_ids = tuple(int(i) for i in onion_ids)
         self.robot_id = int(robot_id)

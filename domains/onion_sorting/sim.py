@@ -902,17 +902,23 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
 
 def record_demonstrations(num_trajectories: int, length: int, seed: int = 0,
                           policy: torch.Tensor | None = None,
-                          save_to: str | os.PathLike | None = None
+                          save_to: str | os.PathLike | None = None, **perception
                           ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
     """Record demonstrations in the simulation: ``(noisy observations, ground truth)``.
 
-    The demonstrator follows ``policy`` ([S, A], default the expert's) from the MDP's
-    initial distribution; the learner's camera perception yields the observed valid pairs
-    and their scores ``c`` in (0, 1].  Deterministic under ``seed``.  With ``save_to``
-    (a directory), writes ``noisy.jsonl`` and ``truth.jsonl`` there (JSON Lines, see
-    :func:`rimeo_ppl.data.save_trajectories`).
+    The demonstrator follows ``policy`` ([S, A], default the expert's; sampled if it is
+    stochastic, and it may only use allowed actions) from the MDP's initial distribution.
+    The learner's camera perception yields, per step, the most confident *valid* pair of
+    the MDP (an invalid combination of per-factor estimates is never reported) and its
+    score ``c`` in (0, 1] (see :mod:`.perception`).  Deterministic under ``seed``.
+
+    ``perception`` keyword arguments go to :class:`.perception.Perceiver` (e.g.
+    ``depth_noise=0.08`` for a noisier camera).  With ``save_to`` (a directory), writes
+    ``noisy.jsonl`` and ``truth.jsonl`` there (JSON Lines, see
+    :func:`rimeo_ppl.data.save_trajectories`) so that experiments can replay them.
     """
-    records = demonstration_steps(num_trajectories, length, seed=seed, policy=policy)
+    records = demonstration_steps(num_trajectories, length, seed=seed, policy=policy,
+                                  **perception)
     noisy, truth = [], []
     for steps in records:
         truth.append(Trajectory([r.true_state for r in steps], [r.true_action for r in steps]))

@@ -154,6 +154,15 @@ def test_record_demonstrations_expert_policy_matches_the_truth_mostly():
     assert 0.5 < agree / 18 <= 1.0
 
 
+def test_noisier_camera_can_be_requested():
+    quiet, truth = sim.record_demonstrations(3, 3, seed=2, pixel_noise=0.0, depth_noise=0.0,
+                                             rgb_noise=0.0)
+    noisy, truth2 = sim.record_demonstrations(3, 3, seed=2, depth_noise=0.3)
+    assert truth == truth2  # the demonstration does not depend on the camera
+    assert sum(float(n.confidence.mean()) for n in noisy) < sum(
+        float(q.confidence.mean()) for q in quiet)
+
+
 def test_demonstration_policy_is_validated():
     m = mdp()
     bad = torch.zeros(m.num_states, m.num_actions, dtype=m.dtype)
@@ -182,6 +191,9 @@ def test_evaluate_sorting_caps_a_policy_that_never_finishes():
     assert res.capped == 3 and res.steps == 6
     assert (res.tp, res.fp, res.tn, res.fn) == (0, 0, 2, 1)
     assert res.precision == 0.0 and res.recall == 0.0
+    again = sim.evaluate_sorting(pol, collections=1, onions_per_collection=3, blemished=1,
+                                 max_steps_per_onion=2)
+    assert again == res  # deterministic under the seed
 
 
 @pytest.mark.slow
