@@ -1,7 +1,7 @@
 """Camera perception for the PyBullet onion-sorting scene: images -> observed (s, a) + score.
 
 The learner watches the demonstrator through one fixed camera (:class:`Camera`, the
-TinyRenderer of PyBullet in ``p.DIRECT`` mode, default 128x128 pixels).  It estimates the
+TinyRenderer of PyBullet in ``p.DIRECT`` mode, default 160 x 120 pixels).  It estimates the
 tabular MDP's state factors (:mod:`domains.onion_sorting.mdp`) and the action from image
 data only -- RGB, depth and the segmentation mask -- and attaches a confidence to each
 estimate.  Ground truth never enters the estimates; the simulator logs it beside them.
@@ -10,14 +10,14 @@ Pipeline, per rendered frame (:meth:`Perceiver.frame_estimate`)
 -----------------------------------------------------------------
 1. **Regions.**  The segmentation mask gives the pixels of the attended onion and of the
    Panda's hand (hand and finger links).  Their pixel centroid and median depth are
-   perturbed by Gaussian sensor noise (``pixel_noise`` pixels, ``depth_noise`` metres)
+   perturbed by Gaussian sensor noise (defaults: 0.7 pixels, 0.05 m of depth)
    and back-projected through the camera's inverse projection to a 3-D point (the onion's
    visible surface is pushed back by its radius along the viewing ray to its centre; the
    hand's point is shifted by a calibrated offset to the grasp point).  Each location
    factor's posterior is a soft nearest-region rule over axis-aligned boxes
    (:data:`ONION_REGIONS`, :data:`EE_REGIONS`)::
 
-       q(r | x) ∝ exp(-dist(x, box_r)^2 / (2 tau^2))
+       q(r | x) ∝ exp(-dist(x, box_r)^2 / (2 tau^2)),   tau = 0.025 m
 
    An object with fewer than ``min_pixels`` visible pixels (occluded by the arm, out of
    view) gets the uniform posterior: a low-confidence guess.
@@ -69,12 +69,20 @@ Confusion mechanisms (what makes the observation noisy, as in the paper's Fig. 1
 * hover (home) vs eye: both are in the air in front of the camera and depth noise moves
   an estimate along the viewing ray, which points from one region towards the other;
   the demonstrator's poses also vary from visit to visit;
-* blemish not visible: a blemish facing the belt or hidden under the fingers stays out of
-  view even when the wrist turns the onion; dark root/neck caps and shading give false
-  alarms;
+* blemish not visible: a blemish facing away from the camera is missed on the belt, and
+  one near the fingers or the hand can stay out of view through all three inspection
+  views; the skin's darker root / neck caps, mottling, shading and camera noise (0.02 per
+  colour channel) give false alarms;
 * a known-good onion on the conveyor looks like any unclassified onion (``unknown``);
 * occlusion by the arm (uniform posterior) and failed actions (a slipped grasp leaves the
   onion where it was, which no action prototype matches).
+
+Measured on rendered data (``sim.perception_report``, 240 steps, uniform policy over
+the allowed actions): accuracy onion location 0.99, prediction 0.94, end effector 0.96,
+action 0.99, pair 0.90 (expert policy: pair 0.88); the blemish classifier alone 0.83 on
+fresh onions (one view on the belt or at home, or the three inspection views); pair
+confidence 0.91 when right, 0.70 when wrong; calibration errors (ECE) 0.03 to 0.12.
+The tests print these numbers.
 """
 
 from __future__ import annotations
@@ -409,12 +417,15 @@ def blemish_classifier(refit: bool = False, cache: str | os.PathLike | None = No
             clf = None
     if clf is None:
         clf = fit_blemish_classifier()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(clf.to_dict(), fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
+        try:  # cache it (atomically); a read-only install just keeps it in memory
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+            with os.fdopen(fd, "w") as fh:
+                json.dump(clf.to_dict(), fh, indent=1)
+                fh.write("\n")
+            os.replace(tmp, path)
+        except OSError:
+            pass
     if cache is None:
         _CLASSIFIER = clf
     return clf
