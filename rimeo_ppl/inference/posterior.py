@@ -841,10 +841,11 @@ def posterior_feature_expectations(hmm: PairHMM, batch: ObservedBatch,
     infinite-horizon rescaling of a short demonstration otherwise).  ``mean`` averages
     over the observed trajectories, ``1/|Xi_d| sum_{xi_o}`` of Eq. 9.
     """
-    T = pair_marginals.shape[1]
+    N, T, P = pair_marginals.shape
     disc = _discounts(hmm, T)
-    per = torch.einsum("ntp,t,pk->nk", pair_marginals, disc, hmm.features)
-    per = per * batch.scale[:, None]
+    # sum_t gamma^t m[n, t, p] as one GEMV over the [T, P, N] storage of the recursions
+    occ = (disc @ pair_marginals.permute(1, 2, 0).reshape(T, P * N)).reshape(P, N)
+    per = (hmm.features.t() @ occ).t() * batch.scale[:, None]  # [N, K]
     return FeatureExpectations(per, per.mean(0))
 
 
