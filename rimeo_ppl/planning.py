@@ -36,6 +36,9 @@ __all__ = [
 #: Relative tolerance of the infinite-horizon fixed points (sup norm of the Bellman residual
 #: divided by ``1 + max |V|``).
 INFINITE_HORIZON_TOL = 1e-12
+#: A residual below this (relative) that stops decreasing is accepted as the round-off
+#: floor of the policy-evaluation solves.
+ROUNDOFF_FLOOR_TOL = 1e-8
 #: Iteration cap of soft / hard policy iteration; exceeding it raises ConvergenceError.
 MAX_POLICY_ITERATIONS = 500
 
@@ -166,7 +169,9 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
     Infinite horizon: the unique fixed point of the same equation, found by soft policy
     iteration (exact policy evaluation by a linear solve, then soft improvement), which
     converges quadratically near the solution, unlike value iteration whose rate is
-    ``gamma``.  It stops when ``max |V_new - V| <= tol * (1 + max |V|)`` and raises
+    ``gamma``.  It stops when ``max |V_new - V| <= tol * (1 + max |V|)``, or when a
+    residual below ``ROUNDOFF_FLOOR_TOL * (1 + max |V|)`` stops halving (the round-off
+    floor of the solves, reached for large rewards with ``gamma`` near 1), and raises
     :class:`ConvergenceError` after ``max_iter`` steps.  The returned tensors are
     differentiable in ``theta`` on dense MDPs: the last step is an implicit-function
     step (policy held at the fixed point), which gives the exact gradient by the
@@ -205,6 +210,7 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
         pi = allowed.to(r.dtype).expand_as(r_d) / allowed.sum(-1, keepdim=True)
     log_pi = torch.where(allowed, pi.clamp_min(1e-300).log(), float("-inf"))
     it = 0
+    prev_resid = float("inf")
     with torch.no_grad():
         while True:
             it += 1
@@ -217,6 +223,12 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
             scale = 1.0 + V_new.abs().max()
             if resid <= tol * scale:
                 break
+            # Round-off floor: near the fixed point Newton's error squares each step, so a
+            # small residual that no longer halves is rounding noise of the linear solves
+            # (large |r| with gamma near 1 makes I - gamma P_pi ill-conditioned).
+            if resid <= ROUNDOFF_FLOOR_TOL * scale and resid >= 0.5 * prev_resid:
+                break
+            prev_resid = float(resid)
             if it >= max_iter:
                 raise ConvergenceError(
                     f"soft policy iteration: residual {float(resid):.3g} > tol "

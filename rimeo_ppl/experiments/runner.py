@@ -1,0 +1,233 @@
+"""Experiment runner: many independent runs of several methods, in parallel, to JSON + PNG.
+
+An experiment is a :class:`ExperimentSpec`: a domain (MDP, expert, true reliabilities and
+a data source) plus session sizes.  Each *run* draws its own data stream (seeded by the
+run index) and feeds the *same* sessions to every method, so methods are compared on
+identical data.  Runs go to ``jobs`` worker processes with a progress bar.
+
+Output (``out/``): ``results.json`` with
+``{"experiment", "config", "methods": {METHOD: {"kl", "lba", "seconds", "log_likelihood"}}}``
+(each a list over runs of lists over sessions; ``kl`` is ``null`` for methods that learn
+no observation model), ``kl.png`` and ``lba.png`` (mean and 95% band over runs per
+session), and a summary table printed to the terminal.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = [
+    "ExperimentSpec",
+    "format_summary",
+    "plot_results",
+    "run_experiment",
+    "summarize",
+]
+
+
+@dataclass
+class ExperimentSpec:
+    """What an experiment runs.
+
+    Attributes:
+        name: the experiment key (``onion-sim``, ``patrol-sim``, ...).
+        domain: importable module path of the domain (``domains.onion_sorting``).
+        methods: method keys (see :func:`rimeo_ppl.learners.make_learner`).
+        runs, sessions, trajectories, length: sizes (trajectories per session, steps each).
+        noise: the synthetic perception noise passed to the domain's ``simulate``.
+        seed: base seed; run ``r`` uses ``seed + r``.
+        data: ``"sim"`` (the domain's synthetic noise) or ``"recorded"`` (a domain's
+            ``recorded_sessions`` hook, e.g. PyBullet demonstrations).
+        learner_options: keyword arguments for every learner.
+    """
+
+    name: str
+    domain: str
+    methods: Sequence[str]
+    runs: int
+    sessions: int
+    trajectories: int
+    length: int
+    noise: float = 0.3
+    seed: int = 0
+    data: str = "sim"
+    learner_options: dict = field(default_factory=dict)
+
+
+def _load_domain(path: str):
+    import importlib
+
+    return importlib.import_module(path)
+
+
+def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
+    """One run: draw the data stream, feed every method, score each session."""
+    spec, run = args
+    torch.set_num_threads(1)
+    from ..learners import make_learner
+    from ..metrics import kl_reliability, learned_behavior_accuracy
+
+    dom = _load_domain(spec.domain)
+    mdp = dom.mdp()
+    expert = dom.expert_policy()
+    p_true = dom.true_reliability(spec.noise)
+    gen = torch.Generator().manual_seed(10_007 * (spec.seed + run) + 17)
+    if spec.data == "sim":
+        stream = [dom.simulate(spec.trajectories, spec.length, spec.noise, gen)[0]
+                  for _ in range(spec.sessions)]
+    elif spec.data == "recorded":
+        stream = dom.recorded_sessions(spec.sessions, spec.trajectories, spec.length,
+                                       seed=spec.seed + run)
+    else:
+        raise ValueError(f"unknown data source {spec.data!r}")
+    out: dict[str, dict[str, list]] = {}
+    for method in spec.methods:
+        learner = make_learner(method, mdp, seed=spec.seed + run, **spec.learner_options)
+        rec: dict[str, list] = {"kl": [], "lba": [], "seconds": [], "log_likelihood": []}
+        for data in stream:
+            res = learner.session(data)
+            rel = res.reliability
+            rec["kl"].append(None if rel is None else kl_reliability(p_true, rel))
+            rec["lba"].append(learned_behavior_accuracy(res.policy, expert, mdp))
+            rec["seconds"].append(res.seconds)
+            rec["log_likelihood"].append(res.log_likelihood)
+        out[method] = rec
+    return out
+
+
+def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,
+                   jobs: int = 1, progress: bool = True,
+                   plots: bool = True) -> dict[str, Any]:
+    """Run ``spec`` and (if ``out``) write ``results.json``, ``kl.png`` and ``lba.png``."""
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    tasks = [(spec, r) for r in range(spec.runs)]
+    per_run: list[dict] = []
+    bar = tqdm(total=spec.runs, desc=spec.name, unit="run", disable=not progress)
+    if jobs > 1 and spec.runs > 1:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(processes=min(jobs, spec.runs)) as pool:
+            for res in pool.imap(_run_one, tasks):
+                per_run.append(res)
+                bar.update(1)
+    else:
+        for task in tasks:
+            per_run.append(_run_one(task))
+            bar.update(1)
+    bar.close()
+    methods = {m: {k: [r[m][k] for r in per_run] for k in ("kl", "lba", "seconds",
+                                                           "log_likelihood")}
+               for m in spec.methods}
+    for m in methods.values():
+        if all(v is None for run in m["kl"] for v in run):
+            m["kl"] = None
+    config = asdict(spec)
+    config["methods"] = list(spec.methods)
+    results = {"experiment": spec.name, "config": config, "methods": methods,
+               "wall_seconds": time.perf_counter() - t0}
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(out / "results.json", results)
+        if plots:
+            plot_results(results, out)
+    return results
+
+
+def _write_json(path: Path, obj) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        json.dump(obj, fh, indent=1)
+    os.replace(tmp, path)
+
+
+def _mean_band(rows: list[list[float]]) -> tuple[list[float], list[float]]:
+    """Per-session mean and the half-width of a 95% normal-approximation band."""
+    t = torch.tensor(rows, dtype=torch.float64)
+    mean = t.mean(0)
+    n = t.shape[0]
+    half = (1.96 * t.std(0, unbiased=True) / math.sqrt(n)) if n > 1 else torch.zeros_like(mean)
+    return mean.tolist(), half.tolist()
+
+
+def summarize(results: dict) -> dict[str, dict[str, float]]:
+    """Final-session mean of each metric per method, plus mean seconds per session."""
+    table = {}
+    for m, rec in results["methods"].items():
+        row = {}
+        for k in ("kl", "lba", "log_likelihood"):
+            if rec.get(k) is None:
+                row[k] = float("nan")
+                continue
+            mean, half = _mean_band(rec[k])
+            row[k], row[f"{k}_ci"] = mean[-1], half[-1]
+        secs = torch.tensor(rec["seconds"], dtype=torch.float64)
+        row["seconds_per_session"] = float(secs.mean())
+        row["seconds_per_run"] = float(secs.sum(-1).mean())
+        table[m] = row
+    return table
+
+
+def format_summary(results: dict) -> str:
+    """A plain-text table of :func:`summarize`."""
+    table = summarize(results)
+    cfg = results["config"]
+    lines = [f"{results['experiment']}: {cfg['runs']} runs x {cfg['sessions']} sessions x "
+             f"{cfg['trajectories']} trajectories of length {cfg['length']}",
+             f"{'method':<14}{'final KL':>18}{'final LBA':>18}{'s/session':>12}{'s/run':>10}"]
+    for m, row in table.items():
+        kl = ("-" if math.isnan(row["kl"]) else f"{row['kl']:.4f} ± {row['kl_ci']:.4f}")
+        lba = f"{row['lba']:.4f} ± {row['lba_ci']:.4f}"
+        lines.append(f"{m:<14}{kl:>18}{lba:>18}{row['seconds_per_session']:>12.4f}"
+                     f"{row['seconds_per_run']:>10.3f}")
+    return "\n".join(lines)
+
+
+def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
+    """Write ``kl.png`` and ``lba.png``: per-session mean with a 95% band, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    written = []
+    for metric, ylabel in (("kl", "KL(P || P*)"), ("lba", "LBA")):
+        fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=120)
+        drew = False
+        for m, rec in results["methods"].items():
+            if rec.get(metric) is None:
+                continue
+            mean, half = _mean_band(rec[metric])
+            x = list(range(1, len(mean) + 1))
+            lo = [a - b for a, b in zip(mean, half)]
+            hi = [a + b for a, b in zip(mean, half)]
+            ax.plot(x, mean, marker="o", ms=3, label=m)
+            ax.fill_between(x, lo, hi, alpha=0.2)
+            drew = True
+        ax.set_xlabel("session")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{results['experiment']}: {ylabel}")
+        ax.grid(alpha=0.3)
+        if drew:
+            ax.legend()
+        fig.tight_layout()
+        path = out / f"{metric}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
+

@@ -1,0 +1,36 @@
+"""Incremental IRL learners with one session API (Defn 3.1): RIMEO, RIFOM, RIMEO-Bayes."""
+
+from __future__ import annotations
+
+from .base import IncrementalLearner, LearnerStateError, SessionResult
+from .robust import RIFOM, RIMEO, BayesianRIMEO, RobustIncrementalLearner
+
+__all__ = [
+    "LEARNER_CLASSES",
+    "METHODS",
+    "RIFOM",
+    "RIMEO",
+    "BayesianRIMEO",
+    "IncrementalLearner",
+    "LearnerStateError",
+    "RobustIncrementalLearner",
+    "SessionResult",
+    "make_learner",
+]
+
+#: CLI method key -> learner class.
+METHODS: dict[str, type[IncrementalLearner]] = {
+    "rimeo": RIMEO,
+    "rifom": RIFOM,
+    "rimeo-bayes": BayesianRIMEO,
+}
+
+#: Class name -> class, for ``IncrementalLearner.load``.
+LEARNER_CLASSES: dict[str, type[IncrementalLearner]] = {c.__name__: c for c in METHODS.values()}
+
+
+def make_learner(method: str, mdp, *, seed: int = 0, **options) -> IncrementalLearner:
+    """A learner by its method key (``rimeo``, ``rifom``, ``rimeo-bayes``, ...)."""
+    if method not in METHODS:
+        raise KeyError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    return METHODS[method](mdp, seed=seed, **options)

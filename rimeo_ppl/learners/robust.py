@@ -1,0 +1,404 @@
+"""Robust incremental IRL with a learned observation model: RIMEO, RIFOM, RIMEO-Bayes.
+
+One session of each (Defn 3.1, Section 5.1), on a batch ``Xi_{d,i}`` of noisy trajectories:
+
+1. **O-hat** (Eq. 7): add the session's confidence scores to the running sums.
+2. **Observation step**: a new reliability vector ``P*_{1:i}`` --
+   RIMEO: the MaxEnt program (Eq. 8) warm-started from ``P*_{1:i-1}``, its constraints
+   built from the estimated ground truth ``g-hat`` (per-step MAP of the ground-truth
+   posterior under ``theta^{i-1}`` and ``P*_{1:i-1}``);
+   RIFOM: the frequentist feature-frequency estimate (Section 6);
+   RIMEO-Bayes: a conjugate Beta update with the posterior expected agreement counts.
+3. **Observation model** ``P(o | g)`` from ``P*`` (Eqs. 6, 2), trajectories by Eq. 3.
+4. **Ground-truth posterior** under ``theta^{i-1}`` and the new model, and the posterior
+   feature expectations ``phi_hat^i`` (Eq. 9): exact from the smoothing marginals
+   (``sampler="exact"``), from FFBS draws (``"ffbs"``) or from Pyro ``infer_discrete``
+   draws (``"mcmc"``).
+5. **Cumulative expectations** (Eq. 10), weighted by trajectory counts.
+6. **MaxEnt IRL** (Eq. 5) warm-started from ``theta^{i-1}`` gives ``theta^i`` and ``pi_i``.
+
+The state (all plain tensors, of a size fixed by the MDP) is the sufficient statistic
+``alpha_{1:i} = (|Xi_{1:i}|, P*_{1:i}, phi_hat^{1:i})`` plus the O-hat running sums, the
+method's own observation statistic (RIMEO: the table of ``(o, g-hat)`` counts behind its
+constraints; RIFOM: feature activation counts; Bayes: Beta pseudo-counts) and ``theta^i``.
+
+Departures from the paper, each an option:
+
+* ``constraints="cumulative"`` (default): the MaxEnt constraints of session ``i`` are all the
+  ``(o, g-hat)`` pairs seen in sessions ``1..i`` (a ``[P, P]`` count table, so the state does
+  not grow), with targets from the cumulative O-hat; ``"session"`` uses only this
+  session's steps (then only the warm start carries the past).  The paper's Eq. 8 ranges
+  over "``<s,a>_o in Xi_d``" without saying which demonstrations; Eq. 7's O-hat is
+  cumulative, so we read the constraints as cumulative too.
+* ``horizon=None`` (default): MaxEnt IRL matches the feature expectations of the first
+  ``L`` steps (``L`` = the demonstration length, fixed by the first session) in the
+  finite-horizon version of the MDP, and the reported policy is its first-step policy.
+  The paper's demonstrations are 3 steps long from a uniform start, while the MDP is
+  infinite-horizon: matching 3-step counts to infinite-horizon occupancies asks for
+  feature expectations no policy has (the dual has no finite maximizer, ``theta`` grows
+  like ``1 / irl_l2``, the policy becomes deterministic and the ground-truth posterior
+  explains correct observations away as noise).  ``horizon="mdp"`` restores the literal
+  reading.  The ground-truth posterior uses the same time-indexed policy.
+* ``irl_l2``: a ridge on the MaxEnt IRL dual (default 0.05) keeps ``theta`` finite when a
+  feature's expectation is on the boundary (e.g. a feature never observed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any, ClassVar
+
+import pyro
+import torch
+
+from ..data import DataValidationError, Trajectory
+from ..inference.observation import (
+    BetaReliability,
+    ConfidenceStats,
+    FeatureFrequencyStats,
+    ObservationConstraints,
+    estimate_ground_truth,
+    expected_agreement_counts,
+    maxent_observation_step,
+)
+from ..inference.posterior import posterior_from_hmm
+from ..irl import maxent_irl
+from ..mdp import MDPValidationError, TabularMDP
+from ..models.observation import FeatureNoise, feature_agreement, pair_obs_features
+from ..models.pair_hmm import ObservedBatch, pair_hmm
+from ..planning import soft_policy, trajectory_feature_scale
+from .base import IncrementalLearner
+
+__all__ = ["RIFOM", "RIMEO", "BayesianRIMEO", "RobustIncrementalLearner"]
+
+SAMPLERS = ("exact", "ffbs", "mcmc")
+
+
+class RobustIncrementalLearner(IncrementalLearner):
+    """Shared pipeline of the learners with a learned feature-noise observation model.
+
+    Options (keyword arguments):
+        sampler: ``"exact"`` | ``"ffbs"`` | ``"mcmc"`` (step 4 of the module docs).
+        num_samples: draws per session for ``"ffbs"`` / ``"mcmc"``.
+        init_reliability: ``P*_0`` before any data, a float or ``[M]`` (default 0.9: a
+            perception better than chance; with 0.5 the first posterior ignores the data).
+        normalized: use the normalized Eq. 6 likelihood (default) or the raw kernel.
+        horizon: the horizon in which feature expectations are matched.  ``None``
+            (default): the demonstration length, fixed by the first session (module docs);
+            an int: that horizon; ``"mdp"``: the MDP's own horizon (infinite for the
+            paper's domains).
+        irl_l2, irl_tol, irl_max_iter: options of :func:`rimeo_ppl.maxent_irl`.
+    """
+
+    _options: ClassVar[dict[str, Any]] = {
+        "sampler": "exact",
+        "num_samples": 200,
+        "init_reliability": 0.9,
+        "normalized": True,
+        "irl_l2": 0.05,
+        "horizon": None,
+        "irl_tol": 1e-7,
+        "irl_max_iter": 200,
+    }
+
+    def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
+        if mdp.obs_features is None:
+            raise MDPValidationError("mdp.obs_features", f"{type(self).__name__} needs an MDP "
+                                     "with observation features psi [S, A, M]")
+        super().__init__(mdp, seed=seed, **options)
+        if self.options["sampler"] not in SAMPLERS:
+            raise MDPValidationError("sampler", f"expected one of {SAMPLERS}",
+                                     value=self.options["sampler"])
+        h = self.options["horizon"]
+        if not (h is None or h == "mdp" or (isinstance(h, int) and h > 0)):
+            raise MDPValidationError("horizon", "expected None, 'mdp' or a positive int",
+                                     value=h)
+        self._planning_cache: dict[int, TabularMDP] = {}
+        self._psi = pair_obs_features(mdp)
+        self._agreement = feature_agreement(self._psi)  # [P_g, P_o, M]
+
+    # ------------------------------------------------------------ state
+    def initial_state(self) -> dict[str, torch.Tensor]:
+        mdp = self.mdp
+        M, P, K = mdp.num_obs_features, mdp.num_pairs, mdp.num_reward_features
+        init = torch.as_tensor(self.options["init_reliability"], dtype=mdp.dtype)
+        rel = init.expand(M).clone() if init.dim() == 0 else init.clone()
+        if rel.shape != (M,) or ((rel <= 0) | (rel >= 1)).any():
+            raise MDPValidationError("init_reliability", f"expected a float or [{M}] in (0, 1)",
+                                     value=self.options["init_reliability"])
+        h = self.options["horizon"]
+        horizon = -1 if h == "mdp" else (0 if h is None else int(h))
+        return {
+            "horizon": torch.tensor(horizon),
+            "num_sessions": torch.tensor(0),
+            "num_trajectories": torch.tensor(0),
+            "theta": torch.zeros(K, dtype=mdp.dtype),
+            "reliability": rel,
+            "feature_expectations": torch.zeros(K, dtype=mdp.dtype),
+            "conf_sums": torch.zeros(P, dtype=mdp.dtype),
+            "conf_counts": torch.zeros(P, dtype=mdp.dtype),
+            **self._initial_obs_state(),
+        }
+
+    def _initial_obs_state(self) -> dict[str, torch.Tensor]:
+        return {}
+
+    @property
+    def reliability(self) -> torch.Tensor:
+        return self.state["reliability"]
+
+    #: The observation model used for inference clips ``P*`` to ``[CLIP, 1 - CLIP]``: an
+    #: estimate of exactly 1 (or 0) would make a flip of that feature impossible, and one
+    #: real flip in later data would then be an impossible observation.  The reported
+    #: reliability is the unclipped estimate.
+    CLIP = 1e-4
+
+    def observation_model(self, reliability: torch.Tensor | None = None) -> FeatureNoise:
+        """The Eq. 6 observation model for ``reliability`` (default: the current ``P*``),
+        clipped to ``[CLIP, 1 - CLIP]``."""
+        rel = self.state["reliability"] if reliability is None else reliability
+        return FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
+                            normalized=self.options["normalized"])
+
+    def planning_mdp(self, state: dict | None = None) -> TabularMDP:
+        """The MDP in which MaxEnt IRL matches feature expectations (see ``horizon``)."""
+        h = int((self.state if state is None else state)["horizon"])
+        if h < 0 or (h == 0 and self.mdp.horizon is not None) or h == self.mdp.horizon:
+            return self.mdp
+        if h == 0:
+            raise MDPValidationError("horizon", "not fixed yet: run a session first")
+        if h not in self._planning_cache:
+            m = self.mdp
+            self._planning_cache[h] = TabularMDP(
+                m.transitions, m.reward_features, m.initial, m.discount, horizon=h,
+                obs_features=m.obs_features, allowed=m.allowed, state_names=m.state_names,
+                action_names=m.action_names, reward_feature_names=m.reward_feature_names,
+                obs_feature_names=m.obs_feature_names)
+        return self._planning_cache[h]
+
+    def policy(self, state: dict | None = None) -> torch.Tensor:
+        """The soft-optimal policy of the current ``theta`` in the planning MDP
+        (``[H, S, A]`` for a demonstration horizon, ``[S, A]`` for the MDP's own)."""
+        state = self.state if state is None else state
+        return soft_policy(self.planning_mdp(state), state["theta"])
+
+    def _posterior(self, policy: torch.Tensor, obs_model, batch: ObservedBatch):
+        """Exact ground-truth posterior of an already validated batch."""
+        hmm = pair_hmm(self.mdp, policy, obs_model)
+        return posterior_from_hmm(hmm, batch, self.mdp.num_states, self.mdp.num_actions)
+
+    # ------------------------------------------------------------ session
+    def _observation_step(self, batch: ObservedBatch, state: dict, posterior_prev,
+                          conf: ConfidenceStats) -> tuple[torch.Tensor, dict, dict]:
+        """Return the new reliability, the updated observation statistic and diagnostics."""
+        raise NotImplementedError
+
+    def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
+                 state: dict, generator: torch.Generator):
+        opts = self.options
+        N = batch.num_trajectories
+        if int(state["horizon"]) == 0:  # fix the demonstration horizon on the first session
+            state["horizon"] = (torch.tensor(-1) if self.mdp.horizon is not None
+                                else batch.lengths.max().clone())
+        mdp = self.planning_mdp(state)
+        if mdp.horizon is not None and int(batch.lengths.max()) > mdp.horizon:
+            n = int(batch.lengths.argmax())
+            raise DataValidationError(
+                f"trajectories[{n}]", f"longer than the learner's demonstration horizon "
+                f"{mdp.horizon} (fixed by the first session; pass horizon=... to the learner)",
+                value=int(batch.lengths[n]))
+        batch = replace(batch, scale=trajectory_feature_scale(mdp, batch.lengths))
+        # 1. O-hat running sums (Eq. 7).
+        conf = ConfidenceStats(state["conf_sums"], state["conf_counts"]).update(batch)
+        # Posterior under the previous model (theta^{i-1}, P*_{1:i-1}).
+        policy_prev = self.policy(state)
+        post_prev = self._posterior(policy_prev, self.observation_model(state["reliability"]),
+                                    batch)
+        # 2-3. Observation step -> P*_{1:i} -> observation model.
+        rel, obs_state, obs_diag = self._observation_step(batch, state, post_prev, conf)
+        obs_model = self.observation_model(rel)
+        # 4. Posterior feature expectations under theta^{i-1} and the new model (Eq. 9).
+        post = self._posterior(policy_prev, obs_model, batch)
+        phi_i = self._feature_expectations(post, batch, state, rel, generator)
+        # 5. Cumulative expectations (Eq. 10).
+        n_old = int(state["num_trajectories"])
+        cum = (n_old * state["feature_expectations"] + N * phi_i) / (n_old + N)
+        # 6. MaxEnt IRL (Eq. 5), warm-started from theta^{i-1}.
+        irl = maxent_irl(mdp, cum, init=state["theta"], l2=opts["irl_l2"], tol=opts["irl_tol"],
+                         max_iter=opts["irl_max_iter"])
+        # Lemma 1's session log-likelihood under the new model.
+        ll = self._posterior(irl.policy, obs_model, batch).log_likelihood
+        new_state = dict(state)
+        new_state.update(obs_state)
+        new_state.update(
+            num_trajectories=torch.tensor(n_old + N),
+            theta=irl.theta,
+            reliability=rel,
+            feature_expectations=cum,
+            conf_sums=conf.sums,
+            conf_counts=conf.counts,
+        )
+        diagnostics = {"irl_error": irl.error, "irl_iterations": irl.iterations,
+                       "irl_converged": irl.converged,
+                       "log_likelihood_prev_model": float(post_prev.log_likelihood.mean()),
+                       **obs_diag}
+        policy = irl.policy[0] if irl.policy.dim() == 3 else irl.policy
+        return new_state, {"theta": irl.theta, "policy": policy, "reliability": rel,
+                           "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
+
+    def _feature_expectations(self, post, batch: ObservedBatch, state: dict,
+                              rel: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        sampler = self.options["sampler"]
+        if sampler == "exact":
+            return post.feature_expectations().mean
+        if sampler == "ffbs":
+            return post.sampled_feature_expectations(self.options["num_samples"],
+                                                     generator=generator).mean
+        from ..inference.mcmc import draw_ground_truth, posterior_feature_expectations
+
+        pyro.set_rng_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=generator)))
+        draws = draw_ground_truth(self.mdp, batch, theta=state["theta"], reliability=rel,
+                                  num_draws=self.options["num_samples"],
+                                  normalized=self.options["normalized"])
+        return posterior_feature_expectations(self.mdp, draws, batch.scale)[0]
+
+
+class RIMEO(RobustIncrementalLearner):
+    """RIMEO (Arora, Doshi & Banerjee, CoRL 2022): MaxEnt observation model (Eqs. 7-8).
+
+    Extra options:
+        obs_objective: ``"lagrangian-gradient"`` (the paper's ``L'``), ``"penalty"`` (the
+            authors' code) or ``"augmented-lagrangian"``; see
+            :func:`rimeo_ppl.inference.observation.maxent_observation_step`.
+        constraints: ``"cumulative"`` (default) or ``"session"`` (module docs).
+        obs_options: further keyword arguments for ``maxent_observation_step``.
+    """
+
+    method = "rimeo"
+    _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
+                "constraints": "cumulative", "targets": "estimate", "confidence_scale": 0.5,
+                "obs_options": {}}
+
+    def _estimate_ground_truth(self, batch, posterior, reliability) -> torch.Tensor:
+        """``g-hat`` per step: the MAP of the smoothing marginal, or (``confidence_scale``
+        set) of the marginal times the confidence likelihood
+        ``N(log c_t; log k(o_t, g; P*_{1:i-1}), confidence_scale^2)``."""
+        marg = posterior.pair_marginals
+        sigma = self.options["confidence_scale"]
+        if sigma is None:
+            return estimate_ground_truth(marg, batch.mask, rule="map")
+        logk = self.observation_model(reliability).log_kernel(self.mdp)  # [P_g, P_o]
+        logk_t = logk.t()[batch.pairs]  # [N, T, P_g]
+        logc = batch.confidence.log().unsqueeze(-1)
+        score = marg.clamp_min(1e-300).log() - 0.5 * ((logc - logk_t) / sigma) ** 2
+        score = score.masked_fill(marg <= 0, float("-inf"))
+        return score.argmax(-1).masked_fill(~batch.mask, 0)
+
+    def _initial_obs_state(self):
+        P = self.mdp.num_pairs
+        return {"constraint_counts": torch.zeros(P, P, dtype=self.mdp.dtype),
+                "constraint_conf_sums": torch.zeros(P, P, dtype=self.mdp.dtype)}
+
+    def _observation_step(self, batch, state, posterior_prev, conf):
+        g_hat = self._estimate_ground_truth(batch, posterior_prev, state["reliability"])
+        P = self.mdp.num_pairs
+        o = batch.pairs[batch.mask]
+        g = g_hat[batch.mask]
+        c = batch.confidence[batch.mask]
+        flat = o * P + g
+        session_counts = torch.zeros(P * P, dtype=self.mdp.dtype).index_add_(
+            0, flat, torch.ones_like(c)).reshape(P, P)  # [o, g]
+        session_sums = torch.zeros(P * P, dtype=self.mdp.dtype).index_add_(
+            0, flat, c).reshape(P, P)
+        mode = self.options["constraints"]
+        if mode == "cumulative":
+            counts = state["constraint_counts"] + session_counts
+            sums = state["constraint_conf_sums"] + session_sums
+        elif mode == "session":
+            counts, sums = session_counts, session_sums
+        else:
+            raise MDPValidationError("constraints", "expected 'cumulative' or 'session'",
+                                     value=mode)
+        oi, gi = counts.nonzero(as_tuple=True)
+        targets = self.options["targets"]
+        if targets == "observation":  # Eq. 7 as written: O-hat(o), averaged over all steps
+            target = conf.o_hat()[oi]
+        elif targets == "estimate":  # O-hat restricted to the steps with this g-hat
+            target = sums[oi, gi] / counts[oi, gi]
+        else:
+            raise MDPValidationError("targets", "expected 'observation' or 'estimate'",
+                                     value=targets)
+        cons = ObservationConstraints(self._agreement[gi, oi], target, counts[oi, gi])
+        res = maxent_observation_step(cons, init=state["reliability"],
+                                      objective=self.options["obs_objective"],
+                                      **self.options["obs_options"])
+        obs_state = {"constraint_counts": state["constraint_counts"] + session_counts,
+                     "constraint_conf_sums": state["constraint_conf_sums"] + session_sums}
+        diag = {"obs_max_residual": res.max_residual, "obs_consistent": res.consistent,
+                "obs_converged": res.converged, "obs_iterations": res.iterations,
+                "obs_constraints": int(oi.numel()),
+                "g_hat_differs": float((g != o).to(torch.float64).mean())}
+        return res.reliability, obs_state, diag
+
+
+class RIFOM(RobustIncrementalLearner):
+    """RIFOM (the paper's custom baseline): robust I2RL with a frequentist observation model
+    (:class:`rimeo_ppl.inference.observation.FeatureFrequencyStats`: ground truth taken equal
+    to the observation, running average of normalized feature frequencies)."""
+
+    method = "rifom"
+    _FIELDS = ("activations", "steps", "session_frequencies", "trajectories")
+
+    def _initial_obs_state(self):
+        stats = FeatureFrequencyStats.empty(self.mdp.num_obs_features)
+        return {f"freq_{k}": getattr(stats, k) for k in self._FIELDS}
+
+    def _observation_step(self, batch, state, posterior_prev, conf):
+        stats = FeatureFrequencyStats(*(state[f"freq_{k}"] for k in self._FIELDS))
+        stats = stats.update(batch, self._psi)
+        rel = stats.reliability()
+        return rel, {f"freq_{k}": getattr(stats, k) for k in self._FIELDS}, {}
+
+
+class BayesianRIMEO(RobustIncrementalLearner):
+    """Beyond the paper: a Bayesian learner whose observation statistic is a Beta posterior
+    over each reliability, updated by the posterior expected agreement counts under the
+    exact ground-truth posterior (online EM / conjugate update; see
+    :class:`rimeo_ppl.inference.observation.BetaReliability`).  ``P*`` is the posterior mean.
+
+    Extra options:
+        prior: ``(alpha, beta)`` of the Beta prior on every reliability (default (9, 1):
+            mean 0.9, as weak as ten observations).
+        em_iterations: E/M passes over the session's data (each pass recomputes the
+            posterior with the latest reliabilities before committing the counts).
+    """
+
+    method = "rimeo-bayes"
+    _options = {**RobustIncrementalLearner._options, "prior": (9.0, 1.0), "em_iterations": 3}
+
+    def _initial_obs_state(self):
+        a, b = self.options["prior"]
+        M = self.mdp.num_obs_features
+        prior = BetaReliability.prior(M, alpha=float(a), beta=float(b))
+        return {"beta_alpha": prior.alpha, "beta_beta": prior.beta}
+
+    def initial_state(self):
+        state = super().initial_state()
+        state["reliability"] = BetaReliability(state["beta_alpha"], state["beta_beta"]).mean()
+        return state
+
+    def _observation_step(self, batch, state, posterior_prev, conf):
+        base = BetaReliability(state["beta_alpha"], state["beta_beta"])
+        post = posterior_prev
+        policy_prev = None
+        for it in range(max(1, int(self.options["em_iterations"]))):
+            counts = expected_agreement_counts(post.pair_marginals, batch.pairs, batch.mask,
+                                               self._psi)
+            updated = base.update(counts.agree, counts.disagree)
+            rel = updated.mean()
+            if it + 1 < int(self.options["em_iterations"]):
+                if policy_prev is None:
+                    policy_prev = self.policy(state)
+                post = self._posterior(policy_prev, self.observation_model(rel), batch)
+        return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta}, {}
