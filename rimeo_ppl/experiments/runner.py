@@ -74,6 +74,7 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
     """One run: draw the data stream, feed every method, score each session."""
     spec, run = args
     torch.set_num_threads(1)
+    _warm_up()
     from ..learners import make_learner
     from ..metrics import kl_reliability, learned_behavior_accuracy
 
@@ -103,6 +104,12 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
             rec["log_likelihood"].append(res.log_likelihood)
         out[method] = rec
     return out
+
+
+def _warm_up() -> None:
+    """Pay one-time costs before timing sessions: the first ``torch.optim`` optimizer in a
+    process imports ``torch._dynamo`` (about 1-2 s), which is not the learner's work."""
+    torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
 
 
 def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,

@@ -1,0 +1,187 @@
+"""Learners: the session pipeline (Eqs. 7-10, 5), state handling, save/load/resume."""
+
+import numpy as np
+import pytest
+import torch
+
+import domains.onion_sorting as onion
+from rimeo_ppl import DataValidationError, MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl.inference.posterior import ground_truth_posterior
+from rimeo_ppl.learners import (
+    METHODS,
+    RIFOM,
+    RIMEO,
+    BayesianRIMEO,
+    IncrementalLearner,
+    LearnerStateError,
+    make_learner,
+)
+from rimeo_ppl.metrics import learned_behavior_accuracy
+from rimeo_ppl.models.observation import FeatureNoise
+
+D = torch.float64
+
+
+@pytest.fixture(scope="module")
+def mdp():
+    return onion.mdp()
+
+
+@pytest.fixture(scope="module")
+def stream():
+    g = torch.Generator().manual_seed(3)
+    return [onion.simulate(2, 3, 0.3, g)[0] for _ in range(5)]
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_session_result_and_fixed_state_size(mdp, stream, method):
+    learner = make_learner(method, mdp, seed=1)
+    res = None
+    for i, data in enumerate(stream):
+        res = learner.session(data)
+        if i == 0:
+            shapes = {k: tuple(v.shape) for k, v in learner.state.items()}
+        else:  # the sufficient statistic does not grow with the number of sessions
+            assert {k: tuple(v.shape) for k, v in learner.state.items()} == shapes
+    S, A, K, M = mdp.num_states, mdp.num_actions, mdp.num_reward_features, mdp.num_obs_features
+    assert res.session == len(stream) == learner.num_sessions
+    assert res.theta.shape == (K,) and res.policy.shape == (S, A)
+    assert res.reliability.shape == (M,)
+    assert torch.allclose(res.policy.sum(-1), torch.ones(S, dtype=D))
+    assert (res.policy[~mdp.allowed] == 0).all()
+    assert np.isfinite(res.log_likelihood) and res.log_likelihood < 0
+    assert res.seconds > 0
+    assert int(learner.state["num_trajectories"]) == 2 * len(stream)
+
+
+def test_eq9_eq10_composition(mdp, stream):
+    """State after sessions = Eq. 10 blend of Eq. 9 posterior expectations under theta^{i-1}."""
+    learner = RIMEO(mdp, seed=0)
+    expected, n = torch.zeros(mdp.num_reward_features, dtype=D), 0
+    for data in stream[:3]:
+        prev = dict(learner.state)
+        policy_prev = learner.policy(prev) if int(prev["num_sessions"]) else None
+        res = learner.session(data)
+        pmdp = learner.planning_mdp()
+        if policy_prev is None:
+            from rimeo_ppl import soft_policy
+
+            policy_prev = soft_policy(pmdp, prev["theta"])
+        obs = FeatureNoise(pmdp.obs_features, res.reliability.clamp(RIMEO.CLIP, 1 - RIMEO.CLIP))
+        phi_i = ground_truth_posterior(pmdp, policy_prev, obs, data).feature_expectations().mean
+        expected = (n * expected + len(data) * phi_i) / (n + len(data))
+        n += len(data)
+        assert torch.allclose(learner.state["feature_expectations"], expected, atol=1e-10)
+
+
+def test_bad_input_leaves_state_unchanged(mdp, stream):
+    learner = RIMEO(mdp)
+    learner.session(stream[0])
+    before = {k: v.clone() for k, v in learner.state.items()}
+    S = mdp.num_states
+    bad_sessions = {
+        "empty": [],
+        "out_of_range": [NoisyTrajectory([S + 3, 0], [0, 0], [0.5, 0.5])],
+        "no_confidence": [Trajectory([0, 1], [0, 0])],
+        "too_long": [NoisyTrajectory([0] * 5, [0] * 5, [0.5] * 5)],
+    }
+    for name, data in bad_sessions.items():
+        with pytest.raises((DataValidationError, MDPValidationError)) as err:
+            learner.session(data)
+        assert "trajectories" in str(err.value), name
+        assert _same_state(learner.state, before), name
+    assert learner.num_sessions == 1 and len(learner.history) == 1
+    with pytest.raises(DataValidationError, match="confidence"):
+        NoisyTrajectory([0], [0], [float("nan")])
+    with pytest.raises(DataValidationError, match="confidence"):
+        NoisyTrajectory([0], [0], [1.5])
+
+
+def test_options_are_checked(mdp):
+    with pytest.raises(TypeError, match="unknown option"):
+        RIMEO(mdp, no_such_option=1)
+    with pytest.raises(MDPValidationError, match="sampler"):
+        RIMEO(mdp, sampler="gibbs")
+    with pytest.raises(MDPValidationError, match="init_reliability"):
+        RIMEO(mdp, init_reliability=1.5)
+    with pytest.raises(KeyError, match="unknown method"):
+        make_learner("nope", mdp)
+
+
+@pytest.mark.parametrize("cls", [RIMEO, RIFOM, BayesianRIMEO])
+def test_save_resume_is_exact(tmp_path, mdp, stream, cls):
+    full = cls(mdp, seed=7)
+    ref = [full.session(s) for s in stream]
+    part = cls(mdp, seed=7)
+    for s in stream[:2]:
+        part.session(s)
+    path = tmp_path / "state.npz"
+    part.save(path)
+    resumed = IncrementalLearner.load(path, mdp)
+    assert type(resumed) is cls
+    assert _same_state(resumed.state, part.state)
+    for s, want in zip(stream[2:], ref[2:]):
+        got = resumed.session(s)
+        assert torch.equal(got.theta, want.theta)
+        assert torch.equal(got.reliability, want.reliability)
+        assert got.log_likelihood == want.log_likelihood
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic write leaves no temporaries
+
+
+def test_load_errors(tmp_path, mdp, stream):
+    learner = RIMEO(mdp)
+    learner.session(stream[0])
+    path = tmp_path / "s.npz"
+    learner.save(path)
+    # a different MDP (same shapes, different initial distribution)
+    other = onion.mdp()
+    from rimeo_ppl import TabularMDP
+
+    p0 = torch.zeros(mdp.num_states, dtype=D)
+    p0[0] = 1.0
+    changed = TabularMDP(other.transitions, other.reward_features, p0, other.discount,
+                         obs_features=other.obs_features, allowed=other.allowed)
+    with pytest.raises(LearnerStateError, match="fingerprint"):
+        RIMEO.load(path, changed)
+    with pytest.raises(LearnerStateError, match="holds a RIMEO"):
+        RIFOM.load(path, mdp)
+    with pytest.raises(LearnerStateError, match="not found"):
+        RIMEO.load(tmp_path / "missing.npz", mdp)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(LearnerStateError, match="not a learner state"):
+        RIMEO.load(tmp_path / "junk.npz", mdp)
+    # a future format version
+    import json
+
+    with np.load(path) as z:
+        arrays = dict(z)
+    header = json.loads(bytes(arrays["header"]).decode())
+    header["format_version"] = 99
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "v99.npz", **arrays)
+    with pytest.raises(LearnerStateError, match="format_version 99"):
+        RIMEO.load(tmp_path / "v99.npz", mdp)
+
+
+def test_same_seed_same_results(mdp, stream):
+    a = RIMEO(mdp, seed=4, sampler="ffbs", num_samples=50)
+    b = RIMEO(mdp, seed=4, sampler="ffbs", num_samples=50)
+    for s in stream[:2]:
+        ra, rb = a.session(s), b.session(s)
+        assert torch.equal(ra.theta, rb.theta)
+
+
+def test_noise_free_learning_recovers_expert(mdp):
+    """With perfect perception every learner is plain incremental MaxEnt IRL: it must
+    imitate the expert (so low scores under noise are the noise's, not a bug's)."""
+    g = torch.Generator().manual_seed(0)
+    sessions = [onion.simulate(4, 3, 0.0, g)[0] for _ in range(10)]
+    expert = onion.expert_policy()
+    learner = RIMEO(mdp)
+    for s in sessions:
+        res = learner.session(s)
+    assert learned_behavior_accuracy(res.policy, expert, mdp) >= 0.9
