@@ -41,7 +41,7 @@ def experiment(name: str, **overrides) -> ExperimentSpec:
 
 def run_demo(out: str = "runs/demo", jobs: int = 2) -> int:
     """``make demo``: onion-sim at a size that finishes in about a minute."""
-    spec = experiment("onion-sim", runs=10)
+    spec = experiment("onion-sim", runs=25)
     print(f"rimeo_ppl demo: {spec.name} (paper Fig. 3 left) with {spec.runs} runs; "
           f"full size: `rimeo experiment onion-sim`")
     results = run_experiment(spec, out, jobs=jobs)

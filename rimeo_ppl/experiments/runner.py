@@ -225,6 +225,9 @@ def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
             ax.plot(x, mean, marker="o", ms=3, label=m)
             ax.fill_between(x, lo, hi, alpha=0.2)
             drew = True
+        if metric == "kl" and drew:
+            ax.set_yscale("log")  # RIFOM's KL is an order of magnitude above RIMEO's
+        ax.xaxis.get_major_locator().set_params(integer=True)
         ax.set_xlabel("session")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{results['experiment']}: {ylabel}")
