@@ -15,8 +15,9 @@ turnaround in columns 4-5 and the top-left corner); the long hallway and the bot
 are hidden behind the walls.  The patroller is **in view** at a time step when at least
 one of ``SAMPLE_POINTS`` on its body (centre and four corners of its chassis, 0.1 m
 high) is inside the cone and range and the ray from the sensor to it (``p.rayTestBatch``)
-first hits the patroller (not a wall).  Near the top-left corner the body is partially
-occluded: fewer points are visible.
+first hits the patroller (not a wall).  With the default sensor this is exactly the top
+row: from cell ``(1, 1)`` on the hallway the whole body is behind the walls (partial views,
+``0 < f < 1``, only arise for other sensor placements).
 
 Pose estimate (:func:`sense`): the patroller's centre and yaw with Gaussian noise, isotropic
 position noise of std ``sigma_pos = (pos_sigma0 + pos_sigma_per_m * d) / sqrt(f)`` and yaw
