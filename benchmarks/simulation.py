@@ -103,10 +103,57 @@ def onion_sorting(seed: int = 0) -> dict:
 
 
 # ---------------------------------------------------------------------- perimeter patrol
-# To be added by the author of domains/perimeter_patrol/sim.py: write functions that
-# return one dict each (with a "benchmark" key, e.g. "patrol_record") and list them in
-# PATROL_BENCHMARKS below; main() runs them after the onion benchmarks.
-PATROL_BENCHMARKS: dict = {}
+# Perimeter patrol (domains.perimeter_patrol.sim):
+# * patrol_record: record_demonstrations(40, 20) with the expert: wall time (scene
+#   included), simulated steps per second, observed (in-view) steps per second, the in-view
+#   fraction, segments, pair / state / action accuracy and mean confidence;
+# * patrol_breach: evaluate_breach(20 trials) with the expert's and a uniform policy as the
+#   prediction: wall time and success rates.
+def patrol_record(seed: int = 0, trajectories: int = 40, length: int = 20) -> dict:
+    from domains.perimeter_patrol import sim
+
+    t0 = time.perf_counter()
+    records = sim.demonstration_steps(trajectories, length, seed=seed)
+    wall = time.perf_counter() - t0
+    steps = trajectories * length
+    obs = [r for tr in records for r in tr if r.in_view]
+    n = max(len(obs), 1)
+    segments = sum(len(sim.in_view_segments(tr)) for tr in records)
+    return {"benchmark": "patrol_record", "trajectories": trajectories, "length": length,
+            "seconds": round(wall, 3), "steps_per_second": round(steps / wall, 1),
+            "observed_steps_per_second": round(len(obs) / wall, 1),
+            "in_view_fraction": round(len(obs) / steps, 3), "segments": segments,
+            "pair_accuracy": round(sum(r.perceived.state == r.true_state
+                                       and r.perceived.action == r.true_action
+                                       for r in obs) / n, 3),
+            "state_accuracy": round(sum(r.perceived.state == r.true_state for r in obs) / n, 3),
+            "action_accuracy": round(sum(r.perceived.action == r.true_action
+                                         for r in obs) / n, 3),
+            "mean_confidence": round(sum(r.perceived.confidence for r in obs) / n, 3),
+            **_machine()}
+
+
+def patrol_breach(seed: int = 0, trials: int = 20) -> dict:
+    import torch
+
+    from domains.perimeter_patrol import sim
+    from domains.perimeter_patrol.mdp import expert_policy
+
+    uniform = torch.full((124, 4), 0.25, dtype=torch.float64)
+    out = {"benchmark": "patrol_breach", "trials": trials}
+    t0 = time.perf_counter()
+    for name, pol in (("expert", expert_policy()), ("uniform", uniform)):
+        t = time.perf_counter()
+        res = sim.evaluate_breach(pol, trials=trials, seed=seed)
+        out[f"{name}_success_rate"] = res.success_rate
+        out[f"{name}_detections"] = res.detections
+        out[f"{name}_timeouts"] = res.timeouts
+        out[f"{name}_seconds"] = round(time.perf_counter() - t, 3)
+    out["seconds"] = round(time.perf_counter() - t0, 3)
+    return {**out, **_machine()}
+
+
+PATROL_BENCHMARKS: dict = {"patrol_record": patrol_record, "patrol_breach": patrol_breach}
 
 
 ONION_BENCHMARKS = {"onion_record": onion_record, "onion_steps": onion_steps,
