@@ -40,8 +40,12 @@ a valid pair: an estimate in a wall or an impossible transition is mapped to the
 probable valid pair) and its **confidence** is that posterior probability, in (0, 1].  A
 failed MoveForward (5%: the patroller stays) is, correctly by the evidence, reported as Stop.
 
-Measured (``record_demonstrations(40, 20, seed=0)``, expert, default sensor): see
-``tests/domains/test_patrol_sim.py`` (printed) and ``benchmarks/simulation.py``.
+Measured (``demonstration_steps(40, 20, seed=0)``, expert policy, default sensor; the
+``patrol_record`` benchmark): 14.6% of the 800 steps observed (117 pairs in 17 in-view
+segments); pair accuracy 0.735, state 0.855, action 0.786 (a failed MoveForward reads
+as Stop; heading noise confuses turns at the far end); mean confidence 0.618, so the
+scores are somewhat under-confident (the uniform action and state priors).  With
+:data:`HALLWAY_OBSERVER`: 32.9% observed, pair accuracy 0.829.
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ from rimeo_ppl.mdp import TabularMDP
 
 __all__ = [
     "CELL",
+    "HALLWAY_OBSERVER",
     "PerceivedPair",
     "PoseReading",
     "Observer",
@@ -104,6 +109,11 @@ class Observer:
         bearing = np.arctan2(d[:, 1], d[:, 0]) - self.yaw
         bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
         return (dist <= self.max_range) & (dist > 1e-6) & (np.abs(bearing) <= self.fov / 2)
+
+
+#: A second vantage point: the south end of the long hallway (cell ``(16, 1)``) looking
+#: north; it sees column 1 from row 16 up to row 9 (8 m) and none of the rows' wings.
+HALLWAY_OBSERVER = Observer(x=1.0, y=-16.35, yaw=math.pi / 2)
 
 
 @dataclass(frozen=True)

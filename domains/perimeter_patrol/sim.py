@@ -60,6 +60,14 @@ the true patroller (expert policy, seeded per trial; the same patroller runs for
 predicted policy under one seed: common random numbers) and detection is checked on the
 poses read back from PyBullet.  The patroller starts uniformly among the states from which
 it does not see S.
+
+Measured (``evaluate_breach(., trials=20, seed=0)``, the ``patrol_breach`` benchmark):
+with the expert's policy as the prediction 20/20 successes (mean 48 steps, mostly waiting
+for the patroller to pass and then following it down the hallway); with a uniform-random
+prediction 0/20 (16 timeouts: no plan under the threshold, 4 detections).  A threshold
+of 0.05 gives 0.55 for the expert's prediction (more timeouts: the union bound is
+conservative and the open-loop prediction spreads with the patroller's 5% stays), 0.1
+gives 0.75.  Recording runs at about 1500 simulated steps per second on one core.
 """
 
 from __future__ import annotations
@@ -357,10 +365,11 @@ def _sample_action(policy: np.ndarray, s: int, rng: np.random.Generator) -> int:
 
 
 def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
-                        policy: torch.Tensor | None = None, scene: PatrolScene | None = None
-                        ) -> list[list[StepRecord]]:
+                        policy: torch.Tensor | None = None, scene: PatrolScene | None = None,
+                        observer: P.Observer | None = None) -> list[list[StepRecord]]:
     """Act out and sense ``num_trajectories`` trajectories of ``length`` steps (all steps,
-    observed or not; see :func:`record_demonstrations`)."""
+    observed or not; see :func:`record_demonstrations`).  ``observer`` replaces the
+    scene's sensor (e.g. :data:`.perception.HALLWAY_OBSERVER`)."""
     fm = factored()
     m = fm.mdp
     pol = _check_policy(expert_policy() if policy is None else policy, m).numpy()
@@ -369,6 +378,9 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
                                  value=(num_trajectories, length))
     own = scene is None
     scene = scene or PatrolScene(seed)
+    saved_observer = scene.observer
+    if observer is not None:
+        scene.observer = observer
     try:
         rng = np.random.default_rng([int(seed), 3])
         noise = np.random.default_rng([int(seed), 7])
@@ -397,6 +409,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
             out.append(steps)
         return out
     finally:
+        scene.observer = saved_observer
         if own:
             scene.close()
 
@@ -417,7 +430,8 @@ def in_view_segments(steps: list[StepRecord]) -> list[list[StepRecord]]:
 
 def record_demonstrations(num_trajectories: int, length: int, seed: int = 0,
                           policy: torch.Tensor | None = None,
-                          save_to: str | os.PathLike | None = None
+                          save_to: str | os.PathLike | None = None,
+                          observer: P.Observer | None = None
                           ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
     """Record demonstrations in the simulation: ``(noisy in-view segments, truth segments)``.
 
@@ -426,9 +440,11 @@ def record_demonstrations(num_trajectories: int, length: int, seed: int = 0,
     is split into its in-view segments (module docstring); ``truth[i]`` is the ground truth
     of ``noisy[i]``.  Observed pairs are valid pairs with confidences in (0, 1].
     Deterministic under ``seed``.  With ``save_to`` (a directory), writes ``noisy.jsonl``
-    and ``truth.jsonl`` there (:func:`rimeo_ppl.data.save_trajectories`).
+    and ``truth.jsonl`` there (:func:`rimeo_ppl.data.save_trajectories`).  ``observer``:
+    another sensor (default :class:`.perception.Observer` ()).
     """
-    records = demonstration_steps(num_trajectories, length, seed=seed, policy=policy)
+    records = demonstration_steps(num_trajectories, length, seed=seed, policy=policy,
+                                  observer=observer)
     noisy, truth = [], []
     for steps in records:
         for seg in in_view_segments(steps):

@@ -259,3 +259,11 @@ def test_evaluate_breach_expert_prediction_beats_uniform():
     assert exp.success_rate >= uni.success_rate
     assert exp.success_rate >= 0.75
     assert sim.evaluate_breach(expert_policy(), trials=12, seed=0) == exp
+
+
+def test_another_vantage_point_sees_the_long_hallway():
+    fm = factored()
+    recs = sim.demonstration_steps(10, 20, seed=2, observer=P.HALLWAY_OBSERVER)
+    cells = {fm.states[s][:2] for steps in recs for r in steps if r.in_view
+             for s in (r.true_state, r.next_state)}
+    assert cells and cells <= {(r, 1) for r in range(9, 17)}
