@@ -62,7 +62,7 @@ poses read back from PyBullet.  The patroller starts uniformly among the states 
 it does not see S.
 
 Measured (``evaluate_breach(., trials=20, seed=0)``, the ``patrol_breach`` benchmark):
-with the expert's policy as the prediction 20/20 successes (mean 48 steps, mostly waiting
+with the expert's policy as the prediction 20/20 successes (mean 51 steps, mostly waiting
 for the patroller to pass and then following it down the hallway); with a uniform-random
 prediction 0/20 (16 timeouts: no plan under the threshold, 4 detections).  A threshold
 of 0.05 gives 0.55 for the expert's prediction (more timeouts: the union bound is
