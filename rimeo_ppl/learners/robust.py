@@ -362,43 +362,121 @@ class RIFOM(RobustIncrementalLearner):
 
 
 class BayesianRIMEO(RobustIncrementalLearner):
-    """Beyond the paper: a Bayesian learner whose observation statistic is a Beta posterior
-    over each reliability, updated by the posterior expected agreement counts under the
-    exact ground-truth posterior (online EM / conjugate update; see
-    :class:`rimeo_ppl.inference.observation.BetaReliability`).  ``P*`` is the posterior mean.
+    """Beyond the paper: a Bayesian learner of the reliabilities with a fixed-size posterior
+    summary as its observation statistic.
+
+    The model: ``p_j ~ Beta(prior)``; the ground truth and observations as in RIMEO's
+    pair-HMM (Eq. 6 emissions); and, with ``confidence_scale = s`` set, each confidence
+    score as a noisy reading of the Eq. 6 kernel, ``log c_t ~ N(log k(o_t, g_t; p), s^2)``
+    (the scores "measure possible match with the unknown ground truth", Fig. 2).  Each
+    session runs EM with the ground truth as the missing data:
+
+    * E-step: responsibilities ``r_t(g)`` = the exact smoothing marginal under
+      ``theta^{i-1}`` and the current ``p``, times the confidence likelihood of step ``t``
+      (renormalized per step: the confidence factor is applied to the marginals rather
+      than inside the forward-backward recursion, an approximation that keeps one exact
+      posterior per pass).
+    * Statistics (added to the running totals, all of fixed size): Beta pseudo-counts
+      ``alpha += E[#agree]``, ``beta += E[#disagree]`` per feature
+      (:func:`~rimeo_ppl.inference.observation.expected_agreement_counts`; the exact
+      conjugate update of the raw Eq. 6 kernel's complete-data likelihood), and, since
+      ``log k`` is linear in ``u = (log p, log(1 - p))``, the quadratic form of the
+      confidence term: ``Q = sum_t E[A_t A_t^T]`` ``[2M, 2M]`` and
+      ``b = sum_t E[log c_t A_t]`` ``[2M]``, with ``A_t = (agree, disagree)`` indicators.
+    * M-step: ``P*`` = the MAP of ``sum_j (alpha_j - 1) log p_j + (beta_j - 1) log(1 - p_j)
+      - (u^T Q u - 2 b^T u) / (2 s^2)`` (L-BFGS over logits); with
+      ``confidence_scale=None`` it is the Beta posterior mean (pure conjugate updates).
+
+    The agreement counts say *which* features flip (as far as the posterior can tell from
+    the dynamics and the policy), the confidences say *how much* noise there is overall;
+    RIMEO's MaxEnt program only has the latter and spreads the deficit evenly.
 
     Extra options:
-        prior: ``(alpha, beta)`` of the Beta prior on every reliability (default (9, 1):
-            mean 0.9, as weak as ten observations).
-        em_iterations: E/M passes over the session's data (each pass recomputes the
-            posterior with the latest reliabilities before committing the counts).
+        prior: ``(alpha, beta)`` of the Beta prior on every reliability (default (8, 2):
+            mean 0.8, worth ten observations; a ``beta`` of 1 puts the prior's mode at
+            ``p = 1``, from which the MAP cannot tell a noiseless feature from an
+            unobserved one).
+        confidence_scale: ``s`` above (default 0.5, in log-confidence units), or ``None``.
+        em_iterations: E/M passes over the session's data.
     """
 
     method = "rimeo-bayes"
-    _options = {**RobustIncrementalLearner._options, "prior": (9.0, 1.0), "em_iterations": 3}
+    _options = {**RobustIncrementalLearner._options, "prior": (8.0, 2.0), "em_iterations": 3,
+                "confidence_scale": 0.5}
 
     def _initial_obs_state(self):
         a, b = self.options["prior"]
         M = self.mdp.num_obs_features
         prior = BetaReliability.prior(M, alpha=float(a), beta=float(b))
-        return {"beta_alpha": prior.alpha, "beta_beta": prior.beta}
+        return {"beta_alpha": prior.alpha, "beta_beta": prior.beta,
+                "conf_quadratic": torch.zeros(2 * M, 2 * M, dtype=self.mdp.dtype),
+                "conf_linear": torch.zeros(2 * M, dtype=self.mdp.dtype)}
 
     def initial_state(self):
         state = super().initial_state()
         state["reliability"] = BetaReliability(state["beta_alpha"], state["beta_beta"]).mean()
         return state
 
+    def _responsibilities(self, marginals, batch, rel):
+        sigma = self.options["confidence_scale"]
+        if sigma is None:
+            return marginals
+        logk = self.observation_model(rel).log_kernel(self.mdp).t()[batch.pairs]  # [N,T,P]
+        logc = batch.confidence.log().unsqueeze(-1)
+        logw = marginals.clamp_min(1e-300).log() - 0.5 * ((logc - logk) / sigma) ** 2
+        logw = logw.masked_fill(marginals <= 0, float("-inf"))
+        r = torch.softmax(logw, dim=-1)
+        return torch.where(batch.mask.unsqueeze(-1), r, marginals)
+
+    def _confidence_statistics(self, resp, batch):
+        o = batch.pairs[batch.mask]  # [n]
+        r = resp[batch.mask]  # [n, P]
+        agree = self._agreement[:, o, :].transpose(0, 1).to(self.mdp.dtype)  # [n, P, M]
+        A = torch.cat([agree, 1.0 - agree], dim=-1)  # [n, P, 2M]
+        Q = torch.einsum("npi,npj,np->ij", A, A, r)
+        b = torch.einsum("npi,np,n->i", A, r, batch.confidence[batch.mask].log())
+        return Q, b
+
+    def _map(self, beta: BetaReliability, Q, b, init):
+        sigma = self.options["confidence_scale"]
+        z = torch.logit(init.clamp(1e-4, 1 - 1e-4)).clone().requires_grad_(True)
+        opt = torch.optim.LBFGS([z], max_iter=200, tolerance_grad=1e-10,
+                                tolerance_change=0.0, line_search_fn="strong_wolfe")
+        am1, bm1 = beta.alpha - 1.0, beta.beta - 1.0
+        logsig = torch.nn.functional.logsigmoid
+
+        def closure():
+            opt.zero_grad()
+            lp, lq = logsig(z), logsig(-z)
+            u = torch.cat([lp, lq])
+            loss = -(am1 @ lp + bm1 @ lq) + (u @ Q @ u - 2 * b @ u) / (2 * sigma**2)
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        return torch.sigmoid(z.detach())
+
     def _observation_step(self, batch, state, posterior_prev, conf):
         base = BetaReliability(state["beta_alpha"], state["beta_beta"])
-        post = posterior_prev
+        use_conf = self.options["confidence_scale"] is not None
+        post, rel = posterior_prev, state["reliability"]
         policy_prev = None
-        for it in range(max(1, int(self.options["em_iterations"]))):
-            counts = expected_agreement_counts(post.pair_marginals, batch.pairs, batch.mask,
-                                               self._psi)
+        n_iter = max(1, int(self.options["em_iterations"]))
+        Q = state["conf_quadratic"]
+        b = state["conf_linear"]
+        for it in range(n_iter):
+            resp = self._responsibilities(post.pair_marginals, batch, rel)
+            counts = expected_agreement_counts(resp, batch.pairs, batch.mask, self._psi)
             updated = base.update(counts.agree, counts.disagree)
-            rel = updated.mean()
-            if it + 1 < int(self.options["em_iterations"]):
+            if use_conf:
+                dQ, db = self._confidence_statistics(resp, batch)
+                Q, b = state["conf_quadratic"] + dQ, state["conf_linear"] + db
+                rel = self._map(updated, Q, b, rel)
+            else:
+                rel = updated.mean()
+            if it + 1 < n_iter:
                 if policy_prev is None:
                     policy_prev = self.policy(state)
                 post = self._posterior(policy_prev, self.observation_model(rel), batch)
-        return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta}, {}
+        return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta,
+                     "conf_quadratic": Q, "conf_linear": b}, {}

@@ -37,7 +37,14 @@ def _same_state(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
+ROBUST = ("rimeo", "rifom", "rimeo-bayes")
+
+
+def test_robust_methods_registered():
+    assert set(ROBUST) <= set(METHODS)
+
+
+@pytest.mark.parametrize("method", ROBUST)
 def test_session_result_and_fixed_state_size(mdp, stream, method):
     learner = make_learner(method, mdp, seed=1)
     res = None
