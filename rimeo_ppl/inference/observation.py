@@ -34,7 +34,9 @@ maximize ``sum_j H(p_j, pbar_j)`` (``H = -p log p - pbar log pbar``) subject to
   (agreement pattern ``a_c``, target ``O_c``), and
 * ``p_j + pbar_j = 1`` for every feature ``j``.
 
-``space="log"`` (default) writes the first constraint as ``log k_c - log O_c = 0``: the same
+The kernel in the constraints is the *raw* Eq. 6 product (not the likelihood normalized
+over the valid observations), compared with the confidence average ``O-hat`` as Eq. 8
+does.  ``space="log"`` (default) writes the first constraint as ``log k_c - log O_c = 0``: the same
 feasible set, but residuals are relative errors, so a constraint with a small target is
 not drowned by those with large ones, and the log-kernel is linear in ``(log p, log
 pbar)``.  ``space="linear"`` uses ``k_c - O_c`` as the paper (and the authors' code) do.
@@ -491,10 +493,11 @@ def observation_constraints(psi_pairs, observed, mask, targets, ground_truth=Non
                                       value=tuple(g.shape))
         agree = psi_b[o_real] == psi_b[g[msk]]  # [S, M]
         return _merge(agree, tgt, torch.ones_like(tgt))
-    m, msk2 = _check_marginals(pair_marginals, msk)
-    if tuple(m.shape[:2]) != tuple(obs.shape) or m.shape[2] != P:
+    shape = tuple(pair_marginals.shape) if hasattr(pair_marginals, "shape") else None
+    if shape != (*obs.shape, P):
         raise DataValidationError("pair_marginals", f"expected [{obs.shape[0]}, "
-                                  f"{obs.shape[1]}, {P}]", value=tuple(m.shape))
+                                  f"{obs.shape[1]}, {P}]", value=shape)
+    m, _ = _check_marginals(pair_marginals, msk)
     w = m[msk]  # [S, P]
     keep = w > float(min_weight)
     s_idx, g_idx = keep.nonzero(as_tuple=True)
@@ -511,12 +514,14 @@ class ObservationStepResult:
     """Result of :func:`maxent_observation_step`.
 
     Attributes:
-        reliability: ``[M]`` the MaxEnt ``P*(psi)``, in ``(0, 1)`` (``p + pbar = 1``).
+        reliability: ``[M]`` the MaxEnt ``P*(psi)`` in ``[0, 1]`` (``p + pbar = 1``); exactly
+            0 or 1 only for features the constraints force onto the boundary.
         residuals: ``[C]`` ``k_c(reliability) - target_c`` (Eq. 6 kernel minus ``O-hat``),
             against the original targets (least-squares residuals if inconsistent).
         max_residual: ``max_c |residuals_c|``.
         entropy: ``sum_j H(Bern(reliability_j))`` in nats.
-        iterations: L-BFGS iterations, all phases and rounds together.
+        iterations: L-BFGS and least-squares (Levenberg-Marquardt) iterations, all phases,
+            rounds, escapes and restarts together.
         converged: whether the chosen solver met its tolerance.
         consistent: whether some ``p`` satisfies every constraint (to ``constraint_tol``).
         objective: final value of the minimized objective (``L'^2 / 2``, the penalty or
@@ -553,7 +558,7 @@ class _Problem:
     """The Eq. 8 program over the free features; fixed ones enter the kernels as constants."""
 
     def __init__(self, cons: ObservationConstraints, free: torch.Tensor, values: torch.Tensor,
-                 space: str, log_target: torch.Tensor | None = None):
+                 space: str):
         self.space = space
         a = cons.agreement.to(DTYPE)
         self.A, self.D = a[:, free], 1.0 - a[:, free]
@@ -572,7 +577,7 @@ class _Problem:
             raise DataValidationError("fixed", "a fixed feature with reliability 0 or 1 makes "
                                       "the Eq. 6 kernel of this constraint exactly 0, but its "
                                       "target is positive", c)
-        self.log_t = torch.log(cons.target) if log_target is None else log_target
+        self.log_t = torch.log(cons.target)
 
     @property
     def num_free(self) -> int:
@@ -864,7 +869,6 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
         lp, lq = F.logsigmoid(z_ls), F.logsigmoid(-z_ls)
         ls_max = float(prob.h(lp, lq)[0].abs().max())
     consistent = ls_max <= constraint_tol
-    log_t = prob.log_t if consistent else prob.log_k(lp, lq)  # the least-squares fits
 
     # 1b. Features the constraints force onto the boundary are set exactly there: the
     #     entropy has infinite slope at 0 and 1, so no Lagrangian critical point exists.
@@ -879,8 +883,10 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
         values[idx[hi]] = 1.0
         values[idx[lo]] = 0.0
         free = free & ~snapped
-        p_ls = p_ls[~cand]
-    prob = _Problem(constraints, free, values, space, log_target=log_t)
+        p_ls, lp, lq = p_ls[~cand], lp[~cand], lq[~cand]
+    prob = _Problem(constraints, free, values, space)
+    if not consistent:
+        prob.log_t = prob.log_k(lp, lq)  # the least-squares fits: consistent targets
     Mf = prob.num_free
     z_start = _logit(p_ls.clamp(START_CLIP, 1 - START_CLIP))
 

@@ -202,6 +202,11 @@ def test_constraints_hard_and_soft_against_loops():
     assert got.keys() == want.keys()
     for key, w in want.items():
         assert abs(got[key] - w) < 1e-12
+    # Soft constraints from one-hot marginals are the hard ones.
+    one_hot = observation_constraints(psi, batch.pairs, batch.mask, stats,
+                                      pair_marginals=one_hot_marginals(g, P))
+    assert torch.equal(one_hot.agreement, cons.agreement)
+    assert torch.equal(one_hot.weight, cons.weight)
     # Hard constraints from one-hot marginals via estimate_ground_truth are the same.
     cons2 = observation_constraints(psi, batch.pairs, batch.mask, stats,
                                     ground_truth=estimate_ground_truth(
@@ -277,9 +282,9 @@ def _targets(A_list, p_gen):
     return np.exp(A @ np.log(p) + (1 - A) @ np.log(1 - p))
 
 
-def slsqp_maxent(A_list, target, starts=12):
-    """The global maximum of the program by SLSQP from several starts; the instance must
-    have a unique one (the program is not convex)."""
+def slsqp_maxent(A_list, target, starts=12, unique=True):
+    """The global maximum of the program by SLSQP from several starts; with ``unique`` the
+    instance must have a unique one (the program is not convex)."""
     A = np.array(A_list, dtype=float)
     M = A.shape[1]
 
@@ -297,7 +302,7 @@ def slsqp_maxent(A_list, target, starts=12):
             sols.append(r.x)
     best = max(sols, key=entropy_np)
     for x in sols:  # every start reaching the best entropy found the same point
-        if entropy_np(x) > entropy_np(best) - 1e-9:
+        if unique and entropy_np(x) > entropy_np(best) - 1e-9:
             assert np.abs(x - best).max() < 1e-5
     return best
 
@@ -346,6 +351,25 @@ def test_saddle_point_escaped(objective):
     want = sorted([math.sqrt(c) * math.exp(u), math.sqrt(c) * math.exp(-u)])
     np.testing.assert_allclose(sorted(res.reliability.tolist()), want, atol=1e-6)
     assert res.entropy > entropy_np(np.full(2, 0.05)) + 0.01
+
+
+def test_restarts_find_a_better_local_maximum():
+    # A non-convex instance: from 0.5 the solver finds a local maximum; random restarts
+    # find the global one (checked against SLSQP from several starts).  Features 0-2 are
+    # exchangeable, so the global maximum is unique up to their order.
+    A_list = [[1, 1, 1, 1], [0, 0, 0, 1]]
+    target = _targets(A_list, [0.321, 0.075, 0.427, 0.144])
+    cons = constraints_from(A_list, target)
+    ref = slsqp_maxent(A_list, target, unique=False)
+    one = maxent_observation_step(cons, objective="augmented-lagrangian")
+    best = maxent_observation_step(cons, objective="augmented-lagrangian", restarts=3)
+    assert one.local_maximum and best.local_maximum and best.consistent
+    assert best.entropy > one.entropy + 0.05
+    assert "best of 4 starts" in best.message
+    assert abs(best.entropy - entropy_np(ref)) < 1e-7
+    got = best.reliability.numpy()
+    np.testing.assert_allclose(np.sort(got[:3]), np.sort(ref[:3]), atol=1e-6)
+    np.testing.assert_allclose(got[3], ref[3], atol=1e-6)
 
 
 # ---------------------------------------------------------------------- Eq. 8: inconsistent
