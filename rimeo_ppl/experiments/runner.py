@@ -93,7 +93,10 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
         raise ValueError(f"unknown data source {spec.data!r}")
     out: dict[str, dict[str, list]] = {}
     for method in spec.methods:
-        learner = make_learner(method, mdp, seed=spec.seed + run, **spec.learner_options)
+        options = dict(spec.learner_options)
+        if method == "robust-oracle":  # the oracle baseline is given the true P(psi)
+            options["reliability"] = p_true
+        learner = make_learner(method, mdp, seed=spec.seed + run, **options)
         rec: dict[str, list] = {"kl": [], "lba": [], "seconds": [], "log_likelihood": []}
         for data in stream:
             res = learner.session(data)

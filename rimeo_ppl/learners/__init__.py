@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 from .base import IncrementalLearner, LearnerStateError, SessionResult
+from .baselines import AIRL, I2RL, MLIRL, RobustI2RL
 from .robust import RIFOM, RIMEO, BayesianRIMEO, RobustIncrementalLearner
 
 __all__ = [
+    "AIRL",
+    "I2RL",
     "LEARNER_CLASSES",
     "METHODS",
+    "MLIRL",
     "RIFOM",
     "RIMEO",
+    "RobustI2RL",
     "BayesianRIMEO",
     "IncrementalLearner",
     "LearnerStateError",
@@ -23,6 +28,10 @@ METHODS: dict[str, type[IncrementalLearner]] = {
     "rimeo": RIMEO,
     "rifom": RIFOM,
     "rimeo-bayes": BayesianRIMEO,
+    "mlirl": MLIRL,
+    "airl": AIRL,
+    "i2rl": I2RL,
+    "robust-oracle": RobustI2RL,
 }
 
 #: Class name -> class, for ``IncrementalLearner.load``.
