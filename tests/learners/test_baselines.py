@@ -121,32 +121,38 @@ def test_i2rl_matches_empirical_feature_expectations(mdp, noisy_stream):
     assert res.diagnostics["irl_converged"]
 
 
-def test_mlirl_objective_and_gradient(mdp, noisy_stream):
-    learner = MLIRL(mdp)
+@pytest.mark.parametrize("horizon", [None, "mdp"])
+def test_mlirl_objective_and_gradient(mdp, noisy_stream, horizon):
+    """The objective is the observed actions' log-likelihood (brute force); its autograd
+    gradient (through the finite recursion, or the implicit step of the infinite-horizon
+    fixed point) equals central finite differences; the session's theta is stationary."""
+    learner = MLIRL(mdp, horizon=horizon)
     for s in noisy_stream[:2]:
         res = learner.session(s)
     pm = learner.planning_mdp()
     counts = learner.state["counts"]
-    assert counts.shape == (3, mdp.num_states, mdp.num_actions)
+    H = 3 if horizon is None else 1
+    assert counts.shape == (H, mdp.num_states, mdp.num_actions)
     assert float(counts.sum()) == 2 * 2 * 3
     theta = torch.randn(mdp.num_reward_features, dtype=D,
                         generator=torch.Generator().manual_seed(5))
-    # the objective is the log-likelihood of the observed actions (brute force)
     log_pi = soft_policy(pm, theta).log()
+    if horizon == "mdp":
+        log_pi = log_pi.expand(3, *log_pi.shape)
     brute = sum(float(log_pi[t, s, a]) for data in noisy_stream[:2] for traj in data
                 for t, (s, a) in enumerate(zip(traj.states.tolist(), traj.actions.tolist())))
     assert float(mlirl_log_likelihood(pm, theta, counts)) == pytest.approx(brute, rel=1e-12)
-    # autograd gradient == central finite differences
     th = theta.clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(learner.objective(th), th)
-    h = 1e-6
+    # the infinite-horizon fixed point is solved to ~1e-12 relative (|V| ~ 100): a larger
+    # step keeps that solver noise out of the differences
+    h, tol = (1e-6, 1e-8) if horizon is None else (1e-4, 1e-5)
     fd = torch.empty_like(theta)
     for k in range(theta.shape[0]):
         e = torch.zeros_like(theta)
         e[k] = h
         fd[k] = (learner.objective(theta + e) - learner.objective(theta - e)) / (2 * h)
-    assert torch.allclose(grad, fd, rtol=1e-6, atol=1e-8)
-    # and the session's theta is a stationary point
+    assert torch.allclose(grad, fd, rtol=tol, atol=tol), (grad - fd).abs().max()
     assert res.diagnostics["converged"]
     t2 = res.theta.clone().requires_grad_(True)
     (g2,) = torch.autograd.grad(learner.objective(t2), t2)
@@ -246,8 +252,8 @@ def test_oracle_beats_noise_blind_i2rl():
     """Under noise (the action bit flipped with probability 0.3; the state is seen
     exactly, so the next state reveals the true action) the oracle's posterior feature
     expectations are much closer to the ground truth's than I2RL's empirical ones, on
-    every seed.  (On onion-sim with noise 0.3 neither LBA nor this error separates the
-    two reliably: I2RL is already near the expert there.)"""
+    every seed.  A small MDP, not onion sorting: on onion-sim with noise 0.3 neither LBA
+    nor this error separates the two reliably (I2RL is already near the expert there)."""
     m = _chain_mdp()
     expert = torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=D)
     rel = torch.tensor([1.0, 0.7], dtype=D)
@@ -268,4 +274,6 @@ def test_oracle_beats_noise_blind_i2rl():
         err_oracle.append(float((oracle.state["feature_expectations"] - mu).abs().sum()))
         assert err_oracle[-1] < err_i2rl[-1], seed
         assert learned_behavior_accuracy(ro.policy, expert, m) == 1.0
-    assert np.mean(err_oracle) < 0.5 * np.mean(err_i2rl)
+    # (about 0.22 vs 2.0; a nearly noise-free model, reliability (1, 0.999), gets 0.95:
+    # the dynamics alone fix part of the noise, the known noise level does the rest)
+    assert np.mean(err_oracle) < 0.25 * np.mean(err_i2rl)
