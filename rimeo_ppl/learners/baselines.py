@@ -20,9 +20,11 @@ fixed by the MDP after the first session) and accepts the experiments' noisy tra
   expectations (the Eq. 10 blend), observations taken as ground truth: the noise-blind
   lower bound.  No observation model (``reliability`` is ``None``).
 * :class:`RobustI2RL` (Shahryari & Doshi's robust IRL with the *known* observation model,
-  made incremental like RIMEO): the oracle upper bound.  The pipeline of
+  made incremental like RIMEO): the oracle, meant as the upper bound.  The pipeline of
   :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner` with the observation step
-  replaced by the given, fixed model.
+  replaced by the given, fixed model.  (On onion-sim at noise 0.3 it is not above I2RL:
+  the noise-blind learner is already near the expert there, and the Eq. 9 posterior
+  under a poor early ``theta`` carries its own bias into the Eq. 10 average.)
 
 Planning horizon.  All four use the convention of :mod:`rimeo_ppl.learners.robust`
 (option ``horizon``): by default the finite-horizon version of the MDP with ``H`` = the
