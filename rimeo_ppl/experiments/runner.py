@@ -208,15 +208,17 @@ def format_summary(results: dict) -> str:
 
 def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
     """Write ``kl.png`` and ``lba.png``: per-session mean with a 95% band, one line per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # Draw on a Figure with its own Agg canvas: no pyplot, so the caller's backend (e.g. a
+    # notebook's inline backend) is left alone.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     out = Path(out)
     written = []
     for metric, ylabel in (("kl", "KL(P || P*)"), ("lba", "LBA")):
-        fig, ax = plt.subplots(figsize=(5.5, 3.6), dpi=120)
+        fig = Figure(figsize=(5.5, 3.6), dpi=120)
+        FigureCanvasAgg(fig)
+        ax = fig.subplots()
         drew = False
         for m, rec in results["methods"].items():
             if rec.get(metric) is None:
@@ -240,7 +242,6 @@ def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
         fig.tight_layout()
         path = out / f"{metric}.png"
         fig.savefig(path)
-        plt.close(fig)
         written.append(path)
     return written
 
