@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench results clean-venv
+.PHONY: demo test lint bench venv clean-venv
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,14 +19,18 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m rimeo_ppl demo
 
+# One pytest run: the unit tests and the notebooks (executed through nbmake).
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q tests --nbmake notebooks
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 bench: $(STAMP)
-	$(PY) benchmarks/planning.py
+	$(PY) benchmarks/planning.py --quick
+	$(PY) benchmarks/posterior.py
+	$(PY) benchmarks/sessions.py --sessions 100
+	$(PY) benchmarks/simulation.py
 
 clean-venv:
 	rm -rf $(VENV)
