@@ -1,4 +1,4 @@
-"""The ``rimeo`` command line: ``rimeo demo`` and ``rimeo experiment NAME ...``."""
+"""The ``rimeo`` command line: ``rimeo demo``, ``rimeo experiment NAME ...``, ``rimeo report``."""
 
 from __future__ import annotations
 
@@ -63,6 +63,13 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_report(args) -> int:
+    from .experiments.report import write_report
+
+    print(f"wrote {write_report(args.runs_dir, args.out)}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rimeo", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -76,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         add_experiment_parser = None
     if add_experiment_parser is not None:
         add_experiment_parser(sub)
+    p = sub.add_parser("report", help="write docs/results.md from experiment result files")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--out", default="docs/results.md")
+    p.set_defaults(func=_cmd_report)
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)
 
