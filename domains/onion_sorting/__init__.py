@@ -25,7 +25,18 @@ __all__ = [
     "expert_policy",
     "factored",
     "mdp",
+    "recorded_sessions",
     "simulate",
     "true_reliability",
     "true_theta",
 ]
+
+
+def __getattr__(name: str):
+    """Lazy exports: ``recorded_sessions`` (:mod:`.recorded`; records with PyBullet only
+    when called), so that importing the tabular domain does not import pybullet."""
+    if name == "recorded_sessions":
+        from .recorded import recorded_sessions
+
+        return recorded_sessions
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -36,8 +36,19 @@ __all__ = [
     "factored",
     "is_open",
     "mdp",
+    "recorded_sessions",
     "simulate",
     "state_pose",
     "true_reliability",
     "true_theta",
 ]
+
+
+def __getattr__(name: str):
+    """Lazy exports: ``recorded_sessions`` (:mod:`.recorded`; records with PyBullet only
+    when called), so that importing the tabular domain does not import pybullet."""
+    if name == "recorded_sessions":
+        from .recorded import recorded_sessions
+
+        return recorded_sessions
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -10,6 +10,15 @@ Output (``out/``): ``results.json`` with
 (each a list over runs of lists over sessions; ``kl`` is ``null`` for methods that learn
 no observation model), ``kl.png`` and ``lba.png`` (mean and 95% band over runs per
 session), and a summary table printed to the terminal.
+
+Evaluations of the final policy (``ExperimentSpec.evaluate``), after the last session of
+each run: ``"sorting"`` runs the domain's ``evaluate_sorting`` on every method's final
+policy and on the expert's (``methods[M]["sorting"]`` and ``expert["sorting"]``: a list
+over runs of ``SortingResult.to_dict()``; the pooled table goes to ``sorting.json`` and
+``sorting.csv``); ``"breach"`` runs ``evaluate_breach`` (``methods[M]
+["breach_success_rate"]``, ``expert["breach_success_rate"]``: lists over runs, and the
+full results under ``"breach"``).  ``evaluate_options`` are passed on (e.g.
+``{"collections": 1}``), plus ``seed = spec.seed + run``.
 """
 
 from __future__ import annotations
@@ -27,11 +36,14 @@ from typing import Any
 import torch
 
 __all__ = [
+    "EVALUATIONS",
     "ExperimentSpec",
     "format_summary",
     "plot_results",
     "run_experiment",
+    "sorting_table",
     "summarize",
+    "write_sorting_table",
 ]
 
 
@@ -49,6 +61,9 @@ class ExperimentSpec:
         data: ``"sim"`` (the domain's synthetic noise) or ``"recorded"`` (a domain's
             ``recorded_sessions`` hook, e.g. PyBullet demonstrations).
         learner_options: keyword arguments for every learner.
+        evaluate: ``None``, ``"sorting"`` or ``"breach"``: evaluate each method's final
+            policy (and the expert's) in the domain's simulation (module docstring).
+        evaluate_options: keyword arguments for the evaluation function.
     """
 
     name: str
@@ -62,6 +77,26 @@ class ExperimentSpec:
     seed: int = 0
     data: str = "sim"
     learner_options: dict = field(default_factory=dict)
+    evaluate: str | None = None
+    evaluate_options: dict = field(default_factory=dict)
+
+
+#: ``ExperimentSpec.evaluate`` -> (function in the domain's ``sim`` module, result key).
+EVALUATIONS = {"sorting": ("evaluate_sorting", "sorting"),
+               "breach": ("evaluate_breach", "breach")}
+
+
+def _evaluate(spec: ExperimentSpec, dom, policy, run: int) -> dict:
+    """Score a final policy with the domain's simulation (``spec.evaluate``)."""
+    import importlib
+
+    fn_name, key = EVALUATIONS[spec.evaluate]
+    fn = getattr(importlib.import_module(f"{spec.domain}.sim"), fn_name)
+    res = fn(policy, **{"seed": spec.seed + run, **spec.evaluate_options})
+    out = {key: res.to_dict()}
+    if spec.evaluate == "breach":
+        out["breach_success_rate"] = res.success_rate
+    return out
 
 
 def _load_domain(path: str):
@@ -91,6 +126,8 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
                                        seed=spec.seed + run)
     else:
         raise ValueError(f"unknown data source {spec.data!r}")
+    if spec.evaluate is not None and spec.evaluate not in EVALUATIONS:
+        raise ValueError(f"unknown evaluation {spec.evaluate!r}")
     out: dict[str, dict[str, list]] = {}
     for method in spec.methods:
         options = dict(spec.learner_options)
@@ -105,8 +142,16 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
             rec["lba"].append(learned_behavior_accuracy(res.policy, expert, mdp))
             rec["seconds"].append(res.seconds)
             rec["log_likelihood"].append(res.log_likelihood)
+        if spec.evaluate is not None:
+            rec.update(_evaluate(spec, dom, res.policy, run))
         out[method] = rec
+    if spec.evaluate is not None:
+        out[_EXPERT] = _evaluate(spec, dom, expert, run)
     return out
+
+
+_EXPERT = "_expert"
+_EXTRA_KEYS = ("sorting", "breach", "breach_success_rate")
 
 
 def _warm_up() -> None:
@@ -144,17 +189,61 @@ def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *
     for m in methods.values():
         if all(v is None for run in m["kl"] for v in run):
             m["kl"] = None
+    for m in spec.methods:
+        for k in _EXTRA_KEYS:
+            if k in per_run[0][m]:
+                methods[m][k] = [r[m][k] for r in per_run]
     config = asdict(spec)
     config["methods"] = list(spec.methods)
     results = {"experiment": spec.name, "config": config, "methods": methods,
                "wall_seconds": time.perf_counter() - t0}
+    if spec.evaluate is not None:
+        results["expert"] = {k: [r[_EXPERT][k] for r in per_run]
+                             for k in _EXTRA_KEYS if k in per_run[0][_EXPERT]}
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         _write_json(out / "results.json", results)
+        if spec.evaluate == "sorting":
+            write_sorting_table(results, out)
         if plots:
             plot_results(results, out)
     return results
+
+
+_SORTING_COLUMNS = ("TP", "FP", "TN", "FN", "precision", "recall")
+
+
+def sorting_table(results: dict) -> dict[str, dict[str, float]]:
+    """Fig. 3 (right): per method (and ``expert``), the TP / FP / TN / FN counts summed over
+    runs and the precision TP / (TP + FP) and recall TP / (TP + FN) of the pooled counts."""
+    rows = {m: rec["sorting"] for m, rec in results["methods"].items() if "sorting" in rec}
+    if "sorting" in results.get("expert", {}):
+        rows["expert"] = results["expert"]["sorting"]
+    table = {}
+    for m, runs in rows.items():
+        c = {k: int(sum(r[k] for r in runs)) for k in ("TP", "FP", "TN", "FN")}
+        c["precision"] = c["TP"] / (c["TP"] + c["FP"]) if c["TP"] + c["FP"] else 0.0
+        c["recall"] = c["TP"] / (c["TP"] + c["FN"]) if c["TP"] + c["FN"] else 0.0
+        table[m] = c
+    return table
+
+
+def write_sorting_table(results: dict, out: str | os.PathLike) -> list[Path]:
+    """Write :func:`sorting_table` to ``sorting.json`` and ``sorting.csv``."""
+    out = Path(out)
+    table = sorting_table(results)
+    _write_json(out / "sorting.json", {"experiment": results["experiment"],
+                                       "runs": results["config"]["runs"], "table": table})
+    lines = ["method," + ",".join(_SORTING_COLUMNS)]
+    for m, row in table.items():
+        lines.append(",".join([m] + [f"{row[k]:.4f}" if isinstance(row[k], float)
+                                     else str(row[k]) for k in _SORTING_COLUMNS]))
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=".sorting.csv.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    os.replace(tmp, out / "sorting.csv")
+    return [out / "sorting.json", out / "sorting.csv"]
 
 
 def _write_json(path: Path, obj) -> None:
@@ -195,15 +284,38 @@ def format_summary(results: dict) -> str:
     """A plain-text table of :func:`summarize`."""
     table = summarize(results)
     cfg = results["config"]
+    breach = any("breach_success_rate" in rec for rec in results["methods"].values())
     lines = [f"{results['experiment']}: {cfg['runs']} runs x {cfg['sessions']} sessions x "
              f"{cfg['trajectories']} trajectories of length {cfg['length']}",
-             f"{'method':<14}{'final KL':>18}{'final LBA':>18}{'s/session':>12}{'s/run':>10}"]
+             f"{'method':<14}{'final KL':>18}{'final LBA':>18}{'s/session':>12}{'s/run':>10}"
+             + (f"{'breach':>18}" if breach else "")]
     for m, row in table.items():
         kl = ("-" if math.isnan(row["kl"]) else f"{row['kl']:.4f} ± {row['kl_ci']:.4f}")
         lba = f"{row['lba']:.4f} ± {row['lba_ci']:.4f}"
-        lines.append(f"{m:<14}{kl:>18}{lba:>18}{row['seconds_per_session']:>12.4f}"
-                     f"{row['seconds_per_run']:>10.3f}")
+        line = (f"{m:<14}{kl:>18}{lba:>18}{row['seconds_per_session']:>12.4f}"
+                f"{row['seconds_per_run']:>10.3f}")
+        if breach:
+            line += f"{_rate(results['methods'][m].get('breach_success_rate')):>18}"
+        lines.append(line)
+    if breach and "breach_success_rate" in results.get("expert", {}):
+        lines.append(f"{'expert':<14}{'':>58}"
+                     f"{_rate(results['expert']['breach_success_rate']):>18}")
+    if any("sorting" in rec for rec in results["methods"].values()):
+        lines.append("sorting (summed over runs):")
+        lines.append(f"{'method':<14}" + "".join(f"{c:>10}" for c in _SORTING_COLUMNS))
+        for m, row in sorting_table(results).items():
+            lines.append(f"{m:<14}" + "".join(
+                f"{row[c]:>10.3f}" if isinstance(row[c], float) else f"{row[c]:>10d}"
+                for c in _SORTING_COLUMNS))
     return "\n".join(lines)
+
+
+def _rate(rates: list[float] | None) -> str:
+    """Mean breach success rate over runs with a 95% band (``-`` if absent)."""
+    if not rates:
+        return "-"
+    mean, half = _mean_band([[r] for r in rates])
+    return f"{mean[0]:.3f} ± {half[0]:.3f}"
 
 
 def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
