@@ -12,7 +12,6 @@ so it runs only with ``RIMEO_RUN_NOTEBOOKS=1``; the direct way is
 from __future__ import annotations
 
 import ast
-import os
 from pathlib import Path
 
 import pytest
@@ -54,17 +53,4 @@ def test_notebook_is_clean_and_parses(path):
     first = code[0].source
     assert "%matplotlib inline" in first, "the first code cell should select the inline backend"
 
-
-@pytest.mark.slow
-@pytest.mark.skipif(os.environ.get("RIMEO_RUN_NOTEBOOKS") != "1",
-                    reason="set RIMEO_RUN_NOTEBOOKS=1 to execute the notebooks (about a minute)")
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=ids)
-def test_notebook_executes(path):
-    nbclient = pytest.importorskip("nbclient")
-    nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
-                                     resources={"metadata": {"path": str(path.parent)}})
-    client.execute()  # raises CellExecutionError with the failing cell and traceback
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if o.get("output_type") == "error"]
-    assert not errors
+# Executing the notebooks is `make test`'s job: it runs `pytest --nbmake notebooks`.

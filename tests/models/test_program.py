@@ -329,8 +329,8 @@ def test_bad_inputs_raise_clear_errors():
     obs = noisy(mdp, OBS_PAIRS)
 
     def trace(**kw):
-        # Called without Pyro handlers: poutine.trace re-raises ValueErrors as
-        # type(e)(message), which MDPValidationError does not support (see the xfail below).
+        # Called without Pyro handlers (poutine.trace re-raises errors as type(e)(message);
+        # test_validation_errors_survive_pyro_trace checks that this works too).
         kw.setdefault("theta", THETA)
         observed = kw.pop("observed", obs)
         return rimeo_model(mdp, observed, **kw)
@@ -382,10 +382,8 @@ def test_bad_inputs_raise_clear_errors():
         prior_predictive(mdp, 2, 2, theta=THETA, reliability=dist.Beta(2.0, 1.0).expand([2]))
 
 
-@pytest.mark.xfail(reason="rimeo_ppl.mdp.MDPValidationError(field, message, ...) cannot be "
-                   "rebuilt from one message, which pyro.poutine.trace does to add shapes "
-                   "to errors raised in a model (and pickle does): a TypeError results")
 def test_validation_errors_survive_pyro_trace():
+    """pyro.poutine.trace re-raises errors as type(e)(message): ours must survive that."""
     mdp = tiny_mdp()
     with pytest.raises(MDPValidationError, match=r"reliability"):
         pyro.poutine.trace(rimeo_model).get_trace(mdp, noisy(mdp, OBS_PAIRS), theta=THETA,
