@@ -15,6 +15,13 @@ and the MDP's source files, so that a changed simulator never replays stale data
 file is written atomically (temporary file + rename); the noisy file, written last, marks
 a complete entry.  A cache entry is the same data as a fresh recording (JSON keeps float64
 confidences exactly).
+
+:func:`recorded_reliability` is the reference ``P(psi)`` of a recording (the runner uses it
+instead of ``true_reliability(noise)`` for ``data="recorded"``: the KL column and the
+robust oracle's known observation model): the fraction of recorded steps whose observed
+pair agrees with the true pair on each observation feature
+(:func:`empirical_reliability`).  The camera perception is not exactly the Eq. 6
+feature-factored model, so this is its best feature-wise summary, not a ground truth.
 """
 
 from __future__ import annotations
@@ -24,18 +31,22 @@ import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import torch
+
 from rimeo_ppl.data import (
     NoisyTrajectory,
     Trajectory,
     load_trajectories,
     save_trajectories,
 )
-from rimeo_ppl.mdp import MDPValidationError
+from rimeo_ppl.mdp import MDPValidationError, TabularMDP
 
 __all__ = [
     "cache_dir",
     "cached_recording",
     "chunk_sessions",
+    "empirical_reliability",
+    "recorded_reliability",
     "recorded_demonstrations",
     "recorded_sessions",
     "recording_version",
@@ -134,6 +145,36 @@ def recorded_demonstrations(num_trajectories: int, length: int, seed: int = 0, *
         return record_demonstrations(num_trajectories, length, seed=seed)
 
     return cached_recording(key, record, cache=cache)
+
+
+def empirical_reliability(mdp: TabularMDP, noisy: Sequence[Trajectory],
+                          truth: Sequence[Trajectory]) -> torch.Tensor:
+    """``[M]``: per observation feature, the fraction of steps with ``psi_j(observed pair)
+    == psi_j(true pair)`` (``noisy[i]`` step ``t`` against ``truth[i]`` step ``t``)."""
+    if mdp.obs_features is None:
+        raise MDPValidationError("mdp", "has no observation features")
+    if len(noisy) != len(truth) or any(len(a) != len(b) for a, b in zip(noisy, truth)):
+        raise MDPValidationError("truth", "must match the noisy trajectories step by step")
+    if not noisy:
+        raise MDPValidationError("noisy", "no trajectories")
+    so = torch.cat([t.states for t in noisy])
+    ao = torch.cat([t.actions for t in noisy])
+    sg = torch.cat([t.states for t in truth])
+    ag = torch.cat([t.actions for t in truth])
+    psi = mdp.obs_features
+    return (psi[so, ao] == psi[sg, ag]).to(mdp.dtype).mean(0)
+
+
+def recorded_reliability(sessions: int, trajectories: int, length: int, seed: int = 0, *,
+                         cache: bool | str | os.PathLike = True) -> torch.Tensor:
+    """:func:`empirical_reliability` of the recording behind :func:`recorded_sessions`
+    (the same cache entry; module docstring)."""
+    from .mdp import mdp
+
+    _check_sizes(sessions=sessions, trajectories=trajectories, length=length, seed=seed)
+    noisy, truth = recorded_demonstrations(sessions * trajectories, length, seed, cache=cache)
+    n = sessions * trajectories
+    return empirical_reliability(mdp(), noisy[:n], truth[:n])
 
 
 def recorded_sessions(sessions: int, trajectories: int, length: int, seed: int = 0, *,

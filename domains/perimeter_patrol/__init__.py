@@ -36,6 +36,7 @@ __all__ = [
     "factored",
     "is_open",
     "mdp",
+    "recorded_reliability",
     "recorded_sessions",
     "simulate",
     "state_pose",
@@ -45,10 +46,11 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    """Lazy exports: ``recorded_sessions`` (:mod:`.recorded`; records with PyBullet only
-    when called), so that importing the tabular domain does not import pybullet."""
-    if name == "recorded_sessions":
-        from .recorded import recorded_sessions
+    """Lazy exports: ``recorded_sessions``, ``recorded_reliability`` (:mod:`.recorded`;
+    they record with PyBullet only when called), so that importing the tabular domain
+    does not import pybullet."""
+    if name in ("recorded_sessions", "recorded_reliability"):
+        from . import recorded
 
-        return recorded_sessions
+        return getattr(recorded, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

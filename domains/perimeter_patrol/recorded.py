@@ -18,6 +18,10 @@ Recordings are cached on disk like the onion domain's
 or ``~/.cache/rimeo_ppl/recorded``, atomic writes), keyed by (domain, number of segments,
 length, seed, batch, recording version = a digest of the simulator's, the perception's and
 the MDP's source files).
+
+:func:`recorded_reliability`: the recording's per-feature agreement rates between the
+observed and the true pairs (:func:`domains.onion_sorting.recorded.empirical_reliability`),
+the runner's reference ``P(psi)`` for ``data="recorded"``.
 """
 
 from __future__ import annotations
@@ -25,13 +29,21 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import torch
+
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
-from ..onion_sorting.recorded import _check_sizes, cached_recording, chunk_sessions, source_digest
+from ..onion_sorting.recorded import (
+    _check_sizes,
+    cached_recording,
+    chunk_sessions,
+    empirical_reliability,
+    source_digest,
+)
 
-__all__ = ["BATCH_SEED_STRIDE", "recorded_demonstrations", "recorded_sessions",
-           "recording_version"]
+__all__ = ["BATCH_SEED_STRIDE", "recorded_demonstrations", "recorded_reliability",
+           "recorded_sessions", "recording_version"]
 
 _HERE = Path(__file__).resolve().parent
 #: Batch ``k`` is recorded under ``seed + BATCH_SEED_STRIDE * k``.
@@ -83,3 +95,16 @@ def recorded_sessions(sessions: int, trajectories: int, length: int, seed: int =
     noisy, _ = recorded_demonstrations(sessions * trajectories, length, seed, batch=batch,
                                        cache=cache)
     return chunk_sessions(noisy, sessions, trajectories)
+
+
+def recorded_reliability(sessions: int, trajectories: int, length: int, seed: int = 0, *,
+                         batch: int | None = None, cache: bool | str | os.PathLike = True
+                         ) -> torch.Tensor:
+    """Per-feature agreement rates ``[M]`` of the segments behind :func:`recorded_sessions`
+    (the same cache entry)."""
+    from .mdp import mdp
+
+    _check_sizes(sessions=sessions, trajectories=trajectories, length=length, seed=seed)
+    noisy, truth = recorded_demonstrations(sessions * trajectories, length, seed, batch=batch,
+                                           cache=cache)
+    return empirical_reliability(mdp(), noisy, truth)

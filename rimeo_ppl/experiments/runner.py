@@ -59,7 +59,9 @@ class ExperimentSpec:
         noise: the synthetic perception noise passed to the domain's ``simulate``.
         seed: base seed; run ``r`` uses ``seed + r``.
         data: ``"sim"`` (the domain's synthetic noise) or ``"recorded"`` (a domain's
-            ``recorded_sessions`` hook, e.g. PyBullet demonstrations).
+            ``recorded_sessions`` hook, e.g. PyBullet demonstrations; the reference
+            ``P(psi)`` for KL and the robust oracle is then the domain's
+            ``recorded_reliability`` if it has one, else ``true_reliability(noise)``).
         learner_options: keyword arguments for every learner.
         evaluate: ``None``, ``"sorting"`` or ``"breach"``: evaluate each method's final
             policy (and the expert's) in the domain's simulation (module docstring).
@@ -124,6 +126,9 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
     elif spec.data == "recorded":
         stream = dom.recorded_sessions(spec.sessions, spec.trajectories, spec.length,
                                        seed=spec.seed + run)
+        if hasattr(dom, "recorded_reliability"):  # the recording's own reference P(psi)
+            p_true = dom.recorded_reliability(spec.sessions, spec.trajectories, spec.length,
+                                              seed=spec.seed + run)
     else:
         raise ValueError(f"unknown data source {spec.data!r}")
     if spec.evaluate is not None and spec.evaluate not in EVALUATIONS:

@@ -121,3 +121,27 @@ def test_cache_dir_default(monkeypatch, tmp_path):
     monkeypatch.setenv("RIMEO_CACHE", str(tmp_path))
     assert onion_rec.cache_dir() == tmp_path
     assert onion_rec.cache_dir(tmp_path / "x") == tmp_path / "x"
+
+
+def test_empirical_reliability_brute_force():
+    m = onion.mdp()
+    psi = m.obs_features
+    noisy = [NoisyTrajectory([0, 5, 7], [0, 1, 2], [1.0, 0.5, 0.5])]
+    truth = [onion_rec.Trajectory([0, 6, 7], [0, 1, 3])]
+    expect = torch.stack([(psi[0, 0] == psi[0, 0]), (psi[5, 1] == psi[6, 1]),
+                          (psi[7, 2] == psi[7, 3])]).to(torch.float64).mean(0)
+    got = onion_rec.empirical_reliability(m, noisy, truth)
+    assert torch.equal(got, expect)
+    with pytest.raises(MDPValidationError, match="step by step"):
+        onion_rec.empirical_reliability(m, noisy, [onion_rec.Trajectory([0], [0])])
+
+
+@pytest.mark.parametrize("dom, length", [(onion, 3), (patrol, 5)])
+def test_recorded_reliability_of_the_recording(dom, length, tmp_path):
+    rec = onion_rec if dom is onion else patrol_rec
+    p = dom.recorded_reliability(2, 2, length, seed=0, cache=tmp_path)
+    m = dom.mdp()
+    assert p.shape == (m.num_obs_features,) and p.dtype == torch.float64
+    assert ((p >= 0) & (p <= 1)).all()
+    noisy, truth = rec.recorded_demonstrations(4, length, 0, cache=tmp_path)
+    assert torch.equal(p, onion_rec.empirical_reliability(m, noisy, truth))
