@@ -14,8 +14,9 @@ session), and a summary table printed to the terminal.
 Evaluations of the final policy (``ExperimentSpec.evaluate``), after the last session of
 each run: ``"sorting"`` runs the domain's ``evaluate_sorting`` on every method's final
 policy and on the expert's (``methods[M]["sorting"]`` and ``expert["sorting"]``: a list
-over runs of ``SortingResult.to_dict()``; the pooled table goes to ``sorting.json`` and
-``sorting.csv``); ``"breach"`` runs ``evaluate_breach`` (``methods[M]
+over runs of ``SortingResult.to_dict()``; the pooled table goes to ``sorting.json``,
+``{"experiment", "runs", "rows": {M: {"TP", "FP", "TN", "FN", "precision", "recall"}}}``,
+and ``sorting.csv``); ``"breach"`` runs ``evaluate_breach`` (``methods[M]
 ["breach_success_rate"]``, ``expert["breach_success_rate"]``: lists over runs, and the
 full results under ``"breach"``).  ``evaluate_options`` are passed on (e.g.
 ``{"collections": 1}``), plus ``seed = spec.seed + run``.
@@ -239,7 +240,7 @@ def write_sorting_table(results: dict, out: str | os.PathLike) -> list[Path]:
     out = Path(out)
     table = sorting_table(results)
     _write_json(out / "sorting.json", {"experiment": results["experiment"],
-                                       "runs": results["config"]["runs"], "table": table})
+                                       "runs": results["config"]["runs"], "rows": table})
     lines = ["method," + ",".join(_SORTING_COLUMNS)]
     for m, row in table.items():
         lines.append(",".join([m] + [f"{row[k]:.4f}" if isinstance(row[k], float)

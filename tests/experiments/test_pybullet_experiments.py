@@ -89,13 +89,13 @@ def test_onion_sorting_table(tmp_path):
         assert row["TP"] + row["FP"] + row["TN"] + row["FN"] == 2
     sorting = json.loads((tmp_path / "sorting.json").read_text())
     assert sorting["runs"] == 1
-    assert list(sorting["table"]) == ["rimeo", "rifom", "expert"]
-    assert sorting["table"] == sorting_table(res)
+    assert list(sorting["rows"]) == ["rimeo", "rifom", "expert"]
+    assert sorting["rows"] == sorting_table(res)
     with open(tmp_path / "sorting.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["method"] for r in rows] == ["rimeo", "rifom", "expert"]
     for r in rows:
-        t = sorting["table"][r["method"]]
+        t = sorting["rows"][r["method"]]
         for c in ("TP", "FP", "TN", "FN"):
             assert int(r[c]) == t[c]
         tp, fp, fn = t["TP"], t["FP"], t["FN"]
@@ -103,7 +103,7 @@ def test_onion_sorting_table(tmp_path):
                                                       abs=1e-4)
         assert float(r["recall"]) == pytest.approx(tp / (tp + fn) if tp + fn else 0.0,
                                                    abs=1e-4)
-    expert = sorting["table"]["expert"]
+    expert = sorting["rows"]["expert"]
     assert expert["TP"] + expert["FP"] + expert["TN"] + expert["FN"] == 2
     table = format_summary(res)
     assert "precision" in table and "expert" in table
