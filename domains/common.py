@@ -39,6 +39,7 @@ from rimeo_ppl.models.observation import (
 )
 
 __all__ = [
+    "check_policy",
     "check_identifiable",
     "feature_noise_kernel",
     "observation_matrix",
@@ -168,3 +169,31 @@ def sample_observations(mdp: TabularMDP, truth: Sequence[Trajectory], reliabilit
     obs_c[batch.mask] = conf
     return [NoisyTrajectory(obs_s[i, :L], obs_a[i, :L], obs_c[i, :L])
             for i, L in enumerate(batch.lengths.tolist())]
+
+
+def check_policy(policy, mdp: TabularMDP, allowed_only: bool = False) -> torch.Tensor:
+    """Validate a tabular policy ``[S, A]`` for a simulator and return it row-normalized.
+
+    Rows must be finite, non-negative with positive mass, and (``allowed_only``) put no
+    mass on a disallowed action (a demonstrator must be able to execute every action).
+    """
+    pol = torch.as_tensor(policy, dtype=mdp.dtype)
+    if tuple(pol.shape) != (mdp.num_states, mdp.num_actions):
+        raise MDPValidationError("policy", f"expected shape {(mdp.num_states, mdp.num_actions)}",
+                                 value=tuple(pol.shape))
+    bad = ~torch.isfinite(pol) | (pol < 0)
+    if bad.any():
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        raise MDPValidationError("policy", "must be finite and non-negative", idx,
+                                 float(pol[idx]))
+    empty = pol.sum(-1) <= 0
+    if empty.any():
+        raise MDPValidationError("policy", "every row needs positive mass",
+                                 int(empty.nonzero()[0, 0]))
+    if allowed_only:
+        bad = (pol > 0) & ~mdp.allowed
+        if bad.any():
+            s, a = (int(i) for i in bad.nonzero()[0])
+            raise MDPValidationError("policy", "puts mass on a disallowed action", (s, a),
+                                     (mdp.state_names[s], mdp.action_names[a]))
+    return pol / pol.sum(-1, keepdim=True)

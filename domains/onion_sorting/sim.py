@@ -89,8 +89,9 @@ import pybullet_data
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory, save_trajectories
-from rimeo_ppl.mdp import MDPValidationError, TabularMDP
+from rimeo_ppl.mdp import MDPValidationError
 
+from ..common import check_policy
 from . import perception as P
 from .mdp import ACTIONS, SUCCESS, expert_policy, factored
 
@@ -818,31 +819,6 @@ class StepRecord:
     perceived: P.PerceivedStep
 
 
-def _check_policy(policy, m: TabularMDP, allowed_only: bool) -> torch.Tensor:
-    """A ``[S, A]`` float64 policy; rows non-negative with positive mass (and only on
-    allowed actions if ``allowed_only``)."""
-    pol = torch.as_tensor(policy, dtype=m.dtype)
-    if tuple(pol.shape) != (m.num_states, m.num_actions):
-        raise MDPValidationError("policy", f"expected shape {(m.num_states, m.num_actions)}",
-                                 value=tuple(pol.shape))
-    bad = ~torch.isfinite(pol) | (pol < 0)
-    if bad.any():
-        idx = tuple(int(i) for i in bad.nonzero()[0])
-        raise MDPValidationError("policy", "must be finite and non-negative", idx,
-                                 float(pol[idx]))
-    empty = pol.sum(-1) <= 0
-    if empty.any():
-        raise MDPValidationError("policy", "every row needs positive mass",
-                                 int(empty.nonzero()[0, 0]))
-    if allowed_only:
-        bad = (pol > 0) & ~m.allowed
-        if bad.any():
-            s, a = (int(i) for i in bad.nonzero()[0])
-            raise MDPValidationError("policy", "puts mass on a disallowed action", (s, a),
-                                     (m.state_names[s], m.action_names[a]))
-    return pol
-
-
 def _sample_action(policy: torch.Tensor, s: int, rng: np.random.Generator) -> int:
     row = policy[s].numpy().astype(float)
     row = row / row.sum()
@@ -859,7 +835,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
     """
     fm = factored()
     m = fm.mdp
-    pol = _check_policy(expert_policy() if policy is None else policy, m, allowed_only=True)
+    pol = check_policy(expert_policy() if policy is None else policy, m, allowed_only=True)
     if num_trajectories <= 0 or length <= 0:
         raise MDPValidationError("num_trajectories/length", "must be positive",
                                  value=(num_trajectories, length))
@@ -982,7 +958,7 @@ def evaluate_sorting(policy: torch.Tensor, collections: int = 6,
     """
     fm = factored()
     m = fm.mdp
-    pol = _check_policy(policy, m, allowed_only=False)
+    pol = check_policy(policy, m, allowed_only=False)
     if not 0 <= blemished <= onions_per_collection or onions_per_collection <= 0:
         raise MDPValidationError("blemished", "need 0 <= blemished <= onions_per_collection "
                                  "and onions_per_collection > 0",

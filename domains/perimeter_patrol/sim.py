@@ -86,8 +86,9 @@ import pybullet_data
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory, save_trajectories
-from rimeo_ppl.mdp import MDPValidationError, TabularMDP
+from rimeo_ppl.mdp import MDPValidationError
 
+from ..common import check_policy
 from . import perception as P
 from .mdp import (
     ACTIONS,
@@ -343,23 +344,6 @@ class StepRecord:
     perceived: P.PerceivedPair | None
 
 
-def _check_policy(policy, m: TabularMDP) -> torch.Tensor:
-    pol = torch.as_tensor(policy, dtype=m.dtype)
-    if tuple(pol.shape) != (m.num_states, m.num_actions):
-        raise MDPValidationError("policy", f"expected shape {(m.num_states, m.num_actions)}",
-                                 value=tuple(pol.shape))
-    bad = ~torch.isfinite(pol) | (pol < 0)
-    if bad.any():
-        idx = tuple(int(i) for i in bad.nonzero()[0])
-        raise MDPValidationError("policy", "must be finite and non-negative", idx,
-                                 float(pol[idx]))
-    empty = pol.sum(-1) <= 0
-    if empty.any():
-        raise MDPValidationError("policy", "every row needs positive mass",
-                                 int(empty.nonzero()[0, 0]))
-    return pol / pol.sum(-1, keepdim=True)
-
-
 def _sample_action(policy: np.ndarray, s: int, rng: np.random.Generator) -> int:
     return int(rng.choice(policy.shape[1], p=policy[s]))
 
@@ -372,7 +356,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
     scene's sensor (e.g. :data:`.perception.HALLWAY_OBSERVER`)."""
     fm = factored()
     m = fm.mdp
-    pol = _check_policy(expert_policy() if policy is None else policy, m).numpy()
+    pol = check_policy(expert_policy() if policy is None else policy, m).numpy()
     if num_trajectories <= 0 or length <= 0:
         raise MDPValidationError("num_trajectories/length", "must be positive",
                                  value=(num_trajectories, length))
@@ -485,7 +469,7 @@ def predict_patroller(policy: torch.Tensor, initial: torch.Tensor | np.ndarray,
     """``[horizon + 1, S]`` predicted state distributions ``b_t`` of the patroller under
     ``policy`` and the tabular dynamics, from ``b_0 = initial``."""
     m = factored().mdp
-    pol = _check_policy(policy, m).numpy()
+    pol = check_policy(policy, m).numpy()
     T = m.dense_transitions().to(torch.float64).numpy()
     Ppi = np.einsum("sa,sat->st", pol, T)
     b = np.zeros((horizon + 1, m.num_states))
@@ -575,9 +559,9 @@ def evaluate_breach(patroller_policy: torch.Tensor, trials: int = 20, seed: int 
     (``true_policy``, default the expert) acts in the simulation (module docstring)."""
     fm = factored()
     m = fm.mdp
-    true_pol = _check_policy(expert_policy() if true_policy is None else true_policy,
+    true_pol = check_policy(expert_policy() if true_policy is None else true_policy,
                              m).numpy()
-    _check_policy(patroller_policy, m)
+    check_policy(patroller_policy, m)
     if trials <= 0 or horizon <= 0:
         raise MDPValidationError("trials/horizon", "must be positive", value=(trials, horizon))
     D = detection_matrix(sight)
