@@ -371,6 +371,15 @@ class TabularMDP:
             raise MDPValidationError("theta", "must be finite")
         return theta
 
+    def with_horizon(self, horizon: int | None) -> TabularMDP:
+        """The same MDP with another horizon (validated like the constructor's)."""
+        return TabularMDP(
+            self.transitions, self.reward_features, self.initial, self.discount,
+            horizon=horizon, obs_features=self.obs_features, allowed=self.allowed,
+            state_names=self.state_names, action_names=self.action_names,
+            reward_feature_names=self.reward_feature_names,
+            obs_feature_names=self.obs_feature_names)
+
     def fingerprint(self) -> str:
         """A SHA-256 digest of the arrays and constants that define this MDP."""
         h = hashlib.sha256()

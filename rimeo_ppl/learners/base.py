@@ -77,6 +77,7 @@ class IncrementalLearner:
             raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
         self.mdp = mdp
         self.seed = int(seed)
+        self._planning_cache: dict[int, TabularMDP] = {}
         self.options = self._check_options(options)
         self.state: dict[str, torch.Tensor] = self.initial_state()
         self.history: list[SessionResult] = []
@@ -98,6 +99,53 @@ class IncrementalLearner:
                  state: dict[str, torch.Tensor], generator: torch.Generator
                  ) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         raise NotImplementedError
+
+    # ------------------------------------------------------------ planning horizon
+    @staticmethod
+    def horizon_code(option) -> int:
+        """The state's ``horizon`` entry for a ``horizon`` option: -1 = the MDP's own,
+        0 = the demonstration length, not fixed yet, ``H > 0`` = that horizon."""
+        if not (option is None or option == "mdp"
+                or (isinstance(option, int) and not isinstance(option, bool) and option > 0)):
+            raise MDPValidationError("horizon", "expected None, 'mdp' or a positive int",
+                                     value=option)
+        return -1 if option == "mdp" else (0 if option is None else int(option))
+
+    def planning_mdp(self, state: dict | None = None) -> TabularMDP:
+        """The MDP in which the reward is fitted: the finite-horizon version of ``mdp`` with
+        the demonstration horizon, or ``mdp`` itself (``horizon="mdp"``); see
+        :mod:`rimeo_ppl.learners.robust` for why."""
+        h = int((self.state if state is None else state)["horizon"])
+        if h < 0 or (h == 0 and self.mdp.horizon is not None) or h == self.mdp.horizon:
+            return self.mdp
+        if h == 0:
+            raise MDPValidationError("horizon", "not fixed yet: run a session first")
+        if h not in self._planning_cache:
+            self._planning_cache[h] = self.mdp.with_horizon(h)
+        return self._planning_cache[h]
+
+    def policy(self, state: dict | None = None) -> torch.Tensor:
+        """The soft-optimal policy of ``state["theta"]`` in the planning MDP (``[H, S, A]``
+        for a demonstration horizon, ``[S, A]`` for an infinite one)."""
+        from ..planning import soft_policy
+
+        state = self.state if state is None else state
+        return soft_policy(self.planning_mdp(state), state["theta"])
+
+    def fix_horizon(self, batch: ObservedBatch, state: dict) -> TabularMDP:
+        """Fix the demonstration horizon on the first session (in ``state``) and return the
+        planning MDP; raises for trajectories longer than it (before any state change)."""
+        if int(state["horizon"]) == 0:
+            state["horizon"] = (torch.tensor(-1) if self.mdp.horizon is not None
+                                else batch.lengths.max().clone())
+        mdp = self.planning_mdp(state)
+        if mdp.horizon is not None and int(batch.lengths.max()) > mdp.horizon:
+            n = int(batch.lengths.argmax())
+            raise DataValidationError(
+                f"trajectories[{n}]", f"longer than the learner's demonstration horizon "
+                f"{mdp.horizon} (fixed by the first session; pass horizon=... to the learner)",
+                value=int(batch.lengths[n]))
+        return mdp
 
     # ------------------------------------------------------------ session API
     @property

@@ -50,7 +50,7 @@ from ..irl import maxent_irl
 from ..mdp import MDPValidationError, TabularMDP
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..models.pair_hmm import ObservedBatch
-from ..planning import soft_bellman, soft_policy, trajectory_feature_scale
+from ..planning import soft_bellman, trajectory_feature_scale
 from .base import IncrementalLearner
 from .robust import RobustIncrementalLearner
 
@@ -66,22 +66,6 @@ __all__ = [
 
 
 # ---------------------------------------------------------------- shared helpers
-def _finite_horizon(mdp: TabularMDP, horizon: int) -> TabularMDP:
-    return TabularMDP(
-        mdp.transitions, mdp.reward_features, mdp.initial, mdp.discount, horizon=horizon,
-        obs_features=mdp.obs_features, allowed=mdp.allowed, state_names=mdp.state_names,
-        action_names=mdp.action_names, reward_feature_names=mdp.reward_feature_names,
-        obs_feature_names=mdp.obs_feature_names)
-
-
-def _horizon_code(option) -> int:
-    """The state's ``horizon`` entry: -1 = the MDP's own, 0 = not fixed yet, H > 0."""
-    if not (option is None or option == "mdp" or (isinstance(option, int) and option > 0)):
-        raise MDPValidationError("horizon", "expected None, 'mdp' or a positive int",
-                                 value=option)
-    return -1 if option == "mdp" else (0 if option is None else int(option))
-
-
 def _steps(mdp: TabularMDP, batch: ObservedBatch):
     """Observed states and actions ``[N, T]`` of a validated batch (0 where padded)."""
     sa = mdp.valid_pairs[batch.pairs]
@@ -129,44 +113,11 @@ class _NoiseBlindLearner(IncrementalLearner):
     requires_noisy: ClassVar[bool] = False
     _options: ClassVar[dict[str, Any]] = {"horizon": None}
 
-    def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
-        self._planning_cache: dict[int, TabularMDP] = {}
-        super().__init__(mdp, seed=seed, **options)
-
     def initial_state(self) -> dict[str, torch.Tensor]:
         K = self.mdp.num_reward_features
-        return {"horizon": torch.tensor(_horizon_code(self.options["horizon"])),
+        return {"horizon": torch.tensor(self.horizon_code(self.options["horizon"])),
                 "num_sessions": torch.tensor(0), "num_trajectories": torch.tensor(0),
                 "theta": torch.zeros(K, dtype=self.mdp.dtype)}
-
-    def planning_mdp(self, state: dict | None = None) -> TabularMDP:
-        """The MDP in which the reward is fitted (see :mod:`rimeo_ppl.learners.robust`)."""
-        h = int((self.state if state is None else state)["horizon"])
-        if h < 0 or (h == 0 and self.mdp.horizon is not None) or h == self.mdp.horizon:
-            return self.mdp
-        if h == 0:
-            raise MDPValidationError("horizon", "not fixed yet: run a session first")
-        if h not in self._planning_cache:
-            self._planning_cache[h] = _finite_horizon(self.mdp, h)
-        return self._planning_cache[h]
-
-    def policy(self, state: dict | None = None) -> torch.Tensor:
-        """Soft-optimal policy of the current ``theta`` in the planning MDP."""
-        state = self.state if state is None else state
-        return soft_policy(self.planning_mdp(state), state["theta"])
-
-    def _fix_horizon(self, batch: ObservedBatch, state: dict) -> TabularMDP:
-        if int(state["horizon"]) == 0:
-            state["horizon"] = (torch.tensor(-1) if self.mdp.horizon is not None
-                                else batch.lengths.max().clone())
-        mdp = self.planning_mdp(state)
-        if mdp.horizon is not None and int(batch.lengths.max()) > mdp.horizon:
-            n = int(batch.lengths.argmax())
-            raise DataValidationError(
-                f"trajectories[{n}]", f"longer than the learner's demonstration horizon "
-                f"{mdp.horizon} (fixed by the first session; pass horizon=... to the learner)",
-                value=int(batch.lengths[n]))
-        return mdp
 
     def _result(self, mdp: TabularMDP, theta: torch.Tensor, batch: ObservedBatch,
                 diagnostics: dict, log_policy: torch.Tensor | None = None) -> dict:
@@ -217,7 +168,7 @@ class I2RL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self._fix_horizon(batch, state)
+        mdp = self.fix_horizon(batch, state)
         N = batch.num_trajectories
         phi_i = self.empirical_feature_expectations(mdp, batch)
         n_old = int(state["num_trajectories"])
@@ -279,7 +230,7 @@ class MLIRL(_NoiseBlindLearner):
 
     def initial_state(self):
         S, A = self.mdp.num_states, self.mdp.num_actions
-        h = _horizon_code(self.options["horizon"])
+        h = self.horizon_code(self.options["horizon"])
         rows = 1 if (h < 0 and self.mdp.horizon is None) else (
             self.mdp.horizon if h < 0 else h)  # 0 until the first session fixes H
         return {**super().initial_state(),
@@ -297,7 +248,7 @@ class MLIRL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self._fix_horizon(batch, state)
+        mdp = self.fix_horizon(batch, state)
         rows = 1 if mdp.horizon is None else mdp.horizon
         counts = state["counts"]
         if counts.shape[0] != rows:  # first session: the horizon is now known
@@ -454,7 +405,7 @@ class AIRL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self._fix_horizon(batch, state)
+        mdp = self.fix_horizon(batch, state)
         E = self.expert_weights(batch)
         time_w = E.sum((1, 2, 3))
         theta = state["theta"].detach().clone().requires_grad_(True)

@@ -52,7 +52,7 @@ from typing import Any, ClassVar
 import pyro
 import torch
 
-from ..data import DataValidationError, Trajectory
+from ..data import Trajectory
 from ..inference.observation import (
     BetaReliability,
     ConfidenceStats,
@@ -67,7 +67,7 @@ from ..irl import maxent_irl
 from ..mdp import MDPValidationError, TabularMDP
 from ..models.observation import FeatureNoise, feature_agreement, pair_obs_features
 from ..models.pair_hmm import ObservedBatch, pair_hmm
-from ..planning import soft_policy, trajectory_feature_scale
+from ..planning import trajectory_feature_scale
 from .base import IncrementalLearner
 
 __all__ = ["RIFOM", "RIMEO", "BayesianRIMEO", "RobustIncrementalLearner"]
@@ -110,11 +110,6 @@ class RobustIncrementalLearner(IncrementalLearner):
         if self.options["sampler"] not in SAMPLERS:
             raise MDPValidationError("sampler", f"expected one of {SAMPLERS}",
                                      value=self.options["sampler"])
-        h = self.options["horizon"]
-        if not (h is None or h == "mdp" or (isinstance(h, int) and h > 0)):
-            raise MDPValidationError("horizon", "expected None, 'mdp' or a positive int",
-                                     value=h)
-        self._planning_cache: dict[int, TabularMDP] = {}
         self._psi = pair_obs_features(mdp)
         self._agreement = feature_agreement(self._psi)  # [P_g, P_o, M]
 
@@ -127,10 +122,8 @@ class RobustIncrementalLearner(IncrementalLearner):
         if rel.shape != (M,) or ((rel <= 0) | (rel >= 1)).any():
             raise MDPValidationError("init_reliability", f"expected a float or [{M}] in (0, 1)",
                                      value=self.options["init_reliability"])
-        h = self.options["horizon"]
-        horizon = -1 if h == "mdp" else (0 if h is None else int(h))
         return {
-            "horizon": torch.tensor(horizon),
+            "horizon": torch.tensor(self.horizon_code(self.options["horizon"])),
             "num_sessions": torch.tensor(0),
             "num_trajectories": torch.tensor(0),
             "theta": torch.zeros(K, dtype=mdp.dtype),
@@ -161,28 +154,6 @@ class RobustIncrementalLearner(IncrementalLearner):
         return FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
                             normalized=self.options["normalized"])
 
-    def planning_mdp(self, state: dict | None = None) -> TabularMDP:
-        """The MDP in which MaxEnt IRL matches feature expectations (see ``horizon``)."""
-        h = int((self.state if state is None else state)["horizon"])
-        if h < 0 or (h == 0 and self.mdp.horizon is not None) or h == self.mdp.horizon:
-            return self.mdp
-        if h == 0:
-            raise MDPValidationError("horizon", "not fixed yet: run a session first")
-        if h not in self._planning_cache:
-            m = self.mdp
-            self._planning_cache[h] = TabularMDP(
-                m.transitions, m.reward_features, m.initial, m.discount, horizon=h,
-                obs_features=m.obs_features, allowed=m.allowed, state_names=m.state_names,
-                action_names=m.action_names, reward_feature_names=m.reward_feature_names,
-                obs_feature_names=m.obs_feature_names)
-        return self._planning_cache[h]
-
-    def policy(self, state: dict | None = None) -> torch.Tensor:
-        """The soft-optimal policy of the current ``theta`` in the planning MDP
-        (``[H, S, A]`` for a demonstration horizon, ``[S, A]`` for the MDP's own)."""
-        state = self.state if state is None else state
-        return soft_policy(self.planning_mdp(state), state["theta"])
-
     def _posterior(self, policy: torch.Tensor, obs_model, batch: ObservedBatch):
         """Exact ground-truth posterior of an already validated batch."""
         hmm = pair_hmm(self.mdp, policy, obs_model)
@@ -198,16 +169,7 @@ class RobustIncrementalLearner(IncrementalLearner):
                  state: dict, generator: torch.Generator):
         opts = self.options
         N = batch.num_trajectories
-        if int(state["horizon"]) == 0:  # fix the demonstration horizon on the first session
-            state["horizon"] = (torch.tensor(-1) if self.mdp.horizon is not None
-                                else batch.lengths.max().clone())
-        mdp = self.planning_mdp(state)
-        if mdp.horizon is not None and int(batch.lengths.max()) > mdp.horizon:
-            n = int(batch.lengths.argmax())
-            raise DataValidationError(
-                f"trajectories[{n}]", f"longer than the learner's demonstration horizon "
-                f"{mdp.horizon} (fixed by the first session; pass horizon=... to the learner)",
-                value=int(batch.lengths[n]))
+        mdp = self.fix_horizon(batch, state)
         batch = replace(batch, scale=trajectory_feature_scale(mdp, batch.lengths))
         # 1. O-hat running sums (Eq. 7).
         conf = ConfidenceStats(state["conf_sums"], state["conf_counts"]).update(batch)
