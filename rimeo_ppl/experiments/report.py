@@ -87,6 +87,7 @@ def _sorting_section(path: Path) -> list[str]:
              "| policy | TP | FP | TN | FN | precision | recall |", "|---|---|---|---|---|---|---|"]
     items = rows.items() if isinstance(rows, dict) else ((r.get("method"), r) for r in rows)
     for m, r in items:
+        r = {str(k).lower(): v for k, v in r.items()}  # SortingResult uses TP/FP/TN/FN
         lines.append(f"| {m} | {r.get('tp')} | {r.get('fp')} | {r.get('tn')} | {r.get('fn')} | "
                      f"{_fmt(r.get('precision'))} | {_fmt(r.get('recall'))} |")
     return lines + [""]

@@ -95,6 +95,12 @@ def _evaluate(spec: ExperimentSpec, dom, policy, run: int) -> dict:
 
     fn_name, key = EVALUATIONS[spec.evaluate]
     fn = getattr(importlib.import_module(f"{spec.domain}.sim"), fn_name)
+    if spec.evaluate == "breach":
+        # The learner predicts the patroller by the learned policy's most probable action
+        # (lowest index on ties): a soft policy spreads the predicted patrol so widely that
+        # no timed path stays under the planner's risk threshold, whatever was learned.
+        policy = torch.nn.functional.one_hot(policy.argmax(-1), policy.shape[-1]).to(
+            policy.dtype)
     res = fn(policy, **{"seed": spec.seed + run, **spec.evaluate_options})
     out = {key: res.to_dict()}
     if spec.evaluate == "breach":

@@ -21,3 +21,17 @@ def test_report_without_results(tmp_path, capsys):
     assert main(["report", "--runs-dir", str(tmp_path / "none"),
                  "--out", str(tmp_path / "r.md")]) == 0
     assert "make results" in (tmp_path / "r.md").read_text()
+
+
+def test_report_sorting_table(tmp_path):
+    import json
+
+    d = tmp_path / "runs" / "onion-sorting"
+    d.mkdir(parents=True)
+    rows = {"rimeo": {"TP": 12, "FP": 1, "TN": 11, "FN": 0, "precision": 12 / 13, "recall": 1.0},
+            "expert": {"TP": 11, "FP": 0, "TN": 12, "FN": 1, "precision": 1.0,
+                       "recall": 11 / 12}}
+    (d / "sorting.json").write_text(json.dumps({"rows": rows}))
+    text = write_report(tmp_path / "runs", tmp_path / "r.md").read_text()
+    assert "| rimeo | 12 | 1 | 11 | 0 | 0.923 | 1.000 |" in text
+    assert "| expert | 11 | 0 | 12 | 1 | 1.000 | 0.917 |" in text
