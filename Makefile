@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean-venv
+.PHONY: demo test lint bench results venv clean-venv
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,17 @@ bench: $(STAMP)
 	$(PY) benchmarks/posterior.py
 	$(PY) benchmarks/sessions.py --sessions 100
 	$(PY) benchmarks/simulation.py
+
+# Every comparison at the paper's sizes (long: tens of minutes on 2 cores), then
+# docs/results.md with our numbers beside the paper's.
+EXPERIMENT := $(PY) -m rimeo_ppl experiment
+results: $(STAMP)
+	$(EXPERIMENT) onion-sim --methods all --jobs 2 --out runs/onion-sim
+	$(EXPERIMENT) patrol-sim --methods all --jobs 2 --out runs/patrol-sim
+	$(EXPERIMENT) onion-pybullet --methods all --jobs 2 --out runs/onion-pybullet
+	$(EXPERIMENT) onion-sorting --methods all --jobs 2 --out runs/onion-sorting
+	$(EXPERIMENT) patrol-pybullet --methods all --jobs 2 --out runs/patrol-pybullet
+	$(PY) -m rimeo_ppl report --runs-dir runs --out docs/results.md
 
 clean-venv:
 	rm -rf $(VENV)
