@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/planning.py --quick
 	$(PY) benchmarks/posterior.py
 	$(PY) benchmarks/sessions.py --sessions 100
+	$(PY) benchmarks/methods.py
 	$(PY) benchmarks/simulation.py
 
 # Every comparison at the paper's sizes (long: tens of minutes on 2 cores), then
