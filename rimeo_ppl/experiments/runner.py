@@ -142,7 +142,10 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
         raise ValueError(f"unknown evaluation {spec.evaluate!r}")
     out: dict[str, dict[str, list]] = {}
     for method in spec.methods:
-        options = dict(spec.learner_options)
+        # Every learner plans over the experiment's trajectory length: recorded data (patrol's
+        # in-view segments) can be shorter in some sessions than in later ones, so the
+        # horizon is not left to the first session to fix.
+        options = {"horizon": spec.length, **spec.learner_options}
         if method == "robust-oracle":  # the oracle baseline is given the true P(psi)
             options["reliability"] = p_true
         learner = make_learner(method, mdp, seed=spec.seed + run, **options)
