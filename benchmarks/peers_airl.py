@@ -149,7 +149,15 @@ def _run_ours(sessions, seed: int, mdp, expert):
 
     learner = make_learner("airl", mdp, seed=seed)
     seconds = sum(learner.session(s).seconds for s in sessions)
-    return learned_behavior_accuracy(learner.history[-1].policy, expert, mdp), seconds
+    policy = learner.history[-1].policy
+    return learned_behavior_accuracy(policy, expert, mdp), seconds, policy
+
+
+def _wrong_states(policy, expert, mdp) -> list[str]:
+    """Names of the states whose most probable allowed action is not the expert's."""
+    learned = policy.masked_fill(~mdp.allowed, float("-inf")).argmax(-1)
+    target = expert.masked_fill(~mdp.allowed, float("-inf")).argmax(-1)
+    return [mdp.state_names[i] for i in (learned != target).nonzero().flatten().tolist()]
 
 
 def main(argv=None) -> int:
@@ -206,16 +214,21 @@ def main(argv=None) -> int:
         flat = [t for s in sessions for t in s]
         rng = np.random.default_rng(args.seed)
         demos = _to_imitation(flat, env, rng, mdp.num_states)
-        lba, seconds, _ = _run_imitation(demos, args, args.seed, mdp, expert)
-        print(json.dumps({**common, "data": kind, "impl": "imitation-1.0.1-airl-ppo",
+        visited = len({int(x) for t in flat for x in t.states})
+        common_kind = {**common, "data": kind, "states_in_data": visited,
+                       "num_states": mdp.num_states}
+        lba, seconds, policy = _run_imitation(demos, args, args.seed, mdp, expert)
+        print(json.dumps({**common_kind, "impl": "imitation-1.0.1-airl-ppo",
                           "available": True, "lba": lba, "seconds": seconds,
+                          "wrong_states": _wrong_states(policy, expert, mdp),
                           "timesteps": args.timesteps, "n_envs": args.n_envs,
                           "n_steps": args.n_steps, "demo_batch_size": args.demo_batch,
                           "disc_updates_per_round": args.disc_updates,
                           "batch": "all 40 trajectories at once"}), flush=True)
-        lba, seconds = _run_ours(sessions, args.seed, mdp, expert)
-        print(json.dumps({**common, "data": kind, "impl": "rimeo_ppl-airl-tabular",
+        lba, seconds, policy = _run_ours(sessions, args.seed, mdp, expert)
+        print(json.dumps({**common_kind, "impl": "rimeo_ppl-airl-tabular",
                           "available": True, "lba": lba, "seconds": seconds,
+                          "wrong_states": _wrong_states(policy, expert, mdp),
                           "batch": f"{SESSIONS} sessions of {PER_SESSION}"}), flush=True)
     return 0
 
