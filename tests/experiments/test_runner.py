@@ -61,3 +61,14 @@ def test_cli_rejects_unknown_method(capsys):
     with pytest.raises(SystemExit):
         main(["experiment", "onion-sim", "--methods", "rimeo,nope"])
     assert "unknown method" in capsys.readouterr().err
+
+
+def test_every_method_runs_through_the_runner(tmp_path):
+    from rimeo_ppl.learners import METHODS
+
+    spec = experiment("onion-sim", runs=1, sessions=2, methods=tuple(METHODS))
+    res = run_experiment(spec, None, progress=False)
+    assert set(res["methods"]) == set(METHODS)
+    # given the true model: KL 0 up to the metric's clipping of p = 1 to 1 - 1e-6
+    assert all(v < 1e-4 for v in res["methods"]["robust-oracle"]["kl"][0])
+    assert res["methods"]["mlirl"]["kl"] is None  # learns no observation model
