@@ -2,6 +2,7 @@
 learned observation model (RIMEO; Arora, Doshi & Banerjee, CoRL 2022), in PyTorch and Pyro.
 """
 
+from . import metrics  # noqa: E402  (rimeo_ppl.metrics.learned_behavior_accuracy, ...)
 from .data import (
     DataValidationError,
     NoisyTrajectory,
@@ -11,6 +12,14 @@ from .data import (
     validate_trajectories,
 )
 from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
+from .learners import (  # noqa: E402
+    RIFOM,
+    RIMEO,
+    BayesianRIMEO,
+    IncrementalLearner,
+    SessionResult,
+    make_learner,
+)
 from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp, rollout
 from .planning import (
     ConvergenceError,
@@ -26,6 +35,13 @@ from .planning import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "RIFOM",
+    "RIMEO",
+    "BayesianRIMEO",
+    "IncrementalLearner",
+    "SessionResult",
+    "make_learner",
+    "metrics",
     "ConvergenceError",
     "DataValidationError",
     "FactoredMDP",
