@@ -212,16 +212,21 @@ class _Emissions:
     log_emission: torch.Tensor
     pairs: torch.Tensor
     mask: torch.Tensor
+    log_evidence: torch.Tensor | None = None
 
     @property
     def scaled(self) -> torch.Tensor:
         return self.cols.permute(2, 0, 1)
 
     def log_rows(self, rows: torch.Tensor | None = None) -> torch.Tensor:
-        """``log P(o_t | g_t = p)`` ``[n, T, P]`` for the given rows (0 on padded steps)."""
+        """``log P(o_t | g_t = p)`` (plus the batch's per-step evidence) ``[n, T, P]`` for
+        the given rows (0 on padded steps)."""
         pairs = self.pairs if rows is None else self.pairs[rows]
         mask = self.mask if rows is None else self.mask[rows]
-        return self.log_emission.t()[pairs].masked_fill(~mask[..., None], 0.0)
+        out = self.log_emission.t()[pairs]
+        if self.log_evidence is not None:
+            out = out + (self.log_evidence if rows is None else self.log_evidence[rows])
+        return out.masked_fill(~mask[..., None], 0.0)
 
 
 def _emissions(hmm: PairHMM, batch: ObservedBatch) -> _Emissions:
@@ -240,8 +245,14 @@ def _emissions(hmm: PairHMM, batch: ObservedBatch) -> _Emissions:
         idx = torch.where(mask, idx, P)
     N, T = idx.shape
     rows = table.contiguous().index_select(0, idx.t().reshape(-1))  # [T * N, P]
+    log_shift = shift_col[idx]
+    ev = batch.log_evidence
+    if ev is not None:  # extra per-step evidence, rescaled to a maximum of 1 per step
+        ev_max = ev.amax(-1)  # [N, T], finite
+        rows = rows * torch.exp(ev - ev_max.unsqueeze(-1)).transpose(0, 1).reshape(-1, P)
+        log_shift = log_shift + torch.where(mask, ev_max, torch.zeros_like(ev_max))
     cols = rows.reshape(T, N, P).transpose(1, 2).contiguous()  # [T, P, N]
-    return _Emissions(cols, shift_col[idx], dead_col[idx], LE, batch.pairs, mask)
+    return _Emissions(cols, log_shift, dead_col[idx], LE, batch.pairs, mask, ev)
 
 
 # ---------------------------------------------------------------------- transitions
@@ -352,7 +363,8 @@ def _ops_for(hmm: PairHMM, filtering: FilterResult | None) -> _TransitionOps:
 def _emissions_for(hmm: PairHMM, batch: ObservedBatch,
                    filtering: FilterResult | None) -> _Emissions:
     em = None if filtering is None else filtering._em
-    if em is not None and em.log_emission is hmm.log_emission and em.pairs is batch.pairs:
+    if (em is not None and em.log_emission is hmm.log_emission and em.pairs is batch.pairs
+            and em.log_evidence is batch.log_evidence):
         return em
     return _emissions(hmm, batch)
 

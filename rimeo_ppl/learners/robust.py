@@ -88,6 +88,12 @@ class RobustIncrementalLearner(IncrementalLearner):
             (default): the demonstration length, fixed by the first session (module docs);
             an int: that horizon; ``"mdp"``: the MDP's own horizon (infinite for the
             paper's domains).
+        confidence_scale: ``s``: the confidence score is also evidence on the ground truth,
+            ``log c_t ~ N(log k(o_t, g; P*), s^2)`` (a reading of Fig. 2: the scores
+            "measure possible match with the unknown ground truth"), multiplied into the
+            emissions of the exact posterior (:meth:`ObservedBatch.with_evidence`) used
+            for ``g-hat`` and for Eq. 9; ``None``: the posterior of Eq. 9 as written (the
+            confidences then enter only through O-hat).  Default 0.5.
         irl_l2, irl_tol, irl_max_iter: options of :func:`rimeo_ppl.maxent_irl`.
     """
 
@@ -98,6 +104,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         "normalized": True,
         "irl_l2": 0.05,
         "horizon": None,
+        "confidence_scale": 0.5,
         "irl_tol": 1e-7,
         "irl_max_iter": 200,
     }
@@ -154,10 +161,26 @@ class RobustIncrementalLearner(IncrementalLearner):
         return FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
                             normalized=self.options["normalized"])
 
-    def _posterior(self, policy: torch.Tensor, obs_model, batch: ObservedBatch):
-        """Exact ground-truth posterior of an already validated batch."""
+    def _posterior(self, policy: torch.Tensor, obs_model, batch: ObservedBatch,
+                   reliability: torch.Tensor | None = None):
+        """Exact ground-truth posterior of an already validated batch; with
+        ``reliability`` (and ``confidence_scale`` set) the confidences are evidence too."""
         hmm = pair_hmm(self.mdp, policy, obs_model)
+        if reliability is not None:
+            batch = batch.with_evidence(self.confidence_evidence(batch, reliability))
         return posterior_from_hmm(hmm, batch, self.mdp.num_states, self.mdp.num_actions)
+
+    def confidence_evidence(self, batch: ObservedBatch, reliability: torch.Tensor):
+        """``log N(log c_t; log k(o_t, g; P*), s^2)`` up to a constant, ``[N, T, P]``, or
+        ``None`` without ``confidence_scale`` or for an observation model without an Eq. 6
+        kernel (e.g. a known confusion matrix)."""
+        sigma = self.options["confidence_scale"]
+        model = self.observation_model(reliability)
+        if sigma is None or not hasattr(model, "log_kernel"):
+            return None
+        logk = model.log_kernel(self.mdp).t()[batch.pairs]
+        logc = batch.confidence.log().unsqueeze(-1)
+        return -0.5 * ((logc - logk) / sigma) ** 2
 
     # ------------------------------------------------------------ session
     def _observation_step(self, batch: ObservedBatch, state: dict, posterior_prev,
@@ -176,12 +199,12 @@ class RobustIncrementalLearner(IncrementalLearner):
         # Posterior under the previous model (theta^{i-1}, P*_{1:i-1}).
         policy_prev = self.policy(state)
         post_prev = self._posterior(policy_prev, self.observation_model(state["reliability"]),
-                                    batch)
+                                    batch, state["reliability"])
         # 2-3. Observation step -> P*_{1:i} -> observation model.
         rel, obs_state, obs_diag = self._observation_step(batch, state, post_prev, conf)
         obs_model = self.observation_model(rel)
         # 4. Posterior feature expectations under theta^{i-1} and the new model (Eq. 9).
-        post = self._posterior(policy_prev, obs_model, batch)
+        post = self._posterior(policy_prev, obs_model, batch, rel)
         phi_i = self._feature_expectations(post, batch, state, rel, generator)
         # 5. Cumulative expectations (Eq. 10).
         n_old = int(state["num_trajectories"])
@@ -239,23 +262,7 @@ class RIMEO(RobustIncrementalLearner):
 
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
-                "constraints": "cumulative", "targets": "estimate", "confidence_scale": 0.5,
-                "obs_options": {}}
-
-    def _estimate_ground_truth(self, batch, posterior, reliability) -> torch.Tensor:
-        """``g-hat`` per step: the MAP of the smoothing marginal, or (``confidence_scale``
-        set) of the marginal times the confidence likelihood
-        ``N(log c_t; log k(o_t, g; P*_{1:i-1}), confidence_scale^2)``."""
-        marg = posterior.pair_marginals
-        sigma = self.options["confidence_scale"]
-        if sigma is None:
-            return estimate_ground_truth(marg, batch.mask, rule="map")
-        logk = self.observation_model(reliability).log_kernel(self.mdp)  # [P_g, P_o]
-        logk_t = logk.t()[batch.pairs]  # [N, T, P_g]
-        logc = batch.confidence.log().unsqueeze(-1)
-        score = marg.clamp_min(1e-300).log() - 0.5 * ((logc - logk_t) / sigma) ** 2
-        score = score.masked_fill(marg <= 0, float("-inf"))
-        return score.argmax(-1).masked_fill(~batch.mask, 0)
+                "constraints": "cumulative", "targets": "estimate", "obs_options": {}}
 
     def _initial_obs_state(self):
         P = self.mdp.num_pairs
@@ -263,7 +270,9 @@ class RIMEO(RobustIncrementalLearner):
                 "constraint_conf_sums": torch.zeros(P, P, dtype=self.mdp.dtype)}
 
     def _observation_step(self, batch, state, posterior_prev, conf):
-        g_hat = self._estimate_ground_truth(batch, posterior_prev, state["reliability"])
+        # g-hat: per-step MAP of the posterior under the previous model (with the
+        # confidence evidence when confidence_scale is set).
+        g_hat = estimate_ground_truth(posterior_prev.pair_marginals, batch.mask, rule="map")
         P = self.mdp.num_pairs
         o = batch.pairs[batch.mask]
         g = g_hat[batch.mask]
@@ -333,11 +342,9 @@ class BayesianRIMEO(RobustIncrementalLearner):
     (the scores "measure possible match with the unknown ground truth", Fig. 2).  Each
     session runs EM with the ground truth as the missing data:
 
-    * E-step: responsibilities ``r_t(g)`` = the exact smoothing marginal under
-      ``theta^{i-1}`` and the current ``p``, times the confidence likelihood of step ``t``
-      (renormalized per step: the confidence factor is applied to the marginals rather
-      than inside the forward-backward recursion, an approximation that keeps one exact
-      posterior per pass).
+    * E-step: responsibilities ``r_t(g)`` = the exact smoothing marginals under
+      ``theta^{i-1}`` and the current ``p``, with the confidence likelihood of every step
+      inside the forward-backward recursion (per-step evidence of the pair-HMM).
     * Statistics (added to the running totals, all of fixed size): Beta pseudo-counts
       ``alpha += E[#agree]``, ``beta += E[#disagree]`` per feature
       (:func:`~rimeo_ppl.inference.observation.expected_agreement_counts`; the exact
@@ -363,8 +370,7 @@ class BayesianRIMEO(RobustIncrementalLearner):
     """
 
     method = "rimeo-bayes"
-    _options = {**RobustIncrementalLearner._options, "prior": (8.0, 2.0), "em_iterations": 3,
-                "confidence_scale": 0.5}
+    _options = {**RobustIncrementalLearner._options, "prior": (8.0, 2.0), "em_iterations": 3}
 
     def _initial_obs_state(self):
         a, b = self.options["prior"]
@@ -378,17 +384,6 @@ class BayesianRIMEO(RobustIncrementalLearner):
         state = super().initial_state()
         state["reliability"] = BetaReliability(state["beta_alpha"], state["beta_beta"]).mean()
         return state
-
-    def _responsibilities(self, marginals, batch, rel):
-        sigma = self.options["confidence_scale"]
-        if sigma is None:
-            return marginals
-        logk = self.observation_model(rel).log_kernel(self.mdp).t()[batch.pairs]  # [N,T,P]
-        logc = batch.confidence.log().unsqueeze(-1)
-        logw = marginals.clamp_min(1e-300).log() - 0.5 * ((logc - logk) / sigma) ** 2
-        logw = logw.masked_fill(marginals <= 0, float("-inf"))
-        r = torch.softmax(logw, dim=-1)
-        return torch.where(batch.mask.unsqueeze(-1), r, marginals)
 
     def _confidence_statistics(self, resp, batch):
         o = batch.pairs[batch.mask]  # [n]
@@ -427,7 +422,7 @@ class BayesianRIMEO(RobustIncrementalLearner):
         Q = state["conf_quadratic"]
         b = state["conf_linear"]
         for it in range(n_iter):
-            resp = self._responsibilities(post.pair_marginals, batch, rel)
+            resp = post.pair_marginals  # includes the confidence evidence when set
             counts = expected_agreement_counts(resp, batch.pairs, batch.mask, self._psi)
             updated = base.update(counts.agree, counts.disagree)
             if use_conf:
@@ -439,6 +434,6 @@ class BayesianRIMEO(RobustIncrementalLearner):
             if it + 1 < n_iter:
                 if policy_prev is None:
                     policy_prev = self.policy(state)
-                post = self._posterior(policy_prev, self.observation_model(rel), batch)
+                post = self._posterior(policy_prev, self.observation_model(rel), batch, rel)
         return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta,
                      "conf_quadratic": Q, "conf_linear": b}, {}

@@ -16,7 +16,7 @@ All tensors are log-probabilities over valid pairs (``-inf`` where impossible).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -115,6 +115,9 @@ class ObservedBatch:
         confidence: ``[N, T]`` confidence scores (1 where padded or absent).
         scale: ``[N]`` per-trajectory feature scale
             (:func:`rimeo_ppl.planning.trajectory_feature_scale`).
+        log_evidence: optional ``[N, T, P]`` finite extra per-step log-likelihood of each
+            ground-truth pair (e.g. of the confidence score given ``(o_t, g)``), multiplied
+            into the emissions by the exact posterior; ``None``: no extra evidence.
     """
 
     pairs: torch.Tensor
@@ -122,6 +125,19 @@ class ObservedBatch:
     lengths: torch.Tensor
     confidence: torch.Tensor
     scale: torch.Tensor
+    log_evidence: torch.Tensor | None = None
+
+    def with_evidence(self, log_evidence: torch.Tensor | None) -> ObservedBatch:
+        """A copy with per-step evidence ``[N, T, P]`` (finite; ignored on padded steps)."""
+        if log_evidence is not None:
+            ev = torch.as_tensor(log_evidence, dtype=self.confidence.dtype)
+            if ev.shape[:2] != self.pairs.shape or ev.dim() != 3:
+                raise MDPValidationError("log_evidence", f"expected [{self.num_trajectories},"
+                                         f" {self.max_length}, P]", value=tuple(ev.shape))
+            if not torch.isfinite(ev[self.mask]).all():
+                raise MDPValidationError("log_evidence", "must be finite on real steps")
+            log_evidence = ev.masked_fill(~self.mask.unsqueeze(-1), 0.0)
+        return replace(self, log_evidence=log_evidence)
 
     @property
     def num_trajectories(self) -> int:

@@ -625,3 +625,49 @@ def test_invalid_hmm_and_arguments():
     long = Trajectory([0] * 5, [int(fmdp.allowed[0].nonzero()[0, 0])] * 5)
     with pytest.raises(DataValidationError, match="horizon"):
         ground_truth_posterior(fmdp, fpol, fobs, [long])
+
+
+def brute_force_hmm_evidence(hmm, obs, evidence):
+    """Brute force with an extra per-step log-potential ``evidence [L, P]``."""
+    P, L = hmm.num_pairs, len(obs)
+    seqs = torch.tensor(list(itertools.product(range(P), repeat=L)), dtype=torch.long)
+    lp = hmm.log_initial[seqs[:, 0]] + hmm.log_emission[seqs[:, 0], obs[0]] + \
+        evidence[0, seqs[:, 0]]
+    for t in range(1, L):
+        lp = (lp + hmm.transition_at(t - 1)[seqs[:, t - 1], seqs[:, t]]
+              + hmm.log_emission[seqs[:, t], obs[t]] + evidence[t, seqs[:, t]])
+    ll = torch.logsumexp(lp, 0)
+    w = torch.exp(lp - ll)
+    marg = torch.zeros(L, P, dtype=torch.float64)
+    for t in range(L):
+        marg[t].index_add_(0, seqs[:, t], w)
+    return ll, marg
+
+
+@pytest.mark.parametrize("method", ["auto", "log"])
+@pytest.mark.parametrize("timed", [False, True])
+def test_per_step_evidence_matches_brute_force(timed, method):
+    """ObservedBatch.log_evidence multiplies extra per-step potentials into the emissions."""
+    P, lengths = 5, [4, 1, 3, 2]
+    hmm = random_hmm(P, 4 if timed else None, seed=5)
+    g = torch.Generator().manual_seed(8)
+    obs = [torch.randint(0, P, (L,), generator=g) for L in lengths]
+    mdp = TabularMDP(np.ones((P, 1, P)) / P, np.zeros((P, 1, 1)), np.ones(P) / P, 0.9)
+    batch = observed_batch(mdp, [Trajectory(o, torch.zeros_like(o)) for o in obs])
+    ev = torch.randn(len(obs), max(lengths), P, generator=g, dtype=torch.float64) * 3
+    eb = batch.with_evidence(ev)
+    f = forward_filter(hmm, eb, method=method, strict=False)
+    sm = backward_smoother(hmm, eb, f, method=method)
+    plain = forward_filter(hmm, batch, method=method, strict=False)
+    checked = 0
+    for n, o in enumerate(obs):
+        ll, marg = brute_force_hmm_evidence(hmm, o, ev[n, :len(o)])
+        if torch.isneginf(ll):
+            continue
+        checked += 1
+        assert abs(float(f.log_likelihood[n] - ll)) < TOL
+        assert torch.allclose(sm.pair_marginals[n, :len(o)], marg, atol=TOL, rtol=0)
+        assert abs(float(f.log_likelihood[n] - plain.log_likelihood[n])) > 1e-6
+    assert checked >= 3
+    with pytest.raises(MDPValidationError, match="log_evidence"):
+        batch.with_evidence(ev[:, :1])

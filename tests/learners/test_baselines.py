@@ -224,10 +224,12 @@ def test_oracle_options(mdp, noisy_stream):
     # obs_model: the model's matrix is used as a KnownObservation; same result as the
     # equivalent reliability vector
     p = onion.true_reliability(0.3).clamp(RobustI2RL.CLIP, 1 - RobustI2RL.CLIP)
-    a = RobustI2RL(mdp, reliability=p)
-    b = RobustI2RL(mdp, obs_model=FeatureNoise(mdp.obs_features, p))
+    # confidence_scale=None: a confusion matrix has no Eq. 6 kernel to read the confidences
+    # against, so only the paper-literal posterior is the same for all three
+    a = RobustI2RL(mdp, reliability=p, confidence_scale=None)
+    b = RobustI2RL(mdp, obs_model=FeatureNoise(mdp.obs_features, p), confidence_scale=None)
     c = RobustI2RL(mdp, obs_model=KnownObservation(FeatureNoise(mdp.obs_features, p)
-                                                   .matrix(mdp)))
+                                                   .matrix(mdp)), confidence_scale=None)
     for s in noisy_stream[:2]:
         ra, rb, rc = a.session(s), b.session(s), c.session(s)
     assert torch.allclose(ra.theta, rb.theta, atol=1e-8)

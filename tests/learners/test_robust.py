@@ -65,21 +65,35 @@ def test_session_result_and_fixed_state_size(mdp, stream, method):
     assert int(learner.state["num_trajectories"]) == 2 * len(stream)
 
 
-def test_eq9_eq10_composition(mdp, stream):
-    """State after sessions = Eq. 10 blend of Eq. 9 posterior expectations under theta^{i-1}."""
-    learner = RIMEO(mdp, seed=0)
+@pytest.mark.parametrize("confidence_scale", [None, 0.5])
+def test_eq9_eq10_composition(mdp, stream, confidence_scale):
+    """State after sessions = Eq. 10 blend of Eq. 9 posterior expectations under theta^{i-1}
+    (with the confidences as per-step evidence when confidence_scale is set)."""
+    from rimeo_ppl import soft_policy
+    from rimeo_ppl.inference.posterior import posterior_from_hmm
+    from rimeo_ppl.models.pair_hmm import observed_batch, pair_hmm
+
+    learner = RIMEO(mdp, seed=0, confidence_scale=confidence_scale)
     expected, n = torch.zeros(mdp.num_reward_features, dtype=D), 0
     for data in stream[:3]:
         prev = dict(learner.state)
-        policy_prev = learner.policy(prev) if int(prev["num_sessions"]) else None
+        first = int(prev["num_sessions"]) == 0
+        policy_prev = None if first else learner.policy(prev)
         res = learner.session(data)
         pmdp = learner.planning_mdp()
-        if policy_prev is None:
-            from rimeo_ppl import soft_policy
-
+        if first:
             policy_prev = soft_policy(pmdp, prev["theta"])
         obs = FeatureNoise(pmdp.obs_features, res.reliability.clamp(RIMEO.CLIP, 1 - RIMEO.CLIP))
-        phi_i = ground_truth_posterior(pmdp, policy_prev, obs, data).feature_expectations().mean
+        if confidence_scale is None:  # the paper's Eq. 9 as ground_truth_posterior has it
+            post = ground_truth_posterior(pmdp, policy_prev, obs, data)
+        else:  # evidence log N(log c; log k(o, g; P*), s^2), computed by hand
+            batch = observed_batch(pmdp, data)
+            logk = obs.log_kernel(pmdp).t()[batch.pairs]
+            ev = -0.5 * ((batch.confidence.log().unsqueeze(-1) - logk) / confidence_scale) ** 2
+            post = posterior_from_hmm(pair_hmm(pmdp, policy_prev, obs),
+                                      batch.with_evidence(ev), pmdp.num_states,
+                                      pmdp.num_actions)
+        phi_i = post.feature_expectations().mean
         expected = (n * expected + len(data) * phi_i) / (n + len(data))
         n += len(data)
         assert torch.allclose(learner.state["feature_expectations"], expected, atol=1e-10)
