@@ -257,12 +257,17 @@ class RIMEO(RobustIncrementalLearner):
             authors' code) or ``"augmented-lagrangian"``; see
             :func:`rimeo_ppl.inference.observation.maxent_observation_step`.
         constraints: ``"cumulative"`` (default) or ``"session"`` (module docs).
-        obs_options: further keyword arguments for ``maxent_observation_step``.
+        obs_options: keyword arguments for ``maxent_observation_step`` (default
+            ``max_iter=300, max_escapes=0``: each session's solve is capped and skips the
+            saddle-escape restarts; warm-started from the previous ``P*``, the next session
+            goes on from where this one stopped.  Uncapped, a consistent but
+            ill-conditioned program can take 10,000 iterations and 20 s in one session).
     """
 
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
-                "constraints": "cumulative", "targets": "estimate", "obs_options": {}}
+                "constraints": "cumulative", "targets": "estimate",
+                "obs_options": {"max_iter": 300, "max_escapes": 0}}
 
     def _initial_obs_state(self):
         P = self.mdp.num_pairs
