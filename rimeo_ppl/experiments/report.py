@@ -44,8 +44,10 @@ def _experiment_section(name: str, results: dict, fig_dir: Path, src: Path) -> l
     cfg = results["config"]
     lines = [f"## {name}", "",
              f"{cfg['runs']} runs x {cfg['sessions']} sessions x {cfg['trajectories']} "
-             f"trajectories of length {cfg['length']}, noise {cfg.get('noise')}, "
-             f"data: {cfg.get('data', 'sim')}.", ""]
+             f"trajectories of length {cfg['length']}, " + (
+                 "data: PyBullet recordings (the simulated perception's own errors)."
+                 if cfg.get("data") == "recorded" else
+                 f"data: the domain's Eq. 6 noise {cfg.get('noise')}."), ""]
     paper = PAPER.get(name, {})
     if paper.get("note"):
         lines += [f"Paper: {paper['note']}", ""]
