@@ -258,7 +258,7 @@ class RIMEO(RobustIncrementalLearner):
             :func:`rimeo_ppl.inference.observation.maxent_observation_step`.
         constraints: ``"cumulative"`` (default) or ``"session"`` (module docs).
         obs_options: keyword arguments for ``maxent_observation_step`` (default
-            ``max_iter=300, max_escapes=0``: each session's solve is capped and skips the
+            ``max_iter=100, max_escapes=0``: each session's solve is capped and skips the
             saddle-escape restarts; warm-started from the previous ``P*``, the next session
             goes on from where this one stopped.  Uncapped, a consistent but
             ill-conditioned program can take 10,000 iterations and 20 s in one session).
@@ -267,7 +267,7 @@ class RIMEO(RobustIncrementalLearner):
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
                 "constraints": "cumulative", "targets": "estimate",
-                "obs_options": {"max_iter": 300, "max_escapes": 0}}
+                "obs_options": {"max_iter": 100, "max_escapes": 0}}
 
     def _initial_obs_state(self):
         P = self.mdp.num_pairs
