@@ -40,6 +40,8 @@ from rimeo_ppl.models.observation import (
 
 __all__ = [
     "check_policy",
+    "save_recording",
+    "trajectories_from_steps",
     "check_identifiable",
     "feature_noise_kernel",
     "observation_matrix",
@@ -197,3 +199,26 @@ def check_policy(policy, mdp: TabularMDP, allowed_only: bool = False) -> torch.T
             raise MDPValidationError("policy", "puts mass on a disallowed action", (s, a),
                                      (mdp.state_names[s], mdp.action_names[a]))
     return pol / pol.sum(-1, keepdim=True)
+
+
+def trajectories_from_steps(steps) -> tuple[Trajectory, NoisyTrajectory]:
+    """The ground truth and the perceived trajectory of a simulator's step records
+    (``true_state``, ``true_action`` and ``perceived.{state, action, confidence}``)."""
+    truth = Trajectory([r.true_state for r in steps], [r.true_action for r in steps])
+    noisy = NoisyTrajectory([r.perceived.state for r in steps],
+                            [r.perceived.action for r in steps],
+                            [r.perceived.confidence for r in steps])
+    return truth, noisy
+
+
+def save_recording(save_to, noisy: Sequence[NoisyTrajectory],
+                   truth: Sequence[Trajectory]) -> None:
+    """Write a recording as ``noisy.jsonl`` and ``truth.jsonl`` (atomically) in ``save_to``."""
+    from pathlib import Path
+
+    from rimeo_ppl.data import save_trajectories
+
+    d = Path(save_to)
+    d.mkdir(parents=True, exist_ok=True)
+    save_trajectories(d / "noisy.jsonl", noisy)
+    save_trajectories(d / "truth.jsonl", truth)

@@ -25,6 +25,7 @@ from .mdp import DTYPE, MDPValidationError, TabularMDP
 
 __all__ = [
     "DataValidationError",
+    "atomic_write",
     "NoisyTrajectory",
     "Trajectory",
     "as_index_batch",
@@ -218,7 +219,11 @@ def as_index_batch(trajectories: Sequence[Trajectory]) -> IndexBatch:
 
 
 # ---------------------------------------------------------------------- I/O
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Write a file atomically: ``write(binary_file)`` into a temporary file beside ``path``,
+    fsync, then rename over ``path``; on any error the temporary file is removed and
+    ``path`` is untouched."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -251,7 +256,7 @@ def save_trajectories(path: str | os.PathLike, trajectories: Iterable[Trajectory
         def write(fh):
             for t in trajs:
                 fh.write((json.dumps(t.to_dict()) + "\n").encode())
-        _atomic_write(path, write)
+        atomic_write(path, write)
     elif path.suffix == ".npz":
         lengths = np.array([len(t) for t in trajs], dtype=np.int64)
         arrays = {
@@ -264,7 +269,7 @@ def save_trajectories(path: str | os.PathLike, trajectories: Iterable[Trajectory
         }
         if trajs and all(noisy):
             arrays["confidence"] = np.concatenate([t.confidence.numpy() for t in trajs])
-        _atomic_write(path, lambda fh: np.savez(fh, **arrays))
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
     else:
         raise DataValidationError("path", "expected a .jsonl or .npz file", value=str(path))
 

@@ -88,10 +88,10 @@ import pybullet as p
 import pybullet_data
 import torch
 
-from rimeo_ppl.data import NoisyTrajectory, Trajectory, save_trajectories
+from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
-from ..common import check_policy
+from ..common import check_policy, save_recording, trajectories_from_steps
 from . import perception as P
 from .mdp import ACTIONS, SUCCESS, expert_policy, factored
 
@@ -895,17 +895,9 @@ def record_demonstrations(num_trajectories: int, length: int, seed: int = 0,
     """
     records = demonstration_steps(num_trajectories, length, seed=seed, policy=policy,
                                   **perception)
-    noisy, truth = [], []
-    for steps in records:
-        truth.append(Trajectory([r.true_state for r in steps], [r.true_action for r in steps]))
-        noisy.append(NoisyTrajectory([r.perceived.state for r in steps],
-                                     [r.perceived.action for r in steps],
-                                     [r.perceived.confidence for r in steps]))
+    truth, noisy = (list(x) for x in zip(*(trajectories_from_steps(st) for st in records)))
     if save_to is not None:
-        d = Path(save_to)
-        d.mkdir(parents=True, exist_ok=True)
-        save_trajectories(d / "noisy.jsonl", noisy)
-        save_trajectories(d / "truth.jsonl", truth)
+        save_recording(save_to, noisy, truth)
     return noisy, truth
 
 

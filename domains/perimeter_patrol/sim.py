@@ -78,17 +78,16 @@ import os
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pybullet as p
 import pybullet_data
 import torch
 
-from rimeo_ppl.data import NoisyTrajectory, Trajectory, save_trajectories
+from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
-from ..common import check_policy
+from ..common import check_policy, save_recording, trajectories_from_steps
 from . import perception as P
 from .mdp import (
     ACTIONS,
@@ -432,15 +431,11 @@ def record_demonstrations(num_trajectories: int, length: int, seed: int = 0,
     noisy, truth = [], []
     for steps in records:
         for seg in in_view_segments(steps):
-            truth.append(Trajectory([r.true_state for r in seg], [r.true_action for r in seg]))
-            noisy.append(NoisyTrajectory([r.perceived.state for r in seg],
-                                         [r.perceived.action for r in seg],
-                                         [r.perceived.confidence for r in seg]))
+            t, n = trajectories_from_steps(seg)
+            truth.append(t)
+            noisy.append(n)
     if save_to is not None:
-        d = Path(save_to)
-        d.mkdir(parents=True, exist_ok=True)
-        save_trajectories(d / "noisy.jsonl", noisy)
-        save_trajectories(d / "truth.jsonl", truth)
+        save_recording(save_to, noisy, truth)
     return noisy, truth
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -35,6 +34,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from ..data import atomic_write
 
 __all__ = [
     "EVALUATIONS",
@@ -254,18 +255,14 @@ def write_sorting_table(results: dict, out: str | os.PathLike) -> list[Path]:
     for m, row in table.items():
         lines.append(",".join([m] + [f"{row[k]:.4f}" if isinstance(row[k], float)
                                      else str(row[k]) for k in _SORTING_COLUMNS]))
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".sorting.csv.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
-    os.replace(tmp, out / "sorting.csv")
+    text = "\n".join(lines) + "\n"
+    atomic_write(out / "sorting.csv", lambda fh: fh.write(text.encode()))
     return [out / "sorting.json", out / "sorting.csv"]
 
 
 def _write_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(obj, fh, indent=1)
-    os.replace(tmp, path)
+    text = json.dumps(obj, indent=1)
+    atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
 def _mean_band(rows: list[list[float]]) -> tuple[list[float], list[float]]:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -22,7 +21,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from ..data import DataValidationError, Trajectory
+from ..data import DataValidationError, Trajectory, atomic_write
 from ..mdp import MDPValidationError, TabularMDP
 from ..models.pair_hmm import ObservedBatch, observed_batch
 
@@ -215,18 +214,7 @@ class IncrementalLearner:
         }
         arrays = {f"state/{k}": v.detach().cpu().numpy() for k, v in self.state.items()}
         arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike, mdp: TabularMDP) -> IncrementalLearner:
