@@ -12,6 +12,7 @@ import numpy as np
 import pyro.distributions as dist
 import pytest
 import torch
+from eq6_reference import brute_obs_matrix
 from scipy import stats
 
 from rimeo_ppl.data import DataValidationError, NoisyTrajectory
@@ -56,19 +57,6 @@ def noisy(mdp, pairs):
 
 
 # ---------------------------------------------------------------------- brute force
-def brute_obs_matrix(mdp, rel, normalized=True):
-    """Eq. 6 by loops: O[g, o] (normalized over valid pairs, or the raw kernel)."""
-    vp = mdp.valid_pairs.tolist()
-    psi = mdp.obs_features.numpy()
-    p = np.asarray(rel, dtype=float)
-    O = np.ones((len(vp), len(vp)))
-    for i, (sg, ag) in enumerate(vp):
-        for j, (so, ao) in enumerate(vp):
-            for m in range(len(p)):
-                O[i, j] *= p[m] if psi[sg, ag, m] == psi[so, ao, m] else 1 - p[m]
-    return O / O.sum(1, keepdims=True) if normalized else O
-
-
 def brute_posterior(mdp, theta, rel, o, normalized=True):
     """Every ground-truth sequence for observation ``o`` with P(xi_g | xi_o) (Eq. 4)."""
     vp = mdp.valid_pairs.tolist()

@@ -12,6 +12,7 @@ import pyro
 import pyro.distributions as dist
 import pytest
 import torch
+from eq6_reference import brute_obs_matrix
 from pyro.infer import TraceEnum_ELBO
 from pyro.infer.mcmc.util import initialize_model
 from scipy import stats
@@ -70,19 +71,6 @@ OBS_PAIRS = [[8, 8, 4, 0], [4, 6], [6, 7, 1], [2]]
 
 
 # ---------------------------------------------------------------------- brute force
-def brute_obs_matrix(mdp, rel, normalized=True):
-    """Eq. 6 by loops: O[g, o] over valid pairs (rows g)."""
-    vp = mdp.valid_pairs.tolist()
-    psi = mdp.obs_features.numpy()
-    p = np.asarray(rel, dtype=float)
-    O = np.ones((len(vp), len(vp)))
-    for i, (sg, ag) in enumerate(vp):
-        for j, (so, ao) in enumerate(vp):
-            for m in range(len(p)):
-                O[i, j] *= p[m] if psi[sg, ag, m] == psi[so, ao, m] else 1 - p[m]
-    return O / O.sum(1, keepdims=True) if normalized else O
-
-
 def brute_sequences(mdp, policy, L):
     """All valid-pair sequences of length L with their prior probability P(xi_g)."""
     vp = mdp.valid_pairs.tolist()
