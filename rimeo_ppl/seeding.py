@@ -1,0 +1,60 @@
+"""How randomness is passed: one ``seed`` argument, never the global generators.
+
+Every function of the library that draws random numbers takes ``seed``, which is
+
+* an ``int``: a fresh local generator seeded with it (reproducible);
+* a ``torch.Generator``: used as is (its state advances; successive calls differ);
+* ``None``: a fresh local generator seeded from the operating system's entropy.
+
+The caller's global torch, numpy, Pyro and ``random`` streams are never read or reset.
+Learners take an ``int`` seed only, because a resumed learner must replay exactly.
+"""
+
+from __future__ import annotations
+
+import secrets
+
+import numpy as np
+import torch
+
+__all__ = ["as_generator", "as_numpy_generator", "draw_seed", "Seed"]
+
+Seed = int | torch.Generator | None
+
+
+def _check(seed) -> None:
+    if seed is None or isinstance(seed, torch.Generator):
+        return
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        from .mdp import MDPValidationError
+
+        raise MDPValidationError("seed", "expected an int, a torch.Generator or None",
+                                 value=seed)
+    if seed < 0:
+        from .mdp import MDPValidationError
+
+        raise MDPValidationError("seed", "must be non-negative", value=int(seed))
+
+
+def as_generator(seed: Seed = None) -> torch.Generator:
+    """A ``torch.Generator`` for ``seed`` (module docs)."""
+    _check(seed)
+    if isinstance(seed, torch.Generator):
+        return seed
+    value = secrets.randbits(63) if seed is None else int(seed)
+    return torch.Generator().manual_seed(value)
+
+
+def draw_seed(seed: Seed = None) -> int:
+    """An ``int`` seed derived from ``seed`` (for libraries with their own generators)."""
+    _check(seed)
+    if seed is None:
+        return secrets.randbits(63)
+    if isinstance(seed, torch.Generator):
+        return int(torch.randint(0, 2**62, (1,), generator=seed))
+    return int(seed)
+
+
+def as_numpy_generator(seed: Seed = None) -> np.random.Generator:
+    """A ``numpy.random.Generator`` for ``seed`` (module docs)."""
+    return np.random.default_rng(draw_seed(seed))
