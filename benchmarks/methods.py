@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])  # one-time import, not timed
 
-    import domains.onion_sorting as onion
+    import rimeo_ppl.domains.onion_sorting as onion
     from rimeo_ppl.learners import METHODS, make_learner
     from rimeo_ppl.metrics import learned_behavior_accuracy
 

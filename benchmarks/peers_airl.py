@@ -11,7 +11,7 @@ trajectories of length 3 (40 trajectories, 120 steps), noise 0.3 -- drawn once f
 both (one pair of rows each).
 
 * **imitation** (``imitation.algorithms.adversarial.airl.AIRL``): the 40 trajectories in
-  one batch.  Environment: ``rimeo/OnionSorting-v0`` (``domains.gym_envs``), episodes
+  one batch.  Environment: ``rimeo/OnionSorting-v0`` (``rimeo_ppl.domains.gym_envs``), episodes
   truncated after the demonstrations' length (3 steps: imitation requires one horizon for
   demonstrations and roll-outs, and the generator then visits the states of the data's
   time steps, as our AIRL's time-weighted occupancy does), observations one-hot
@@ -57,7 +57,7 @@ def _demonstrations(seed: int):
     """``(noisy, truth)``: lists of ``SESSIONS`` sessions of ``PER_SESSION`` trajectories."""
     import torch
 
-    import domains.onion_sorting as onion
+    import rimeo_ppl.domains.onion_sorting as onion
 
     g = torch.Generator().manual_seed(10_007 * seed + 17)
     noisy, truth = [], []
@@ -191,19 +191,19 @@ def main(argv=None) -> int:
     try:
         import gymnasium  # noqa: F401
 
-        import domains.gym_envs  # noqa: F401  (registers the ids)
+        import rimeo_ppl.domains.gym_envs  # noqa: F401  (registers the ids)
     except ImportError as exc:
         return _unavailable(f"{type(exc).__name__}: {exc}")
 
     import numpy as np
     import torch
 
-    import domains.onion_sorting as onion
+    import rimeo_ppl.domains.onion_sorting as onion
 
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", category=UserWarning)
     mdp, expert = onion.mdp(), onion.expert_policy()
-    env = domains.gym_envs.make_onion_sorting_env()
+    env = rimeo_ppl.domains.gym_envs.make_onion_sorting_env()
     noisy, truth = _demonstrations(args.seed)
     data = {"noisy": noisy, "truth": truth}
     common = {"bench": "peers_airl", "domain": "onion_sorting", "sessions": SESSIONS,

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     # one-time cost, not the learner's; pay it before timing.
     torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
 
-    import domains.onion_sorting as onion
+    import rimeo_ppl.domains.onion_sorting as onion
     from rimeo_ppl.learners import make_learner
 
     mdp = onion.mdp()

@@ -2,7 +2,7 @@
 
 Prints one JSON object per line.
 
-Onion sorting (:mod:`domains.onion_sorting.sim`):
+Onion sorting (:mod:`rimeo_ppl.domains.onion_sorting.sim`):
 
 * ``onion_record``: wall time of ``record_demonstrations(40, 3)`` (the paper's setting of
   many short trajectories; target < 60 s on the project's 2-core CPU), including building
@@ -38,7 +38,7 @@ def _machine() -> dict:
 
 # ---------------------------------------------------------------------- onion sorting
 def onion_record(seed: int = 0, trajectories: int = 40, length: int = 3) -> dict:
-    from domains.onion_sorting import sim
+    from rimeo_ppl.domains.onion_sorting import sim
 
     t0 = time.perf_counter()
     noisy, truth = sim.record_demonstrations(trajectories, length, seed=seed)
@@ -55,8 +55,8 @@ def onion_record(seed: int = 0, trajectories: int = 40, length: int = 3) -> dict
 
 
 def onion_steps(seed: int = 1, trajectories: int = 10, length: int = 10) -> dict:
-    from domains.onion_sorting import perception as P
-    from domains.onion_sorting import sim
+    from rimeo_ppl.domains.onion_sorting import perception as P
+    from rimeo_ppl.domains.onion_sorting import sim
 
     calls = {"n": 0, "t": 0.0}
     original = P.Camera.render
@@ -90,8 +90,8 @@ def onion_steps(seed: int = 1, trajectories: int = 10, length: int = 10) -> dict
 
 
 def onion_sorting(seed: int = 0) -> dict:
-    from domains.onion_sorting import sim
-    from domains.onion_sorting.mdp import expert_policy
+    from rimeo_ppl.domains.onion_sorting import sim
+    from rimeo_ppl.domains.onion_sorting.mdp import expert_policy
 
     t0 = time.perf_counter()
     res = sim.evaluate_sorting(expert_policy(), collections=6, onions_per_collection=4,
@@ -103,14 +103,14 @@ def onion_sorting(seed: int = 0) -> dict:
 
 
 # ---------------------------------------------------------------------- perimeter patrol
-# Perimeter patrol (domains.perimeter_patrol.sim):
+# Perimeter patrol (rimeo_ppl.domains.perimeter_patrol.sim):
 # * patrol_record: record_demonstrations(40, 20) with the expert: wall time (scene
 #   included), simulated steps per second, observed (in-view) steps per second, the in-view
 #   fraction, segments, pair / state / action accuracy and mean confidence;
 # * patrol_breach: evaluate_breach(20 trials) with the expert's and a uniform policy as the
 #   prediction: wall time and success rates.
 def patrol_record(seed: int = 0, trajectories: int = 40, length: int = 20) -> dict:
-    from domains.perimeter_patrol import sim
+    from rimeo_ppl.domains.perimeter_patrol import sim
 
     t0 = time.perf_counter()
     records = sim.demonstration_steps(trajectories, length, seed=seed)
@@ -136,8 +136,8 @@ def patrol_record(seed: int = 0, trajectories: int = 40, length: int = 20) -> di
 def patrol_breach(seed: int = 0, trials: int = 20) -> dict:
     import torch
 
-    from domains.perimeter_patrol import sim
-    from domains.perimeter_patrol.mdp import expert_policy
+    from rimeo_ppl.domains.perimeter_patrol import sim
+    from rimeo_ppl.domains.perimeter_patrol.mdp import expert_policy
 
     uniform = torch.full((124, 4), 0.25, dtype=torch.float64)
     out = {"benchmark": "patrol_breach", "trials": trials}

@@ -21,7 +21,7 @@
 Registered ids (:func:`register_envs`, called on import)::
 
     import gymnasium as gym
-    import domains.gym_envs  # noqa: F401  (registers the ids)
+    import rimeo_ppl.domains.gym_envs  # noqa: F401  (registers the ids)
 
     env = gym.make("rimeo/OnionSorting-v0")      # 19 states, 5 actions
     env = gym.make("rimeo/PerimeterPatrol-v0")   # 124 states, 4 actions
@@ -53,8 +53,8 @@ __all__ = [
 MAX_EPISODE_STEPS = 100
 #: Registered id -> entry point.
 ENV_IDS = {
-    "rimeo/OnionSorting-v0": "domains.gym_envs:make_onion_sorting_env",
-    "rimeo/PerimeterPatrol-v0": "domains.gym_envs:make_perimeter_patrol_env",
+    "rimeo/OnionSorting-v0": "rimeo_ppl.domains.gym_envs:make_onion_sorting_env",
+    "rimeo/PerimeterPatrol-v0": "rimeo_ppl.domains.gym_envs:make_perimeter_patrol_env",
 }
 
 
@@ -137,14 +137,14 @@ class TabularMDPEnv(gym.Env):
 
 
 def make_onion_sorting_env(theta=None, **kwargs) -> TabularMDPEnv:
-    """The onion-sorting MDP (:mod:`domains.onion_sorting.mdp`) with its true reward."""
+    """The onion-sorting MDP (:mod:`rimeo_ppl.domains.onion_sorting.mdp`) with its true reward."""
     from .onion_sorting import mdp, true_theta
 
     return TabularMDPEnv(mdp(), true_theta() if theta is None else theta, **kwargs)
 
 
 def make_perimeter_patrol_env(theta=None, **kwargs) -> TabularMDPEnv:
-    """The perimeter-patrol MDP (:mod:`domains.perimeter_patrol.mdp`) with its true reward."""
+    """The perimeter-patrol MDP (:mod:`rimeo_ppl.domains.perimeter_patrol.mdp`), true reward."""
     from .perimeter_patrol import mdp, true_theta
 
     return TabularMDPEnv(mdp(), true_theta() if theta is None else theta, **kwargs)

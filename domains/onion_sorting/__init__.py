@@ -1,4 +1,4 @@
-"""Onion sorting domain (tabular part): see :mod:`domains.onion_sorting.mdp`."""
+"""Onion sorting domain (tabular part): see :mod:`rimeo_ppl.domains.onion_sorting.mdp`."""
 
 from .mdp import (
     ACTIONS,

@@ -2,7 +2,7 @@
 
 The learner watches the demonstrator through one fixed camera (:class:`Camera`, the
 TinyRenderer of PyBullet in ``p.DIRECT`` mode, default 160 x 120 pixels).  It estimates the
-tabular MDP's state factors (:mod:`domains.onion_sorting.mdp`) and the action from image
+tabular MDP's state factors (:mod:`rimeo_ppl.domains.onion_sorting.mdp`) and the action from image
 data only -- RGB, depth and the segmentation mask -- and attaches a confidence to each
 estimate.  Ground truth never enters the estimates; the simulator logs it beside them.
 
@@ -96,10 +96,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 
 from rimeo_ppl.mdp import TabularMDP
 
+from .._pybullet import p
 from .mdp import ACTIONS, EE_LOCATIONS, ONION_LOCATIONS, PREDICTIONS
 
 __all__ = [

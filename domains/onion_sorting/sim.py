@@ -1,6 +1,6 @@
 """PyBullet simulation of onion sorting: a Panda demonstrates, a camera watches.
 
-The tabular MDP (:mod:`domains.onion_sorting.mdp`) is acted out by a Franka Panda in a
+The tabular MDP (:mod:`rimeo_ppl.domains.onion_sorting.mdp`) is acted out by a Franka Panda in a
 headless PyBullet scene (``p.DIRECT``, TinyRenderer images).  Each MDP action is a
 motion primitive; the learner's camera perception (:mod:`.perception`) turns the rendered
 frames into observed (state, action) pairs with confidence scores, and the ground truth is
@@ -84,13 +84,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
-import pybullet_data
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
+from .._pybullet import p, pybullet_data
 from ..common import check_policy, save_recording, trajectories_from_steps
 from . import perception as P
 from .mdp import ACTIONS, SUCCESS, expert_policy, factored

@@ -1,4 +1,4 @@
-"""Perimeter patrol domain (tabular part): see :mod:`domains.perimeter_patrol.mdp`."""
+"""Perimeter patrol domain (tabular part): see :mod:`rimeo_ppl.domains.perimeter_patrol.mdp`."""
 
 from .mdp import (
     ACTIONS,

@@ -220,7 +220,7 @@ def simulate(num_trajectories: int, length: int, noise: float | Mapping[str, flo
     The ground truth is rolled out from ``policy`` (default: :func:`expert_policy`) from
     the uniform initial distribution; each pair is then perceived through the Eq. 6
     observation model with :func:`true_reliability` ``(noise)`` and carries the Eq. 6
-    kernel value as its confidence (see :mod:`domains.common`).
+    kernel value as its confidence (see :mod:`rimeo_ppl.domains.common`).
     """
     m = mdp()
     pol = expert_policy() if policy is None else policy

@@ -54,11 +54,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 import torch
 from scipy.special import log_ndtr, logsumexp
 
 from rimeo_ppl.mdp import TabularMDP
+
+from .._pybullet import p
 
 __all__ = [
     "CELL",

@@ -14,13 +14,14 @@ order, into ``sessions`` sessions of ``trajectories`` segments each:
   discarded.
 
 Recordings are cached on disk like the onion domain's
-(:func:`domains.onion_sorting.recorded.cached_recording`: JSON Lines under ``RIMEO_CACHE``
+(:func:`rimeo_ppl.domains.onion_sorting.recorded.cached_recording`: JSON Lines under ``RIMEO_CACHE``
 or ``~/.cache/rimeo_ppl/recorded``, atomic writes), keyed by (domain, number of segments,
 length, seed, batch, recording version = a digest of the simulator's, the perception's and
 the MDP's source files).
 
 :func:`recorded_reliability`: the recording's per-feature agreement rates between the
-observed and the true pairs (:func:`domains.onion_sorting.recorded.empirical_reliability`),
+observed and the true pairs
+(:func:`rimeo_ppl.domains.onion_sorting.recorded.empirical_reliability`),
 the runner's reference ``P(psi)`` for ``data="recorded"``.
 """
 

@@ -80,13 +80,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
-import pybullet_data
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
+from .._pybullet import p, pybullet_data
 from ..common import check_policy, save_recording, trajectories_from_steps
 from . import perception as P
 from .mdp import (

@@ -55,7 +55,7 @@ class ExperimentSpec:
 
     Attributes:
         name: the experiment key (``onion-sim``, ``patrol-sim``, ...).
-        domain: importable module path of the domain (``domains.onion_sorting``).
+        domain: importable module path of the domain (``rimeo_ppl.domains.onion_sorting``).
         methods: method keys (see :func:`rimeo_ppl.learners.make_learner`).
         runs, sessions, trajectories, length: sizes (trajectories per session, steps each).
         noise: the synthetic perception noise passed to the domain's ``simulate``.

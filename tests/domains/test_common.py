@@ -5,15 +5,15 @@ import itertools
 import pytest
 import torch
 
-from domains import onion_sorting
-from domains.common import (
+from rimeo_ppl import MDPValidationError, Trajectory
+from rimeo_ppl.domains import onion_sorting
+from rimeo_ppl.domains.common import (
     check_identifiable,
     feature_noise_kernel,
     observation_matrix,
     reliability_vector,
     sample_observations,
 )
-from rimeo_ppl import MDPValidationError, Trajectory
 from rimeo_ppl.models.observation import FeatureNoise, pair_obs_features
 
 

@@ -8,9 +8,9 @@ gym = pytest.importorskip("gymnasium")
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
-import domains.onion_sorting as onion  # noqa: E402
-import domains.perimeter_patrol as patrol  # noqa: E402
-from domains.gym_envs import (  # noqa: E402
+import rimeo_ppl.domains.onion_sorting as onion  # noqa: E402
+import rimeo_ppl.domains.perimeter_patrol as patrol  # noqa: E402
+from rimeo_ppl.domains.gym_envs import (  # noqa: E402
     ENV_IDS,
     MAX_EPISODE_STEPS,
     TabularMDPEnv,

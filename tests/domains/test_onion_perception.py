@@ -11,9 +11,15 @@ import pytest
 import torch
 from scipy.optimize import minimize
 
-from domains.onion_sorting import perception as P
-from domains.onion_sorting import sim
-from domains.onion_sorting.mdp import ACTIONS, EE_LOCATIONS, ONION_LOCATIONS, factored, mdp
+from rimeo_ppl.domains.onion_sorting import perception as P
+from rimeo_ppl.domains.onion_sorting import sim
+from rimeo_ppl.domains.onion_sorting.mdp import (
+    ACTIONS,
+    EE_LOCATIONS,
+    ONION_LOCATIONS,
+    factored,
+    mdp,
+)
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from domains.onion_sorting import perception as P
-from domains.onion_sorting import sim
-from domains.onion_sorting.mdp import ACTIONS, SUCCESS, expert_policy, factored, mdp
 from rimeo_ppl.data import NoisyTrajectory, Trajectory, load_trajectories
+from rimeo_ppl.domains.onion_sorting import perception as P
+from rimeo_ppl.domains.onion_sorting import sim
+from rimeo_ppl.domains.onion_sorting.mdp import ACTIONS, SUCCESS, expert_policy, factored, mdp
 from rimeo_ppl.mdp import MDPValidationError
 
 

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from domains import onion_sorting as D
-from domains.common import feature_noise_kernel, observation_matrix
 from rimeo_ppl import MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl.domains import onion_sorting as D
+from rimeo_ppl.domains.common import feature_noise_kernel, observation_matrix
 from rimeo_ppl.models.observation import pair_obs_features
 
 # The 19 states derived by hand: every (onion, prediction, ee) reachable from an onion on

@@ -11,9 +11,10 @@ import pytest
 import torch
 from scipy.stats import norm
 
-from domains.perimeter_patrol import perception as P
-from domains.perimeter_patrol import sim
-from domains.perimeter_patrol.mdp import (
+from rimeo_ppl.data import NoisyTrajectory, Trajectory, load_trajectories
+from rimeo_ppl.domains.perimeter_patrol import perception as P
+from rimeo_ppl.domains.perimeter_patrol import sim
+from rimeo_ppl.domains.perimeter_patrol.mdp import (
     ACTIONS,
     OPEN_CELLS,
     SUCCESS,
@@ -21,7 +22,6 @@ from domains.perimeter_patrol.mdp import (
     factored,
     mdp,
 )
-from rimeo_ppl.data import NoisyTrajectory, Trajectory, load_trajectories
 from rimeo_ppl.mdp import MDPValidationError
 
 

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from domains import perimeter_patrol as D
-from domains.common import feature_noise_kernel, observation_matrix
 from rimeo_ppl import MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl.domains import perimeter_patrol as D
+from rimeo_ppl.domains.common import feature_noise_kernel, observation_matrix
 from rimeo_ppl.models.observation import pair_obs_features
 
 EAST, NORTH, WEST, SOUTH = range(4)

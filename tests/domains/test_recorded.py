@@ -1,15 +1,15 @@
-"""Recorded PyBullet sessions (domains.*.recorded): shapes, determinism, the disk cache."""
+"""Recorded PyBullet sessions (rimeo_ppl.domains.*.recorded): shapes, determinism, cache."""
 
 import pytest
 import torch
 
-import domains.onion_sorting as onion
-import domains.perimeter_patrol as patrol
-from domains.onion_sorting import recorded as onion_rec
-from domains.onion_sorting import sim as onion_sim
-from domains.perimeter_patrol import recorded as patrol_rec
-from domains.perimeter_patrol import sim as patrol_sim
+import rimeo_ppl.domains.onion_sorting as onion
+import rimeo_ppl.domains.perimeter_patrol as patrol
 from rimeo_ppl.data import NoisyTrajectory, validate_trajectories
+from rimeo_ppl.domains.onion_sorting import recorded as onion_rec
+from rimeo_ppl.domains.onion_sorting import sim as onion_sim
+from rimeo_ppl.domains.perimeter_patrol import recorded as patrol_rec
+from rimeo_ppl.domains.perimeter_patrol import sim as patrol_sim
 from rimeo_ppl.mdp import MDPValidationError
 
 

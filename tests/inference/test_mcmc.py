@@ -354,7 +354,7 @@ def test_draws_match_exact_posterior_on_onion_sorting():
     from rimeo_ppl.inference.posterior import ground_truth_posterior
     from rimeo_ppl.models.observation import FeatureNoise
 
-    om = importlib.import_module("domains.onion_sorting.mdp")
+    om = importlib.import_module("rimeo_ppl.domains.onion_sorting.mdp")
     mdp = om.mdp()
     theta, rel = om.true_theta(), om.true_reliability(0.3)
     noisy_obs, _ = om.simulate(2, 3, generator=torch.Generator().manual_seed(0))

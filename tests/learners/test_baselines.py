@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-import domains.onion_sorting as onion
-from domains.common import sample_observations
+import rimeo_ppl.domains.onion_sorting as onion
 from rimeo_ppl import Trajectory
+from rimeo_ppl.domains.common import sample_observations
 from rimeo_ppl.irl import empirical_feature_expectations
 from rimeo_ppl.learners import (
     AIRL,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-import domains.onion_sorting as onion
+import rimeo_ppl.domains.onion_sorting as onion
 from rimeo_ppl import DataValidationError, MDPValidationError, NoisyTrajectory, Trajectory
 from rimeo_ppl.inference.posterior import ground_truth_posterior
 from rimeo_ppl.learners import (
