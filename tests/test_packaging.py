@@ -91,3 +91,47 @@ def test_without_pybullet_tabular_works_and_pybullet_names_the_extra(tmp_path):
     r = _run(["-c", _NO_PYBULLET], tmp_path, RIMEO_CACHE=str(tmp_path / "cache"))
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith("ok")
+
+
+def build_wheel(out: Path) -> Path:
+    """Build the wheel from a clean copy of the package sources (a stale ``build/`` in the
+    checkout cannot leak into it); no network, the venv's setuptools."""
+    import shutil
+
+    src = out / "src"
+    src.mkdir(parents=True)
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    for name in ("rimeo_ppl", "domains"):
+        shutil.copytree(ROOT / name, src / name,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
+                        "--no-build-isolation", "-w", str(out), str(src)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    (wheel,) = out.glob("rimeo_ppl-*.whl")
+    return wheel
+
+
+def test_wheel_contents_and_metadata(tmp_path):
+    import zipfile
+
+    wheel = build_wheel(tmp_path)
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        (meta,) = [n for n in names if n.endswith(".dist-info/METADATA")]
+        metadata = z.read(meta).decode()
+    tops = {n.split("/")[0] for n in names}
+    assert tops == {"rimeo_ppl", meta.split("/")[0]}, tops
+    # package data: the blemish classifier is shipped (never refitted on first use)
+    assert "rimeo_ppl/domains/onion_sorting/assets/blemish_classifier.json" in names
+    # every source module of both trees
+    for folder, prefix in (("rimeo_ppl", "rimeo_ppl"), ("domains", "rimeo_ppl/domains")):
+        for f in (ROOT / folder).rglob("*.py"):
+            assert f"{prefix}/{f.relative_to(ROOT / folder).as_posix()}" in names, f
+    lines = metadata.splitlines()
+    assert "License-Expression: MIT" in lines
+    assert "Requires-Dist: torch<3,>=2.4" in lines  # a range; the pin is constraints.txt
+    assert "Classifier: Programming Language :: Python :: 3.11" in lines
+    pybullet = [x for x in lines if x.startswith("Requires-Dist: pybullet")]
+    assert pybullet and all('extra == "sim"' in x for x in pybullet)

@@ -27,8 +27,9 @@ Pipeline, per rendered frame (:meth:`Perceiver.frame_estimate`)
    (feature-wise maximum) over every view of the attended onion so far, so rotating the
    onion at the eye (the inspection primitive shows its front, its underside rolled
    towards the camera and its back) can reveal a blemish that one view misses.  A
-   logistic regression (:class:`BlemishClassifier`, fitted on rendered labelled onions,
-   cached in ``assets/blemish_classifier.json``) turns them into ``b = P(blemished)``.
+   logistic regression (:class:`BlemishClassifier`, fitted on rendered labelled onions by
+   :mod:`.training` and shipped as ``assets/blemish_classifier.json``) turns them into
+   ``b = P(blemished)``.
 3. **Prediction factor.**  The expert's prediction is ``unknown`` until the onion has been
    inspected, unless a blemish is plainly visible (then it is ``bad``).  With ``kappa``
    the (soft) evidence that the learner saw the onion at the eye since it was claimed,
@@ -90,7 +91,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,6 +100,25 @@ import numpy as np
 from rimeo_ppl.mdp import TabularMDP
 
 from .._pybullet import p
+from .geometry import (  # noqa: F401  (re-exported: the regions are part of the perception)
+    BELT_TOP,
+    BELT_X,
+    BELT_Y,
+    BIN_DROP,
+    BIN_INNER,
+    BIN_WALL,
+    EE_REGIONS,
+    EYE,
+    HAND_LINKS,
+    HOME,
+    ONION_RADIUS,
+    ONION_REGIONS,
+    PICK_Y,
+    PICK_ZONE,
+    PLACE_Y,
+    PLACED_FROM_Y,
+    Box,
+)
 from .mdp import ACTIONS, EE_LOCATIONS, ONION_LOCATIONS, PREDICTIONS
 
 __all__ = [
@@ -114,82 +133,19 @@ __all__ = [
     "PerceivedStep",
     "Perceiver",
     "StateEstimate",
+    "ClassifierAssetError",
     "blemish_classifier",
     "blemish_features",
     "choose_pair",
     "choose_state",
-    "fit_blemish_classifier",
+    "load_blemish_classifier",
 ]
 
-#: Bump when the scene's appearance or the features change: the cached classifier refits.
+#: Bump when the scene's appearance or the features change; then regenerate the packaged
+#: classifier (``python -m rimeo_ppl.domains.onion_sorting.training``).
 PERCEPTION_VERSION = 3
-ASSETS = Path(__file__).resolve().parent / "assets"
-CLASSIFIER_CACHE = ASSETS / "blemish_classifier.json"
-
-ONION_RADIUS = 0.035  # metres; the scene (sim.py) uses the same value
-
-
-# ---------------------------------------------------------------------- geometry
-@dataclass(frozen=True)
-class Box:
-    """An axis-aligned box ``[lo, hi]`` in world coordinates (metres)."""
-
-    lo: tuple[float, float, float]
-    hi: tuple[float, float, float]
-
-    def distance(self, x: np.ndarray) -> np.ndarray:
-        """Euclidean distance from points ``x`` ``[..., 3]`` to the box (0 inside)."""
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
-        d = np.maximum(np.maximum(lo - x, x - hi), 0.0)
-        return np.sqrt((d ** 2).sum(-1))
-
-    def contains(self, x) -> bool:
-        x = np.asarray(x, dtype=float)
-        return bool(np.all(x >= np.asarray(self.lo)) and np.all(x <= np.asarray(self.hi)))
-
-    @property
-    def center(self) -> np.ndarray:
-        return (np.asarray(self.lo) + np.asarray(self.hi)) / 2
-
-
-def _around(c, half) -> Box:
-    c, half = np.asarray(c, float), np.asarray(half, float)
-    return Box(tuple(c - half), tuple(c + half))
-
-
-# Scene layout (world frame: the Panda's base at the origin, +x towards the conveyor and
-# the camera, z up, table top at z = 0).  sim.py builds the scene from these numbers.
-BELT_X = (0.45, 0.63)
-BELT_Y = (-0.42, 0.42)
-BELT_TOP = 0.04
-PICK_Y = 0.0          # the attended onion waits here
-PLACE_Y = 0.18        # sorted good onions are put back here (downstream)
-PLACED_FROM_Y = 0.09  # onions on the belt past this line count as "placed"
-BIN_INNER = ((0.12, 0.34), (0.22, 0.44))  # x range, y range (floor at the table top)
-BIN_WALL = 0.09
-HOME = (0.45, 0.0, 0.23)   # hover region: grasp point just above the belt's back edge
-EYE = (0.53, 0.0, 0.31)    # inspection region: raised, towards the camera
-BIN_DROP = (0.23, 0.33, 0.24)
-
-#: Onion location regions, in terms of the onion's centre.
-ONION_REGIONS: dict[str, Box] = {
-    "conveyor": Box((BELT_X[0], BELT_Y[0], BELT_TOP), (BELT_X[1], PLACED_FROM_Y, 0.13)),
-    "eye": _around(EYE, (0.04, 0.08, 0.04)),
-    "bin": Box((BIN_INNER[0][0], BIN_INNER[1][0], 0.0), (BIN_INNER[0][1], BIN_INNER[1][1],
-                                                          BIN_WALL + 0.02)),
-    "home": _around(HOME, (0.04, 0.08, 0.04)),
-    "placed": Box((BELT_X[0], PLACED_FROM_Y, BELT_TOP), (BELT_X[1], BELT_Y[1], 0.13)),
-}
-#: End-effector location regions, in terms of the grasp point between the fingers.
-EE_REGIONS: dict[str, Box] = {
-    "conveyor": Box((BELT_X[0], BELT_Y[0], BELT_TOP), (BELT_X[1], BELT_Y[1], 0.16)),
-    "eye": ONION_REGIONS["eye"],
-    "bin": Box((BIN_INNER[0][0], BIN_INNER[1][0], 0.12), (BIN_INNER[0][1], BIN_INNER[1][1],
-                                                           0.34)),
-    "home": ONION_REGIONS["home"],
-}
-#: The pick zone: a belt onion inside it is the one the demonstrator attends to.
-PICK_ZONE = Box((BELT_X[0], PICK_Y - 0.06, BELT_TOP), (BELT_X[1], PICK_Y + 0.06, 0.13))
+#: The fitted blemish classifier, shipped as package data (written by :mod:`.training`).
+CLASSIFIER_ASSET = Path(__file__).resolve().parent / "assets" / "blemish_classifier.json"
 
 #: Action prototypes: (onion region after, hand region at the key frame, new onion).
 #: ``None`` for the hand means "where it was before" (ClaimNewOnion does not move it).
@@ -200,9 +156,6 @@ ACTION_PROTOTYPES: dict[str, tuple[str, str | None, bool]] = {
     "PlaceInBin": ("bin", "bin", False),
     "PlaceOnConveyor": ("placed", "conveyor", False),
 }
-
-# Robot links whose pixels make up "the hand" in the segmentation mask.
-HAND_LINKS = (8, 9, 10)  # panda_hand, left finger, right finger
 
 
 # ---------------------------------------------------------------------- camera
@@ -358,77 +311,41 @@ class BlemishClassifier:
                    float(d["bias"]), dict(d.get("info", {})))
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2,
-                 info: Mapping | None = None) -> BlemishClassifier:
-    """Fit a logistic regression (Newton's method, L2 penalty on the weights)."""
-    x = np.asarray(x, float)
-    y = np.asarray(y, float)
-    mean = x.mean(0)
-    scale = np.where(x.std(0) > 1e-9, x.std(0), 1.0)
-    z = np.concatenate([(x - mean) / scale, np.ones((len(x), 1))], 1)
-    w = np.zeros(z.shape[1])
-    reg = np.full(z.shape[1], l2 * len(x))
-    reg[-1] = 0.0
-    for _ in range(100):
-        pr = 1 / (1 + np.exp(-(z @ w)))
-        grad = z.T @ (pr - y) + reg * w
-        hess = (z * (pr * (1 - pr))[:, None]).T @ z + np.diag(reg) + 1e-9 * np.eye(len(w))
-        step = np.linalg.solve(hess, grad)
-        w -= step
-        if np.abs(step).max() < 1e-10:
-            break
-    return BlemishClassifier(tuple(float(v) for v in mean), tuple(float(v) for v in scale),
-                             tuple(float(v) for v in w[:-1]), float(w[-1]), dict(info or {}))
+class ClassifierAssetError(ValueError):
+    """The blemish classifier file is missing, unreadable or for another perception version."""
 
 
-def fit_blemish_classifier(num_examples: int = 320, seed: int = 12345) -> BlemishClassifier:
-    """Fit the classifier on rendered labelled onions (see ``sim.render_blemish_examples``)."""
-    from .sim import render_blemish_examples
-
-    x, y = render_blemish_examples(num_examples, seed=seed)
-    clf = fit_logistic(x, y)
-    acc = float(np.mean((clf.prob(x) > 0.5) == (y > 0.5)))
-    return BlemishClassifier(clf.mean, clf.scale, clf.weights, clf.bias,
-                             {"num_examples": int(num_examples), "seed": int(seed),
-                              "train_accuracy": acc})
+def load_blemish_classifier(path: str | os.PathLike) -> BlemishClassifier:
+    """Read a classifier written by :func:`.training.write_blemish_classifier`; raise
+    :class:`ClassifierAssetError` if it is missing, corrupt or for another
+    ``PERCEPTION_VERSION``."""
+    path = Path(path)
+    refit = "regenerate it with `python -m rimeo_ppl.domains.onion_sorting.training`"
+    try:
+        d = json.loads(path.read_text())
+        clf = BlemishClassifier.from_dict(d)
+    except FileNotFoundError:
+        raise ClassifierAssetError(f"blemish classifier {path} is missing; {refit}") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ClassifierAssetError(f"blemish classifier {path} is unreadable ({exc}); "
+                                   f"{refit}") from None
+    if d.get("version") != PERCEPTION_VERSION:
+        raise ClassifierAssetError(
+            f"blemish classifier {path} is for perception version {d.get('version')!r}, the "
+            f"code is version {PERCEPTION_VERSION}; {refit}")
+    return clf
 
 
 _CLASSIFIER: BlemishClassifier | None = None
 
 
-def blemish_classifier(refit: bool = False, cache: str | os.PathLike | None = None
-                       ) -> BlemishClassifier:
-    """The fitted blemish classifier: loaded from the JSON cache, or fitted and cached.
-
-    The cache (``assets/blemish_classifier.json``) is refitted when ``PERCEPTION_VERSION``
-    changes or ``refit`` is set.
-    """
+def blemish_classifier() -> BlemishClassifier:
+    """The packaged blemish classifier (``assets/blemish_classifier.json``, loaded once per
+    process; never refitted at run time: :mod:`.training` fits and writes it)."""
     global _CLASSIFIER
-    path = Path(cache) if cache is not None else CLASSIFIER_CACHE
-    if not refit and cache is None and _CLASSIFIER is not None:
-        return _CLASSIFIER
-    clf = None
-    if not refit and path.exists():
-        try:
-            d = json.loads(path.read_text())
-            if d.get("version") == PERCEPTION_VERSION:
-                clf = BlemishClassifier.from_dict(d)
-        except (ValueError, KeyError):
-            clf = None
-    if clf is None:
-        clf = fit_blemish_classifier()
-        try:  # cache it (atomically); a read-only install just keeps it in memory
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-            with os.fdopen(fd, "w") as fh:
-                json.dump(clf.to_dict(), fh, indent=1)
-                fh.write("\n")
-            os.replace(tmp, path)
-        except OSError:
-            pass
-    if cache is None:
-        _CLASSIFIER = clf
-    return clf
+    if _CLASSIFIER is None:
+        _CLASSIFIER = load_blemish_classifier(CLASSIFIER_ASSET)
+    return _CLASSIFIER
 
 
 # ---------------------------------------------------------------------- estimates
@@ -560,6 +477,11 @@ class Perceiver:
         self._reset_memory()
         self._current = self._observe(frame)
         return self.state_estimate()
+
+    @property
+    def pooled_features(self) -> np.ndarray | None:
+        """Blemish features pooled over the views of the attended onion (``None``: unseen)."""
+        return self._pooled
 
     def prime(self, frames: Sequence[Frame]) -> None:
         """Feed earlier frames of the attended onion (history before a recording starts)."""

@@ -75,16 +75,20 @@ def source_digest(files: Sequence[Path]) -> str:
     return h.hexdigest()[:10]
 
 
+#: The files a recording depends on (the simulator, the perception and its classifier, the MDP).
+SOURCE_FILES = ("mdp.py", "geometry.py", "textures.py", "arm.py", "scene.py", "primitives.py",
+                "perception.py", "sim.py", "assets/blemish_classifier.json")
+
+
 def recording_version() -> str:
-    """``p<PERCEPTION_VERSION>-<digest of sim.py, perception.py, mdp.py>``."""
+    """``p<PERCEPTION_VERSION>-<digest of SOURCE_FILES>``."""
     text = (_HERE / "perception.py").read_text()
     version = "0"
     for line in text.splitlines():  # read the constant without importing pybullet
         if line.startswith("PERCEPTION_VERSION"):
             version = line.split("=", 1)[1].split("#", 1)[0].strip()
             break
-    files = [_HERE / "sim.py", _HERE / "perception.py", _HERE / "mdp.py"]
-    return f"p{version}-{source_digest(files)}"
+    return f"p{version}-{source_digest([_HERE / f for f in SOURCE_FILES])}"
 
 
 def _check_sizes(**sizes: int) -> None:

@@ -12,7 +12,7 @@ import torch
 from scipy.optimize import minimize
 
 from rimeo_ppl.domains.onion_sorting import perception as P
-from rimeo_ppl.domains.onion_sorting import sim
+from rimeo_ppl.domains.onion_sorting import sim, training
 from rimeo_ppl.domains.onion_sorting.mdp import (
     ACTIONS,
     EE_LOCATIONS,
@@ -91,7 +91,7 @@ def test_fit_logistic_matches_scipy():
     x = rng.normal(size=(200, 3)) * [1.0, 2.0, 0.5] + [0.0, 1.0, -1.0]
     logit = 1.5 * x[:, 0] - 0.7 * x[:, 1] + 0.3
     y = (rng.random(200) < 1 / (1 + np.exp(-logit))).astype(float)
-    clf = P.fit_logistic(x, y, l2=1e-2)
+    clf = training.fit_logistic(x, y, l2=1e-2)
     mean, scale = x.mean(0), x.std(0)
     z = np.concatenate([(x - mean) / scale, np.ones((200, 1))], 1)
 
@@ -105,22 +105,26 @@ def test_fit_logistic_matches_scipy():
     np.testing.assert_allclose(clf.prob(x), 1 / (1 + np.exp(-(z @ ref))), atol=1e-6)
 
 
-def test_classifier_cache_round_trip(tmp_path, monkeypatch):
+def test_packaged_classifier_is_current_and_round_trips(tmp_path):
+    """The shipped asset matches PERCEPTION_VERSION (else: regenerate it with
+    ``python -m rimeo_ppl.domains.onion_sorting.training``); write + load is exact; a
+    stale, corrupt or missing file is refused with the command to regenerate it."""
     clf = P.blemish_classifier()
-    path = tmp_path / "clf.json"
-    path.write_text(json.dumps(clf.to_dict()))
-    calls = []
-    monkeypatch.setattr(P, "fit_blemish_classifier", lambda: calls.append(1) or clf)
-    loaded = P.blemish_classifier(cache=path)
+    assert json.loads(P.CLASSIFIER_ASSET.read_text())["version"] == P.PERCEPTION_VERSION
+    path = training.write_blemish_classifier(clf, tmp_path / "clf.json")
+    loaded = P.load_blemish_classifier(path)
     x = np.array([[0.0, 0.05, 0.3], [0.2, 0.25, 0.9]])
     np.testing.assert_allclose(loaded.prob(x), clf.prob(x), rtol=1e-12)
-    assert not calls
     d = clf.to_dict()
-    d["version"] = -1  # a stale cache is refitted and rewritten
+    d["version"] = -1
     path.write_text(json.dumps(d))
-    P.blemish_classifier(cache=path)
-    assert calls == [1]
-    assert json.loads(path.read_text())["version"] == P.PERCEPTION_VERSION
+    with pytest.raises(P.ClassifierAssetError, match="version -1.*onion_sorting.training"):
+        P.load_blemish_classifier(path)
+    path.write_text("{not json")
+    with pytest.raises(P.ClassifierAssetError, match="unreadable"):
+        P.load_blemish_classifier(path)
+    with pytest.raises(P.ClassifierAssetError, match="missing"):
+        P.load_blemish_classifier(tmp_path / "nope.json")
 
 
 def test_choose_pair_is_the_best_valid_pair_by_enumeration():
@@ -168,19 +172,19 @@ def test_blemish_visible_only_from_some_sides(scene):
     for _ in range(6):
         for visible in (True, False):
             scene.clear()
-            onion = scene._free_onion()
-            scene._spawn(onion, (sim.BELT_CENTER_X, P.PICK_Y, sim.ONION_Z), True,
+            onion = scene.free_onion()
+            scene.spawn(onion, (sim.BELT_CENTER_X, P.PICK_Y, sim.ONION_Z), True,
                          visible=visible)
             scene.current = onion
             per = _quiet_perceiver(scene)
             per.start(scene.render(), onion.body)
-            probs[visible].append(float(clf.prob(per._pooled)))
+            probs[visible].append(float(clf.prob(per.pooled_features)))
             if not visible:
                 res = scene.execute("Pick", force_success=True)
                 per.observe_step(res.key_frames, res.after)
                 res = scene.execute("Inspect", force_success=True)
                 per.observe_step(res.key_frames, res.after)
-                inspected.append(float(clf.prob(per._pooled)))
+                inspected.append(float(clf.prob(per.pooled_features)))
     print("P(blemished) facing the camera:", np.round(probs[True], 2),
           "facing away:", np.round(probs[False], 2), "after inspection:",
           np.round(inspected, 2))

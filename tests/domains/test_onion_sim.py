@@ -11,7 +11,7 @@ import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory, load_trajectories
 from rimeo_ppl.domains.onion_sorting import perception as P
-from rimeo_ppl.domains.onion_sorting import sim
+from rimeo_ppl.domains.onion_sorting import primitives, sim
 from rimeo_ppl.domains.onion_sorting.mdp import ACTIONS, SUCCESS, expert_policy, factored, mdp
 from rimeo_ppl.mdp import MDPValidationError
 
@@ -91,7 +91,7 @@ def test_grasp_tolerance_gives_the_mdp_success_probability(scene):
 
 
 def test_failed_primitives_leave_the_state_unchanged(scene, monkeypatch):
-    monkeypatch.setattr(scene, "_fails", lambda force_success: not force_success)
+    monkeypatch.setattr(primitives, "_fails", lambda scene, force_success: not force_success)
     for state, action in [(("home", "unknown", "home"), "Inspect"),
                           (("eye", "bad", "eye"), "PlaceInBin"),
                           (("eye", "good", "eye"), "PlaceOnConveyor"),
@@ -102,7 +102,7 @@ def test_failed_primitives_leave_the_state_unchanged(scene, monkeypatch):
         res = scene.execute(action)
         assert not res.success
         assert scene.state() == state, action
-    monkeypatch.setattr(sim, "GRASP_SIGMA", 1.0)  # the hand always misses
+    monkeypatch.setattr(primitives, "GRASP_SIGMA", 1.0)  # the hand always misses
     scene.setup(("conveyor", "unknown", "bin"))
     assert not scene.execute("Pick").success
     assert scene.state() == ("conveyor", "unknown", "bin")
