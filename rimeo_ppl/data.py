@@ -119,31 +119,53 @@ class Trajectory:
 
 @dataclass(frozen=True, eq=False)
 class NoisyTrajectory(Trajectory):
-    """Observed pairs with perception confidence scores ``c`` in ``(0, 1]`` per step."""
+    """Observed pairs with optional perception confidence scores ``c`` in ``(0, 1]``.
 
-    confidence: torch.Tensor = None  # type: ignore[assignment]
+    ``confidence`` is one score per step, or ``None`` when the perception gives none.  A
+    missing score (``None`` for the whole trajectory, or NaN / ``None`` at a step) means
+    "no score": the step is evidence only through the observation model; it adds nothing
+    to O-hat (Eq. 7) and carries no confidence evidence.  Stored as a float64 tensor with
+    NaN where a score is missing (so ``confidence=None`` is all-NaN); JSON files write a
+    missing score as ``null``.
+    """
+
+    confidence: torch.Tensor | None = None
 
     def __post_init__(self):
         super().__post_init__()
-        if self.confidence is None:
-            raise DataValidationError("confidence", "is required for a NoisyTrajectory")
-        c = _numeric_tensor(self.confidence, "confidence").to(DTYPE)
+        c = self.confidence
+        if c is None:
+            c = torch.full((len(self),), float("nan"), dtype=DTYPE)
+        elif isinstance(c, (list, tuple)):  # JSON: null marks a missing score
+            c = [float("nan") if v is None else v for v in c]
+        c = _numeric_tensor(c, "confidence").to(DTYPE)
         if c.dim() != 1 or c.shape[0] != len(self):
             raise DataValidationError("confidence", f"expected {len(self)} scores",
                                       value=tuple(c.shape))
-        bad = ~torch.isfinite(c) | (c <= 0) | (c > 1)
+        bad = ~c.isnan() & (~torch.isfinite(c) | (c <= 0) | (c > 1))
         if bad.any():
             t = int(bad.nonzero()[0, 0])
-            raise DataValidationError("confidence", "must be finite and in (0, 1]", t,
-                                      float(c[t]))
+            raise DataValidationError("confidence", "must be finite and in (0, 1], or NaN for "
+                                      "no score", t, float(c[t]))
         object.__setattr__(self, "confidence", c)
 
+    @property
+    def scored(self) -> torch.Tensor:
+        """``[T]`` bool: the steps that carry a confidence score."""
+        return ~self.confidence.isnan()
+
+    @property
+    def has_confidence(self) -> bool:
+        """Whether any step carries a confidence score."""
+        return bool(self.scored.any())
+
     def __eq__(self, other) -> bool:
-        return super().__eq__(other) and torch.equal(self.confidence, other.confidence)
+        return super().__eq__(other) and torch.equal(self.confidence.nan_to_num(-1.0),
+                                                     other.confidence.nan_to_num(-1.0))
 
     def to_dict(self) -> dict:
         d = super().to_dict()
-        d["confidence"] = self.confidence.tolist()
+        d["confidence"] = [None if v != v else v for v in self.confidence.tolist()]
         return d
 
 

@@ -93,8 +93,7 @@ def test_trajectory_errors():
     _check(e, "actions", substr="numeric")
 
 
-@pytest.mark.parametrize("conf,t,val", [([0.5, float("nan")], 1, float("nan")),
-                                         ([0.0, 0.5], 0, 0.0), ([0.5, 1.5], 1, 1.5),
+@pytest.mark.parametrize("conf,t,val", [([0.0, 0.5], 0, 0.0), ([0.5, 1.5], 1, 1.5),
                                          ([-0.1, 0.5], 0, -0.1),
                                          ([0.5, float("inf")], 1, float("inf"))])
 def test_noisy_confidence_errors(conf, t, val):
@@ -104,9 +103,7 @@ def test_noisy_confidence_errors(conf, t, val):
 
 
 def test_noisy_confidence_shape_errors():
-    with pytest.raises(DataValidationError) as e:
-        NoisyTrajectory([0, 1], [0, 0])
-    _check(e, "confidence", substr="required")
+    # no scores at all is allowed (tests/test_noisy_confidence.py); a wrong count is not
     with pytest.raises(DataValidationError) as e:
         NoisyTrajectory([0, 1], [0, 0], [1.0])
     _check(e, "confidence", value=(1,), substr="expected 2 scores")

@@ -1,0 +1,506 @@
+"""Bring your own problem: converters from gymnasium, seals and imitation.
+
+* :func:`from_gymnasium` reads a discrete environment with a transition table
+  ``env.unwrapped.P[s][a] = [(prob, next_state, reward, terminated), ...]`` (the toy-text
+  environments FrozenLake, CliffWalking, Taxi);
+* :func:`from_seals` reads a seals tabular environment (``TabularModelPOMDP`` /
+  ``TabularModelMDP``: transition, reward and observation matrices, initial
+  distribution, horizon, feature matrix);
+* :func:`to_imitation` / :func:`from_imitation` convert trajectories to and from
+  ``imitation.data.types.Trajectory``.
+
+Both MDP converters return a :class:`TabularProblem`: the :class:`~rimeo_ppl.mdp.TabularMDP`
+(reward features ``phi`` and binary observation features ``psi``), the environment's
+expected reward ``r(s, a)``, its expert (an optimal policy under that reward) and a
+simulated noisy perception (Eq. 6 on ``psi``, :meth:`TabularProblem.simulate`).  A
+problem has the interface of the paper's domain modules, so the experiment runner takes it
+as ``ExperimentSpec(domain=problem, ...)``.
+
+Features (the choices; all documented per argument):
+
+* reward features ``phi``: ``"state"`` (one-hot of the state, the tabular IRL default),
+  ``"state_action"`` (one-hot of the pair), ``"reward"`` (the single feature ``r(s, a)``,
+  true weight 1), seals' ``"features"`` (its ``feature_matrix``), or an ``[S, A, K]`` array;
+* observation features ``psi`` (binary, Section 4): ``"binary"`` (the bits of the state
+  index, then a one-hot of the action: every pair has its own vector, and a flipped bit is
+  a perceived neighbouring index), ``"onehot"`` (one-hot state, then one-hot action), or
+  an ``[S, A, M]`` binary array.  seals' observation matrices are used when they are
+  binary (one-hot CliffWorld); real-valued ones (CliffWorld ``XY``, Random) have no
+  binary reading and are refused with a message naming the alternatives.
+
+Terminal transitions (``terminated=True`` in ``P``) lead into absorbing states in the
+discounted MDP (``terminal="absorb"``: every action of a state entered by a terminal
+transition stays there with reward 0), or are ignored (``terminal="ignore"``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from .data import DataValidationError, NoisyTrajectory, Trajectory, validate_trajectories
+from .extras import require
+from .mdp import DTYPE, MDPValidationError, TabularMDP
+
+__all__ = [
+    "TabularProblem",
+    "binary_codes",
+    "from_gymnasium",
+    "from_imitation",
+    "from_seals",
+    "to_imitation",
+]
+
+#: Action names of the toy-text environments, by class name.
+ACTION_NAMES = {
+    "FrozenLakeEnv": ("Left", "Down", "Right", "Up"),
+    "CliffWalkingEnv": ("Up", "Right", "Down", "Left"),
+    "TaxiEnv": ("South", "North", "East", "West", "Pickup", "Dropoff"),
+}
+
+
+def binary_codes(n: int) -> torch.Tensor:
+    """``[n, ceil(log2 n)]`` (at least one column): the bits of ``0 .. n-1``, lowest first."""
+    bits = max(1, math.ceil(math.log2(n))) if n > 1 else 1
+    idx = torch.arange(n)
+    return ((idx[:, None] >> torch.arange(bits)) & 1).to(DTYPE)
+
+
+class TabularProblem:
+    """A converted environment: the MDP, its reward, its expert and a simulated perception.
+
+    Methods mirror a domain module (``mdp()``, ``expert_policy()``,
+    ``true_reliability(noise)``, ``simulate(...)``, ``true_theta()``), so that
+    :class:`rimeo_ppl.experiments.ExperimentSpec` accepts a problem as its ``domain``.
+
+    Args:
+        name: a label (used in experiment outputs).
+        mdp: the :class:`TabularMDP` (with observation features).
+        reward: ``[S, A]`` expected environment reward ``r(s, a)``.
+        theta: true weights of ``mdp``'s reward features when ``r = phi @ theta`` exactly
+            (e.g. ``reward_features="reward"``), else ``None``.
+        noisy_features: names of the observation features that a float ``noise`` perturbs
+            in :meth:`true_reliability` (default: all).
+    """
+
+    def __init__(self, name: str, mdp: TabularMDP, reward: torch.Tensor,
+                 theta: torch.Tensor | None = None,
+                 noisy_features: Sequence[str] | None = None):
+        if mdp.obs_features is None:
+            raise MDPValidationError("obs_features", "a problem needs observation features")
+        reward = torch.as_tensor(reward, dtype=DTYPE)
+        if tuple(reward.shape) != (mdp.num_states, mdp.num_actions):
+            raise MDPValidationError("reward", f"expected [{mdp.num_states}, "
+                                     f"{mdp.num_actions}]", value=tuple(reward.shape))
+        self.name = str(name)
+        self._mdp = mdp
+        self.reward = reward
+        self._theta = theta
+        names = list(mdp.obs_feature_names)
+        self.noisy_features = tuple(names if noisy_features is None else noisy_features)
+        unknown = [f for f in self.noisy_features if f not in names]
+        if unknown:
+            raise MDPValidationError("noisy_features", f"unknown features (known: {names})",
+                                     value=unknown)
+        self._expert: torch.Tensor | None = None
+
+    def __repr__(self) -> str:
+        m = self._mdp
+        return (f"TabularProblem({self.name!r}: S={m.num_states}, A={m.num_actions}, "
+                f"K={m.num_reward_features}, M={m.num_obs_features}, "
+                f"horizon={m.horizon}, discount={m.discount})")
+
+    def __reduce__(self):  # picklable for the runner's worker processes
+        return (TabularProblem, (self.name, self._mdp, self.reward, self._theta,
+                                 self.noisy_features))
+
+    def mdp(self) -> TabularMDP:
+        return self._mdp
+
+    def true_theta(self) -> torch.Tensor | None:
+        return self._theta
+
+    def reward_mdp(self) -> TabularMDP:
+        """The same dynamics with the single reward feature ``r(s, a)`` (weight 1)."""
+        m = self._mdp
+        return TabularMDP(m.transitions, self.reward[..., None], m.initial, m.discount,
+                          m.horizon, allowed=m.allowed, state_names=m.state_names,
+                          action_names=m.action_names, reward_feature_names=["reward"])
+
+    def expert_policy(self) -> torch.Tensor:
+        """A deterministic optimal policy under the environment's reward (cached)."""
+        if self._expert is None:
+            from .planning import optimal_policy
+
+            self._expert = optimal_policy(self.reward_mdp(), torch.ones(1, dtype=DTYPE))
+        return self._expert
+
+    def true_reliability(self, noise: float | Mapping[str, float] = 0.2) -> torch.Tensor:
+        """``[M]`` ``P(psi_j) = 1 - flip probability``: a float puts that flip probability on
+        :attr:`noisy_features`; a dict ``{feature: flip probability}`` sets features by
+        name (others perceived perfectly)."""
+        names = list(self._mdp.obs_feature_names)
+        items = dict(noise) if isinstance(noise, Mapping) else {
+            f: float(noise) for f in self.noisy_features}
+        flips = torch.zeros(len(names), dtype=DTYPE)
+        for f, q in items.items():
+            if f not in names:
+                raise MDPValidationError("noise", f"unknown observation feature (known: "
+                                         f"{names})", value=f)
+            if not 0.0 <= float(q) <= 1.0:
+                raise MDPValidationError("noise", "flip probability must lie in [0, 1]", f,
+                                         float(q))
+            flips[names.index(f)] = float(q)
+        return 1.0 - flips
+
+    def simulate(self, num_trajectories: int, length: int,
+                 noise: float | Mapping[str, float] = 0.2,
+                 generator: torch.Generator | None = None,
+                 policy: torch.Tensor | None = None
+                 ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
+        """Simulated demonstrations ``(noisy, truth)``: the expert (or ``policy``) rolled out
+        from the initial distribution, each pair perceived through the Eq. 6 observation
+        model with :meth:`true_reliability` ``(noise)``; the confidence is the Eq. 6
+        kernel value (:func:`rimeo_ppl.domains.common.sample_observations`)."""
+        from .domains.common import sample_observations
+
+        m = self._mdp
+        pol = self.expert_policy() if policy is None else torch.as_tensor(policy, dtype=DTYPE)
+        truth = m.rollout(pol, num_trajectories, length, generator=generator)
+        noisy = sample_observations(m, truth, self.true_reliability(noise),
+                                    generator=generator)
+        return noisy, truth
+
+
+# ---------------------------------------------------------------------- features
+def _reward_features(kind, reward: torch.Tensor, state_features: torch.Tensor | None
+                     ) -> tuple[torch.Tensor, list[str] | None, torch.Tensor | None]:
+    """``(phi [S, A, K], names, theta or None)`` for a reward-feature choice."""
+    S, A = reward.shape
+    if isinstance(kind, str):
+        if kind == "state":
+            return (torch.eye(S, dtype=DTYPE)[:, None, :].expand(S, A, S).clone(),
+                    [f"state={s}" for s in range(S)], None)
+        if kind == "state_action":
+            return (torch.eye(S * A, dtype=DTYPE).reshape(S, A, S * A),
+                    [f"pair={s},{a}" for s in range(S) for a in range(A)],
+                    reward.reshape(-1).clone())
+        if kind == "reward":
+            return reward[..., None].clone(), ["reward"], torch.ones(1, dtype=DTYPE)
+        if kind == "features" and state_features is not None:
+            F = state_features.shape[1]
+            return (state_features[:, None, :].expand(S, A, F).clone(),
+                    [f"feature{j}" for j in range(F)], None)
+        raise MDPValidationError("reward_features", "expected 'state', 'state_action', "
+                                 "'reward'" + (", 'features'" if state_features is not None
+                                               else "") + " or an [S, A, K] array",
+                                 value=kind)
+    phi = torch.as_tensor(np.asarray(kind), dtype=DTYPE)
+    if phi.dim() != 3 or tuple(phi.shape[:2]) != (S, A):
+        raise MDPValidationError("reward_features", f"expected [{S}, {A}, K]",
+                                 value=tuple(phi.shape))
+    return phi, None, None
+
+
+def _obs_features(kind, S: int, A: int, action_names: Sequence[str],
+                  state_obs: torch.Tensor | None = None, state_obs_field: str = ""
+                  ) -> tuple[torch.Tensor, list[str]]:
+    """``(psi [S, A, M], names)``: a state part (binary code, one-hot, or a binary state
+    observation matrix) followed by a one-hot of the action."""
+    if not isinstance(kind, str):
+        psi = torch.as_tensor(np.asarray(kind), dtype=DTYPE)
+        if psi.dim() != 3 or tuple(psi.shape[:2]) != (S, A):
+            raise MDPValidationError("obs_features", f"expected [{S}, {A}, M]",
+                                     value=tuple(psi.shape))
+        return psi, [f"psi{j}" for j in range(psi.shape[2])]
+    if kind == "binary":
+        part = binary_codes(S)
+        names = [f"state_bit{j}" for j in range(part.shape[1])]
+    elif kind == "onehot":
+        part, names = torch.eye(S, dtype=DTYPE), [f"state={s}" for s in range(S)]
+    elif kind == "auto" and state_obs is not None:
+        part = state_obs.to(DTYPE)
+        nonbin = (part != 0) & (part != 1)
+        if nonbin.any():
+            s, j = (int(i) for i in nonbin.nonzero()[0])
+            raise MDPValidationError(
+                state_obs_field, "real-valued observations have no binary reading as "
+                "observation features psi (Section 4); pass obs_features='binary' (the bits "
+                "of the state index), 'onehot', or an [S, A, M] binary array", (s, j),
+                float(part[s, j]))
+        names = [f"obs{j}" for j in range(part.shape[1])]
+    elif kind == "auto":
+        return _obs_features("binary", S, A, action_names)
+    else:
+        raise MDPValidationError("obs_features", "expected 'binary', 'onehot'"
+                                 + (", 'auto'" if state_obs is not None else "")
+                                 + " or an [S, A, M] binary array", value=kind)
+    M = part.shape[1]
+    psi = torch.cat([part[:, None, :].expand(S, A, M),
+                     torch.eye(A, dtype=DTYPE)[None, :, :].expand(S, A, A)], -1)
+    return psi, names + [f"action={a}" for a in action_names]
+
+
+def _initial(initial, default, S: int, absorbing: torch.Tensor | None = None) -> torch.Tensor:
+    if initial is None:
+        if default is None:
+            raise MDPValidationError("initial", "the environment has no initial state "
+                                     "distribution; pass initial= ('uniform' or [S])")
+        return torch.as_tensor(np.asarray(default, dtype=np.float64), dtype=DTYPE)
+    if isinstance(initial, str):
+        if initial != "uniform":
+            raise MDPValidationError("initial", "expected 'uniform' or an [S] array",
+                                     value=initial)
+        keep = torch.ones(S, dtype=torch.bool) if absorbing is None else ~absorbing
+        return keep.to(DTYPE) / keep.sum()
+    return torch.as_tensor(np.asarray(initial, dtype=np.float64), dtype=DTYPE)
+
+
+# ---------------------------------------------------------------------- gymnasium
+def from_gymnasium(env, *, discount: float = 0.95, horizon: int | None = None,
+                   reward_features="state", obs_features="binary",
+                   terminal: str = "absorb", initial=None,
+                   noisy_features: Sequence[str] | None = None,
+                   name: str | None = None) -> TabularProblem:
+    """A :class:`TabularProblem` from a discrete gymnasium environment with ``unwrapped.P``.
+
+    Args:
+        env: e.g. ``gym.make("FrozenLake-v1", map_name="8x8")``, ``"CliffWalking-v1"`` (or
+            ``-v0``), ``"Taxi-v3"``.  Wrappers are looked through (``env.unwrapped``).
+        discount, horizon: the MDP's (the environment has none; ``horizon=None`` is the
+            discounted infinite horizon).
+        reward_features, obs_features: see the module docstring.
+        terminal: ``"absorb"`` (states entered by a terminal transition become absorbing,
+            reward 0) or ``"ignore"``.
+        initial: ``None`` (the environment's ``initial_state_distrib``), ``"uniform"``
+            (over the non-absorbing states) or an ``[S]`` array.
+        noisy_features: observation features a float noise perturbs (default: all).
+        name: a label (default: the environment's id).
+    """
+    base = getattr(env, "unwrapped", env)
+    table = getattr(base, "P", None)
+    if not isinstance(table, Mapping) and not isinstance(table, Sequence):
+        raise MDPValidationError("env", "expected a discrete environment with a transition "
+                                 "table unwrapped.P[s][a] (FrozenLake, CliffWalking, Taxi)",
+                                 value=type(base).__name__)
+    S = int(base.observation_space.n)
+    A = int(base.action_space.n)
+    if terminal not in ("absorb", "ignore"):
+        raise MDPValidationError("terminal", "expected 'absorb' or 'ignore'", value=terminal)
+    rows = [(s, a, float(p), int(s2), float(r), bool(done))
+            for s in range(S) for a in range(A) for p, s2, r, done, *_ in table[s][a]]
+    if not rows:
+        raise MDPValidationError("env", "empty transition table")
+    arr = np.array([(s, a, p, s2, r, d) for s, a, p, s2, r, d in rows], dtype=np.float64)
+    s_i, a_i, s2_i = (torch.as_tensor(arr[:, k], dtype=torch.long) for k in (0, 1, 3))
+    prob = torch.as_tensor(arr[:, 2], dtype=DTYPE)
+    T = torch.zeros(S, A, S, dtype=DTYPE)
+    T.index_put_((s_i, a_i, s2_i), prob, accumulate=True)
+    reward = torch.zeros(S, A, dtype=DTYPE)
+    reward.index_put_((s_i, a_i), prob * torch.as_tensor(arr[:, 4], dtype=DTYPE),
+                      accumulate=True)
+    absorbing = torch.zeros(S, dtype=torch.bool)
+    if terminal == "absorb":
+        absorbing[s2_i[torch.as_tensor(arr[:, 5] > 0)]] = True
+        idx = absorbing.nonzero().squeeze(1)
+        T[idx] = 0.0
+        T[idx[:, None], torch.arange(A)[None, :], idx[:, None]] = 1.0  # self-loops
+        reward[absorbing] = 0.0
+    p0 = _initial(initial, getattr(base, "initial_state_distrib", None), S, absorbing)
+    cls = type(base).__name__
+    actions = list(ACTION_NAMES.get(cls, [f"a{a}" for a in range(A)]))[:A]
+    if len(actions) < A:
+        actions = [f"a{a}" for a in range(A)]
+    phi, phi_names, theta = _reward_features(reward_features, reward, None)
+    psi, psi_names = _obs_features(obs_features, S, A, actions)
+    mdp = TabularMDP(T, phi, p0, discount, horizon, obs_features=psi,
+                     state_names=_state_names(base, S), action_names=actions,
+                     reward_feature_names=phi_names, obs_feature_names=psi_names)
+    spec = getattr(env, "spec", None)
+    label = name or (spec.id if spec is not None and getattr(spec, "id", None) else cls)
+    return TabularProblem(label, mdp, reward, theta, noisy_features)
+
+
+def _state_names(base, S: int) -> list[str]:
+    """Grid cells ``"r,c:X"`` for environments with a ``desc`` map (FrozenLake)."""
+    desc = getattr(base, "desc", None)
+    grid = None if desc is None else np.asarray(desc)
+    if grid is None or grid.ndim != 2 or grid.size != S:
+        return [f"s{s}" for s in range(S)]
+    cells = [c.decode() if isinstance(c, bytes) else str(c) for c in grid.flat]
+    ncol = grid.shape[1]
+    return [f"{s // ncol},{s % ncol}:{cells[s]}" for s in range(S)]
+
+
+# ---------------------------------------------------------------------- seals
+def from_seals(env_or_pomdp, *, discount: float | None = None, reward_features="features",
+               obs_features="auto", initial=None,
+               noisy_features: Sequence[str] | None = None,
+               name: str | None = None) -> TabularProblem:
+    """A :class:`TabularProblem` from a seals tabular environment.
+
+    Reads ``transition_matrix`` ``[S, A, S]``, ``reward_matrix`` (``[S]``: the reward of
+    the current state; ``[S, A]``; or ``[S, A, S]``, averaged over the next state),
+    ``initial_state_dist``, ``horizon`` (else the ``max_episode_steps`` of the
+    environment's spec; neither: infinite) and ``feature_matrix``.
+
+    Args:
+        env_or_pomdp: a ``seals.base_envs.TabularModelPOMDP`` / ``TabularModelMDP``, or an
+            environment wrapping one (``gym.make("seals/CliffWorld7x4-v0")``).
+        discount: default 1 for a finite horizon; an infinite horizon needs one below 1.
+        reward_features: ``"features"`` (seals' ``feature_matrix``, one-hot states by
+            default), ``"state"``, ``"state_action"``, ``"reward"`` or an array.
+        obs_features: ``"auto"`` (a binary ``observation_matrix`` as the state part, else
+            the binary code of the state; a real-valued one is refused), ``"binary"``,
+            ``"onehot"`` or an ``[S, A, M]`` binary array.
+        initial: ``None`` (``initial_state_dist``), ``"uniform"`` or ``[S]``.
+    """
+    base = getattr(env_or_pomdp, "unwrapped", env_or_pomdp)
+    missing = [k for k in ("transition_matrix", "reward_matrix", "initial_state_dist")
+               if not hasattr(base, k)]
+    if missing:
+        raise MDPValidationError("env_or_pomdp", f"not a seals tabular model (no "
+                                 f"{', '.join(missing)})", value=type(base).__name__)
+    T = torch.as_tensor(np.asarray(base.transition_matrix, dtype=np.float64))
+    S, A, _ = T.shape
+    R = torch.as_tensor(np.asarray(base.reward_matrix, dtype=np.float64))
+    if R.dim() == 1:
+        reward = R[:, None].expand(S, A).clone()
+    elif R.dim() == 2:
+        reward = R.clone()
+    elif R.dim() == 3:
+        reward = (T * R).sum(-1)
+    else:
+        raise MDPValidationError("reward_matrix", "expected 1 to 3 dimensions",
+                                 value=tuple(R.shape))
+    horizon = getattr(base, "horizon", None)
+    spec = getattr(env_or_pomdp, "spec", None)
+    if horizon is None and spec is not None:  # gym.make's TimeLimit
+        horizon = getattr(spec, "max_episode_steps", None)
+    if discount is None:
+        if horizon is None:
+            raise MDPValidationError("discount", "an infinite-horizon environment needs a "
+                                     "discount below 1")
+        discount = 1.0
+    feats = getattr(base, "feature_matrix", None)
+    feats = None if feats is None else torch.as_tensor(np.asarray(feats, dtype=np.float64))
+    phi, phi_names, theta = _reward_features(reward_features, reward, feats)
+    obs = getattr(base, "observation_matrix", None)
+    obs = None if obs is None else torch.as_tensor(np.asarray(obs, dtype=np.float64))
+    actions = [f"a{a}" for a in range(A)]
+    psi, psi_names = _obs_features(obs_features, S, A, actions, obs,
+                                   f"{type(base).__name__}.observation_matrix")
+    p0 = _initial(initial, base.initial_state_dist, S)
+    mdp = TabularMDP(T, phi, p0, discount, horizon, obs_features=psi, action_names=actions,
+                     reward_feature_names=phi_names, obs_feature_names=psi_names)
+    label = name or (spec.id if spec is not None and getattr(spec, "id", None)
+                     else type(base).__name__)
+    return TabularProblem(label, mdp, reward, theta, noisy_features)
+
+
+# ---------------------------------------------------------------------- imitation
+def _imitation_types():
+    return require("imitation.data.types", "peers", "Converting trajectories for imitation")
+
+
+def to_imitation(trajectories: Sequence[Trajectory], *,
+                 final_states: Sequence[int] | None = None, terminal: bool = True,
+                 reward: torch.Tensor | None = None) -> list[Any]:
+    """``imitation.data.types.Trajectory`` objects (``TrajectoryWithRew`` with ``reward``).
+
+    imitation stores ``T + 1`` observations for ``T`` actions.  With ``final_states`` (the
+    state after each trajectory's last action) every pair is kept; without it the last
+    state becomes the final observation and its action is dropped (a trajectory then needs
+    two steps).  Observations are state indices; a NoisyTrajectory's scores go to
+    ``infos[t]["confidence"]`` (missing scores are left out).  ``reward`` ``[S, A]`` gives
+    ``rews[t] = reward[s_t, a_t]``.
+    """
+    types = _imitation_types()
+    if isinstance(trajectories, Trajectory):
+        raise DataValidationError("trajectories", "expected a list of trajectories, got one "
+                                  "trajectory")
+    if final_states is not None and len(final_states) != len(trajectories):
+        raise DataValidationError("final_states", f"expected {len(trajectories)} states",
+                                  value=len(final_states))
+    out = []
+    for n, tr in enumerate(trajectories):
+        if not isinstance(tr, Trajectory):
+            raise DataValidationError("trajectories", "expected a Trajectory", n,
+                                      f"{type(tr).__module__}.{type(tr).__name__}")
+        s, a = tr.states.numpy(), tr.actions.numpy()
+        if final_states is not None:
+            obs, acts, steps = np.append(s, int(final_states[n])), a, len(a)
+        elif len(tr) >= 2:
+            obs, acts, steps = s, a[:-1], len(a) - 1
+        else:
+            raise DataValidationError(f"trajectories[{n}]", "a one-step trajectory needs "
+                                      "final_states (imitation stores T + 1 observations)")
+        infos = None
+        if isinstance(tr, NoisyTrajectory) and tr.has_confidence:
+            c = tr.confidence[:steps].tolist()
+            infos = np.array([{} if v != v else {"confidence": v} for v in c], dtype=object)
+        kwargs = dict(obs=obs.astype(np.int64), acts=acts.astype(np.int64), infos=infos,
+                      terminal=bool(terminal))
+        if reward is not None:
+            r = torch.as_tensor(reward, dtype=DTYPE)[tr.states[:steps], tr.actions[:steps]]
+            out.append(types.TrajectoryWithRew(rews=r.numpy().astype(np.float32), **kwargs))
+        else:
+            out.append(types.Trajectory(**kwargs))
+    return out
+
+
+def from_imitation(trajectories: Sequence[Any], *, observed: bool = True,
+                   state_of: Callable[[np.ndarray], int] | None = None,
+                   mdp: TabularMDP | None = None) -> list[Trajectory]:
+    """Trajectories from ``imitation.data.types.Trajectory`` objects.
+
+    The ``T + 1`` observations give the ``T`` states ``obs[:-1]`` (the final observation
+    has no action).  Observations must be state indices, one-hot rows, or ``state_of(obs)``
+    maps one observation to a state index.  With ``observed`` (default) the result is
+    NoisyTrajectory objects: demonstrations as perceived, with the scores of
+    ``infos[t]["confidence"]`` where present and no score elsewhere (see
+    :class:`~rimeo_ppl.data.NoisyTrajectory`); ``observed=False`` gives ground-truth
+    Trajectory objects.  With ``mdp`` the result is validated against it.
+    """
+    out: list[Trajectory] = []
+    for n, tr in enumerate(trajectories):
+        try:
+            obs, acts = np.asarray(tr.obs), np.asarray(tr.acts)
+        except AttributeError:
+            raise DataValidationError("trajectories", "expected an imitation Trajectory "
+                                      "(with obs and acts)", n, type(tr).__name__) from None
+        if len(obs) != len(acts) + 1:
+            raise DataValidationError(f"trajectories[{n}]", "expected len(obs) == "
+                                      "len(acts) + 1", value=(len(obs), len(acts)))
+        states = _states_from_obs(obs[:-1], state_of, n)
+        if acts.ndim != 1:
+            raise DataValidationError(f"trajectories[{n}].acts", "expected discrete actions "
+                                      "(a 1-D array of indices)", value=acts.shape)
+        if not observed:
+            out.append(Trajectory(states, acts))
+            continue
+        infos = getattr(tr, "infos", None)
+        conf = None
+        if infos is not None:
+            vals = [d.get("confidence") if isinstance(d, Mapping) else None for d in infos]
+            if any(v is not None for v in vals):
+                conf = vals
+        out.append(NoisyTrajectory(states, acts, conf))
+    if mdp is not None:
+        validate_trajectories(mdp, out, allow_disallowed=observed)
+    return out
+
+
+def _states_from_obs(obs: np.ndarray, state_of, n: int) -> np.ndarray:
+    if state_of is not None:
+        return np.array([int(state_of(o)) for o in obs], dtype=np.int64)
+    if obs.ndim == 1:
+        return obs
+    if obs.ndim == 2 and np.isin(obs, (0, 1)).all() and (obs.sum(1) == 1).all():
+        return obs.argmax(1)
+    raise DataValidationError(f"trajectories[{n}].obs", "observations are neither state "
+                              "indices nor one-hot rows; pass state_of=", value=obs.shape)
