@@ -1,4 +1,5 @@
-"""The ``rimeo`` command line: ``rimeo demo``, ``rimeo experiment NAME ...``, ``rimeo report``."""
+"""The ``rimeo`` command line: ``rimeo demo``, ``rimeo experiment NAME ...``, ``rimeo plot
+RESULTS_DIR``, ``rimeo report``."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import time
 
 import torch
 
-__all__ = ["main", "planning_demo"]
+__all__ = ["build_parser", "main", "planning_demo"]
 
 
 def planning_demo(seed: int = 0) -> dict:
@@ -64,30 +65,50 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from .experiments.report import write_report
+    from .experiments.report import ReportError, write_report
 
-    print(f"wrote {write_report(args.runs_dir, args.out)}")
+    try:
+        path = write_report(args.runs_dir, args.out)
+    except ReportError as exc:
+        args.parser.exit(1, f"rimeo report: error: {exc}\n")
+    print(f"wrote {path}")
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="rimeo", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("demo", help="run the main job on built-in defaults")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--jobs", type=int, default=2)
-    p.set_defaults(func=_cmd_demo)
-    try:
-        from .experiments.cli import add_experiment_parser
-    except ImportError:
-        add_experiment_parser = None
-    if add_experiment_parser is not None:
-        add_experiment_parser(sub)
-    p = sub.add_parser("report", help="write docs/results.md from experiment result files")
-    p.add_argument("--runs-dir", default="runs")
-    p.add_argument("--out", default="docs/results.md")
-    p.set_defaults(func=_cmd_report)
-    args = parser.parse_args(argv)
+    parser.add_argument("--version", action="version", version=f"rimeo_ppl {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("demo", help="run the main job on built-in defaults",
+                       description="onion-sim (Fig. 3 left) at a size that finishes in "
+                                   "about a minute")
+    from .experiments.cli import positive_int
+
+    p.add_argument("--out", default="runs/demo", metavar="DIR",
+                   help="output folder (default: runs/demo)")
+    p.add_argument("--jobs", type=positive_int, default=2,
+                   help="worker processes (default: 2)")
+    p.set_defaults(func=_cmd_demo, parser=p)
+    from .experiments.cli import add_experiment_parser, add_plot_parser
+
+    add_experiment_parser(sub)
+    add_plot_parser(sub)
+    p = sub.add_parser("report", help="write docs/results.md from experiment result files",
+                       description="Tables and figures of every results.json found under "
+                                   "--runs-dir, beside the paper's numbers.")
+    p.add_argument("--runs-dir", default="runs", metavar="DIR",
+                   help="searched at any depth for results.json (default: runs)")
+    p.add_argument("--out", default="docs/results.md", metavar="FILE",
+                   help="the markdown report; figures go to figures/ beside it "
+                        "(default: docs/results.md)")
+    p.set_defaults(func=_cmd_report, parser=p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 
 

@@ -4,18 +4,38 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from .runner import ExperimentSpec, format_summary, plot_results, run_experiment, summarize
+from .runner import (
+    ExperimentSpec,
+    RunResult,
+    format_summary,
+    plot_results,
+    run_experiment,
+    run_one,
+    summarize,
+    write_results,
+)
 
 __all__ = [
     "EXPERIMENTS",
     "ExperimentSpec",
+    "RunResult",
     "experiment",
     "format_summary",
+    "plot_dir",
     "plot_results",
     "run_demo",
     "run_experiment",
+    "run_one",
     "summarize",
+    "write_results",
 ]
+
+
+def plot_dir(results_dir, dest=None):
+    """Redraw every figure of a results folder (:func:`.plots.plot_dir`)."""
+    from .plots import plot_dir as _plot_dir
+
+    return _plot_dir(results_dir, dest)
 
 #: The paper's settings.  onion-sim is Fig. 3 (left): 50 runs, 20 sessions of 2
 #: trajectories of length 3, noise 0.3 on BlemishedOnion, OnionToBin, OnionToTable.
@@ -67,5 +87,6 @@ def run_demo(out: str = "runs/demo", jobs: int = 2) -> int:
           f"full size: `rimeo experiment onion-sim`")
     results = run_experiment(spec, out, jobs=jobs)
     print(format_summary(results))
-    print(f"figures: {out}/kl.png, {out}/lba.png; table: {out}/results.json")
+    print(f"figures: {out}/lba.png, {out}/kl.png, {out}/reliability.png; tables: "
+          f"{out}/results.csv (tidy), {out}/runs.npz (theta, P*, policies)")
     return 0

@@ -1,22 +1,30 @@
 """``docs/results.md``: our numbers beside the paper's, from the experiments' result files.
 
-``rimeo report [--runs-dir runs] [--out docs/results.md]`` reads every
-``RUNS/NAME/results.json`` it finds (onion-sim, patrol-sim, onion-pybullet,
-patrol-pybullet, onion-sorting), copies their figures next to the report and writes one
-markdown file with a table per experiment and a side-by-side comparison with the paper's
-headline figures.  ``make results`` runs the experiments at full size first.
+``rimeo report [--runs-dir runs] [--out docs/results.md]`` finds every ``results.json``
+anywhere under the runs folder (named experiments first, in the paper's order, then any
+other), copies their figures next to the report and writes one markdown file with a
+table per experiment and a side-by-side comparison with the paper's headline figures.
+``make results`` runs the experiments at full size first.
+
+With no result file it writes nothing and raises :class:`ReportError` (the CLI exits
+non-zero); a corrupt file is named in the error.  The report and the figures are written
+atomically.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 
+from ..data import atomic_write
 from .runner import summarize
 
-__all__ = ["PAPER", "write_report"]
+__all__ = ["PAPER", "ReportError", "find_results", "write_report"]
+
+
+class ReportError(ValueError):
+    """No result files, or a result file that cannot be read (named in the message)."""
 
 #: The paper's headline figures (CoRL 2022, Section 6; ``../shared/reference``).
 PAPER = {
@@ -40,9 +48,10 @@ def _fmt(x: float, ci: float | None = None, digits: int = 3) -> str:
     return f"{x:.{digits}f}" + (f" ± {ci:.{digits}f}" if ci is not None else "")
 
 
-def _experiment_section(name: str, results: dict, fig_dir: Path, src: Path) -> list[str]:
+def _experiment_section(name: str, results: dict, fig_dir: Path, src: Path,
+                        label: str | None = None) -> list[str]:
     cfg = results["config"]
-    lines = [f"## {name}", "",
+    lines = [f"## {name}" + (f" (`{label}`)" if label else ""), "",
              f"{cfg['runs']} runs x {cfg['sessions']} sessions x {cfg['trajectories']} "
              f"trajectories of length {cfg['length']}, " + (
                  "data: PyBullet recordings (the simulated perception's own errors)."
@@ -71,17 +80,19 @@ def _experiment_section(name: str, results: dict, fig_dir: Path, src: Path) -> l
             vals = [v for v in rec["breach_success_rate"] if v is not None]
             lines.append(f"| {m} | {_fmt(sum(vals) / len(vals) if vals else float('nan'))} |")
         lines.append("")
-    for fig in ("kl.png", "lba.png"):
+    stem = name if label is None else label.replace("/", "-")
+    for fig in ("lba.png", "kl.png", "reliability.png", "sorting.png", "patrol.png"):
         if (src / fig).exists():
-            dest = fig_dir / f"{name}-{fig}"
-            shutil.copyfile(src / fig, dest)
+            dest = fig_dir / f"{stem}-{fig}"
+            data = (src / fig).read_bytes()
+            atomic_write(dest, lambda fh, data=data: fh.write(data))
             lines.append(f"![{name} {fig[:-4]}](figures/{dest.name})")
     lines.append("")
     return lines
 
 
 def _sorting_section(path: Path) -> list[str]:
-    data = json.loads(path.read_text())
+    data = _read_json(path)
     rows = data.get("rows", data) if isinstance(data, dict) else data
     lines = ["## onion-sorting (Fig. 3 right)", "",
              "Paper: the expert has high precision and low recall; RIMEO's precision is "
@@ -95,25 +106,63 @@ def _sorting_section(path: Path) -> list[str]:
     return lines + [""]
 
 
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ReportError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: "
+                          f"{exc.msg}); rerun its experiment or remove the file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReportError(f"{path}: unreadable ({exc})") from None
+
+
+def find_results(runs_dir: str | Path) -> list[tuple[Path, dict]]:
+    """Every ``results.json`` under ``runs_dir`` (any depth), read and checked:
+    ``[(folder, results)]``, the paper's experiments first (in :data:`ORDER`), then by
+    name and path."""
+    runs_dir = Path(runs_dir)
+    found = []
+    for path in sorted(runs_dir.rglob("results.json")):
+        results = _read_json(path)
+        if not (isinstance(results, dict) and isinstance(results.get("config"), dict)
+                and isinstance(results.get("methods"), dict) and "experiment" in results):
+            raise ReportError(f"{path}: not a result file of `rimeo experiment` (expected "
+                              f"'experiment', 'config' and 'methods')")
+        found.append((path.parent, results))
+
+    def key(item):
+        name = item[1]["experiment"]
+        return (ORDER.index(name) if name in ORDER else len(ORDER), name, str(item[0]))
+
+    return sorted(found, key=key)
+
+
 def write_report(runs_dir: str | Path = "runs", out: str | Path = "docs/results.md") -> Path:
-    """Write the results report from ``runs_dir/NAME/results.json`` files; returns its path."""
+    """Write the results report from every ``results.json`` under ``runs_dir``; returns
+    its path.  Raises :class:`ReportError` (writing nothing) if there is none."""
     runs_dir, out = Path(runs_dir), Path(out)
+    found = find_results(runs_dir)
+    sorting = sorted(runs_dir.rglob("sorting.json"))
+    if not found and not sorting:
+        raise ReportError(f"no result files (results.json) under {runs_dir}/: run "
+                          f"`rimeo experiment NAME --out {runs_dir}/NAME` or `make results` "
+                          f"first; {out} was left unchanged")
     fig_dir = out.parent / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     lines = ["# Results", "",
              "Generated by `rimeo report` from the result files of `rimeo experiment` "
              "(`make results` reruns everything at full size). Means with 95% "
-             "normal-approximation half-widths over runs; final session.", ""]
-    found = 0
-    for name in ORDER:
-        src = runs_dir / name
-        if (src / "results.json").exists():
-            found += 1
-            results = json.loads((src / "results.json").read_text())
-            lines += _experiment_section(name, results, fig_dir, src)
-        if name == "onion-sorting" and (src / "sorting.json").exists():
+             "confidence half-widths (Student t) over runs; final session.", ""]
+    names = [r["experiment"] for _, r in found]
+    for src, results in found:
+        name = results["experiment"]
+        label = (str(src.relative_to(runs_dir)) if names.count(name) > 1 else None)
+        lines += _experiment_section(name, results, fig_dir, src, label)
+        if (src / "sorting.json").exists():
             lines += _sorting_section(src / "sorting.json")
-    if not found:
-        lines += [f"No result files under `{runs_dir}/`: run `make results` first.", ""]
-    out.write_text("\n".join(lines))
+            sorting = [p for p in sorting if p != src / "sorting.json"]
+    for path in sorting:  # a sorting table without its results.json
+        lines += _sorting_section(path)
+    text = "\n".join(lines)
+    atomic_write(out, lambda fh: fh.write(text.encode()))
     return out

@@ -1,15 +1,26 @@
-"""Experiment runner: many independent runs of several methods, in parallel, to JSON + PNG.
+"""Experiment runner: many independent runs of several methods, in parallel, to files + figures.
 
 An experiment is a :class:`ExperimentSpec`: a domain (MDP, expert, true reliabilities and
 a data source) plus session sizes.  Each *run* draws its own data stream (seeded by the
 run index) and feeds the *same* sessions to every method, so methods are compared on
-identical data.  Runs go to ``jobs`` worker processes with a progress bar.
+identical data.  :func:`run_one` is the unit of work (one run, every method: a pure
+function of the spec and the run index); :func:`run_experiment` maps it over the runs,
+in ``jobs`` worker processes, and :func:`write_results` writes what they returned.
 
-Output (``out/``): ``results.json`` with
-``{"experiment", "config", "methods": {METHOD: {"kl", "lba", "seconds", "log_likelihood"}}}``
-(each a list over runs of lists over sessions; ``kl`` is ``null`` for methods that learn
-no observation model), ``kl.png`` and ``lba.png`` (mean and 95% band over runs per
-session), and a summary table printed to the terminal.
+Output (``out/``):
+
+* ``results.csv``: the tidy long table, one row per value, columns ``experiment, method,
+  run, session, metric, value`` (``session`` empty for the evaluations of the final
+  policy; ``method`` ``expert`` for the expert's);
+* ``runs.npz``: per method ``M`` the learned ``M.theta`` ``[runs, sessions, K]``,
+  ``M.reliability`` ``[runs, sessions, M]`` (absent for methods without an observation
+  model) and the final policy ``M.policy`` ``[runs, S, A]``; ``true_reliability``
+  ``[runs, M]`` (the reference ``P(psi)`` of each run), ``expert_policy``, ``true_theta``
+  (if the domain has one), the feature / state / action names and ``config`` (JSON);
+* ``results.json``: ``{"experiment", "config", "methods": {METHOD: {"kl", "lba",
+  "seconds", "log_likelihood"}}}`` (lists over runs of lists over sessions; ``kl`` is
+  ``null`` for methods without an observation model), the evaluations, ``wall_seconds``;
+* the figures of :mod:`.plots` (``rimeo plot out/`` redraws them from the two files above).
 
 Evaluations of the final policy (``ExperimentSpec.evaluate``), after the last session of
 each run: ``"sorting"`` runs the domain's ``evaluate_sorting`` on every method's final
@@ -20,19 +31,27 @@ and ``sorting.csv``); ``"breach"`` runs ``evaluate_breach`` (``methods[M]
 ["breach_success_rate"]``, ``expert["breach_success_rate"]``: lists over runs, and the
 full results under ``"breach"``).  ``evaluate_options`` are passed on (e.g.
 ``{"collections": 1}``), plus ``seed = spec.seed + run``.
+
+Process hygiene: the caller's process is left alone (no thread count, no global random
+state); worker processes (``jobs > 1``) run single-threaded.  Progress and per-run
+diagnostics go to the ``rimeo_ppl.experiments`` logger.
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+import logging
 import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from ..data import atomic_write
@@ -40,13 +59,25 @@ from ..data import atomic_write
 __all__ = [
     "EVALUATIONS",
     "ExperimentSpec",
+    "RunResult",
+    "collect_results",
     "format_summary",
+    "mean_ci",
     "plot_results",
     "run_experiment",
+    "run_one",
     "sorting_table",
     "summarize",
+    "tidy_rows",
+    "write_results",
     "write_sorting_table",
 ]
+
+log = logging.getLogger("rimeo_ppl.experiments")
+
+#: Per-session metrics of every method (``kl`` only for methods with an observation model).
+SESSION_METRICS = ("kl", "lba", "seconds", "log_likelihood")
+CSV_COLUMNS = ("experiment", "method", "run", "session", "metric", "value")
 
 
 @dataclass
@@ -55,7 +86,10 @@ class ExperimentSpec:
 
     Attributes:
         name: the experiment key (``onion-sim``, ``patrol-sim``, ...).
-        domain: importable module path of the domain (``rimeo_ppl.domains.onion_sorting``).
+        domain: importable module path of the domain (``rimeo_ppl.domains.onion_sorting``),
+            or an object with the same interface (``mdp()``, ``expert_policy()``,
+            ``true_reliability(noise)``, ``simulate(...)``), e.g. a
+            :class:`rimeo_ppl.interop.TabularProblem`.
         methods: method keys (see :func:`rimeo_ppl.learners.make_learner`).
         runs, sessions, trajectories, length: sizes (trajectories per session, steps each).
         noise: the synthetic perception noise passed to the domain's ``simulate``.
@@ -65,13 +99,15 @@ class ExperimentSpec:
             ``P(psi)`` for KL and the robust oracle is then the domain's
             ``recorded_reliability`` if it has one, else ``true_reliability(noise)``).
         learner_options: keyword arguments for every learner.
+        method_options: ``{method: {option: value}}``, keyword arguments for one method's
+            learner (over ``learner_options``).
         evaluate: ``None``, ``"sorting"`` or ``"breach"``: evaluate each method's final
             policy (and the expert's) in the domain's simulation (module docstring).
         evaluate_options: keyword arguments for the evaluation function.
     """
 
     name: str
-    domain: str
+    domain: Any
     methods: Sequence[str]
     runs: int
     sessions: int
@@ -81,21 +117,60 @@ class ExperimentSpec:
     seed: int = 0
     data: str = "sim"
     learner_options: dict = field(default_factory=dict)
+    method_options: dict = field(default_factory=dict)
     evaluate: str | None = None
     evaluate_options: dict = field(default_factory=dict)
+
+    @property
+    def domain_name(self) -> str:
+        """The domain's module path, or the ``name`` of a domain object."""
+        if isinstance(self.domain, str):
+            return self.domain
+        return str(getattr(self.domain, "name", type(self.domain).__name__))
+
+    def config(self) -> dict:
+        """The spec as plain JSON data (a domain object by its name)."""
+        cfg = {f.name: getattr(self, f.name) for f in fields(self)}
+        cfg["domain"] = self.domain_name
+        cfg["methods"] = list(self.methods)
+        cfg["learner_options"] = _jsonable(self.learner_options)
+        cfg["method_options"] = {m: _jsonable(o) for m, o in self.method_options.items()}
+        cfg["evaluate_options"] = _jsonable(self.evaluate_options)
+        return cfg
+
+
+def _jsonable(d: dict) -> dict:
+    out = {}
+    for k, v in d.items():
+        if torch.is_tensor(v):
+            v = v.tolist()
+        elif isinstance(v, np.ndarray):
+            v = v.tolist()
+        out[k] = v
+    return out
 
 
 #: ``ExperimentSpec.evaluate`` -> (function in the domain's ``sim`` module, result key).
 EVALUATIONS = {"sorting": ("evaluate_sorting", "sorting"),
                "breach": ("evaluate_breach", "breach")}
+_EXPERT = "_expert"
+_EXTRA_KEYS = ("sorting", "breach", "breach_success_rate")
 
 
-def _evaluate(spec: ExperimentSpec, dom, policy, run: int) -> dict:
+def _load_domain(domain):
+    if isinstance(domain, str):
+        import importlib
+
+        return importlib.import_module(domain)
+    return domain
+
+
+def _evaluate(spec: ExperimentSpec, policy: torch.Tensor, run: int) -> dict:
     """Score a final policy with the domain's simulation (``spec.evaluate``)."""
     import importlib
 
     fn_name, key = EVALUATIONS[spec.evaluate]
-    fn = getattr(importlib.import_module(f"{spec.domain}.sim"), fn_name)
+    fn = getattr(importlib.import_module(f"{spec.domain_name}.sim"), fn_name)
     if spec.evaluate == "breach":
         # The learner predicts the patroller by the learned policy's most probable action
         # (lowest index on ties): a soft policy spreads the predicted patrol so widely that
@@ -109,26 +184,37 @@ def _evaluate(spec: ExperimentSpec, dom, policy, run: int) -> dict:
     return out
 
 
-def _load_domain(path: str):
-    import importlib
+def _first_step(policy: torch.Tensor) -> torch.Tensor:
+    """A finite-horizon policy's first step ``[S, A]`` (the learners report that one)."""
+    return policy[0] if policy.dim() == 3 else policy
 
-    return importlib.import_module(path)
+
+@dataclass
+class RunResult:
+    """What one run returns (:func:`run_one`).
+
+    Attributes:
+        run: the run index.
+        metrics: ``{method: {metric: [value per session]}}`` (``kl`` values ``None`` for
+            methods without an observation model).
+        arrays: ``{"M.theta": [sessions, K], "M.reliability": [sessions, M],
+            "M.policy": [S, A], "true_reliability": [M]}`` (numpy).
+        evaluations: ``{method or "_expert": {key: value}}`` for ``spec.evaluate``.
+        seconds: wall time of the run.
+    """
+
+    run: int
+    metrics: dict[str, dict[str, list]]
+    arrays: dict[str, np.ndarray]
+    evaluations: dict[str, dict] = field(default_factory=dict)
+    seconds: float = 0.0
 
 
-def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
-    """One run: draw the data stream, feed every method, score each session."""
-    spec, run = args
-    torch.set_num_threads(1)
-    _warm_up()
-    from ..learners import make_learner
-    from ..metrics import kl_reliability, learned_behavior_accuracy
-
-    dom = _load_domain(spec.domain)
-    mdp = dom.mdp()
-    expert = dom.expert_policy()
+def _data_stream(spec: ExperimentSpec, dom, run: int) -> tuple[list, torch.Tensor]:
+    """The run's sessions and its reference ``P(psi)``."""
     p_true = dom.true_reliability(spec.noise)
-    gen = torch.Generator().manual_seed(10_007 * (spec.seed + run) + 17)
     if spec.data == "sim":
+        gen = torch.Generator().manual_seed(10_007 * (spec.seed + run) + 17)
         stream = [dom.simulate(spec.trajectories, spec.length, spec.noise, gen)[0]
                   for _ in range(spec.sessions)]
     elif spec.data == "recorded":
@@ -139,35 +225,65 @@ def _run_one(args: tuple[ExperimentSpec, int]) -> dict[str, dict[str, list]]:
                                               seed=spec.seed + run)
     else:
         raise ValueError(f"unknown data source {spec.data!r}")
+    return stream, p_true
+
+
+def run_one(spec: ExperimentSpec, run: int) -> RunResult:
+    """One run: draw the data stream, feed every method, score each session."""
+    from ..learners import make_learner
+    from ..metrics import kl_reliability, learned_behavior_accuracy
+
+    t0 = time.perf_counter()
     if spec.evaluate is not None and spec.evaluate not in EVALUATIONS:
         raise ValueError(f"unknown evaluation {spec.evaluate!r}")
-    out: dict[str, dict[str, list]] = {}
+    _warm_up()
+    dom = _load_domain(spec.domain)
+    mdp = dom.mdp()
+    expert = _first_step(dom.expert_policy())
+    stream, p_true = _data_stream(spec, dom, run)
+    metrics: dict[str, dict[str, list]] = {}
+    arrays: dict[str, np.ndarray] = {"true_reliability": p_true.numpy()}
+    evaluations: dict[str, dict] = {}
     for method in spec.methods:
         # Every learner plans over the experiment's trajectory length: recorded data (patrol's
         # in-view segments) can be shorter in some sessions than in later ones, so the
         # horizon is not left to the first session to fix.
-        options = {"horizon": spec.length, **spec.learner_options}
+        options = {"horizon": spec.length, **spec.learner_options,
+                   **spec.method_options.get(method, {})}
         if method == "robust-oracle":  # the oracle baseline is given the true P(psi)
             options["reliability"] = p_true
         learner = make_learner(method, mdp, seed=spec.seed + run, **options)
-        rec: dict[str, list] = {"kl": [], "lba": [], "seconds": [], "log_likelihood": []}
+        rec: dict[str, list] = {k: [] for k in SESSION_METRICS}
+        thetas, rels = [], []
         for data in stream:
             res = learner.session(data)
             rel = res.reliability
             rec["kl"].append(None if rel is None else kl_reliability(p_true, rel))
-            rec["lba"].append(learned_behavior_accuracy(res.policy, expert, mdp))
+            rec["lba"].append(learned_behavior_accuracy(_first_step(res.policy), expert, mdp))
             rec["seconds"].append(res.seconds)
             rec["log_likelihood"].append(res.log_likelihood)
+            thetas.append(res.theta.detach().numpy())
+            if rel is not None:
+                rels.append(rel.detach().numpy())
+            log.debug("%s run %d %s session %d: lba %.4f kl %s (%.3f s)", spec.name, run,
+                      method, res.session, rec["lba"][-1], rec["kl"][-1], res.seconds)
+        final = _first_step(res.policy).detach()
+        arrays[f"{method}.theta"] = np.stack(thetas)
+        if rels:
+            arrays[f"{method}.reliability"] = np.stack(rels)
+        arrays[f"{method}.policy"] = final.numpy()
         if spec.evaluate is not None:
-            rec.update(_evaluate(spec, dom, res.policy, run))
-        out[method] = rec
+            evaluations[method] = _evaluate(spec, final, run)
+        metrics[method] = rec
+        log.info("%s run %d %s: final lba %.4f kl %s, %.2f s", spec.name, run, method,
+                 rec["lba"][-1], _fmt_opt(rec["kl"][-1]), sum(rec["seconds"]))
     if spec.evaluate is not None:
-        out[_EXPERT] = _evaluate(spec, dom, expert, run)
-    return out
+        evaluations[_EXPERT] = _evaluate(spec, expert, run)
+    return RunResult(run, metrics, arrays, evaluations, time.perf_counter() - t0)
 
 
-_EXPERT = "_expert"
-_EXTRA_KEYS = ("sorting", "breach", "breach_success_rate")
+def _fmt_opt(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
 
 
 def _warm_up() -> None:
@@ -176,55 +292,158 @@ def _warm_up() -> None:
     torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
 
 
+def _init_worker() -> None:
+    """Worker processes of the pool (never the caller's): one thread each."""
+    torch.set_num_threads(1)
+
+
+def _run_task(args: tuple[ExperimentSpec, int]) -> RunResult:
+    return run_one(*args)
+
+
 def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,
                    jobs: int = 1, progress: bool = True,
                    plots: bool = True) -> dict[str, Any]:
-    """Run ``spec`` and (if ``out``) write ``results.json``, ``kl.png`` and ``lba.png``."""
+    """Run ``spec`` (``jobs`` worker processes) and, with ``out``, write its files and
+    figures (:func:`write_results`); returns the results dict (``results.json``)."""
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
     tasks = [(spec, r) for r in range(spec.runs)]
-    per_run: list[dict] = []
+    per_run: list[RunResult] = []
+    log.info("%s: %d runs x %d sessions x %d trajectories of length %d, methods %s, "
+             "%d job(s)", spec.name, spec.runs, spec.sessions, spec.trajectories,
+             spec.length, ",".join(spec.methods), jobs)
     bar = tqdm(total=spec.runs, desc=spec.name, unit="run", disable=not progress)
     if jobs > 1 and spec.runs > 1:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ctx.Pool(processes=min(jobs, spec.runs)) as pool:
-            for res in pool.imap(_run_one, tasks):
+        with ctx.Pool(processes=min(jobs, spec.runs), initializer=_init_worker) as pool:
+            for res in pool.imap(_run_task, tasks):
                 per_run.append(res)
                 bar.update(1)
+                log.info("%s: run %d/%d done (%.2f s)", spec.name, len(per_run), spec.runs,
+                         res.seconds)
     else:
         for task in tasks:
-            per_run.append(_run_one(task))
+            per_run.append(_run_task(task))
             bar.update(1)
+            log.info("%s: run %d/%d done (%.2f s)", spec.name, len(per_run), spec.runs,
+                     per_run[-1].seconds)
     bar.close()
-    methods = {m: {k: [r[m][k] for r in per_run] for k in ("kl", "lba", "seconds",
-                                                           "log_likelihood")}
+    results = collect_results(spec, per_run, wall_seconds=time.perf_counter() - t0)
+    if out is not None:
+        write_results(spec, per_run, out, results=results, plots=plots)
+    return results
+
+
+def collect_results(spec: ExperimentSpec, per_run: Sequence[RunResult],
+                    wall_seconds: float | None = None) -> dict[str, Any]:
+    """The nested results dict (``results.json``) of the runs, in run order."""
+    per_run = sorted(per_run, key=lambda r: r.run)
+    methods = {m: {k: [r.metrics[m][k] for r in per_run] for k in SESSION_METRICS}
                for m in spec.methods}
     for m in methods.values():
         if all(v is None for run in m["kl"] for v in run):
             m["kl"] = None
     for m in spec.methods:
         for k in _EXTRA_KEYS:
-            if k in per_run[0][m]:
-                methods[m][k] = [r[m][k] for r in per_run]
-    config = asdict(spec)
-    config["methods"] = list(spec.methods)
-    results = {"experiment": spec.name, "config": config, "methods": methods,
-               "wall_seconds": time.perf_counter() - t0}
-    if spec.evaluate is not None:
-        results["expert"] = {k: [r[_EXPERT][k] for r in per_run]
-                             for k in _EXTRA_KEYS if k in per_run[0][_EXPERT]}
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        _write_json(out / "results.json", results)
-        if spec.evaluate == "sorting":
-            write_sorting_table(results, out)
-        if plots:
-            plot_results(results, out)
+            if per_run and k in per_run[0].evaluations.get(m, {}):
+                methods[m][k] = [r.evaluations[m][k] for r in per_run]
+    results = {"experiment": spec.name, "config": spec.config(), "methods": methods,
+               "wall_seconds": wall_seconds}
+    if spec.evaluate is not None and per_run:
+        results["expert"] = {k: [r.evaluations[_EXPERT][k] for r in per_run]
+                             for k in _EXTRA_KEYS if k in per_run[0].evaluations[_EXPERT]}
     return results
+
+
+# ---------------------------------------------------------------------- files
+def tidy_rows(results: dict) -> list[tuple]:
+    """The long table of a results dict: ``(experiment, method, run, session, metric,
+    value)`` rows; ``session`` is ``None`` for evaluations of the final policy."""
+    name = results["experiment"]
+    rows: list[tuple] = []
+    for m, rec in results["methods"].items():
+        for metric in SESSION_METRICS:
+            runs = rec.get(metric)
+            if runs is None:
+                continue
+            for r, per_session in enumerate(runs):
+                for s, v in enumerate(per_session, start=1):
+                    if v is not None:
+                        rows.append((name, m, r, s, metric, float(v)))
+    evaluated = {m: rec for m, rec in results["methods"].items()}
+    if "expert" in results:
+        evaluated["expert"] = results["expert"]
+    for m, rec in evaluated.items():
+        for r, d in enumerate(rec.get("sorting", [])):
+            for k, v in d.items():
+                rows.append((name, m, r, None, f"sorting_{k}", float(v)))
+        for r, v in enumerate(rec.get("breach_success_rate", [])):
+            if v is not None:
+                rows.append((name, m, r, None, "breach_success_rate", float(v)))
+    return rows
+
+
+def _csv_text(rows: Sequence[tuple]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    for e, m, r, s, metric, v in rows:
+        w.writerow([e, m, r, "" if s is None else s, metric, repr(float(v))])
+    return buf.getvalue()
+
+
+def _names(mdp) -> dict[str, np.ndarray]:
+    return {"obs_feature_names": np.array(mdp.obs_feature_names, dtype=str),
+            "reward_feature_names": np.array(mdp.reward_feature_names, dtype=str),
+            "state_names": np.array(mdp.state_names, dtype=str),
+            "action_names": np.array(mdp.action_names, dtype=str)}
+
+
+def run_arrays(spec: ExperimentSpec, per_run: Sequence[RunResult]) -> dict[str, np.ndarray]:
+    """The ``runs.npz`` arrays: per-run arrays stacked over runs, plus the domain's."""
+    per_run = sorted(per_run, key=lambda r: r.run)
+    keys = sorted({k for r in per_run for k in r.arrays})
+    out = {k: np.stack([r.arrays[k] for r in per_run]) for k in keys
+           if all(k in r.arrays for r in per_run)}
+    dom = _load_domain(spec.domain)
+    mdp = dom.mdp()
+    out["expert_policy"] = _first_step(dom.expert_policy()).numpy()
+    theta = getattr(dom, "true_theta", None)
+    theta = theta() if callable(theta) else None
+    if theta is not None:
+        out["true_theta"] = np.asarray(theta, dtype=np.float64)
+    out.update(_names(mdp))
+    out["runs"] = np.array([r.run for r in per_run], dtype=np.int64)
+    out["config"] = np.array(json.dumps(spec.config()))
+    return out
+
+
+def write_results(spec: ExperimentSpec, per_run: Sequence[RunResult],
+                  out: str | os.PathLike, *, results: dict | None = None,
+                  plots: bool = True) -> list[Path]:
+    """Write ``results.csv``, ``runs.npz``, ``results.json`` (and ``sorting.*`` and the
+    figures) for the runs; each file atomically.  Returns the paths written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = collect_results(spec, per_run) if results is None else results
+    written = [out / "results.csv", out / "runs.npz", out / "results.json"]
+    text = _csv_text(tidy_rows(results))
+    atomic_write(written[0], lambda fh: fh.write(text.encode()))
+    arrays = run_arrays(spec, per_run)
+    atomic_write(written[1], lambda fh: np.savez(fh, **arrays))
+    _write_json(written[2], results)
+    if spec.evaluate == "sorting":
+        written += write_sorting_table(results, out)
+    if plots:
+        from .plots import plot_dir
+
+        written += plot_dir(out)
+    log.info("%s: wrote %s", spec.name, ", ".join(p.name for p in written))
+    return written
 
 
 _SORTING_COLUMNS = ("TP", "FP", "TN", "FN", "precision", "recall")
@@ -265,17 +484,30 @@ def _write_json(path: Path, obj) -> None:
     atomic_write(path, lambda fh: fh.write(text.encode()))
 
 
+# ---------------------------------------------------------------------- summaries
+def mean_ci(values, axis: int = 0, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over ``axis`` and the half-width of its Student-t confidence interval
+    (``level``; 0 for a single run)."""
+    from scipy.stats import t as student_t
+
+    x = np.asarray(values, dtype=np.float64)
+    mean = x.mean(axis)
+    n = x.shape[axis]
+    if n < 2:
+        return mean, np.zeros_like(mean)
+    sem = x.std(axis, ddof=1) / math.sqrt(n)
+    return mean, student_t.ppf(0.5 + level / 2, n - 1) * sem
+
+
 def _mean_band(rows: list[list[float]]) -> tuple[list[float], list[float]]:
-    """Per-session mean and the half-width of a 95% normal-approximation band."""
-    t = torch.tensor(rows, dtype=torch.float64)
-    mean = t.mean(0)
-    n = t.shape[0]
-    half = (1.96 * t.std(0, unbiased=True) / math.sqrt(n)) if n > 1 else torch.zeros_like(mean)
+    """Per-session mean and the half-width of its 95% confidence interval over runs."""
+    mean, half = mean_ci(rows)
     return mean.tolist(), half.tolist()
 
 
 def summarize(results: dict) -> dict[str, dict[str, float]]:
-    """Final-session mean of each metric per method, plus mean seconds per session."""
+    """Final-session mean of each metric per method (with its 95% CI half-width), plus mean
+    seconds per session and per run."""
     table = {}
     for m, rec in results["methods"].items():
         row = {}
@@ -285,7 +517,7 @@ def summarize(results: dict) -> dict[str, dict[str, float]]:
                 continue
             mean, half = _mean_band(rec[k])
             row[k], row[f"{k}_ci"] = mean[-1], half[-1]
-        secs = torch.tensor(rec["seconds"], dtype=torch.float64)
+        secs = np.asarray(rec["seconds"], dtype=np.float64)
         row["seconds_per_session"] = float(secs.mean())
         row["seconds_per_run"] = float(secs.sum(-1).mean())
         table[m] = row
@@ -298,7 +530,8 @@ def format_summary(results: dict) -> str:
     cfg = results["config"]
     breach = any("breach_success_rate" in rec for rec in results["methods"].values())
     lines = [f"{results['experiment']}: {cfg['runs']} runs x {cfg['sessions']} sessions x "
-             f"{cfg['trajectories']} trajectories of length {cfg['length']}",
+             f"{cfg['trajectories']} trajectories of length {cfg['length']} "
+             f"(mean ± 95% CI over runs)",
              f"{'method':<14}{'final KL':>18}{'final LBA':>18}{'s/session':>12}{'s/run':>10}"
              + (f"{'breach':>18}" if breach else "")]
     for m, row in table.items():
@@ -331,41 +564,7 @@ def _rate(rates: list[float] | None) -> str:
 
 
 def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
-    """Write ``kl.png`` and ``lba.png``: per-session mean with a 95% band, one line per method."""
-    # Draw on a Figure with its own Agg canvas: no pyplot, so the caller's backend (e.g. a
-    # notebook's inline backend) is left alone.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    """Write ``kl.png`` and ``lba.png`` from a results dict (see :mod:`.plots`)."""
+    from .plots import plot_sessions, rows_from_tidy
 
-    out = Path(out)
-    written = []
-    for metric, ylabel in (("kl", "KL(P || P*)"), ("lba", "LBA")):
-        fig = Figure(figsize=(5.5, 3.6), dpi=120)
-        FigureCanvasAgg(fig)
-        ax = fig.subplots()
-        drew = False
-        for m, rec in results["methods"].items():
-            if rec.get(metric) is None:
-                continue
-            mean, half = _mean_band(rec[metric])
-            x = list(range(1, len(mean) + 1))
-            lo = [a - b for a, b in zip(mean, half)]
-            hi = [a + b for a, b in zip(mean, half)]
-            ax.plot(x, mean, marker="o", ms=3, label=m)
-            ax.fill_between(x, lo, hi, alpha=0.2)
-            drew = True
-        if metric == "kl" and drew:
-            ax.set_yscale("log")  # RIFOM's KL is an order of magnitude above RIMEO's
-        ax.xaxis.get_major_locator().set_params(integer=True)
-        ax.set_xlabel("session")
-        ax.set_ylabel(ylabel)
-        ax.set_title(f"{results['experiment']}: {ylabel}")
-        ax.grid(alpha=0.3)
-        if drew:
-            ax.legend()
-        fig.tight_layout()
-        path = out / f"{metric}.png"
-        fig.savefig(path)
-        written.append(path)
-    return written
-
+    return plot_sessions(rows_from_tidy(tidy_rows(results)), Path(out))

@@ -1,5 +1,7 @@
 """The results report: tables from result files, figures copied, the paper's numbers."""
 
+import pytest
+
 from rimeo_ppl.cli import main
 from rimeo_ppl.experiments import experiment, run_experiment
 from rimeo_ppl.experiments.report import write_report
@@ -17,10 +19,35 @@ def test_report_from_result_files(tmp_path):
     assert "## patrol-sim" not in text  # only experiments that were run
 
 
-def test_report_without_results(tmp_path, capsys):
-    assert main(["report", "--runs-dir", str(tmp_path / "none"),
-                 "--out", str(tmp_path / "r.md")]) == 0
-    assert "make results" in (tmp_path / "r.md").read_text()
+def test_report_refuses_an_empty_report(tmp_path, capsys):
+    out = tmp_path / "r.md"
+    out.write_text("the old report")
+    with pytest.raises(SystemExit) as e:
+        main(["report", "--runs-dir", str(tmp_path / "none"), "--out", str(out)])
+    assert e.value.code == 1
+    assert "no result files" in capsys.readouterr().err
+    assert out.read_text() == "the old report"  # left unchanged
+
+
+def test_report_finds_results_at_any_depth_and_names_a_corrupt_file(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    spec = experiment("onion-sim", runs=1, sessions=1, methods=("rimeo",))
+    run_experiment(spec, runs / "2024" / "seed-a" / "onion-sim", progress=False)
+    run_experiment(spec, runs / "b" / "onion-sim", progress=False)
+    other = experiment("onion-sim", runs=1, sessions=1, methods=("rifom",))
+    other.name = "my-variant"
+    run_experiment(other, runs / "mine", progress=False)
+    text = write_report(runs, tmp_path / "r.md").read_text()
+    assert text.count("## onion-sim (`") == 2  # two folders: told apart by their paths
+    assert "## my-variant" in text and text.index("## onion-sim") < text.index("## my-var")
+    assert (tmp_path / "figures" / "2024-seed-a-onion-sim-lba.png").exists()
+    (runs / "b" / "onion-sim" / "results.json").write_text('{"experiment": "onion-sim",')
+    out = tmp_path / "r2.md"
+    with pytest.raises(SystemExit) as e:
+        main(["report", "--runs-dir", str(runs), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "b/onion-sim/results.json: not valid JSON" in err
+    assert "Traceback" not in err and not out.exists()
 
 
 def test_report_sorting_table(tmp_path):

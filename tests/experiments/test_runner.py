@@ -72,3 +72,161 @@ def test_every_method_runs_through_the_runner(tmp_path):
     # given the true model: KL 0 up to the metric's clipping of p = 1 to 1 - 1e-6
     assert all(v < 1e-4 for v in res["methods"]["robust-oracle"]["kl"][0])
     assert res["methods"]["mlirl"]["kl"] is None  # learns no observation model
+
+
+# ---------------------------------------------------------------------- result files
+def test_tidy_csv_and_runs_npz_hold_every_value(tmp_path):
+    import csv
+
+    import numpy as np
+
+    spec = experiment("onion-sim", runs=2, sessions=3, methods=("rimeo", "mlirl"))
+    res = run_experiment(spec, tmp_path, progress=False, plots=False)
+    with open(tmp_path / "results.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["experiment", "method", "run", "session", "metric", "value"]
+    got = {(r["method"], int(r["run"]), int(r["session"]), r["metric"]): float(r["value"])
+           for r in rows}
+    expected = {(m, r, s + 1, k): v for m, rec in res["methods"].items()
+                for k in ("kl", "lba", "seconds", "log_likelihood") if rec[k] is not None
+                for r, run in enumerate(rec[k]) for s, v in enumerate(run)}
+    assert got == expected  # exact: repr round-trips floats
+    assert not any(k[0] == "mlirl" and k[3] == "kl" for k in got)  # no observation model
+    z = np.load(tmp_path / "runs.npz")
+    K = z["reward_feature_names"].shape[0]
+    M = z["obs_feature_names"].shape[0]
+    assert z["rimeo.theta"].shape == (2, 3, K) and z["rimeo.reliability"].shape == (2, 3, M)
+    assert z["mlirl.theta"].shape == (2, 3, K) and "mlirl.reliability" not in z.files
+    assert z["rimeo.policy"].shape == (2, 19, 5) and z["true_reliability"].shape == (2, M)
+    assert json.loads(str(z["config"]))["name"] == "onion-sim"
+
+
+def test_runs_npz_matches_a_learner_fed_the_same_sessions(tmp_path):
+    """An independent replay: the run's data stream into a fresh learner gives the stored
+    theta, P* and final policy."""
+    import numpy as np
+    import torch
+
+    import rimeo_ppl.domains.onion_sorting as onion
+    from rimeo_ppl.learners import make_learner
+
+    spec = experiment("onion-sim", runs=2, sessions=2, methods=("rimeo",), seed=5)
+    run_experiment(spec, tmp_path, progress=False, plots=False)
+    z = np.load(tmp_path / "runs.npz")
+    run = 1
+    gen = torch.Generator().manual_seed(10_007 * (spec.seed + run) + 17)
+    learner = make_learner("rimeo", onion.mdp(), seed=spec.seed + run, horizon=spec.length)
+    for i in range(spec.sessions):
+        res = learner.session(onion.simulate(spec.trajectories, spec.length, spec.noise,
+                                             gen)[0])
+        np.testing.assert_array_equal(z["rimeo.theta"][run, i], res.theta.numpy())
+        np.testing.assert_array_equal(z["rimeo.reliability"][run, i], res.reliability.numpy())
+    np.testing.assert_array_equal(z["rimeo.policy"][run], res.policy.numpy())
+
+
+def test_caller_threads_are_left_alone_and_progress_is_logged(caplog):
+    import logging
+
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with caplog.at_level(logging.INFO, logger="rimeo_ppl.experiments"):
+            run_experiment(experiment("onion-sim", runs=2, sessions=1, methods=("rimeo",)),
+                           None, progress=False)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    text = caplog.text
+    assert "onion-sim: run 2/2 done" in text and "final lba" in text
+
+
+def test_run_one_is_the_unit_of_work():
+    from rimeo_ppl.experiments import run_one
+    from rimeo_ppl.experiments.runner import collect_results
+
+    spec = experiment("onion-sim", runs=3, sessions=2, methods=("rimeo",))
+    parts = [run_one(spec, r) for r in (2, 0, 1)]  # any order, e.g. from shards
+    merged = collect_results(spec, parts)
+    whole = run_experiment(spec, None, progress=False)
+    assert merged["methods"]["rimeo"]["lba"] == whole["methods"]["rimeo"]["lba"]
+    assert merged["methods"]["rimeo"]["kl"] == whole["methods"]["rimeo"]["kl"]
+
+
+def test_a_converted_environment_runs_as_a_domain(tmp_path):
+    gym = pytest.importorskip("gymnasium")
+    import numpy as np
+
+    from rimeo_ppl.experiments import ExperimentSpec
+    from rimeo_ppl.interop import from_gymnasium
+
+    prob = from_gymnasium(gym.make("FrozenLake-v1", is_slippery=False), initial="uniform",
+                          noisy_features=["state_bit0", "state_bit1"])
+    spec = ExperimentSpec(name="frozenlake-4x4", domain=prob, methods=("rimeo", "rifom"),
+                          runs=2, sessions=2, trajectories=3, length=6, noise=0.1)
+    res = run_experiment(spec, tmp_path, jobs=2, progress=False)
+    assert res["config"]["domain"] == prob.name
+    assert np.load(tmp_path / "runs.npz")["rimeo.policy"].shape == (2, 16, 4)
+    assert {"lba.png", "kl.png", "reliability.png"} <= {p.name for p in tmp_path.iterdir()}
+
+
+# ---------------------------------------------------------------------- CLI
+def test_cli_version_and_help_show_every_default(capsys):
+    from rimeo_ppl import __version__
+    from rimeo_ppl.cli import build_parser
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and __version__ in capsys.readouterr().out
+    parser = build_parser()
+    subs = next(a for a in parser._actions if a.dest == "command").choices
+    for name, sub in subs.items():
+        for action in sub._actions:
+            if action.dest in ("help", "func", "parser"):
+                continue
+            assert action.help, (name, action.dest)
+            if action.option_strings:  # flags, not positionals
+                assert "default" in action.help, (name, action.dest)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--noise", "1.5"], "flip probability in [0, 0.5]"),
+    (["--noise", "nan"], "flip probability in [0, 0.5]"),
+    (["--noise", "-0.1"], "flip probability in [0, 0.5]"),
+    (["--noise", "x"], "expected a number"),
+    (["--seed", "-1"], "non-negative integer"),
+    (["--runs", "0"], "positive integer"),
+    (["--jobs", "two"], "positive integer"),
+    (["--option", "nope=1"], "not an option of"),
+    (["--option", "irl_l2"], "KEY=VALUE"),
+    (["--option", "confidence_scale=\"abc\""], "expects a float"),
+    (["--option", "mlirl:l2=0.1"], "not among the selected methods"),
+])
+def test_cli_rejects_bad_values_before_running(args, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "onion-sim", *args])
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_learner_options_reach_the_learners(tmp_path):
+    rc = main(["experiment", "onion-sim", "--runs", "1", "--sessions", "1", "--methods",
+               "rimeo,mlirl", "--option", "rimeo:irl_l2=0.2", "--option", "l2=0.3",
+               "--out", str(tmp_path), "--no-progress"])
+    assert rc == 0
+    cfg = json.loads((tmp_path / "results.json").read_text())["config"]
+    assert cfg["method_options"] == {"rimeo": {"irl_l2": 0.2}, "mlirl": {"l2": 0.3}}
+
+
+def test_cli_plot_redraws_from_the_files(tmp_path, capsys):
+    spec = experiment("onion-sim", runs=2, sessions=2, methods=("rimeo", "rifom"))
+    run_experiment(spec, tmp_path / "res", progress=False, plots=False)
+    (tmp_path / "res" / "results.json").unlink()  # the csv and npz suffice
+    assert main(["plot", str(tmp_path / "res"), "--out", str(tmp_path / "figs")]) == 0
+    assert {p.name for p in (tmp_path / "figs").iterdir()} == {"lba.png", "kl.png",
+                                                               "reliability.png"}
+    (tmp_path / "res" / "results.csv").write_text("experiment,method\nbroken\n")
+    with pytest.raises(SystemExit) as e:
+        main(["plot", str(tmp_path / "res")])
+    assert e.value.code == 1 and "results.csv" in capsys.readouterr().err

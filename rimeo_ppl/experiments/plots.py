@@ -1,0 +1,393 @@
+"""Figures of an experiment, drawn from its files (``rimeo plot RESULTS_DIR``).
+
+:func:`plot_dir` reads ``results.csv`` (the tidy table) and ``runs.npz`` (per-run
+arrays) of a results folder and writes:
+
+* ``lba.png`` and ``kl.png``: per-session mean with its 95% confidence band over runs, one
+  line per method; LBA bands clipped to [0, 1]; KL on a symmetric-log axis whose linear
+  part near 0 holds the robust oracle (given the true ``P(psi)``, its KL is ~0) while
+  the learners' curves sit on the log part; bands clipped at 0;
+* ``reliability.png``: learned ``P*`` (final session) vs the reference ``P(psi)`` per
+  observation feature, mean with 95% intervals over runs;
+* ``sorting.png`` (onion-sorting): precision and recall of each policy with the pooled
+  TP / FP / TN / FN counts as a table;
+* ``patrol.png`` (perimeter patrol): each method's learned reward and greedy policy on
+  the hallway grid, beside the expert's.
+
+Titles state "mean ± 95% CI over n runs"; legends sit outside the data.  Matplotlib is
+used through its object API with an Agg canvas (never pyplot: a notebook's backend is
+left alone).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from ..data import atomic_write
+from .runner import CSV_COLUMNS, mean_ci
+
+__all__ = [
+    "ResultsFileError",
+    "load_results",
+    "plot_dir",
+    "plot_patrol",
+    "plot_reliability",
+    "plot_sessions",
+    "plot_sorting",
+    "read_results_csv",
+    "rows_from_tidy",
+    "session_band",
+]
+
+LEVEL = "95% CI"
+
+
+class ResultsFileError(ValueError):
+    """A results file is missing, corrupt or not of this format (names the file)."""
+
+
+# ---------------------------------------------------------------------- reading
+def rows_from_tidy(rows) -> dict[str, np.ndarray]:
+    """Columns of tidy rows ``(experiment, method, run, session, metric, value)``;
+    ``session`` is NaN for evaluations of the final policy."""
+    rows = list(rows)
+    return {
+        "experiment": np.array([r[0] for r in rows], dtype=str),
+        "method": np.array([r[1] for r in rows], dtype=str),
+        "run": np.array([int(r[2]) for r in rows], dtype=np.int64),
+        "session": np.array([np.nan if r[3] is None else float(r[3]) for r in rows]),
+        "metric": np.array([r[4] for r in rows], dtype=str),
+        "value": np.array([float(r[5]) for r in rows]),
+    }
+
+
+def read_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The columns of a ``results.csv`` (raises :class:`ResultsFileError` naming the file
+    and line on a malformed one)."""
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            if header is None or tuple(header) != CSV_COLUMNS:
+                raise ResultsFileError(f"{path}: expected the header {','.join(CSV_COLUMNS)}"
+                                       f" (got {header})")
+            rows = []
+            for lineno, rec in enumerate(reader, start=2):
+                try:
+                    e, m, r, s, metric, v = rec
+                    rows.append((e, m, int(r), None if s == "" else int(s), metric, float(v)))
+                except ValueError as exc:
+                    raise ResultsFileError(f"{path} line {lineno}: malformed row {rec} "
+                                           f"({exc})") from None
+    except FileNotFoundError:
+        raise ResultsFileError(f"{path}: not found") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ResultsFileError(f"{path}: unreadable ({exc})") from None
+    return rows_from_tidy(rows)
+
+
+def load_results(results_dir: str | os.PathLike) -> tuple[dict, dict, dict]:
+    """``(table, arrays, config)`` of a results folder: the columns of ``results.csv``, the
+    arrays of ``runs.npz`` (empty if absent) and the experiment's config."""
+    d = Path(results_dir)
+    table = read_results_csv(d / "results.csv")
+    arrays: dict[str, np.ndarray] = {}
+    config: dict = {}
+    npz = d / "runs.npz"
+    if npz.exists():
+        import zipfile
+
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            config = json.loads(str(arrays.pop("config", "{}")))
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise ResultsFileError(f"{npz}: unreadable ({exc})") from None
+    if not config and (d / "results.json").exists():
+        try:
+            config = json.loads((d / "results.json").read_text()).get("config", {})
+        except (OSError, ValueError) as exc:
+            raise ResultsFileError(f"{d / 'results.json'}: unreadable ({exc})") from None
+    if not config.get("name") and len(table["experiment"]):
+        config["name"] = str(table["experiment"][0])
+    return table, arrays, config
+
+
+def _series(table: dict, method: str, metric: str) -> np.ndarray:
+    """``[runs, sessions]`` values of one method's per-session metric (NaN if missing)."""
+    sel = (table["method"] == method) & (table["metric"] == metric) & ~np.isnan(
+        table["session"])
+    if not sel.any():
+        return np.zeros((0, 0))
+    runs = np.unique(table["run"][sel])
+    sessions = int(np.nanmax(table["session"][sel]))
+    out = np.full((len(runs), sessions), np.nan)
+    ri = np.searchsorted(runs, table["run"][sel])
+    out[ri, table["session"][sel].astype(int) - 1] = table["value"][sel]
+    return out
+
+
+def _methods(table: dict) -> list[str]:
+    seen: dict[str, None] = {}
+    for m in table["method"]:
+        seen.setdefault(str(m), None)
+    return list(seen)
+
+
+# ---------------------------------------------------------------------- drawing
+def _figure(width: float = 6.8, height: float = 3.8):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=120)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: Path) -> Path:
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", bbox_inches="tight"))
+    return path
+
+
+def _title(name: str, what: str, n: int) -> str:
+    return f"{name}: {what}\nmean ± {LEVEL} over {n} run{'s' if n != 1 else ''}"
+
+
+def _legend_outside(ax) -> None:
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False, fontsize=8)
+
+
+def session_band(values: np.ndarray, metric: str) -> tuple[np.ndarray, np.ndarray,
+                                                          np.ndarray]:
+    """``(mean, lo, hi)`` per session of ``values [runs, sessions]``: the 95% CI band,
+    clipped to [0, 1] for LBA and at 0 for KL (both are bounded there)."""
+    mean, half = mean_ci(values)
+    lo, hi = mean - half, mean + half
+    if metric == "lba":
+        return mean, np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
+    if metric == "kl":
+        return mean, np.maximum(lo, 0.0), hi
+    return mean, lo, hi
+
+
+def kl_linthresh(means: list[np.ndarray], floor: float = 1e-4) -> float:
+    """The symlog axis' linear threshold: the decade below the smallest positive mean KL
+    of the methods that learn (mean above ``floor`` somewhere); methods below it (the
+    robust oracle, given the true P(psi)) sit in the linear part near 0."""
+    lows = [m[m > 0].min() for m in means if m.size and m.max() > floor]
+    return 10.0 ** math.floor(math.log10(min(lows))) if lows else floor / 100
+
+
+def _colors(methods: list[str]) -> dict[str, str]:
+    """One colour per method, the same in every figure of a folder."""
+    return {m: f"C{i % 10}" for i, m in enumerate(methods)}
+
+
+def plot_sessions(table: dict, out: Path, name: str | None = None,
+                  methods: list[str] | None = None) -> list[Path]:
+    """``lba.png`` and ``kl.png`` (see the module docstring)."""
+    out = Path(out)
+    name = name or (str(table["experiment"][0]) if len(table["experiment"]) else "")
+    methods = methods or _methods(table)
+    colors = _colors(methods)
+    written = []
+    for metric, ylabel in (("lba", "LBA"), ("kl", "KL(P || P*)")):
+        curves = {m: _series(table, m, metric) for m in methods}
+        curves = {m: v for m, v in curves.items() if v.size}
+        if metric == "kl" and not curves:
+            continue
+        fig = _figure()
+        ax = fig.subplots()
+        n = max((v.shape[0] for v in curves.values()), default=0)
+        means = []
+        for m, v in curves.items():
+            mean, lo, hi = session_band(v, metric)
+            means.append(mean)
+            x = np.arange(1, len(mean) + 1)
+            ax.plot(x, mean, marker="o", ms=3, label=m, color=colors[m])
+            ax.fill_between(x, lo, hi, alpha=0.2, color=colors[m])
+        if metric == "kl" and curves:
+            ax.set_yscale("symlog", linthresh=kl_linthresh(means), linscale=0.5)
+            ax.set_ylim(bottom=0.0)
+        if metric == "lba":
+            ax.set_ylim(-0.02, 1.02)
+        ax.xaxis.get_major_locator().set_params(integer=True)
+        ax.set_xlabel("session")
+        ax.set_ylabel(ylabel)
+        ax.set_title(_title(name, ylabel, n), fontsize=10)
+        ax.grid(alpha=0.3)
+        if curves:
+            _legend_outside(ax)
+        written.append(_save(fig, out / f"{metric}.png"))
+    return written
+
+
+def plot_reliability(arrays: dict, out: Path, name: str = "",
+                     methods: list[str] | None = None) -> Path | None:
+    """``reliability.png``: learned vs reference ``P(psi)`` per feature (final session)."""
+    found = [k[: -len(".reliability")] for k in arrays if k.endswith(".reliability")]
+    methods = methods or sorted(found)
+    colors = _colors(methods)
+    keys = [f"{m}.reliability" for m in methods if m in found]
+    if not keys or "true_reliability" not in arrays:
+        return None
+    truth = np.asarray(arrays["true_reliability"], dtype=np.float64)  # [runs, M]
+    M = truth.shape[-1]
+    names = [str(x) for x in arrays.get("obs_feature_names", [f"psi{j}" for j in range(M)])]
+    fig = _figure(width=max(6.0, 0.45 * M + 2.5), height=3.8)
+    ax = fig.subplots()
+    x = np.arange(M)
+    width = 0.8 / (len(keys) + 1)
+    mean, half = mean_ci(truth)
+    ax.errorbar(x - 0.4 + width / 2, mean, yerr=half, fmt="k_", ms=12, capsize=0,
+                label="reference P(psi)")
+    for i, k in enumerate(keys, start=1):
+        final = np.asarray(arrays[k], dtype=np.float64)[:, -1, :]  # [runs, M]
+        mean, half = mean_ci(final)
+        lo, hi = np.clip(mean - half, 0, 1), np.clip(mean + half, 0, 1)
+        m = k[: -len(".reliability")]
+        ax.errorbar(x - 0.4 + (i + 0.5) * width, mean, yerr=[mean - lo, hi - mean], fmt="o",
+                    ms=4, capsize=2, label=m, color=colors[m])
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("P(feature perceived correctly)")
+    ax.set_title(_title(name, "learned vs reference reliability (final session)",
+                        truth.shape[0]), fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
+    _legend_outside(ax)
+    return _save(fig, out / "reliability.png")
+
+
+_SORTING = ("TP", "FP", "TN", "FN")
+
+
+def plot_sorting(table: dict, out: Path, name: str = "") -> Path | None:
+    """``sorting.png``: the sorting table (Fig. 3 right) as a figure."""
+    sel = np.char.startswith(table["metric"].astype(str), "sorting_")
+    if not sel.any():
+        return None
+    counts: dict[str, dict[str, float]] = defaultdict(lambda: dict.fromkeys(_SORTING, 0.0))
+    runs = defaultdict(set)
+    for m, r, metric, v in zip(table["method"][sel], table["run"][sel], table["metric"][sel],
+                               table["value"][sel]):
+        k = str(metric)[len("sorting_"):]
+        if k in _SORTING:
+            counts[str(m)][k] += v
+            runs[str(m)].add(int(r))
+    methods = list(counts)
+    prec = [c["TP"] / (c["TP"] + c["FP"]) if c["TP"] + c["FP"] else 0.0
+            for c in counts.values()]
+    rec = [c["TP"] / (c["TP"] + c["FN"]) if c["TP"] + c["FN"] else 0.0
+           for c in counts.values()]
+    fig = _figure(width=max(5.5, 1.1 * len(methods) + 2.5), height=4.4)
+    ax = fig.subplots()
+    x = np.arange(len(methods))
+    ax.bar(x - 0.2, prec, 0.4, label="precision")
+    ax.bar(x + 0.2, rec, 0.4, label="recall")
+    ax.set_xticks(x)
+    ax.set_xticklabels([])
+    ax.set_ylim(0, 1.05)
+    n = max((len(v) for v in runs.values()), default=0)
+    ax.set_title(f"{name}: sorting with each final policy\ncounts summed over {n} run"
+                 f"{'s' if n != 1 else ''} (TP: blemished onion in the bin)", fontsize=10)
+    cells = [[f"{int(counts[m][k])}" for m in methods] for k in _SORTING]
+    cells += [[f"{p:.2f}" for p in prec], [f"{r:.2f}" for r in rec]]
+    tab = ax.table(cellText=cells, rowLabels=list(_SORTING) + ["precision", "recall"],
+                   colLabels=methods, loc="bottom", cellLoc="center")
+    tab.set_fontsize(8)
+    tab.scale(1.0, 1.1)
+    _legend_outside(ax)
+    return _save(fig, out / "sorting.png")
+
+
+_PATROL_GLYPH = {"TurnLeft": "↺", "TurnRight": "↻", "Stop": "•"}
+_HEADING_ARROW = ("→", "↑", "←", "↓")
+_HEADING_OFFSET = ((0.28, 0.0), (0.0, -0.28), (-0.28, 0.0), (0.0, 0.28))  # (dx, dy) in cells
+
+
+def plot_patrol(arrays: dict, out: Path, name: str = "") -> Path | None:
+    """``patrol.png``: learned reward (colour: mean over headings of the best action's
+    reward, each run's reward scaled to max |r| = 1, then averaged) and the greedy action
+    of the run-averaged final policy for each heading, on the hallway grid; the expert's
+    (true theta) first."""
+    import importlib
+
+    patrol = importlib.import_module("rimeo_ppl.domains.perimeter_patrol.mdp")
+
+    mdp = patrol.mdp()
+    poses = [patrol.state_pose(s) for s in range(mdp.num_states)]
+    phi = mdp.reward_features.numpy()
+    panels = []
+    if "true_theta" in arrays:
+        panels.append(("expert (true reward)", np.asarray(arrays["true_theta"])[None],
+                       np.asarray(arrays["expert_policy"])))
+    for k in sorted(a for a in arrays if a.endswith(".theta")):
+        m = k[: -len(".theta")]
+        if f"{m}.policy" in arrays:
+            panels.append((m, np.asarray(arrays[k])[:, -1, :],
+                           np.asarray(arrays[f"{m}.policy"]).mean(0)))
+    if not panels:
+        return None
+    fig = _figure(width=2.6 * len(panels) + 1.2, height=5.6)
+    axes = np.atleast_1d(fig.subplots(1, len(panels)))
+    import matplotlib as mpl
+
+    norm = mpl.colors.Normalize(-1, 1)
+    cmap = mpl.colormaps["RdBu_r"]
+    for ax, (label, thetas, policy) in zip(axes, panels):
+        r = np.einsum("sak,nk->nsa", phi, thetas)
+        r = r / np.maximum(np.abs(r).max(axis=(1, 2), keepdims=True), 1e-12)
+        best = r.max(-1).mean(0)  # [S]
+        grid = np.full((patrol.NUM_ROWS, patrol.NUM_COLS), np.nan)
+        acc = defaultdict(list)
+        for s, (row, col, _h) in enumerate(poses):
+            acc[row, col].append(best[s])
+        for (row, col), v in acc.items():
+            grid[row, col] = float(np.mean(v))
+        ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, norm=norm)
+        greedy = policy.argmax(-1)
+        for s, (row, col, h) in enumerate(poses):
+            a = mdp.action_names[int(greedy[s])]
+            glyph = _HEADING_ARROW[h] if a == "MoveForward" else _PATROL_GLYPH.get(a, "?")
+            dx, dy = _HEADING_OFFSET[h]
+            ax.text(col + dx, row + dy, glyph, ha="center", va="center", fontsize=6)
+        ax.set_title(label, fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    n = max(t.shape[0] for _, t, _ in panels)
+    fig.suptitle(f"{name}: reward (colour) and greedy action per heading, on the hallway\n"
+                 f"reward scaled per run, mean over {n} run{'s' if n != 1 else ''}",
+                 fontsize=10)
+    sm = mpl.cm.ScalarMappable(norm=norm, cmap=cmap)
+    fig.colorbar(sm, ax=list(axes), shrink=0.6, label="scaled reward")
+    return _save(fig, out / "patrol.png")
+
+
+def plot_dir(results_dir: str | os.PathLike, dest: str | os.PathLike | None = None
+             ) -> list[Path]:
+    """Draw every figure of a results folder (its ``results.csv`` and ``runs.npz``) into
+    ``dest`` (default: the folder itself); returns the paths written."""
+    table, arrays, config = load_results(results_dir)
+    out = Path(results_dir if dest is None else dest)
+    out.mkdir(parents=True, exist_ok=True)
+    name = config.get("name", "")
+    methods = list(config.get("methods") or _methods(table))
+    methods += [m for m in _methods(table) if m not in methods]
+    written = plot_sessions(table, out, name, methods)
+    for path in (plot_reliability(arrays, out, name, methods), plot_sorting(table, out, name)):
+        if path is not None:
+            written.append(path)
+    if str(config.get("domain", "")).endswith("perimeter_patrol") and arrays:
+        path = plot_patrol(arrays, out, name)
+        if path is not None:
+            written.append(path)
+    return written
