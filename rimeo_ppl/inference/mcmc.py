@@ -258,10 +258,99 @@ class MCMCResult:
     draws_per_sample: int
     seconds: float
     mcmc_seconds: float
+    #: Optional per-draw records (``None`` when :func:`run_mcmc` did not keep them):
+    #: ``divergent`` ``[C, S]`` bool, ``log_likelihood`` ``[C, S, N]`` pointwise
+    #: ``log P(xi_o^n | theta, p)``; :meth:`to_arviz` uses them when present.
+    divergent: torch.Tensor | None = None
+    log_likelihood: torch.Tensor | None = None
 
     @property
     def latent_sites(self) -> tuple[str, ...]:
         return tuple(self.samples)
+
+    def pointwise_log_likelihood(self, mdp: TabularMDP, trajectories, *,
+                                 obs_model_factory=None, normalized: bool = True
+                                 ) -> torch.Tensor:
+        """``[C, S, N]`` ``log P(xi_o^n | theta_cs, p_cs)`` of each demonstration at each
+        posterior draw (the exact pair-HMM forward pass, Eq. 3 marginalized over the
+        ground truth); ``mdp``, ``trajectories`` and the observation model as given to
+        :func:`run_mcmc`."""
+        from ..inference.posterior import ground_truth_posterior
+        from ..models.observation import FeatureNoise
+
+        C, S = self.num_chains, self.num_samples
+        theta = self.theta.reshape(C * S, -1)
+        rel = self.reliability.reshape(C * S, -1)
+        theta_varies = "theta" in self.samples
+        policies = soft_policy(mdp, theta if theta_varies else theta[:1]).detach()
+        factory = obs_model_factory or (lambda p: FeatureNoise(reliability=p,
+                                                               normalized=normalized))
+        # One exact forward pass per draw (the pair-HMM of each (theta, p)).
+        out = torch.stack([
+            ground_truth_posterior(mdp, policies[i if theta_varies else 0], factory(rel[i]),
+                                   trajectories).log_likelihood
+            for i in range(C * S)])
+        return out.reshape(C, S, -1)
+
+    def to_arviz(self, mdp: TabularMDP | None = None, trajectories=None, *,
+                 obs_model_factory=None, normalized: bool = True, coords: dict | None = None):
+        """An ``arviz.InferenceData`` with the groups ``posterior`` (every latent site,
+        ``[chain, draw, ...]``; vector sites get the dimension ``reliability_dim`` /
+        ``theta_dim``, named by ``mdp``'s feature names when given), ``sample_stats``
+        (``log_likelihood``: the total over demonstrations per draw, ``diverging`` when
+        recorded; per-chain ``divergences`` and ``acceptance_rate`` as attributes) and
+        ``log_likelihood`` (``obs`` ``[chain, draw, demonstration]``, for
+        ``arviz.loo`` / ``waic``).
+
+        The pointwise log-likelihood is :attr:`log_likelihood` if recorded, else computed
+        from ``mdp`` and ``trajectories`` (:meth:`pointwise_log_likelihood`); without
+        them the ``log_likelihood`` group is left out.  Needs the optional extra
+        ``arviz``.
+        """
+        from ..extras import require
+
+        az = require("arviz", "arviz", "MCMCResult.to_arviz")
+
+        C, S = self.num_chains, self.num_samples
+        posterior = {k: v.detach().numpy() for k, v in self.chain_samples.items()}
+        feature_names = {} if mdp is None else {"reliability": list(mdp.obs_feature_names),
+                                                "theta": list(mdp.reward_feature_names)}
+        dims, all_coords = {}, {}
+        for site, values in posterior.items():
+            if values.ndim == 3:  # [chain, draw, features]
+                dims[site] = [f"{site}_dim"]
+                names = feature_names.get(site, [])
+                if len(names) == values.shape[-1]:
+                    all_coords[f"{site}_dim"] = names
+        all_coords.update(coords or {})
+        loglik = self.log_likelihood
+        if loglik is None and mdp is not None and trajectories is not None:
+            loglik = self.pointwise_log_likelihood(mdp, trajectories,
+                                                   obs_model_factory=obs_model_factory,
+                                                   normalized=normalized)
+        stats = {}
+        if loglik is not None:
+            loglik = loglik.detach().numpy()
+            stats["log_likelihood"] = loglik.sum(-1)
+            dims["obs"] = ["demonstration"]
+        if self.divergent is not None:
+            stats["diverging"] = self.divergent.detach().numpy().astype(bool)
+        groups = {"posterior": posterior}
+        if stats:
+            groups["sample_stats"] = stats
+        if loglik is not None:
+            groups["log_likelihood"] = {"obs": loglik}
+        try:  # arviz 0.x: one keyword per group
+            idata = az.from_dict(**groups, coords=all_coords, dims=dims)
+        except TypeError:  # arviz >= 1: a dict of groups
+            idata = az.from_dict(groups, coords=all_coords, dims=dims)
+        attrs = {"divergences_per_chain": list(self.divergences),
+                 "acceptance_rate_per_chain": list(self.acceptance_rate),
+                 "num_warmup": int(self.warmup_steps), "num_chains": C, "num_draws": S,
+                 "inference_library": "pyro"}
+        for group in groups:
+            idata[group].attrs.update(attrs)
+        return idata
 
 
 def _summary(chain_samples: dict[str, torch.Tensor],
