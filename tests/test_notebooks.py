@@ -24,6 +24,7 @@ EXPECTED = (
     "02_onion_sorting.ipynb",
     "03_swap_priors_and_observation_models.ipynb",
     "04_pybullet_onion_sorting.ipynb",
+    "05_your_own_mdp.ipynb",
 )
 ids = [p.name for p in NOTEBOOKS]
 

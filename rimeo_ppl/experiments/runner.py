@@ -301,20 +301,34 @@ def _run_task(args: tuple[ExperimentSpec, int]) -> RunResult:
     return run_one(*args)
 
 
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(spec: ExperimentSpec, progress: bool):
+    if not progress:
+        return _NoBar()  # (tqdm.auto is not even imported: no notebook widget warning)
+    from tqdm.auto import tqdm
+
+    return tqdm(total=spec.runs, desc=spec.name, unit="run")
+
+
 def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,
                    jobs: int = 1, progress: bool = True,
                    plots: bool = True) -> dict[str, Any]:
     """Run ``spec`` (``jobs`` worker processes) and, with ``out``, write its files and
     figures (:func:`write_results`); returns the results dict (``results.json``)."""
-    from tqdm.auto import tqdm
-
     t0 = time.perf_counter()
     tasks = [(spec, r) for r in range(spec.runs)]
     per_run: list[RunResult] = []
     log.info("%s: %d runs x %d sessions x %d trajectories of length %d, methods %s, "
              "%d job(s)", spec.name, spec.runs, spec.sessions, spec.trajectories,
              spec.length, ",".join(spec.methods), jobs)
-    bar = tqdm(total=spec.runs, desc=spec.name, unit="run", disable=not progress)
+    bar = _progress_bar(spec, progress)
     if jobs > 1 and spec.runs > 1:
         import multiprocessing as mp
 
