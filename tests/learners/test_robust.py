@@ -116,8 +116,8 @@ def test_bad_input_leaves_state_unchanged(mdp, stream):
         assert "trajectories" in str(err.value), name
         assert _same_state(learner.state, before), name
     assert learner.num_sessions == 1 and len(learner.history) == 1
-    with pytest.raises(DataValidationError, match="confidence"):
-        NoisyTrajectory([0], [0], [float("nan")])
+    # NaN is a missing score (TEAM convention), not an error; out-of-range scores are
+    assert not NoisyTrajectory([0], [0], [float("nan")]).has_confidence
     with pytest.raises(DataValidationError, match="confidence"):
         NoisyTrajectory([0], [0], [1.5])
 
