@@ -14,14 +14,9 @@ pair against the true one (again what the authors' code does): it is 1 for perfe
 perception and shrinks with every unreliable feature, whether or not that feature was
 actually flipped.  This is what "a confidence score consistent with the noise" means here.
 
-The library's :class:`rimeo_ppl.models.observation.FeatureNoise` implements the same
-Eq. 6 model and is the source of truth: the kernel below is computed with its functions,
-and the tests check that :func:`observation_matrix` equals ``FeatureNoise(...).matrix``.
-This module only adds what a *simulator* needs (sampling, confidences, per-domain
-reliability vectors, an identifiability check).
-
-Matrices are indexed ``[g, o]`` (rows the ground truth, columns the observation), over the
-valid pairs, like the library's observation models.
+The library's :class:`rimeo_ppl.models.observation.FeatureNoise` is that model, and the
+simulation samples from it; this module only adds what a *simulator* needs (confidences,
+per-domain reliability vectors, an identifiability check).
 """
 
 from __future__ import annotations
@@ -30,62 +25,19 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from rimeo_ppl.data import NoisyTrajectory, Trajectory, as_index_batch, validate_trajectories
-from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
-from rimeo_ppl.models.observation import (
-    feature_agreement,
-    feature_kernel_log,
-    pair_obs_features,
-)
+from rimeo_ppl.data import NoisyTrajectory, Trajectory, observed_batch
+from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP
+from rimeo_ppl.models.observation import FeatureNoise, pair_obs_features
+from rimeo_ppl.seeding import Seed
 
 __all__ = [
     "check_policy",
     "save_recording",
     "trajectories_from_steps",
     "check_identifiable",
-    "feature_noise_kernel",
-    "observation_matrix",
     "reliability_vector",
     "sample_observations",
 ]
-
-
-def _reliability(reliability, M: int) -> torch.Tensor:
-    p = as_tensor(reliability, "reliability")
-    if p.shape != (M,):
-        raise MDPValidationError("reliability", f"expected shape [{M}]", value=tuple(p.shape))
-    bad = ~torch.isfinite(p) | (p < 0) | (p > 1)
-    if bad.any():
-        j = int(bad.nonzero()[0, 0])
-        raise MDPValidationError("reliability", "must lie in [0, 1]", j, float(p[j]))
-    return p
-
-
-def feature_noise_kernel(psi_pairs: torch.Tensor, reliability) -> torch.Tensor:
-    """The Eq. 6 kernel ``k(o, g)`` between all pairs, ``[P, P]`` (rows ``g``, columns ``o``).
-
-    ``psi_pairs`` is ``[P, M]`` binary (the observation features of the valid pairs) and
-    ``reliability`` ``[M]`` the per-feature probabilities ``p_j``.  The kernel is symmetric;
-    entries are exactly 0 where a feature with ``p_j = 1`` disagrees.
-    """
-    psi = as_tensor(psi_pairs, "psi_pairs")
-    if psi.dim() != 2:
-        raise MDPValidationError("psi_pairs", "expected [P, M]", value=tuple(psi.shape))
-    p = _reliability(reliability, psi.shape[1])
-    return feature_kernel_log(feature_agreement(psi), p).exp()
-
-
-def observation_matrix(mdp: TabularMDP, reliability) -> torch.Tensor:
-    """``P(o | g)``: the kernel normalized over the valid observations, ``[P, P]``."""
-    k = feature_noise_kernel(pair_obs_features(mdp), reliability)
-    z = k.sum(-1)
-    if (z <= 0).any():
-        g = int((z <= 0).nonzero()[0, 0])
-        s, a = (int(x) for x in mdp.valid_pairs[g])
-        raise MDPValidationError("reliability", "no valid observation has positive "
-                                 "probability for this ground-truth pair", g,
-                                 (mdp.state_names[s], mdp.action_names[a]))
-    return k / z[:, None]
 
 
 def reliability_vector(feature_names: Sequence[str], noisy_features: Sequence[str],
@@ -137,38 +89,22 @@ def check_identifiable(mdp: TabularMDP) -> None:
 
 
 def sample_observations(mdp: TabularMDP, truth: Sequence[Trajectory], reliability,
-                        generator: torch.Generator | None = None) -> list[NoisyTrajectory]:
-    """Draw one observed pair per ground-truth step from ``P(o | g)`` (Eq. 6, normalized).
+                        seed: Seed = None) -> list[NoisyTrajectory]:
+    """Draw one observed pair per ground-truth step from ``P(o | g)`` (Eq. 6, normalized:
+    :class:`~rimeo_ppl.models.observation.FeatureNoise`), with the confidence ``k(o, g)``
+    (the Eq. 6 kernel of the observed pair against the true one).
 
-    Each observation's confidence is ``k(o, g)``, the Eq. 6 kernel of the observed pair
-    against the true one.  Vectorized over all steps of all trajectories (inverse-CDF
-    sampling on the non-zero entries of ``P(o | g)``); deterministic for a seeded
-    ``generator``.  Ragged trajectory lengths are fine.
+    Vectorized over all steps of all trajectories, ``O(steps P M)``; deterministic for an
+    int ``seed`` (:mod:`rimeo_ppl.seeding`).  Ragged trajectory lengths are fine.
     """
-    validate_trajectories(mdp, truth, field="truth")
-    k = feature_noise_kernel(pair_obs_features(mdp), reliability)
-    obs_matrix = observation_matrix(mdp, reliability)
-    batch = as_index_batch(truth)
-    g = mdp.pair_index[batch.states, batch.actions][batch.mask]  # [n] true pair ids
-    # Inverse CDF over the non-zero entries, all rows at once: row r's cumulative
-    # probabilities are shifted by r, so one sorted key vector serves every row.
-    rows, cols = obs_matrix.nonzero(as_tuple=True)  # row-major: sorted by row
-    cdf = obs_matrix.cumsum(-1)[rows, cols]
-    last = torch.ones_like(rows, dtype=torch.bool)
-    last[:-1] = rows[1:] != rows[:-1]
-    cdf = torch.where(last, torch.ones_like(cdf), cdf)  # each row ends exactly at 1
-    keys = rows.to(DTYPE) + cdf
-    u = torch.rand(g.shape[0], generator=generator, dtype=DTYPE)
-    pos = torch.searchsorted(keys, g.to(DTYPE) + u, right=True)
-    pos = torch.minimum(pos, torch.searchsorted(rows, g, right=True) - 1)  # rounding guard
-    o = cols[pos]
-    conf = k[g, o]
-    obs_s = torch.zeros_like(batch.states)
-    obs_a = torch.zeros_like(batch.actions)
-    obs_c = torch.ones_like(batch.confidence)
-    obs_s[batch.mask] = mdp.valid_pairs[o, 0]
-    obs_a[batch.mask] = mdp.valid_pairs[o, 1]
-    obs_c[batch.mask] = conf
+    batch = observed_batch(mdp, truth, field="truth")
+    model = FeatureNoise(None, reliability)
+    g = batch.pairs[batch.mask]  # true pair of every real step
+    o = model.sample(mdp, g, seed)
+    conf = model.log_kernel(mdp, o).gather(-1, g[:, None]).squeeze(-1).exp()
+    obs_s = torch.zeros_like(batch.pairs).masked_scatter_(batch.mask, mdp.valid_pairs[o, 0])
+    obs_a = torch.zeros_like(batch.pairs).masked_scatter_(batch.mask, mdp.valid_pairs[o, 1])
+    obs_c = torch.ones_like(batch.confidence).masked_scatter_(batch.mask, conf)
     return [NoisyTrajectory(obs_s[i, :L], obs_a[i, :L], obs_c[i, :L])
             for i, L in enumerate(batch.lengths.tolist())]
 

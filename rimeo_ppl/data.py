@@ -27,9 +27,10 @@ __all__ = [
     "DataValidationError",
     "atomic_write",
     "NoisyTrajectory",
+    "ObservedBatch",
     "Trajectory",
-    "as_index_batch",
     "load_trajectories",
+    "observed_batch",
     "save_trajectories",
     "validate_trajectories",
 ]
@@ -108,11 +109,6 @@ class Trajectory:
     def pairs(self) -> list[tuple[int, int]]:
         return list(zip(self.states.tolist(), self.actions.tolist()))
 
-    def feature_counts(self, mdp: TabularMDP) -> torch.Tensor:
-        """Discounted feature count ``f(xi) = sum_t gamma^t phi(s_t, a_t)`` (Section 3)."""
-        disc = mdp.discount ** torch.arange(len(self), dtype=mdp.dtype)
-        return (disc[:, None] * mdp.reward_features[self.states, self.actions]).sum(0)
-
     def to_dict(self) -> dict:
         return {"states": self.states.tolist(), "actions": self.actions.tolist()}
 
@@ -182,40 +178,105 @@ def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
                     (mdp.state_names[int(s[t])], mdp.action_names[int(a[t])]))
 
 
-@dataclass(frozen=True)
-class IndexBatch:
-    """Padded index form of a trajectory list, for vectorized inference.
+@dataclass(frozen=True, eq=False)
+class ObservedBatch:
+    """Observed trajectories as padded valid-pair indices: what inference consumes.
 
-    ``states``, ``actions`` ``[N, T]`` (padded with 0), ``mask`` ``[N, T]`` bool,
-    ``lengths`` ``[N]``, ``confidence`` ``[N, T]`` (1 where padded or absent).
+    Attributes:
+        pairs: ``[N, T]`` observed pair index into ``mdp.valid_pairs`` (0 where padded).
+        mask: ``[N, T]`` bool, True on real steps.
+        lengths: ``[N]``.
+        confidence: ``[N, T]`` confidence scores; NaN where padded or where a step has no
+            score (a plain :class:`Trajectory`, or a missing score): such a step is
+            evidence only through the observation model.
+        offset: index of the first trajectory in the batch this one was selected from
+            (errors name trajectories by their index there).
     """
 
-    states: torch.Tensor
-    actions: torch.Tensor
+    pairs: torch.Tensor
     mask: torch.Tensor
     lengths: torch.Tensor
     confidence: torch.Tensor
+    offset: int = 0
+
+    @property
+    def num_trajectories(self) -> int:
+        return int(self.pairs.shape[0])
+
+    @property
+    def max_length(self) -> int:
+        return int(self.pairs.shape[1])
+
+    @property
+    def has_confidence(self) -> torch.Tensor:
+        """``[N, T]`` bool: real steps with a confidence score."""
+        return self.mask & ~torch.isnan(self.confidence)
+
+    def select(self, rows: slice) -> ObservedBatch:
+        """The trajectories ``rows`` (a slice; same padded length)."""
+        return ObservedBatch(self.pairs[rows], self.mask[rows], self.lengths[rows],
+                             self.confidence[rows], self.offset + (rows.start or 0))
+
+    def chunks(self, max_elements: int, width: int):
+        """Slices of trajectories, each with at most ``max_elements`` ``T x width`` cells
+        (at least one trajectory per chunk): bounded memory for per-pair recursions."""
+        step = max(1, int(max_elements) // max(1, self.max_length * int(width)))
+        for start in range(0, self.num_trajectories, step):
+            yield slice(start, min(start + step, self.num_trajectories))
 
 
-def as_index_batch(trajectories: Sequence[Trajectory]) -> IndexBatch:
-    """Stack ragged trajectories into padded ``[N, T]`` tensors with a mask."""
-    N = len(trajectories)
-    if N == 0:
-        raise DataValidationError("trajectories", "empty: need at least one trajectory")
-    lengths = torch.tensor([len(t) for t in trajectories], dtype=torch.long)
-    T = int(lengths.max())
-    states = torch.zeros(N, T, dtype=torch.long)
-    actions = torch.zeros(N, T, dtype=torch.long)
-    conf = torch.ones(N, T, dtype=DTYPE)
+def observed_batch(mdp: TabularMDP, trajectories: Sequence[Trajectory],
+                   field: str = "trajectories") -> ObservedBatch:
+    """Validate observed trajectories and map their pairs to valid-pair indices.
+
+    Vectorized over all steps.  Raises a :class:`DataValidationError` naming the
+    trajectory and step for an index out of range or a pair that is not a valid pair of
+    the MDP, and for trajectories longer than a finite horizon.
+    """
+    if isinstance(trajectories, Trajectory):
+        raise DataValidationError(field, "expected a list of trajectories, got one trajectory")
+    trajectories = list(trajectories)
+    if not trajectories:
+        raise DataValidationError(field, "empty: need at least one trajectory")
     for n, tr in enumerate(trajectories):
-        L = len(tr)
-        states[n, :L] = tr.states
-        actions[n, :L] = tr.actions
-        c = getattr(tr, "confidence", None)
-        if c is not None:
-            conf[n, :L] = c
+        if not isinstance(tr, Trajectory):
+            raise DataValidationError(f"{field}[{n}]", "expected a Trajectory",
+                                      value=type(tr).__name__)
+    lengths = torch.tensor([len(t) for t in trajectories], dtype=torch.long)
+    N, T = len(trajectories), int(lengths.max())
+    states = torch.cat([t.states for t in trajectories])
+    actions = torch.cat([t.actions for t in trajectories])
+    conf = torch.cat([t.confidence if getattr(t, "confidence", None) is not None
+                      else torch.full((len(t),), float("nan"), dtype=DTYPE)
+                      for t in trajectories]).to(DTYPE)
+    offsets = torch.cumsum(lengths, 0) - lengths
+
+    def where(flat_bad):
+        i = int(flat_bad.nonzero()[0, 0])
+        n = int(torch.searchsorted(offsets, torch.tensor(i), right=True)) - 1
+        return n, i - int(offsets[n]), i
+
+    S, A = mdp.num_states, mdp.num_actions
+    for name, x, size in (("states", states, S), ("actions", actions, A)):
+        bad = (x < 0) | (x >= size)
+        if bad.any():
+            n, t, i = where(bad)
+            raise DataValidationError(f"{field}[{n}].{name}", f"{name[:-1]} index out of "
+                                      f"range [0, {size})", t, int(x[i]))
+    idx = mdp.pair_index[states, actions]
+    if (idx < 0).any():
+        n, t, i = where(idx < 0)
+        raise DataValidationError(
+            f"{field}[{n}]", "observed pair is not a valid state-action pair of the MDP", t,
+            (mdp.state_names[int(states[i])], mdp.action_names[int(actions[i])]))
+    if mdp.horizon is not None and T > mdp.horizon:
+        n = int(lengths.argmax())
+        raise DataValidationError(f"{field}[{n}]", f"longer than the horizon {mdp.horizon}",
+                                  value=T)
     mask = torch.arange(T)[None, :] < lengths[:, None]
-    return IndexBatch(states, actions, mask, lengths, conf)
+    pairs = torch.zeros(N, T, dtype=torch.long).masked_scatter_(mask, idx)
+    confidence = torch.full((N, T), float("nan"), dtype=DTYPE).masked_scatter_(mask, conf)
+    return ObservedBatch(pairs, mask, lengths, confidence)
 
 
 # ---------------------------------------------------------------------- I/O

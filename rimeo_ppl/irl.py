@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .data import Trajectory, validate_trajectories
+from .data import Trajectory, observed_batch
 from .mdp import MDPValidationError, TabularMDP
-from .planning import feature_expectations, soft_bellman, trajectory_feature_scale
+from .planning import discounted_feature_counts, feature_expectations, soft_bellman
 
 __all__ = ["MaxEntIRLResult", "empirical_feature_expectations", "maxent_irl"]
 
@@ -66,10 +66,8 @@ def empirical_feature_expectations(mdp: TabularMDP,
     :func:`rimeo_ppl.planning.trajectory_feature_scale`, so that short demonstrations are
     comparable with the infinite-horizon expectations.
     """
-    validate_trajectories(mdp, trajectories)
-    counts = torch.stack([t.feature_counts(mdp) for t in trajectories])
-    scale = trajectory_feature_scale(mdp, [len(t) for t in trajectories])
-    return (counts * scale[:, None]).mean(0)
+    batch = observed_batch(mdp, trajectories)
+    return discounted_feature_counts(mdp, batch.pairs, batch.mask).mean(0)
 
 
 def maxent_irl(

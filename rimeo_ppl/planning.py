@@ -24,6 +24,7 @@ from .mdp import MDPValidationError, TabularMDP
 __all__ = [
     "ConvergenceError",
     "SoftSolution",
+    "discounted_feature_counts",
     "feature_expectations",
     "occupancy",
     "optimal_policy",
@@ -388,3 +389,24 @@ def trajectory_feature_scale(mdp: TabularMDP, lengths) -> torch.Tensor:
         return torch.ones_like(L)
     g = mdp.discount
     return (1.0 / (1.0 - g)) / ((1.0 - g ** L) / (1.0 - g))
+
+
+def discounted_feature_counts(mdp: TabularMDP, steps: torch.Tensor,
+                              mask: torch.Tensor) -> torch.Tensor:
+    """Scaled discounted feature counts ``scale(L_n) sum_t gamma^t phi(g_t)`` per
+    trajectory (Section 3), ``[..., N, K]``.
+
+    ``steps`` holds the pair of each step: valid-pair indices ``[..., N, T]`` (observed or
+    sampled trajectories), or distributions over the valid pairs ``[..., N, T, P]``
+    (posterior marginals: the exact expectation of Eq. 9, by linearity).  ``mask``
+    ``[N, T]`` marks real steps; ``scale`` is :func:`trajectory_feature_scale`.
+    """
+    phi = mdp.reward_features[mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]]  # [P, K]
+    T = mask.shape[-1]
+    disc = (mdp.discount ** torch.arange(T, dtype=mdp.dtype, device=phi.device)) * mask
+    if steps.is_floating_point():
+        occ = torch.einsum("...ntp,nt->...np", steps, disc)
+        counts = occ @ phi
+    else:
+        counts = torch.einsum("...ntk,nt->...nk", phi[steps.clamp_min(0)], disc)
+    return counts * trajectory_feature_scale(mdp, mask.sum(-1)).unsqueeze(-1)

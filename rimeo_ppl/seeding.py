@@ -13,11 +13,13 @@ Learners take an ``int`` seed only, because a resumed learner must replay exactl
 from __future__ import annotations
 
 import secrets
+import threading
+from contextlib import contextmanager
 
 import numpy as np
 import torch
 
-__all__ = ["as_generator", "as_numpy_generator", "draw_seed", "Seed"]
+__all__ = ["Seed", "as_generator", "as_numpy_generator", "draw_seed", "pyro_random_state"]
 
 Seed = int | torch.Generator | None
 
@@ -58,3 +60,28 @@ def draw_seed(seed: Seed = None) -> int:
 def as_numpy_generator(seed: Seed = None) -> np.random.Generator:
     """A ``numpy.random.Generator`` for ``seed`` (module docs)."""
     return np.random.default_rng(draw_seed(seed))
+
+
+_PYRO_LOCK = threading.RLock()
+
+
+@contextmanager
+def pyro_random_state(seed: Seed = None):
+    """Run Pyro inference reproducibly without touching the caller's generators.
+
+    Pyro draws from torch's global generator and keeps its handler stack in a global list,
+    so the library's Pyro runs hold one process-wide lock (two threads run them one after
+    the other), run inside ``torch.random.fork_rng`` seeded from ``seed`` (the caller's
+    generator state is restored on exit), and leave no handler on Pyro's stack even when
+    they fail.  Other code using the global torch generator *concurrently* from another
+    thread shares that fork while it lasts.
+    """
+    from pyro.poutine.runtime import _PYRO_STACK
+
+    with _PYRO_LOCK, torch.random.fork_rng(devices=[]):
+        torch.default_generator.manual_seed(draw_seed(seed))  # the CPU one only
+        depth = len(_PYRO_STACK)
+        try:
+            yield
+        finally:
+            del _PYRO_STACK[depth:]

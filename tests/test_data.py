@@ -14,12 +14,13 @@ from rimeo_ppl.data import (
     DataValidationError,
     NoisyTrajectory,
     Trajectory,
-    as_index_batch,
     load_trajectories,
+    observed_batch,
     save_trajectories,
     validate_trajectories,
 )
 from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP
+from rimeo_ppl.planning import discounted_feature_counts, trajectory_feature_scale
 
 
 def _check(exc_info, field, index=None, value=None, substr=None):
@@ -58,7 +59,9 @@ def test_trajectory_basics(mdp):
     assert t != Trajectory([0, 2, 1], [1, 0, 1])
     phi = mdp.reward_features
     expected = phi[0, 1] + 0.5 * phi[2, 0] + 0.25 * phi[1, 0]
-    torch.testing.assert_close(t.feature_counts(mdp), expected, rtol=0, atol=1e-15)
+    b = observed_batch(mdp, [t])
+    got = discounted_feature_counts(mdp, b.pairs, b.mask)[0] / trajectory_feature_scale(mdp, [3])
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-14)
     n = NoisyTrajectory([0, 1], [0, 0], [0.5, 1.0])
     assert n.confidence.dtype == DTYPE and n.to_dict()["confidence"] == [0.5, 1.0]
     assert n != Trajectory([0, 1], [0, 0]) and Trajectory([0, 1], [0, 0]) != n
@@ -147,19 +150,30 @@ def test_validate_trajectories(mdp):
     _check(e, "trajectories", index=1, value="tuple", substr="expected a Trajectory")
 
 
-def test_as_index_batch():
+def test_observed_batch(mdp):
     trajs = [Trajectory([0, 1, 2], [1, 0, 1]), NoisyTrajectory([2], [1], [0.25]),
-             Trajectory([1, 1], [0, 0])]
-    b = as_index_batch(trajs)
-    assert b.states.tolist() == [[0, 1, 2], [2, 0, 0], [1, 1, 0]]
-    assert b.actions.tolist() == [[1, 0, 1], [1, 0, 0], [0, 0, 0]]
+             Trajectory([1, 2], [0, 0])]
+    b = observed_batch(mdp, trajs)
+    pi = mdp.pair_index
+    assert b.pairs.tolist() == [[int(pi[0, 1]), int(pi[1, 0]), int(pi[2, 1])],
+                                [int(pi[2, 1]), 0, 0], [int(pi[1, 0]), int(pi[2, 0]), 0]]
     assert b.mask.tolist() == [[True] * 3, [True, False, False], [True, True, False]]
     assert b.lengths.tolist() == [3, 1, 2]
     assert b.confidence.dtype == DTYPE
-    assert b.confidence.tolist() == [[1.0] * 3, [0.25, 1.0, 1.0], [1.0] * 3]
+    assert float(b.confidence[1, 0]) == 0.25 and int(b.has_confidence.sum()) == 1
+    assert torch.isnan(b.confidence[0]).all()  # no score: NaN
+    part = b.select(slice(1, 3))
+    assert part.offset == 1 and part.pairs.shape == (2, 3)
+    assert [c for c in b.chunks(6, 2)] == [slice(0, 1), slice(1, 2), slice(2, 3)]
     with pytest.raises(DataValidationError) as e:
-        as_index_batch([])
+        observed_batch(mdp, [])
     _check(e, "trajectories", substr="empty")
+    with pytest.raises(DataValidationError) as e:
+        observed_batch(mdp, [trajs[0], Trajectory([0, 1], [0, 1])])  # (y, r) is disallowed
+    _check(e, "trajectories[1]", index=1, substr="not a valid state-action pair")
+    with pytest.raises(DataValidationError) as e:
+        observed_batch(mdp, [trajs[0], Trajectory([0, 5], [0, 0])])
+    _check(e, "trajectories[1].states", index=1, value=5, substr="out of range")
 
 
 # ---------------------------------------------------------------------- I/O

@@ -225,5 +225,5 @@ def simulate(num_trajectories: int, length: int, noise: float | Mapping[str, flo
     m = mdp()
     pol = expert_policy() if policy is None else policy
     truth = m.rollout(pol, num_trajectories, length, generator=generator)
-    noisy = sample_observations(m, truth, true_reliability(noise), generator=generator)
+    noisy = sample_observations(m, truth, true_reliability(noise), generator)
     return noisy, truth

@@ -21,9 +21,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from ..data import DataValidationError, Trajectory, atomic_write
+from ..data import DataValidationError, ObservedBatch, Trajectory, atomic_write, observed_batch
 from ..mdp import MDPValidationError, TabularMDP
-from ..models.pair_hmm import ObservedBatch, observed_batch
 
 __all__ = ["IncrementalLearner", "LearnerStateError", "SessionResult", "STATE_VERSION"]
 

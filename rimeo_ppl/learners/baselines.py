@@ -45,12 +45,11 @@ from typing import Any, ClassVar
 
 import torch
 
-from ..data import DataValidationError, Trajectory
+from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..irl import maxent_irl
 from ..mdp import MDPValidationError, TabularMDP
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
-from ..models.pair_hmm import ObservedBatch
-from ..planning import soft_bellman, trajectory_feature_scale
+from ..planning import discounted_feature_counts, soft_bellman
 from .base import IncrementalLearner
 from .robust import RobustIncrementalLearner
 
@@ -159,12 +158,7 @@ class I2RL(_NoiseBlindLearner):
     def empirical_feature_expectations(self, mdp: TabularMDP,
                                        batch: ObservedBatch) -> torch.Tensor:
         """``(1/N) sum_xi f(xi)`` of the observed pairs, on ``mdp``'s scale ``[K]``."""
-        s, a = _steps(mdp, batch)
-        disc = mdp.discount ** torch.arange(batch.max_length, dtype=mdp.dtype)
-        w = torch.where(batch.mask, disc.expand_as(batch.confidence), 0.0)
-        counts = torch.einsum("nt,ntk->nk", w, mdp.reward_features[s, a])
-        scale = trajectory_feature_scale(mdp, batch.lengths)
-        return (counts * scale[:, None]).mean(0)
+        return discounted_feature_counts(mdp, batch.pairs, batch.mask).mean(0)
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
@@ -479,7 +473,7 @@ class RobustI2RL(RobustIncrementalLearner):
             if options.get("reliability") is not None or options.get("obs_matrix") is not None:
                 raise MDPValidationError("obs_model", "give one of obs_model, reliability, "
                                          "obs_matrix")
-            options["obs_matrix"] = model.matrix(mdp).detach().tolist()
+            options["obs_matrix"] = model.log_matrix(mdp).exp().detach().tolist()
             if isinstance(model, FeatureNoise):
                 options["reliability"] = model.reliability.detach().tolist()
         rel, mat = options.get("reliability"), options.get("obs_matrix")
@@ -493,7 +487,7 @@ class RobustI2RL(RobustIncrementalLearner):
         if mat is not None:
             self._known = KnownObservation(torch.as_tensor(self.options["obs_matrix"],
                                                            dtype=mdp.dtype))
-            self._known.log_matrix(mdp)  # checks the shape against the valid pairs
+            self._known.log_prob(mdp, torch.zeros(1, dtype=torch.long))  # checks the shape
         if rel is not None:
             r = self._given_reliability()
             if r.shape != (mdp.num_obs_features,) or ((r < 0) | (r > 1)).any():
@@ -504,12 +498,13 @@ class RobustI2RL(RobustIncrementalLearner):
     def _given_reliability(self) -> torch.Tensor:
         return torch.as_tensor(self.options["reliability"], dtype=self.mdp.dtype)
 
-    def observation_model(self, reliability: torch.Tensor | None = None) -> ObservationModel:
+    def observation_model(self, reliability: torch.Tensor | None = None, *,
+                          evidence: bool = True) -> ObservationModel:
         if self._known is not None:
             return self._known
-        return super().observation_model(reliability)
+        return super().observation_model(reliability, evidence=evidence)
 
-    def _observation_step(self, batch, state, posterior_prev, conf):
+    def _observation_step(self, batch, state, policy, conf):
         return state["reliability"], {}, {}
 
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],

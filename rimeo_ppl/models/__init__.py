@@ -1,26 +1,22 @@
 """Generative pieces: observation models, the pair-HMM and the Pyro program."""
 
 from .observation import (
+    ConfidenceEvidence,
     FeatureNoise,
     KnownObservation,
     ObservationModel,
     Perfect,
-    feature_agreement,
-    feature_kernel_log,
     pair_obs_features,
 )
-from .pair_hmm import ObservedBatch, PairHMM, observed_batch, pair_hmm
+from .pair_hmm import PairHMM, pair_hmm
 
 __all__ = [
+    "ConfidenceEvidence",
     "FeatureNoise",
     "KnownObservation",
     "ObservationModel",
-    "ObservedBatch",
     "PairHMM",
     "Perfect",
-    "feature_agreement",
-    "feature_kernel_log",
-    "observed_batch",
     "pair_hmm",
     "pair_obs_features",
 ]

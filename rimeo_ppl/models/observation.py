@@ -1,75 +1,100 @@
 """Observation models ``P(<s,a>_o | <s,a>_g)`` over the valid state-action pairs (Eq. 2).
 
-Every model exposes the same small interface, always over ``mdp.valid_pairs`` (``P``
-pairs), with rows indexed by the ground truth ``g`` and columns by the observation ``o``:
+Every model answers the question inference asks, one observed step at a time:
 
-* ``log_matrix(mdp)`` -> ``[P, P]`` with ``log P(o | g)`` (``-inf`` where impossible);
-* ``matrix(mdp)`` -> its exponential;
-* ``parameters()`` -> a dict of the model's fitted parameters (plain tensors).
+* ``log_prob(mdp, observed, confidence=None)`` -> ``[..., P]``: ``log P(o | g)`` of each
+  observed pair index ``o`` (shape ``[...]``) under every ground truth ``g`` (``-inf``
+  where impossible).  This is what the forward-backward multiplies in, and it costs
+  ``O(P M)`` per step for :class:`FeatureNoise`: no ``[P, P]`` object is built.
+* ``sample(mdp, ground_truth, seed)`` -> observed pair indices (generative models).
+* ``log_matrix(mdp)`` -> the dense ``[P, P]`` matrix (rows ``g``, columns ``o``), for small
+  MDPs only: Pyro's ``DiscreteHMM`` and the enumerated program need it.
 
-How the parameters are *fitted* lives in :mod:`rimeo_ppl.inference.observation`
-(MaxEnt, frequentist, conjugate); the models here only evaluate.
-
-:class:`FeatureNoise` is the paper's feature-factored model (Eq. 6).  Two readings of Eq. 6
-are offered:
-
-* ``normalized=True`` (default): the proper likelihood
-  ``P(o | g) = k(o, g) / sum_{o' valid} k(o', g)``.  Rows sum to one, so the model can
-  generate data (the Pyro program and the domains' simulators use it); it is what the
-  authors' code does.
-* ``normalized=False``: the raw kernel ``k(o, g) = prod_j p_j^[psi_j(o) = psi_j(g)]
-  (1 - p_j)^[psi_j(o) != psi_j(g)]`` of Eq. 6.  It treats each feature as flipped
-  independently in a space where every feature combination exists; over the valid pairs
-  only, its rows do not sum to one, so it is an unnormalized likelihood: usable for
-  posteriors over ``g`` (where it weighs ground truths differently from the normalized
-  model, since the normalizer depends on ``g``) but not for generating data.
+:class:`FeatureNoise` is the paper's feature-factored model (Eq. 6), normalized over the
+valid observations (default, generative) or the raw kernel; :class:`ConfidenceEvidence`
+adds the confidence score as a noisy reading of the kernel (``docs/DESIGN.md``, departure
+4).  How the parameters are fitted lives in :mod:`rimeo_ppl.inference`.
 """
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
 import torch
 
 from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
+from ..seeding import Seed, as_generator
 
 __all__ = [
+    "ConfidenceEvidence",
     "FeatureNoise",
     "KnownObservation",
     "ObservationModel",
     "Perfect",
     "feature_agreement",
-    "feature_kernel_log",
+    "kernel_log_rows",
+    "log_normalizer",
     "pair_obs_features",
 ]
 
+#: A finite stand-in for ``log 0`` inside the normalizer's sums (``exp`` of it is exactly 0,
+#: and unlike ``-inf`` it keeps gradients finite).
+_LOG_ZERO = -1e30
+#: Work budget (multiply-adds) of one block of the direct normalizer sum.
+_BLOCK = 2**24
+#: The axis-by-axis normalizer is used when ``M 2^M`` is below this and below the direct cost.
+_MAX_CUBE = 2**27
+
 
 class ObservationModel(ABC):
-    """Interface: ``P(o | g)`` over valid pairs, rows ``g``, columns ``o``."""
+    """Interface: ``log P(o | g)`` over valid pairs, per observed step."""
 
     @abstractmethod
-    def log_matrix(self, mdp: TabularMDP) -> torch.Tensor:
-        """``[P, P]`` log-probabilities ``log P(o | g)``."""
+    def log_prob(self, mdp: TabularMDP, observed: torch.Tensor,
+                 confidence: torch.Tensor | None = None) -> torch.Tensor:
+        """``[..., P]`` ``log P(o | g)`` for observed pair indices ``[...]``, every ``g``."""
 
-    def matrix(self, mdp: TabularMDP) -> torch.Tensor:
-        """``[P, P]`` probabilities ``P(o | g)``."""
-        return self.log_matrix(mdp).exp()
+    def log_matrix(self, mdp: TabularMDP) -> torch.Tensor:
+        """Dense ``[P, P]`` ``log P(o | g)``, rows ``g`` (``O(P^2)``: small MDPs only)."""
+        return self.log_prob(mdp, torch.arange(mdp.num_pairs)).transpose(-1, -2)
+
+    def sample(self, mdp: TabularMDP, ground_truth: torch.Tensor, seed: Seed = None
+               ) -> torch.Tensor:
+        """Observed pair indices drawn from ``P(o | g)`` for ground-truth indices ``[n]``."""
+        if not self.generative:
+            raise MDPValidationError("obs_model", "an unnormalized kernel cannot generate "
+                                     "observations")
+        return _draw(self.log_matrix(mdp)[_check_observed(mdp, ground_truth)], seed)
 
     def parameters(self) -> dict[str, torch.Tensor]:
         return {}
 
     @property
     def generative(self) -> bool:
-        """Whether the rows are normalized (the model can generate observations)."""
+        """Whether ``P(. | g)`` sums to one over the valid observations."""
         return True
 
 
-def pair_obs_features(mdp: TabularMDP, obs_features=None) -> torch.Tensor:
-    """Observation features over the valid pairs, ``[P, M]``.
+def _draw(log_rows: torch.Tensor, seed: Seed) -> torch.Tensor:
+    """One inverse-CDF draw per row of log-probabilities ``[n, P]``; zero entries never."""
+    top = log_rows.amax(-1, keepdim=True)
+    if torch.isneginf(top).any():
+        g = int(torch.isneginf(top).nonzero()[0, 0])
+        raise MDPValidationError("reliability", "no valid observation has positive "
+                                 "probability for this ground truth", g)
+    probs = torch.exp(log_rows - top)
+    cdf = probs.cumsum(-1)
+    total = cdf[:, -1:].contiguous()
+    u = torch.rand(cdf.shape[0], 1, generator=as_generator(seed), dtype=cdf.dtype)
+    idx = torch.searchsorted(cdf, u * total, right=True).squeeze(-1)
+    last = torch.searchsorted(cdf, total, right=False).squeeze(-1)  # last positive entry
+    return torch.minimum(idx, last)
 
-    ``obs_features`` may be ``[S, A, M]`` (indexed by the valid pairs) or ``[P, M]``;
-    default ``mdp.obs_features``.
-    """
+
+def pair_obs_features(mdp: TabularMDP, obs_features=None) -> torch.Tensor:
+    """Observation features over the valid pairs, ``[P, M]`` (``obs_features`` ``[S, A, M]``
+    or ``[P, M]``; default ``mdp.obs_features``)."""
     psi = mdp.obs_features if obs_features is None else as_tensor(obs_features,
                                                                   "obs_features")
     if psi is None:
@@ -86,45 +111,125 @@ def pair_obs_features(mdp: TabularMDP, obs_features=None) -> torch.Tensor:
     return psi.to(DTYPE)
 
 
-def feature_agreement(psi_pairs: torch.Tensor) -> torch.Tensor:
-    """Indicators ``psi_j^{o,g} = 1[psi_j(o) = psi_j(g)]`` (Section 4): ``[P_g, P_o, M]`` bool."""
-    return psi_pairs[:, None, :] == psi_pairs[None, :, :]
+def feature_agreement(psi_o: torch.Tensor, psi_g: torch.Tensor) -> torch.Tensor:
+    """``a_j(o, g) = 1[psi_j(o) = psi_j(g)]`` (Section 4) for aligned rows ``[..., M]``."""
+    return psi_o == psi_g
 
 
-def feature_kernel_log(agreement: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor:
-    """``log k(o, g) = sum_j [agree] log p_j + [disagree] log(1 - p_j)`` (Eq. 6).
-
-    ``agreement`` ``[..., M]`` bool; ``reliability`` ``[M]`` or batched ``[B, M]`` (then the
-    result is ``[B, ...]``).  Exact ``-inf`` where a feature with ``p_j = 1`` disagrees (or
-    ``p_j = 0`` agrees), with finite gradients elsewhere (no NaN from ``0 * log 0``).
-    """
+def _log_factors(reliability: torch.Tensor):
+    """``(log p, log(1 - p))`` with ``0 log 0 = 0``, and masks of ``p = 1``, ``p = 0``."""
     p = reliability
-    agree = agreement.to(p.dtype)
-    disagree = 1.0 - agree
     one, zero = p >= 1.0, p <= 0.0
-    p_lo = torch.where(zero, torch.full_like(p, 0.5), p)
-    p_hi = torch.where(one, torch.full_like(p, 0.5), p)
-    log_p = torch.where(zero, torch.zeros_like(p), torch.log(p_lo))
-    log_q = torch.where(one, torch.zeros_like(p), torch.log1p(-p_hi))
-    shape = agree.shape
-    a2 = agree.reshape(-1, shape[-1])
-    d2 = disagree.reshape(-1, shape[-1])
-    out = a2 @ log_p.unsqueeze(-1) + d2 @ log_q.unsqueeze(-1)  # [..., N, 1]
-    impossible = (d2 @ one.to(p.dtype).unsqueeze(-1)) + (a2 @ zero.to(p.dtype).unsqueeze(-1))
-    out = out.masked_fill(impossible > 0, float("-inf")).squeeze(-1)
-    return out.reshape(*p.shape[:-1], *shape[:-1])
+    log_p = torch.where(zero, torch.zeros_like(p), torch.log(torch.where(zero, 0.5, p)))
+    log_q = torch.where(one, torch.zeros_like(p), torch.log1p(-torch.where(one, 0.5, p)))
+    return log_p, log_q, one.to(p.dtype), zero.to(p.dtype)
+
+
+def _agreement_sum(psi: torch.Tensor, psi_o: torch.Tensor, on_agree: torch.Tensor,
+                   on_disagree: torch.Tensor) -> torch.Tensor:
+    """``sum_j [a_j] x_j + [not a_j] y_j`` for every row of ``psi [P, M]`` against each
+    ``psi_o [..., M]``: ``[B..., ..., P]`` (``x, y`` ``[B..., M]``).
+
+    With ``a_j = 1 - psi_j(o) - psi_j(g) + 2 psi_j(o) psi_j(g)`` the sum is affine in
+    ``psi(g)``: one ``[P, M] @ [M, n]`` product, ``O(P M)`` per observed step.
+    """
+    e = on_agree - on_disagree  # [B.., M]
+    batch = e.shape[:-1]
+    lead = psi_o.shape[:-1]
+    ones = (1,) * len(lead)
+    e_ = e.reshape(tuple(batch) + ones + (e.shape[-1],))
+    const = on_disagree.sum(-1).reshape(tuple(batch) + ones) + (e_ * (1 - psi_o)).sum(-1)
+    slope = e_ * (2 * psi_o - 1)  # [B.., ..., M]
+    return const.unsqueeze(-1) + slope @ psi.t()
+
+
+def kernel_log_rows(psi: torch.Tensor, psi_o: torch.Tensor, reliability: torch.Tensor
+                    ) -> torch.Tensor:
+    """The raw Eq. 6 kernel ``log k(o, g) = sum_j [a_j] log p_j + [not a_j] log(1 - p_j)``
+    of each observation row ``psi_o [..., M]`` against every ``g`` (``psi [P, M]``):
+    ``[B..., ..., P]`` for ``reliability [B..., M]``.  ``O(P M)`` per row; exact ``-inf``
+    where a feature with ``p_j = 1`` disagrees or one with ``p_j = 0`` agrees, with finite
+    gradients elsewhere.  The kernel is symmetric in ``(o, g)``."""
+    log_p, log_q, one, zero = _log_factors(reliability)
+    out = _agreement_sum(psi, psi_o, log_p, log_q)
+    if bool(one.any()) or bool(zero.any()):
+        impossible = _agreement_sum(psi, psi_o, zero, one)
+        out = out.masked_fill(impossible > 0.5, float("-inf"))
+    return out
+
+
+def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor:
+    """``log Z(g) = log sum_{o valid} k(o, g)`` of the normalized Eq. 6 model, ``[B..., P]``.
+
+    Exact, without enumerating pairs x pairs.  ``Z`` depends on ``g`` only through its
+    feature vector, so the valid pairs are grouped into their ``U`` distinct vectors with
+    counts ``c(u)``, and ``Z(u) = sum_{u'} c(u') k(u', u)`` is computed by whichever of two
+    exact methods costs less:
+
+    * axis by axis: ``c`` as a tensor on ``{0, 1}^M`` and the 2x2 kernel of each feature
+      applied along its axis, in log space: ``O(M 2^M)`` (small ``M``);
+    * directly over the distinct vectors, in blocks: ``O(U^2 M)`` time, ``O(U M + block)``
+      memory (features with many distinct vectors, e.g. an identity code).
+    """
+    uniq, inverse, counts = torch.unique(psi, dim=0, return_inverse=True, return_counts=True)
+    U, M = uniq.shape
+    log_c = torch.log(counts.to(psi.dtype))
+    if M * 2**M <= min(_MAX_CUBE, U * U * M):
+        logz = _normalizer_by_axes(uniq, log_c, reliability)
+    else:
+        logz = _normalizer_direct(uniq, log_c, reliability)
+    return logz[..., inverse]
+
+
+def _normalizer_by_axes(uniq, log_c, reliability):
+    M = uniq.shape[1]
+    batch = reliability.shape[:-1]
+    bits = 2 ** torch.arange(M - 1, -1, -1)
+    cell = (uniq.long() * bits).sum(-1)  # row-major index of each vector in {0,1}^M
+    cube = torch.full((2**M,), _LOG_ZERO, dtype=log_c.dtype).index_put((cell,), log_c)
+    x = cube.expand(*batch, 2**M)
+    log_p, log_q, one, zero = _log_factors(reliability)
+    lp = torch.where(zero > 0, _LOG_ZERO, log_p.clamp_min(_LOG_ZERO))
+    lq = torch.where(one > 0, _LOG_ZERO, log_q.clamp_min(_LOG_ZERO))
+    for j in range(M):  # apply [[p, 1-p], [1-p, p]] along axis j
+        x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
+        a, b = lp[..., j, None, None], lq[..., j, None, None]
+        x0, x1 = x[..., 0, :], x[..., 1, :]
+        x = torch.stack([torch.logaddexp(a + x0, b + x1), torch.logaddexp(b + x0, a + x1)], -2)
+    return x.reshape(*batch, 2**M)[..., cell]
+
+
+def _normalizer_direct(uniq, log_c, reliability):
+    U, M = uniq.shape
+    rows = max(1, _BLOCK // max(U * M, 1))
+    parts = []
+    for start in range(0, U, rows):
+        logk = kernel_log_rows(uniq, uniq[start:start + rows], reliability)  # [B.., r, U]
+        parts.append(torch.logsumexp(logk.clamp_min(_LOG_ZERO) + log_c, -1))
+    return torch.cat(parts, -1)
 
 
 def _check_reliability(reliability, M: int) -> torch.Tensor:
-    p = as_tensor(reliability, "reliability")
+    p = reliability if torch.is_tensor(reliability) and reliability.dtype == DTYPE \
+        else as_tensor(reliability, "reliability")
     if p.shape[-1:] != (M,):
         raise MDPValidationError("reliability", f"expected trailing dimension {M}",
                                  value=tuple(p.shape))
-    bad = ~torch.isfinite(p) | (p < 0) | (p > 1)
+    bad = ~torch.isfinite(p.detach()) | (p.detach() < 0) | (p.detach() > 1)
     if bad.any():
         j = tuple(int(i) for i in bad.nonzero()[0])
         raise MDPValidationError("reliability", "must lie in [0, 1]", j, float(p[j]))
     return p
+
+
+def _check_observed(mdp: TabularMDP, observed) -> torch.Tensor:
+    o = torch.as_tensor(observed)
+    if o.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8):
+        raise MDPValidationError("observed", "expected integer pair indices",
+                                 value=str(o.dtype))
+    if o.numel() and (int(o.min()) < 0 or int(o.max()) >= mdp.num_pairs):
+        raise MDPValidationError("observed", f"pair indices must lie in [0, {mdp.num_pairs})")
+    return o.long()
 
 
 class FeatureNoise(ObservationModel):
@@ -132,11 +237,12 @@ class FeatureNoise(ObservationModel):
 
     Args:
         obs_features: binary ``psi`` as ``[S, A, M]`` or ``[P, M]`` over valid pairs
-            (``None``: the MDP's ``obs_features``, resolved when the model is used).
-        reliability: ``p_j = P(psi_j)``, the probability that observation feature ``j`` is
-            perceived correctly, ``[M]`` in ``[0, 1]`` (a tensor with ``requires_grad``
-            or a Pyro sample is fine: everything is differentiable).
-        normalized: proper likelihood (default) or the raw Eq. 6 kernel (module docs).
+            (``None``: the MDP's ``obs_features``).
+        reliability: ``p_j = P(psi_j)``, the probability that feature ``j`` is perceived
+            correctly, ``[M]`` (or batched ``[B, M]``) in ``[0, 1]``; differentiable.
+        normalized: ``True`` (default): the likelihood ``k(o, g) / Z(g)``, normalized over
+            the valid observations (generative; what the authors' code does).  ``False``:
+            the raw kernel ``k(o, g)``, an unnormalized likelihood.
     """
 
     def __init__(self, obs_features=None, reliability=None, normalized: bool = True):
@@ -144,33 +250,47 @@ class FeatureNoise(ObservationModel):
                                                                          "obs_features")
         if reliability is None:
             raise MDPValidationError("reliability", "is required")
-        if torch.is_tensor(reliability) and reliability.dtype == DTYPE:
-            self.reliability = reliability
-        else:
-            self.reliability = as_tensor(reliability, "reliability")
-        if self.obs_features is not None:
-            self.reliability = _check_reliability(self.reliability, self.obs_features.shape[-1])
+        M = None if self.obs_features is None else self.obs_features.shape[-1]
+        self.reliability = (_check_reliability(reliability, M) if M is not None
+                            else as_tensor(reliability, "reliability"))
         self.normalized = bool(normalized)
 
     def with_reliability(self, reliability) -> FeatureNoise:
         return FeatureNoise(self.obs_features, reliability, self.normalized)
 
-    def agreement(self, mdp: TabularMDP) -> torch.Tensor:
-        """``[P, P, M]`` agreement indicators between valid pairs (rows g, columns o)."""
-        psi = pair_obs_features(mdp, self.obs_features)
-        return feature_agreement(psi)
+    def features(self, mdp: TabularMDP) -> torch.Tensor:
+        """``psi`` over the valid pairs, ``[P, M]``."""
+        return pair_obs_features(mdp, self.obs_features)
 
-    def log_kernel(self, mdp: TabularMDP) -> torch.Tensor:
-        """The raw Eq. 6 kernel ``log k(o, g)``, ``[P, P]`` (or ``[B, P, P]``)."""
-        psi = pair_obs_features(mdp, self.obs_features)
+    def log_kernel(self, mdp: TabularMDP, observed) -> torch.Tensor:
+        """Raw Eq. 6 ``log k(o, g)`` for observed indices ``[...]``: ``[B.., ..., P]``."""
+        psi = self.features(mdp)
         p = _check_reliability(self.reliability, psi.shape[-1])
-        return feature_kernel_log(feature_agreement(psi), p)
+        return kernel_log_rows(psi, psi[_check_observed(mdp, observed)], p)
 
-    def log_matrix(self, mdp: TabularMDP) -> torch.Tensor:
-        logk = self.log_kernel(mdp)
+    def log_normalizer(self, mdp: TabularMDP) -> torch.Tensor:
+        """``log Z(g)`` ``[B.., P]`` (:func:`log_normalizer`)."""
+        psi = self.features(mdp)
+        return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]))
+
+    def log_prob(self, mdp, observed, confidence=None):
+        logk = self.log_kernel(mdp, observed)
         if not self.normalized:
             return logk
-        return logk - torch.logsumexp(logk, dim=-1, keepdim=True)
+        logz = self.log_normalizer(mdp)
+        lead = torch.as_tensor(observed).dim()
+        logz = logz.reshape(tuple(logz.shape[:-1]) + (1,) * lead + (logz.shape[-1],))
+        return logk - logz
+
+    def sample(self, mdp, ground_truth, seed=None):
+        # k is symmetric, so the row P(. | g) over o is log k(g, .) - log Z(g).
+        if not self.normalized:
+            return super().sample(mdp, ground_truth, seed)
+        g = _check_observed(mdp, ground_truth)
+        rows = self.log_kernel(mdp, g)
+        if rows.dim() != 2:
+            raise MDPValidationError("reliability", "sampling needs one reliability vector")
+        return _draw(rows, seed)
 
     def parameters(self) -> dict[str, torch.Tensor]:
         return {"reliability": self.reliability}
@@ -184,9 +304,54 @@ class FeatureNoise(ObservationModel):
         return f"FeatureNoise(reliability={p}, normalized={self.normalized})"
 
 
+class ConfidenceEvidence(ObservationModel):
+    """A :class:`FeatureNoise` model whose confidence scores are evidence too.
+
+    The observation of a step is ``(o_t, c_t)``: ``o_t`` from the base model and, given
+    ``(o_t, g)``, ``log c_t ~ Normal(log k(o_t, g; P*), scale^2)`` -- the score is a noisy
+    reading of the Eq. 6 kernel (Fig. 2: scores "measure possible match with the unknown
+    ground truth").  A missing score (NaN) contributes nothing.  ``docs/DESIGN.md``,
+    departure 4.
+    """
+
+    def __init__(self, base: FeatureNoise, scale: float):
+        if not isinstance(base, FeatureNoise):
+            raise MDPValidationError("base", "expected a FeatureNoise model",
+                                     value=type(base).__name__)
+        if not (isinstance(scale, int | float) and math.isfinite(scale) and scale > 0):
+            raise MDPValidationError("scale", "must be a positive finite float", value=scale)
+        self.base, self.scale = base, float(scale)
+
+    def log_prob(self, mdp, observed, confidence=None):
+        out = self.base.log_prob(mdp, observed)
+        if confidence is None:
+            return out
+        return out + self.evidence(mdp, observed, confidence)
+
+    def evidence(self, mdp: TabularMDP, observed, confidence) -> torch.Tensor:
+        """``log N(log c; log k(o, g), scale^2)`` ``[..., P]`` (0 where ``c`` is NaN)."""
+        logk = self.base.log_kernel(mdp, observed)
+        logc = torch.as_tensor(confidence, dtype=logk.dtype).log()
+        have = ~torch.isnan(logc)
+        z = (logc.where(have, 0.0).unsqueeze(-1) - logk) / self.scale
+        log_n = -0.5 * z * z - math.log(self.scale * math.sqrt(2 * math.pi))
+        return log_n.where(have.unsqueeze(-1), 0.0)
+
+    def sample(self, mdp, ground_truth, seed=None):
+        return self.base.sample(mdp, ground_truth, seed)
+
+    def parameters(self):
+        return {**self.base.parameters(), "scale": torch.tensor(self.scale)}
+
+    @property
+    def generative(self) -> bool:
+        return self.base.generative
+
+
 class KnownObservation(ObservationModel):
     """A fully specified confusion matrix ``[P, P]`` (rows g, columns o), as in Robust IRL
-    with a known observation model (Shahryari & Doshi 2017).  Rows must sum to one."""
+    with a known observation model (Shahryari & Doshi 2017).  Rows must sum to one.
+    Dense by nature: ``O(P)`` per step, ``O(P^2)`` memory."""
 
     def __init__(self, matrix):
         M = as_tensor(matrix, "matrix")
@@ -204,24 +369,33 @@ class KnownObservation(ObservationModel):
             g = int(off.nonzero()[0, 0])
             raise MDPValidationError("matrix", "rows (ground truth) must sum to 1", g,
                                      float(rows[g]))
-        self._matrix = M
+        self._log_columns = M.log().t().contiguous()  # [o, g]
 
-    def log_matrix(self, mdp: TabularMDP) -> torch.Tensor:
-        if self._matrix.shape[0] != mdp.num_pairs:
+    def _check(self, mdp: TabularMDP) -> None:
+        if self._log_columns.shape[0] != mdp.num_pairs:
             raise MDPValidationError("matrix", f"expected [{mdp.num_pairs}, {mdp.num_pairs}] "
                                      "for this MDP's valid pairs",
-                                     value=tuple(self._matrix.shape))
-        return self._matrix.log()
+                                     value=tuple(self._log_columns.shape))
+
+    def log_prob(self, mdp, observed, confidence=None):
+        self._check(mdp)
+        return self._log_columns[_check_observed(mdp, observed)]
+
+    def sample(self, mdp, ground_truth, seed=None):
+        self._check(mdp)
+        return _draw(self._log_columns.t()[_check_observed(mdp, ground_truth)], seed)
 
     def parameters(self) -> dict[str, torch.Tensor]:
-        return {"matrix": self._matrix}
+        return {"matrix": self._log_columns.t().exp()}
 
 
 class Perfect(ObservationModel):
     """Noise-free perception: the observation is the ground truth (plain IRL)."""
 
-    def log_matrix(self, mdp: TabularMDP) -> torch.Tensor:
-        P = mdp.num_pairs
-        out = torch.full((P, P), float("-inf"), dtype=DTYPE)
-        out.diagonal().zero_()
-        return out
+    def log_prob(self, mdp, observed, confidence=None):
+        o = _check_observed(mdp, observed)
+        out = torch.full((*o.shape, mdp.num_pairs), float("-inf"), dtype=DTYPE)
+        return out.scatter_(-1, o.unsqueeze(-1), 0.0)
+
+    def sample(self, mdp, ground_truth, seed=None):
+        return _check_observed(mdp, ground_truth).clone()

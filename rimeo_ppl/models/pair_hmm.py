@@ -5,49 +5,115 @@ chain over the valid pairs (``mdp.valid_pairs``, ``P`` of them):
 
 * initial:    ``P(g_0 = (s, a)) = p0(s) pi_0(a | s)``
 * transition: ``P(g_{t+1} = (s', a') | g_t = (s, a)) = T(s' | s, a) pi_{t+1}(a' | s')``
-* emission:   ``P(o_t | g_t)`` from an :class:`~rimeo_ppl.models.observation.ObservationModel`
-  (Eqs. 2-3: observations are independent given the ground truth).
+* emission:   ``P(o_t | g_t)`` from an observation model (Eqs. 2-3).
 
-The Pyro program samples from it, the exact posterior runs forward-backward on it,
-``pyro.distributions.DiscreteHMM`` checks its likelihood and NUTS enumerates it out.
-All tensors are log-probabilities over valid pairs (``-inf`` where impossible).
+The transition is kept factored, as the MDP's sparse ``T`` restricted to the valid pairs
+(``[P, S]``, ``nnz(T)`` entries) and a per-pair policy factor, never as a ``[P, P]``
+matrix: one step of the forward recursion is a sparse product and a pointwise factor.
+Emissions are computed per observed step by the observation model (``O(P M)``).  The
+dense ``[P, P]`` form (:meth:`PairHMM.dense`) exists for Pyro's ``DiscreteHMM`` and the
+enumerated program, on small MDPs.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+import warnings
+from dataclasses import dataclass
 
 import torch
 
-from ..data import DataValidationError, Trajectory, as_index_batch, validate_trajectories
+from ..data import ObservedBatch
 from ..mdp import MDPValidationError, TabularMDP
-from ..planning import trajectory_feature_scale
 from .observation import ObservationModel
 
-__all__ = ["ObservedBatch", "PairHMM", "observed_batch", "pair_hmm"]
+__all__ = ["PairHMM", "PairTransitions", "emission_log_probs", "pair_hmm"]
+
+#: ``T`` restricted to the valid pairs is stored sparse (CSR) below this density.
+SPARSE_MAX_DENSITY = 0.25
 
 
-@dataclass(frozen=True)
+def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape) -> torch.Tensor:
+    order = torch.argsort(rows * shape[1] + cols)
+    rows, cols, vals = rows[order], cols[order], vals[order]
+    crow = torch.cat([rows.new_zeros(1), torch.cumsum(torch.bincount(rows, minlength=shape[0]),
+                                                      0)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        return torch.sparse_csr_tensor(crow, cols, vals, shape)
+
+
+class PairTransitions:
+    """``T(s' | s, a)`` over the valid pairs: a ``[P, S]`` operator (sparse when sparse).
+
+    ``push(x)``: ``y(q) = sum_p x(p) T(s_q | p)`` for columns ``x [P, n]`` (the forward
+    step without the policy factor); ``pull(y)``: ``x(p) = sum_q T(s_q | p) y(q)`` (the
+    backward step).  Both cost ``O(nnz(T) n + P n)``.
+    """
+
+    def __init__(self, mdp: TabularMDP):
+        A, S = mdp.num_actions, mdp.num_states
+        self.pair_state = mdp.valid_pairs[:, 0]
+        self.num_states = S
+        P = mdp.num_pairs
+        if mdp.is_sparse:
+            flat = mdp._T_flat.coalesce()
+            (r, s2), v = flat.indices(), flat.values()
+            p = mdp.pair_index.reshape(-1)[r]
+            keep = (p >= 0) & (v > 0)
+            p, s2, v = p[keep], s2[keep], v[keep]
+        else:
+            dense = mdp._T_flat[self.pair_state * A + mdp.valid_pairs[:, 1]]  # [P, S]
+            p, s2 = dense.nonzero(as_tuple=True)
+            v = dense[p, s2]
+        self.nnz = int(v.numel())
+        self.sparse = self.nnz <= SPARSE_MAX_DENSITY * P * S
+        if self.sparse:
+            self._T = _csr(p, s2, v, (P, S))  # pair -> next state
+            self._Tt = _csr(s2, p, v, (S, P))  # next state -> predecessor pairs
+        else:
+            self._T = torch.zeros(P, S, dtype=v.dtype).index_put_((p, s2), v)
+            self._Tt = self._T.t().contiguous()
+
+    def push(self, x: torch.Tensor) -> torch.Tensor:
+        return (self._Tt @ x)[self.pair_state]
+
+    def pull(self, y: torch.Tensor) -> torch.Tensor:
+        z = y.new_zeros(self.num_states, y.shape[1]).index_add_(0, self.pair_state, y)
+        return self._T @ z
+
+    def predecessors(self):
+        """CSR arrays of ``T^T`` (``crow [S + 1]``, pair ``col``, ``values``), for sampling."""
+        if self.sparse:
+            return self._Tt.crow_indices(), self._Tt.col_indices(), self._Tt.values()
+        s2, p = self._Tt.nonzero(as_tuple=True)
+        crow = torch.cat([s2.new_zeros(1), torch.cumsum(torch.bincount(
+            s2, minlength=self.num_states), 0)])
+        return crow, p, self._Tt[s2, p]
+
+    def dense_log(self) -> torch.Tensor:
+        """``log T(s_q | p)`` as a dense ``[P, P]`` (small MDPs only)."""
+        T = self._T.to_dense() if self.sparse else self._T
+        return torch.log(T[:, self.pair_state])
+
+
+@dataclass(frozen=True, eq=False)
 class PairHMM:
-    """Initial, transition and emission log-matrices over the valid pairs.
+    """Initial distribution, factored transitions and emission model over the valid pairs.
 
     Attributes:
-        log_initial: ``[P]``.
-        log_transition: ``[P, P]`` for a stationary policy, or ``[H - 1, P, P]`` for a
-            time-indexed one (``log_transition[t]`` maps step ``t`` to ``t + 1``).
-        log_emission: ``[P, P]``, rows ground truth ``g``, columns observation ``o``.
-        pairs: ``[P, 2]`` the (state, action) of each pair index.
-        features: ``[P, K]`` reward features ``phi`` of each pair.
-        discount: ``gamma`` (for discounted feature counts).
+        log_initial: ``[P]`` ``log p0(s) + log pi_0(a | s)``.
+        log_policy: ``[P]`` (stationary) or ``[H, P]`` (time-indexed) ``log pi_t(a | s)``,
+            the factor of the pair entered at step ``t >= 1``.
+        transitions: :class:`PairTransitions`.
+        obs_model: the observation model (emissions).
+        mdp: the MDP (valid pairs, features, discount).
     """
 
     log_initial: torch.Tensor
-    log_transition: torch.Tensor
-    log_emission: torch.Tensor
-    pairs: torch.Tensor
-    features: torch.Tensor
-    discount: float
+    log_policy: torch.Tensor
+    transitions: PairTransitions
+    obs_model: ObservationModel
+    mdp: TabularMDP
 
     @property
     def num_pairs(self) -> int:
@@ -55,120 +121,80 @@ class PairHMM:
 
     @property
     def time_indexed(self) -> bool:
-        return self.log_transition.dim() == 3
+        return self.log_policy.dim() == 2
 
-    def transition_at(self, t: int) -> torch.Tensor:
-        """``log P(g_{t+1} | g_t)``, ``[P, P]``."""
-        return self.log_transition[t] if self.time_indexed else self.log_transition
+    @property
+    def pairs(self) -> torch.Tensor:
+        return self.mdp.valid_pairs
 
-    def emission_log_probs(self, observed: torch.Tensor) -> torch.Tensor:
-        """``log P(o_t | g_t = p)`` for observed pair indices ``[N, T]``: ``[N, T, P]``."""
-        return self.log_emission.t()[observed]
+    @property
+    def features(self) -> torch.Tensor:
+        """``[P, K]`` reward features of the valid pairs."""
+        return self.mdp.reward_features[self.pairs[:, 0], self.pairs[:, 1]]
+
+    def log_policy_at(self, t: int) -> torch.Tensor:
+        """``[P]`` ``log pi_t`` of each pair."""
+        return self.log_policy[t] if self.time_indexed else self.log_policy
+
+    def dense(self, num_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(log_initial [P], log_transition [num_steps - 1, P, P])`` as dense tensors,
+        for Pyro's ``DiscreteHMM`` and the enumerated program (``O(T P^2)``: small MDPs)."""
+        log_T = self.transitions.dense_log()
+        steps = range(1, num_steps)
+        if self.time_indexed:
+            lp = self.log_policy[1:num_steps]
+        else:
+            lp = self.log_policy.expand(len(steps), -1)
+        return self.log_initial, log_T.unsqueeze(0) + lp.unsqueeze(1)
 
 
 def pair_hmm(mdp: TabularMDP, policy: torch.Tensor, obs_model: ObservationModel) -> PairHMM:
-    """Build the pair-HMM of ``(mdp, policy, obs_model)``.
+    """The pair-HMM of ``(mdp, policy, obs_model)``; ``policy`` ``[S, A]`` or ``[H, S, A]``.
 
-    ``policy`` is ``[S, A]`` (stationary) or ``[H, S, A]`` (finite-horizon, time-indexed).
-    Differentiable in the policy and in the observation model's parameters.
-    """
+    ``O(nnz(T) + H P)``; differentiable in the policy and the observation model."""
     S, A = mdp.num_states, mdp.num_actions
-    pol = torch.as_tensor(policy, dtype=mdp.dtype) if not torch.is_tensor(policy) else policy
+    pol = policy if torch.is_tensor(policy) else torch.as_tensor(policy, dtype=mdp.dtype)
     if pol.shape[-2:] != (S, A) or pol.dim() not in (2, 3):
         raise MDPValidationError("policy", f"expected [{S}, {A}] or [H, {S}, {A}]",
                                  value=tuple(pol.shape))
+    if not isinstance(obs_model, ObservationModel):
+        raise MDPValidationError("obs_model", "expected an ObservationModel",
+                                 value=type(obs_model).__name__)
     ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]
     pi_pairs = pol[..., ps, pa]  # [P] or [H, P]
     with torch.no_grad():
-        neg = pi_pairs < 0
-    if neg.any():
-        raise MDPValidationError("policy", "must be non-negative")
-    log_pi = torch.log(pi_pairs)
-    log_p0 = torch.log(mdp.initial[ps])
-    log_initial = log_p0 + (log_pi[0] if pol.dim() == 3 else log_pi)
-    if mdp.is_sparse:
-        rows = mdp._T_flat.index_select(0, ps * A + pa).to_dense()  # [P, S]
-    else:
-        rows = mdp._T_flat[ps * A + pa]  # [P, S]
-    log_T = torch.log(rows[:, ps])  # [P, P]: T(s_q | s_p, a_p)
-    if pol.dim() == 3:
-        log_transition = log_T.unsqueeze(0) + log_pi[1:].unsqueeze(1)
-    else:
-        log_transition = log_T + log_pi.unsqueeze(0)
-    log_emission = obs_model.log_matrix(mdp)
-    if log_emission.shape[-2:] != (mdp.num_pairs, mdp.num_pairs):
-        raise MDPValidationError("obs_model", f"log_matrix must be [{mdp.num_pairs}, "
-                                 f"{mdp.num_pairs}]", value=tuple(log_emission.shape))
-    features = mdp.reward_features[ps, pa]
-    return PairHMM(log_initial, log_transition, log_emission, mdp.valid_pairs, features,
-                   mdp.discount)
-
-
-@dataclass(frozen=True)
-class ObservedBatch:
-    """Observed trajectories as padded pair indices, ready for pair-HMM inference.
-
-    Attributes:
-        pairs: ``[N, T]`` observed pair index (0 where padded).
-        mask: ``[N, T]`` bool, True on real steps.
-        lengths: ``[N]``.
-        confidence: ``[N, T]`` confidence scores (1 where padded or absent).
-        scale: ``[N]`` per-trajectory feature scale
-            (:func:`rimeo_ppl.planning.trajectory_feature_scale`).
-        log_evidence: optional ``[N, T, P]`` finite extra per-step log-likelihood of each
-            ground-truth pair (e.g. of the confidence score given ``(o_t, g)``), multiplied
-            into the emissions by the exact posterior; ``None``: no extra evidence.
-    """
-
-    pairs: torch.Tensor
-    mask: torch.Tensor
-    lengths: torch.Tensor
-    confidence: torch.Tensor
-    scale: torch.Tensor
-    log_evidence: torch.Tensor | None = None
-
-    def with_evidence(self, log_evidence: torch.Tensor | None) -> ObservedBatch:
-        """A copy with per-step evidence ``[N, T, P]`` (finite; ignored on padded steps)."""
-        if log_evidence is not None:
-            ev = torch.as_tensor(log_evidence, dtype=self.confidence.dtype)
-            if ev.shape[:2] != self.pairs.shape or ev.dim() != 3:
-                raise MDPValidationError("log_evidence", f"expected [{self.num_trajectories},"
-                                         f" {self.max_length}, P]", value=tuple(ev.shape))
-            if not torch.isfinite(ev[self.mask]).all():
-                raise MDPValidationError("log_evidence", "must be finite on real steps")
-            log_evidence = ev.masked_fill(~self.mask.unsqueeze(-1), 0.0)
-        return replace(self, log_evidence=log_evidence)
-
-    @property
-    def num_trajectories(self) -> int:
-        return int(self.pairs.shape[0])
-
-    @property
-    def max_length(self) -> int:
-        return int(self.pairs.shape[1])
-
-
-def observed_batch(mdp: TabularMDP, trajectories: Sequence[Trajectory],
-                   field: str = "trajectories") -> ObservedBatch:
-    """Validate observed trajectories and map their pairs to valid-pair indices.
-
-    Raises a :class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and step
-    for an index out of range or an observed pair that is not a valid pair of the MDP.
-    For a finite-horizon MDP, trajectories must not be longer than the horizon.
-    """
-    validate_trajectories(mdp, trajectories, field=field, allow_disallowed=True)
-    b = as_index_batch(trajectories)
-    idx = mdp.pair_index[b.states, b.actions]
-    bad = (idx < 0) & b.mask
+        bad = ~torch.isfinite(pi_pairs) | (pi_pairs < 0)
     if bad.any():
-        n, t = (int(i) for i in bad.nonzero()[0])
-        raise DataValidationError(
-            f"{field}[{n}]", "observed pair is not a valid state-action pair of the MDP", t,
-            (mdp.state_names[int(b.states[n, t])], mdp.action_names[int(b.actions[n, t])]))
-    if mdp.horizon is not None and int(b.lengths.max()) > mdp.horizon:
-        n = int(b.lengths.argmax())
-        raise DataValidationError(f"{field}[{n}]", f"longer than the horizon {mdp.horizon}",
-                                  value=int(b.lengths[n]))
-    idx = idx.masked_fill(~b.mask, 0)
-    return ObservedBatch(idx, b.mask, b.lengths, b.confidence,
-                         trajectory_feature_scale(mdp, b.lengths))
+        raise MDPValidationError("policy", "must be finite and non-negative")
+    log_pi = _safe_log(pi_pairs)
+    log_initial = _safe_log(mdp.initial[ps]) + (log_pi[0] if pol.dim() == 3 else log_pi)
+    return PairHMM(log_initial, log_pi, _transitions(mdp), obs_model, mdp)
+
+
+def _transitions(mdp: TabularMDP) -> PairTransitions:
+    """Built once per MDP (the operator does not depend on the policy)."""
+    ops = getattr(mdp, "_pair_transitions", None)
+    if ops is None:
+        ops = PairTransitions(mdp)
+        mdp._pair_transitions = ops
+    return ops
+
+
+def _safe_log(x: torch.Tensor) -> torch.Tensor:
+    """``log x`` with ``log 0 = -inf`` and zero (not NaN) gradients at 0."""
+    pos = x > 0
+    return torch.where(pos, torch.log(torch.where(pos, x, torch.ones_like(x))),
+                       torch.full_like(x, float("-inf")))
+
+
+def emission_log_probs(hmm: PairHMM, batch: ObservedBatch) -> torch.Tensor:
+    """``log P(o_t^n (, c_t^n) | g_t = p)`` as ``[..., T, P, N]`` (0 on padded steps; leading
+    dimensions for a batched observation model): the observation model at each observed
+    step, ``O(T N P M)`` for Eq. 6."""
+    obs = batch.pairs.t()  # [T, N]
+    out = hmm.obs_model.log_prob(hmm.mdp, obs, batch.confidence.t())  # [..., T, N, P]
+    if out.shape[-3:] != (*obs.shape, hmm.num_pairs):
+        raise MDPValidationError("obs_model", f"log_prob must return [..., {hmm.num_pairs}]",
+                                 value=tuple(out.shape))
+    out = out.masked_fill(~batch.mask.t().unsqueeze(-1), 0.0)
+    return out.transpose(-1, -2)

@@ -12,8 +12,13 @@ One demonstration session is generated as::
         o_t     ~ Categorical(P(o | g_t))                       (Eqs. 2, 6; Eq. 3 by the
                                                                  conditional independence)
 
-The three tensors of the chain come from :func:`rimeo_ppl.models.pair_hmm.pair_hmm`
-(``log_initial``, ``log_transition``, ``log_emission``) and are never rebuilt here.
+The chain comes from :func:`rimeo_ppl.models.pair_hmm.pair_hmm`, in its dense form
+(:class:`DenseChain`: ``[T - 1, P, P]`` transitions, per-step emission factors
+``[N, T, P]``): Pyro's enumeration and ``DiscreteHMM`` need dense transitions, so the
+program is for MDPs with a few hundred pairs at most (the exact posterior of
+:mod:`rimeo_ppl.inference` has no such limit).  Observations condition the program
+through per-step factors ``log P(o_t (, c_t) | g)`` of the observation model, so any
+model (the raw Eq. 6 kernel, or the confidences as evidence) conditions it the same way.
 
 Two likelihoods of the same program:
 
@@ -27,8 +32,7 @@ Two likelihoods of the same program:
   discrete sites, so NUTS needs no enumeration.
 
 Ragged demonstrations are padded to the longest one; the observation of a padded step
-is masked out with ``poutine.mask`` (explicit program) or contributes a log-factor 0
-(``DiscreteHMM``).  The hidden chain runs on through padded steps, unmasked: its
+contributes a log-factor 0.  The hidden chain runs on through padded steps, unmasked: its
 transition rows sum to one, so marginalizing steps that emit nothing changes nothing
 (and masking enumerated sites would be wrong under NUTS, see
 :func:`ground_truth_model`).
@@ -41,10 +45,8 @@ state at "time -1" is irrelevant; its ``initial_logits`` are uniform) followed b
 ``T - 1`` pair transitions.  Passing ``log P(g_0)`` as ``initial_logits`` with ``T - 1``
 transitions would be off by one step.
 
-**Unnormalized kernels.**  With ``normalized=False`` (the raw Eq. 6 kernel, see
-:mod:`rimeo_ppl.models.observation`) the emission is not a distribution over ``o``, so
-the observation sites become ``pyro.factor`` statements (a ``Unit`` observation
-distribution inside ``DiscreteHMM``) and the program cannot run forward.
+Running forward (generation) needs a normalized model: the observation sites are then
+``Categorical`` draws from the dense ``[P, P]`` matrix of the observation model.
 """
 
 from __future__ import annotations
@@ -59,17 +61,20 @@ from pyro import poutine
 from pyro.ops.indexing import Vindex
 from torch.distributions import Distribution
 
-from ..data import NoisyTrajectory, Trajectory
+from ..data import NoisyTrajectory, ObservedBatch, Trajectory, observed_batch
 from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
 from ..planning import soft_policy
+from ..seeding import Seed, pyro_random_state
 from .observation import FeatureNoise, ObservationModel
-from .pair_hmm import ObservedBatch, PairHMM, observed_batch, pair_hmm
+from .pair_hmm import PairHMM, emission_log_probs, pair_hmm
 
 __all__ = [
     "DEFAULT_RELIABILITY_CONCENTRATION",
+    "DenseChain",
     "PriorPredictive",
     "default_reliability_prior",
     "default_theta_prior",
+    "dense_chain",
     "discrete_hmm",
     "ground_truth_model",
     "prior_predictive",
@@ -227,6 +232,43 @@ def _forward_mask(mdp: TabularMDP, num_trajectories, length) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------- the program
+@dataclass(frozen=True, eq=False)
+class DenseChain:
+    """The pair-HMM in the dense form Pyro's enumeration and ``DiscreteHMM`` need.
+
+    Tensors may carry leading batch dimensions (``[B, 1, ...]``, lined up with plates to
+    the left of the demonstrations plate; :mod:`rimeo_ppl.inference.mcmc` batches posterior
+    samples this way).
+
+    Attributes:
+        log_initial: ``[..., P]``.
+        log_transition: ``[..., T - 1, P, P]`` (step ``t`` to ``t + 1``).
+        log_emission: ``[..., N, T, P]`` per-step observation factors (0 on padded steps),
+            or ``None`` for a forward run.
+        log_matrix: ``[..., P, P]`` the observation model's matrix (forward runs), or
+            ``None``.
+    """
+
+    log_initial: torch.Tensor
+    log_transition: torch.Tensor
+    log_emission: torch.Tensor | None
+    log_matrix: torch.Tensor | None = None
+
+
+def dense_chain(hmm: PairHMM, num_steps: int, observed: ObservedBatch | None = None
+                ) -> DenseChain:
+    """:class:`DenseChain` of ``hmm`` over ``num_steps`` (``O(T P^2)``)."""
+    log_initial, log_transition = hmm.dense(num_steps)
+    if observed is None:
+        if not hmm.obs_model.generative:
+            raise MDPValidationError("observed", "an unnormalized observation model cannot "
+                                     "generate observations")
+        return DenseChain(log_initial, log_transition, None,
+                          hmm.obs_model.log_matrix(hmm.mdp))
+    emission = emission_log_probs(hmm, observed).movedim(-1, -3)  # [..., N, T, P]
+    return DenseChain(log_initial, log_transition, emission)
+
+
 def _sample_latents(mdp: TabularMDP, spec: _Spec) -> tuple[PairHMM, ObservationModel]:
     """``reliability`` and ``theta`` sites, then the pair-HMM of (mdp, pi_theta, O_p)."""
     # Samples are cast to the MDP's dtype (float64), whatever the prior's parameters.
@@ -242,62 +284,35 @@ def _sample_latents(mdp: TabularMDP, spec: _Spec) -> tuple[PairHMM, ObservationM
     return pair_hmm(mdp, policy, obs_model), obs_model
 
 
-def _step_transition(log_transition: torch.Tensor, t: int, time_indexed: bool):
-    """``log P(g_{t+1} | g_t)`` (leading batch dimensions kept)."""
-    return log_transition[..., t, :, :] if time_indexed else log_transition
+def ground_truth_model(chain: DenseChain, mask: torch.Tensor, observed: bool = True) -> None:
+    """The ground-truth chain and its observations (Eqs. 2, 3).
 
+    Sites ``g_t`` (enumerable, ``infer={"enumerate": "parallel"}``) inside
+    ``pyro.plate("demonstrations", N, dim=-1)`` and ``pyro.markov`` over time; the
+    observations are factors ``o_t`` (``observed``, from ``chain.log_emission``) or
+    ``Categorical`` sample sites ``o_t`` drawn from ``chain.log_matrix``.
 
-def ground_truth_model(hmm: PairHMM, mask: torch.Tensor, observed: torch.Tensor | None = None,
-                       *, generative: bool = True, time_indexed: bool | None = None) -> None:
-    """The ground-truth chain and its observations given a pair-HMM (Eqs. 2, 3).
-
-    Sites ``g_t`` (enumerable, ``infer={"enumerate": "parallel"}``) and ``o_t`` inside
-    ``pyro.plate("demonstrations", N, dim=-1)`` and ``pyro.markov`` over time.
-
-    Padded steps: ``o_t`` is masked out unless ``mask[n, t]``; ``g_t`` is *not* masked,
-    the chain runs on through the padding.  That is exact (transition rows sum to one,
-    so summing out ground truths that emit nothing contributes a factor 1), and it is
-    needed: Pyro's ``TraceEinsumEvaluator`` (the potential of NUTS with enumeration)
-    sums a masked enumerated site over its ``P`` values, adding ``log P`` per padded
-    step, although ``TraceEnum_ELBO`` does not (checked in tests/models/test_program.py).
-
-    Args:
-        hmm: the pair-HMM.  Its tensors may carry leading batch dimensions that line up
-            with plates declared by the caller to the left of ``dim=-1`` (written as
-            ``[B, 1, ...]``); :mod:`rimeo_ppl.inference.mcmc` uses this to draw ground
-            truths for many posterior samples at once.
-        mask: ``[N, T]`` bool.
-        observed: ``[N, T]`` observed pair indices, or ``None`` to sample them.
-        generative: emission rows are distributions (``Categorical`` observation sites);
-            ``False`` for an unnormalized kernel (``pyro.factor`` sites, needs ``observed``).
-        time_indexed: whether ``hmm.log_transition`` has a time axis (default
-            ``hmm.time_indexed``; pass it when the tensors are batched).
+    Padded steps: their factor is 0 (or the draw is masked out); ``g_t`` is *not* masked,
+    the chain runs on through the padding.  That is exact (transition rows sum to one),
+    and it is needed: Pyro's ``TraceEinsumEvaluator`` (NUTS with enumeration) sums a
+    masked enumerated site over its ``P`` values, adding ``log P`` per padded step
+    (checked in tests/models/test_program.py).
     """
-    if time_indexed is None:
-        time_indexed = hmm.time_indexed
-    if not generative and observed is None:
-        raise MDPValidationError("observed", "an unnormalized observation kernel cannot "
-                                 "generate observations (normalized=False)")
     N, T = mask.shape
     with pyro.plate("demonstrations", N, dim=-1):
         g = None
         for t in pyro.markov(range(T)):
-            if t == 0:
-                logits = hmm.log_initial
-            else:
-                logits = Vindex(_step_transition(hmm.log_transition, t - 1,
-                                                 time_indexed))[..., g, :]
-            # Not masked: see the note on padded steps in the docstring.
+            logits = chain.log_initial if t == 0 else \
+                Vindex(chain.log_transition[..., t - 1, :, :])[..., g, :]
             g = pyro.sample(f"g_{t}", dist.Categorical(logits=logits),
                             infer={"enumerate": "parallel"})
-            with poutine.mask(mask=mask[:, t]):
-                o_t = None if observed is None else observed[:, t]
-                if generative:
+            if observed:
+                factor = Vindex(chain.log_emission[..., t, :])[..., g]
+                pyro.factor(f"o_{t}", torch.where(mask[:, t], factor, 0.0))
+            else:
+                with poutine.mask(mask=mask[:, t]):
                     pyro.sample(f"o_{t}",
-                                dist.Categorical(logits=Vindex(hmm.log_emission)[..., g, :]),
-                                obs=o_t)
-                else:
-                    pyro.factor(f"o_{t}", Vindex(hmm.log_emission)[..., g, o_t])
+                                dist.Categorical(logits=Vindex(chain.log_matrix)[..., g, :]))
 
 
 def rimeo_model(mdp: TabularMDP, observed=None, *, theta, reliability=None,
@@ -344,43 +359,31 @@ def rimeo_model(mdp: TabularMDP, observed=None, *, theta, reliability=None,
             raise MDPValidationError("num_trajectories/length", "only for a forward run "
                                      "(observed=None)", value=(num_trajectories, length))
         obs = resolve_observed(mdp, observed)
-        mask, pairs = obs.mask, obs.pairs
+        mask = obs.mask
     else:
-        mask, pairs = _forward_mask(mdp, num_trajectories, length), None
-    hmm, obs_model = _sample_latents(mdp, spec)
-    ground_truth_model(hmm, mask, pairs, generative=obs_model.generative)
+        obs, mask = None, _forward_mask(mdp, num_trajectories, length)
+    hmm, _ = _sample_latents(mdp, spec)
+    ground_truth_model(dense_chain(hmm, mask.shape[1], obs), mask, observed=obs is not None)
 
 
-def discrete_hmm(hmm: PairHMM, observed: ObservedBatch, *, generative: bool = True
-                 ) -> tuple[dist.DiscreteHMM, torch.Tensor]:
-    """The pair-HMM likelihood of ``observed`` as a ``pyro.distributions.DiscreteHMM``.
+def discrete_hmm(chain: DenseChain, mask: torch.Tensor) -> tuple[dist.DiscreteHMM,
+                                                                torch.Tensor]:
+    """The pair-HMM likelihood as a ``pyro.distributions.DiscreteHMM``.
 
     Returns the distribution (batch shape ``[N]``, event shape ``[T]``) and the value to
-    score: ``observed.pairs`` for a generative emission (``Categorical`` observation
-    distribution, masked on padded steps), or an empty ``[N, T, 0]`` tensor for an
-    unnormalized kernel (``Unit`` observation distribution holding the log-factors
-    ``log k(o_t, g)``, 0 on padded steps).  ``dist.log_prob(value)`` is ``log P(xi_o)``
-    per demonstration.
-
-    Initial-state convention: see the module docstring; the first of the ``T``
-    transition matrices repeats ``log P(g_0)`` on every row.
+    score: an empty ``[N, T, 0]`` tensor, the observation factors being held by a ``Unit``
+    observation distribution (0 on padded steps).  ``dist.log_prob(value)`` is
+    ``log P(xi_o)`` per demonstration.  Initial-state convention: see the module docs; the
+    first of the ``T`` transition matrices repeats ``log P(g_0)`` on every row.
     """
-    N, T = observed.mask.shape
-    P = hmm.num_pairs
-    first = hmm.log_initial.unsqueeze(-2).expand(*hmm.log_initial.shape[:-1], P, P)
-    if hmm.time_indexed:
-        rest = hmm.log_transition[:T - 1]
-    else:
-        rest = hmm.log_transition.expand(T - 1, P, P)
-    transition_logits = torch.cat([first.unsqueeze(-3), rest], dim=-3)
-    initial_logits = torch.zeros(P, dtype=hmm.log_initial.dtype)
-    if generative:
-        obs_dist = dist.Categorical(logits=hmm.log_emission).mask(observed.mask.unsqueeze(-1))
-        value = observed.pairs
-    else:
-        factors = hmm.emission_log_probs(observed.pairs)  # [N, T, P]
-        obs_dist = dist.Unit(factors.masked_fill(~observed.mask.unsqueeze(-1), 0.0))
-        value = factors.new_empty(N, T, 0)
+    N, T = mask.shape
+    P = chain.log_initial.shape[-1]
+    first = chain.log_initial.unsqueeze(-2).expand(*chain.log_initial.shape[:-1], P, P)
+    transition_logits = torch.cat([first.unsqueeze(-3), chain.log_transition[..., :T - 1, :, :]],
+                                  dim=-3)
+    initial_logits = chain.log_initial.new_zeros(P)
+    obs_dist = dist.Unit(chain.log_emission.masked_fill(~mask.unsqueeze(-1), 0.0))
+    value = chain.log_emission.new_empty(N, T, 0)
     return dist.DiscreteHMM(initial_logits, transition_logits, obs_dist), value
 
 
@@ -400,13 +403,10 @@ def rimeo_marginal_model(mdp: TabularMDP, observed, *, theta, reliability=None,
         raise MDPValidationError("observed", "rimeo_marginal_model needs observations; use "
                                  "rimeo_model or prior_predictive to run forward")
     obs = resolve_observed(mdp, observed)
-    hmm, obs_model = _sample_latents(mdp, spec)
-    hmm_dist, value = discrete_hmm(hmm, obs, generative=obs_model.generative)
+    hmm, _ = _sample_latents(mdp, spec)
+    hmm_dist, value = discrete_hmm(dense_chain(hmm, obs.max_length, obs), obs.mask)
     with pyro.plate("demonstrations", obs.num_trajectories, dim=-1):
-        if obs_model.generative:
-            pyro.sample("observations", hmm_dist, obs=value)
-        else:
-            pyro.factor("observations", hmm_dist.log_prob(value))
+        pyro.factor("observations", hmm_dist.log_prob(value))
 
 
 # ---------------------------------------------------------------------- forward runs
@@ -436,23 +436,23 @@ class PriorPredictive:
 def prior_predictive(mdp: TabularMDP, num_trajectories: int, length: int | Sequence[int], *,
                      theta, reliability=None, policy: torch.Tensor | None = None,
                      obs_model_factory: ObsModelFactory | None = None,
-                     seed: int | None = None) -> PriorPredictive:
+                     seed: Seed = None) -> PriorPredictive:
     """Run :func:`rimeo_model` forward: latents from their priors (or fixed), then
     ``num_trajectories`` ground-truth trajectories and their noisy observations.
 
-    ``seed`` (optional) calls ``pyro.set_rng_seed`` first.  Confidences are the Eq. 6
-    kernel ``k(o, g)`` (``log_kernel`` of the observation model when it has one, else
-    ``P(o | g)``), as the authors' simulation does.
+    ``seed``: all randomness (:mod:`rimeo_ppl.seeding`; the caller's global generators
+    are left as they were).  Confidences are the Eq. 6 kernel ``k(o, g)`` (``log_kernel``
+    of the observation model when it has one, else ``P(o | g)``), as the authors'
+    simulation does.
     """
-    if seed is not None:
-        pyro.set_rng_seed(seed)
     kwargs = dict(theta=theta, reliability=reliability, policy=policy,
                   obs_model_factory=obs_model_factory)
     # Validate before tracing (errors raised inside poutine.trace are re-wrapped).
     spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, True)
     mask = _forward_mask(mdp, num_trajectories, length)
-    tr = poutine.trace(rimeo_model).get_trace(mdp, None, num_trajectories=num_trajectories,
-                                              length=length, **kwargs)
+    with pyro_random_state(seed):
+        tr = poutine.trace(rimeo_model).get_trace(mdp, None, num_trajectories=num_trajectories,
+                                                  length=length, **kwargs)
     T = mask.shape[1]
     g = torch.stack([tr.nodes[f"g_{t}"]["value"] for t in range(T)], -1).masked_fill(~mask, 0)
     o = torch.stack([tr.nodes[f"o_{t}"]["value"] for t in range(T)], -1).masked_fill(~mask, 0)
@@ -460,9 +460,9 @@ def prior_predictive(mdp: TabularMDP, num_trajectories: int, length: int | Seque
          else spec.reliability).to(mdp.dtype)
     th = (tr.nodes["theta"]["value"] if "theta" in tr.nodes else spec.theta).to(mdp.dtype)
     obs_model = spec.factory(p.detach())
-    log_k = (obs_model.log_kernel(mdp) if hasattr(obs_model, "log_kernel")
-             else obs_model.log_matrix(mdp)).detach()
-    conf = log_k[g, o].exp()
+    log_k = (obs_model.log_kernel(mdp, o) if hasattr(obs_model, "log_kernel")
+             else obs_model.log_prob(mdp, o)).detach()  # [N, T, P] over g, O(N T P M)
+    conf = log_k.gather(-1, g.unsqueeze(-1)).squeeze(-1).exp()
     s_g, a_g = mdp.valid_pairs[g, 0], mdp.valid_pairs[g, 1]
     s_o, a_o = mdp.valid_pairs[o, 0], mdp.valid_pairs[o, 1]
     lengths = mask.sum(-1).tolist()

@@ -8,8 +8,6 @@ import torch
 from domains import onion_sorting
 from domains.common import (
     check_identifiable,
-    feature_noise_kernel,
-    observation_matrix,
     reliability_vector,
     sample_observations,
 )
@@ -28,25 +26,13 @@ def brute_kernel(psi, p):
     return out
 
 
-def test_kernel_matches_brute_force_product():
-    gen = torch.Generator().manual_seed(0)
-    psi = (torch.rand(7, 4, generator=gen) < 0.5).double()
-    p = torch.tensor([0.9, 0.6, 1.0, 0.25], dtype=torch.float64)
-    k = feature_noise_kernel(psi, p)
-    torch.testing.assert_close(k, brute_kernel(psi, p), rtol=1e-12, atol=0)
-    torch.testing.assert_close(k, k.t())
-
-
-def test_observation_matrix_is_the_library_feature_noise_model():
+def test_simulation_uses_the_library_feature_noise_model():
     m = onion_sorting.mdp()
     p = onion_sorting.true_reliability({"BlemishedOnion": 0.3, "HandAtEye": 0.2,
                                         "OnionToBin": 0.1})
-    ours = observation_matrix(m, p)
-    lib = FeatureNoise(reliability=p).matrix(m)
-    torch.testing.assert_close(ours, lib, rtol=1e-12, atol=1e-15)
-    torch.testing.assert_close(ours.sum(-1), torch.ones(m.num_pairs, dtype=torch.float64))
+    lib = FeatureNoise(reliability=p).log_matrix(m).exp()
     brute = brute_kernel(pair_obs_features(m), p)
-    torch.testing.assert_close(ours, brute / brute.sum(-1, keepdim=True))
+    torch.testing.assert_close(lib, brute / brute.sum(-1, keepdim=True))
 
 
 def test_sampler_reproduces_one_row_of_the_observation_model():
@@ -56,7 +42,7 @@ def test_sampler_reproduces_one_row_of_the_observation_model():
     a = onion_sorting.ACTIONS.index("PlaceInBin")
     g = int(m.pair_index[s, a])
     p = onion_sorting.true_reliability(0.3)
-    row = observation_matrix(m, p)[g]
+    row = FeatureNoise(reliability=p).log_matrix(m).exp()[g]
     n = 20000
     truth = [Trajectory(torch.full((n,), s), torch.full((n,), a))]
     obs = sample_observations(m, truth, p, torch.Generator().manual_seed(3))[0]
@@ -67,7 +53,7 @@ def test_sampler_reproduces_one_row_of_the_observation_model():
     assert (freq[row == 0] == 0).all()
     assert (row > 0).sum() == 4  # itself, blemish flip, bin/conveyor swap, both
     # Confidence: the Eq. 6 kernel of the observed pair against the true one.
-    k = feature_noise_kernel(pair_obs_features(m), p)
+    k = brute_kernel(pair_obs_features(m), p)
     torch.testing.assert_close(obs.confidence, k[g, o])
 
 
@@ -94,16 +80,15 @@ def test_reliability_vector_and_errors():
         reliability_vector(names, ["x"], 1.5)
     with pytest.raises(MDPValidationError, match="float or a dict"):
         reliability_vector(names, ["x"], "lots")
-    with pytest.raises(MDPValidationError, match="reliability"):
-        feature_noise_kernel(torch.zeros(2, 3), torch.ones(2))
 
 
 def test_impossible_observation_rows_are_reported():
     # Flip every feature with certainty: the only candidate, the bitwise complement of
     # psi(g), is not a valid pair, so the row has no mass.
     m = onion_sorting.mdp()
+    truth = m.rollout(onion_sorting.expert_policy(), 1, 2, torch.Generator().manual_seed(1))
     with pytest.raises(MDPValidationError, match="no valid observation"):
-        observation_matrix(m, torch.zeros(m.num_obs_features, dtype=torch.float64))
+        sample_observations(m, truth, torch.zeros(m.num_obs_features, dtype=torch.float64))
 
 
 def test_check_identifiable_detects_shared_feature_vectors():

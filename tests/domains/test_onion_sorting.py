@@ -2,9 +2,9 @@
 
 import pytest
 import torch
+from eq6_reference import brute_obs_matrix
 
 from domains import onion_sorting as D
-from domains.common import feature_noise_kernel, observation_matrix
 from rimeo_ppl import MDPValidationError, NoisyTrajectory, Trajectory
 from rimeo_ppl.models.observation import pair_obs_features
 
@@ -201,8 +201,8 @@ def test_simulate_flip_frequencies_and_confidences_match_the_noise_model():
     o = torch.cat([m.pair_index[t.states, t.actions] for t in noisy])
     c = torch.cat([t.confidence for t in noisy])
     assert ((c > 0) & (c <= 1)).all()
-    torch.testing.assert_close(c, feature_noise_kernel(psi, p)[g, o])
-    P = observation_matrix(m, p)
+    torch.testing.assert_close(c, torch.as_tensor(brute_obs_matrix(m, p, False))[g, o])
+    P = torch.as_tensor(brute_obs_matrix(m, p))
     for j, name in enumerate(D.OBS_FEATURES):
         flipped = psi[o, j] != psi[g, j]
         q = (P[g] * (psi[None, :, j] != psi[g, j][:, None])).sum(-1)  # per-step P(flip)

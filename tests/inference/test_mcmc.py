@@ -1,4 +1,5 @@
-"""NUTS + infer_discrete against brute-force enumeration and a grid posterior.
+"""NUTS + infer_discrete against brute-force enumeration and a grid posterior; thread
+safety and the caller's random state.
 
 The references list every ground-truth sequence of a tiny MDP (S=4, A=3, 9 valid pairs)
 and are written from the formulas (Eqs. 3, 6, 9), independently of rimeo_ppl's pair-HMM,
@@ -7,30 +8,53 @@ observation model and exact posterior.
 
 import itertools
 import math
+import random
+import threading
 
 import numpy as np
+import pyro
 import pyro.distributions as dist
 import pytest
 import torch
 from eq6_reference import brute_obs_matrix
+from pyro.poutine.runtime import _PYRO_STACK
 from scipy import stats
 
-from rimeo_ppl.data import DataValidationError, NoisyTrajectory
+from rimeo_ppl.data import DataValidationError, NoisyTrajectory, observed_batch
 from rimeo_ppl.inference.mcmc import (
     draw_ground_truth,
-    posterior_feature_expectations,
+    feature_expectations,
     run_mcmc,
 )
 from rimeo_ppl.mdp import MDPValidationError, TabularMDP
-from rimeo_ppl.models.pair_hmm import observed_batch
-from rimeo_ppl.models.program import default_theta_prior, prior_predictive
-from rimeo_ppl.planning import soft_policy, trajectory_feature_scale
+from rimeo_ppl.models.observation import FeatureNoise
+from rimeo_ppl.models.pair_hmm import pair_hmm
+from rimeo_ppl.models.program import (
+    default_reliability_prior,
+    default_theta_prior,
+    prior_predictive,
+)
+from rimeo_ppl.planning import soft_policy
 
 D = torch.float64
 THETA = torch.tensor([1.0, -0.5], dtype=D)
 REL = torch.tensor([0.8, 0.6], dtype=D)
 #: ragged observed pair indices (lengths 4, 2, 3, 1)
 OBS_PAIRS = [[8, 8, 4, 0], [4, 6], [6, 7, 1], [2]]
+
+jit_warnings = pytest.mark.filterwarnings(
+    "ignore:`torch.jit.trace` is deprecated:DeprecationWarning")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """NUTS evaluates the model thousands of times on tiny tensors; on the shared 2-core
+    machine torch's intra-op threads make that about 10x slower (measured), so this module
+    runs single-threaded (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def tiny_mdp(horizon=None, seed=0, M=2):
@@ -54,6 +78,10 @@ def noisy(mdp, pairs):
     vp = mdp.valid_pairs
     return [NoisyTrajectory(vp[p, 0], vp[p, 1], torch.full((len(p),), 0.9, dtype=D))
             for p in (torch.tensor(x) for x in pairs)]
+
+
+def hmm_of(mdp, theta, rel, normalized=True):
+    return pair_hmm(mdp, soft_policy(mdp, theta), FeatureNoise(None, rel, normalized))
 
 
 # ---------------------------------------------------------------------- brute force
@@ -92,6 +120,26 @@ def tv(p, q):
     return 0.5 * np.abs(p - q).sum(-1)
 
 
+def feature_scale(mdp, L):
+    """Infinite horizon: (1 / (1 - gamma)) / sum_{t<L} gamma^t (Lemma 2's normalization)."""
+    g = mdp.discount
+    return 1.0 if mdp.horizon is not None else (1 / (1 - g)) / sum(g**t for t in range(L))
+
+
+def brute_feature_counts(mdp, pairs, lengths):
+    """Scaled discounted counts per draw and trajectory by loops: ``[D, N, K]``."""
+    vp = mdp.valid_pairs.numpy()
+    phi = mdp.reward_features.numpy()
+    out = np.zeros((pairs.shape[0], pairs.shape[1], phi.shape[-1]))
+    for d in range(pairs.shape[0]):
+        for n, L in enumerate(lengths):
+            for t in range(L):
+                s, a = vp[pairs[d, n, t]]
+                out[d, n] += mdp.discount**t * phi[s, a]
+            out[d, n] *= feature_scale(mdp, L)
+    return out
+
+
 # ---------------------------------------------------------------------- infer_discrete
 @pytest.mark.parametrize("horizon,normalized", [(None, True), (4, True), (None, False)])
 def test_infer_discrete_draws_match_exact_smoothing_marginals(horizon, normalized):
@@ -100,16 +148,20 @@ def test_infer_discrete_draws_match_exact_smoothing_marginals(horizon, normalize
     test of the joint of the two-step trajectory."""
     mdp = tiny_mdp(horizon)
     P, n = mdp.num_pairs, 6000
-    torch.manual_seed(0)
-    draws = draw_ground_truth(mdp, noisy(mdp, OBS_PAIRS), theta=THETA, reliability=REL,
-                              num_draws=n, normalized=normalized)
-    assert draws.pairs.shape == (n, 4, 4)
-    assert torch.equal(draws.mask, observed_batch(mdp, noisy(mdp, OBS_PAIRS)).mask)
-    assert not draws.pairs[:, ~draws.mask].any()  # padded steps are 0
+    obs = observed_batch(mdp, noisy(mdp, OBS_PAIRS))
+    draws = draw_ground_truth(hmm_of(mdp, THETA, REL, normalized), obs, num_samples=n, seed=0)
+    assert draws.pairs.shape == (n, 4, 4) and draws.num_samples == n
+    assert torch.equal(draws.mask, obs.mask)
+    assert torch.equal(draws.lengths, obs.lengths)
+    assert (draws.pairs[:, ~obs.mask] == -1).all()  # padded steps
+    assert (draws.states[:, ~obs.mask] == -1).all() and (draws.actions[:, ~obs.mask] == -1).all()
     vp = mdp.valid_pairs
-    m = draws.mask
+    m = obs.mask
     assert torch.equal(draws.states[:, m], vp[draws.pairs[:, m], 0])
     assert torch.equal(draws.actions[:, m], vp[draws.pairs[:, m], 1])
+    first = draws.trajectories(0)
+    assert [len(t) for t in first] == [4, 2, 3, 1]
+    assert first[2].pairs() == [tuple(vp[k].tolist()) for k in draws.pairs[0, 2, :3]]
     g = draws.pairs.numpy()
     stat, df, stat_other = 0.0, 0, 0.0
     for i, o in enumerate(OBS_PAIRS):
@@ -146,9 +198,10 @@ def test_draws_are_sample_major_over_parameter_batches():
     P, n = mdp.num_pairs, 3000
     thetas = torch.stack([THETA, torch.tensor([-2.0, 2.0], dtype=D)])
     rels = torch.tensor([[0.8, 0.6], [0.95, 0.9]], dtype=D)
-    torch.manual_seed(1)
-    draws = draw_ground_truth(mdp, noisy(mdp, OBS_PAIRS[:2]), theta=thetas, reliability=rels,
-                              num_draws=n)
+    obs = observed_batch(mdp, noisy(mdp, OBS_PAIRS[:2]))
+    draws = draw_ground_truth([hmm_of(mdp, thetas[c], rels[c]) for c in (0, 1)], obs,
+                              num_samples=n, seed=1)
+    assert draws.pairs.shape == (2 * n, 2, 4)
     g = draws.pairs.numpy()
     far = 0.0
     for b in range(2):
@@ -161,32 +214,67 @@ def test_draws_are_sample_major_over_parameter_batches():
     assert far > 0.2  # the two parameter samples are distinguishable
 
 
-def test_posterior_feature_expectations_eq9():
+def test_draws_shared_chain_with_per_sample_reliability():
+    """Samples sharing the policy (only the reliability differs: the batched emissions of
+    one shared chain) against each sample's own brute-force posterior, pooled chi-square
+    over 3 samples; matching the draws to the wrong samples is rejected."""
+    mdp = tiny_mdp()
+    P, n = mdp.num_pairs, 2000
+    rels = torch.tensor([[0.55, 0.55], [0.95, 0.9], [0.7, 0.99]], dtype=D)
+    base = hmm_of(mdp, THETA, rels[0])
+    hmms = [pair_hmm(mdp, soft_policy(mdp, THETA), FeatureNoise(None, r)) for r in rels]
+    # Same policy tensors: the draws use one chain with batched emissions.
+    hmms = [type(base)(base.log_initial, base.log_policy, base.transitions, h.obs_model, mdp)
+            for h in hmms]
+    o = OBS_PAIRS[1]
+    obs = observed_batch(mdp, noisy(mdp, [o]))
+    g = draw_ground_truth(hmms, obs, num_samples=n, seed=6).pairs.numpy()
+    exact = [marginals(*brute_posterior(mdp, THETA, r, o), P) for r in rels]
+    stat, stat_wrong, df = 0.0, 0.0, 0
+    for b in range(3):
+        for t in range(len(o)):
+            counts = np.bincount(g[b * n:(b + 1) * n, 0, t], minlength=P)
+            for ex, acc in ((exact[b][t], "right"), (exact[(b + 1) % 3][t], "wrong")):
+                e = n * ex
+                x = ((counts - e) ** 2 / e).sum()
+                if acc == "right":
+                    stat += x
+                else:
+                    stat_wrong += x
+            df += P - 1
+    assert stats.chi2.sf(stat, df) > 1e-3
+    assert stats.chi2.sf(stat_wrong, df) < 1e-6
+
+
+def test_feature_expectations_eq9():
     """Monte Carlo Eq. 9 (with the infinite-horizon scale for short demonstrations)
-    against the exact posterior expectation, within 4 Monte Carlo standard errors."""
+    against the exact posterior expectation, within 4 Monte Carlo standard errors; the
+    reported standard error against the exact one."""
     mdp = tiny_mdp()
     n = 4000
-    torch.manual_seed(2)
-    draws = draw_ground_truth(mdp, noisy(mdp, OBS_PAIRS), theta=THETA, reliability=REL,
-                              num_draws=n)
-    scale = trajectory_feature_scale(mdp, torch.tensor([len(o) for o in OBS_PAIRS]))
-    assert not torch.allclose(scale, torch.ones(4, dtype=D))
-    phi_hat, per_traj = posterior_feature_expectations(mdp, draws, scale)
+    obs = observed_batch(mdp, noisy(mdp, OBS_PAIRS))
+    hmm = hmm_of(mdp, THETA, REL)
+    draws = draw_ground_truth(hmm, obs, num_samples=n, seed=2)
+    fe = feature_expectations(hmm, obs, draws)
+    assert fe.num_samples == n
+    phi_hat, per_traj = fe.mean.numpy(), fe.per_trajectory.numpy()
     vp = mdp.valid_pairs.numpy()
     phi = mdp.reward_features.numpy()[vp[:, 0], vp[:, 1]]  # [P, K]
     mean, var = np.zeros(2), np.zeros(2)
     for i, o in enumerate(OBS_PAIRS):
         seqs, w = brute_posterior(mdp, THETA, REL, o)
         f = (0.9 ** np.arange(len(o)))[None, :, None] * phi[seqs]  # [Q, L, K]
-        f = f.sum(1) * float(scale[i])
+        f = f.sum(1) * feature_scale(mdp, len(o))
         m = (w[:, None] * f).sum(0)
         v = (w[:, None] * (f - m) ** 2).sum(0)
-        assert np.all(np.abs(per_traj[i].numpy() - m) < 4 * np.sqrt(v / n)), i
+        assert np.all(np.abs(per_traj[i] - m) < 4 * np.sqrt(v / n)), i
         mean += m / 4
         var += v / 16
-    assert np.all(np.abs(phi_hat.numpy() - mean) < 4 * np.sqrt(var / n))
+    assert np.all(np.abs(phi_hat - mean) < 4 * np.sqrt(var / n))
     # Unscaled (finite-horizon-like) counts would be off by far more than the MC error.
-    assert np.all(np.abs(phi_hat.numpy() - mean / 4) > 100 * np.sqrt(var / n))
+    assert np.all(np.abs(phi_hat - mean / 4) > 100 * np.sqrt(var / n))
+    # Standard error of the mean over draws: sqrt(Var / n), the draws being independent.
+    np.testing.assert_allclose(fe.standard_error.numpy(), np.sqrt(var / n), rtol=0.1)
 
 
 # ---------------------------------------------------------------------- NUTS
@@ -228,6 +316,7 @@ def grid_posterior(mdp, theta, observed, log_prior):
     return mean, math.sqrt((w * (grid - mean) ** 2).sum())
 
 
+@jit_warnings
 @pytest.mark.parametrize("prior,enumerate,num_samples,warmup", [
     (None, False, 500, 300),  # default Beta(2, 1), DiscreteHMM likelihood
     # Uniform prior, enumerated program (slower per gradient: a shorter chain).
@@ -236,8 +325,9 @@ def grid_posterior(mdp, theta, observed, log_prior):
 ])
 def test_nuts_posterior_matches_grid(prior, enumerate, num_samples, warmup):
     """NUTS posterior mean within 4 posterior sd / sqrt(n_eff) of the grid mean (the
-    Monte Carlo error of a chain with n_eff effective samples; n_eff is about 180 for
-    500 samples, 100 for 300); sd within 25%."""
+    Monte Carlo error of a chain with n_eff effective samples; n_eff is about 100-190 for
+    these chains); sd within 25%.  JIT-compiled for speed (test_jit_compile_gives_the_same
+    _samples checks that it samples the same chain)."""
     mdp, theta, observed = one_feature_session()
     if prior is None:
         log_prior = lambda p: np.log(2 * p)  # noqa: E731  Beta(2, 1)
@@ -246,7 +336,7 @@ def test_nuts_posterior_matches_grid(prior, enumerate, num_samples, warmup):
     mean, sd = grid_posterior(mdp, theta, observed, log_prior)
     assert sd < 0.5 * 0.236  # informative: well below the Beta(2, 1) prior sd
     res = run_mcmc(mdp, observed, theta=theta, reliability=prior, num_samples=num_samples,
-                   warmup_steps=warmup, seed=0, enumerate=enumerate)
+                   warmup_steps=warmup, seed=0, enumerate=enumerate, jit_compile=True)
     n_eff = float(res.diagnostics["reliability"]["n_eff"][0])
     assert n_eff > 60
     assert abs(float(res.summary["reliability"]["r_hat"][0]) - 1) < 0.05
@@ -260,9 +350,11 @@ def test_run_mcmc_structure_chains_and_determinism():
     obs = noisy(mdp, OBS_PAIRS)
     kw = dict(theta=THETA, num_samples=8, warmup_steps=8, num_chains=2, draws_per_sample=2,
               max_tree_depth=3)
+    torch.manual_seed(100)  # the global generator plays no part
     a = run_mcmc(mdp, obs, seed=4, **kw)
+    torch.manual_seed(200)
     b = run_mcmc(mdp, obs, seed=4, **kw)
-    c = run_mcmc(mdp, obs, seed=5, **kw)
+    c = run_mcmc(mdp, obs, seed=5, **{**kw, "num_chains": 1})
     assert a.latent_sites == ("reliability",)
     assert a.samples["reliability"].shape == (16, 2)
     assert a.chain_samples["reliability"].shape == (2, 8, 2)
@@ -274,23 +366,58 @@ def test_run_mcmc_structure_chains_and_determinism():
     assert a.diagnostics["reliability"]["r_hat"].shape == (2,)
     assert set(a.summary["reliability"]) == {"mean", "std", "5%", "50%", "95%", "n_eff",
                                              "r_hat"}
+    flat = a.samples["reliability"]
+    torch.testing.assert_close(a.summary["reliability"]["mean"], flat.mean(0))
+    torch.testing.assert_close(a.summary["reliability"]["50%"], flat.quantile(0.5, dim=0))
     assert len(a.divergences) == 2 and len(a.acceptance_rate) == 2
+    assert all(0 <= x <= 1 for x in a.acceptance_rate)
     assert a.seconds >= a.mcmc_seconds > 0
-    phi_hat, per_traj = posterior_feature_expectations(
-        mdp, a.ground_truth, observed_batch(mdp, obs).scale)
-    assert torch.equal(a.feature_expectations, phi_hat)
-    assert torch.equal(a.trajectory_feature_expectations, per_traj)
+    assert a.num_chains == 2 and a.num_samples == 8 and a.draws_per_sample == 2
+    # Eq. 9 from the draws, by loops.
+    counts = brute_feature_counts(mdp, a.ground_truth.pairs.numpy(), [4, 2, 3, 1])
+    np.testing.assert_allclose(a.trajectory_feature_expectations.numpy(), counts.mean(0),
+                               rtol=1e-12)
+    np.testing.assert_allclose(a.feature_expectations.numpy(), counts.mean((0, 1)),
+                               rtol=1e-12)
     # Deterministic under a seed, different for another seed.
     assert torch.equal(a.samples["reliability"], b.samples["reliability"])
     assert torch.equal(a.ground_truth.pairs, b.ground_truth.pairs)
-    assert not torch.equal(a.samples["reliability"], c.samples["reliability"])
+    assert not torch.equal(a.chain_samples["reliability"][0], c.samples["reliability"])
+    # Two chains are two different chains.
+    assert not torch.equal(a.chain_samples["reliability"][0], a.chain_samples["reliability"][1])
     # The DiscreteHMM program and a list-free input (ObservedBatch) work too.
     d = run_mcmc(mdp, observed_batch(mdp, obs), theta=THETA, num_samples=5, warmup_steps=5,
                  enumerate=False, max_tree_depth=3)
     assert d.samples["reliability"].shape == (5, 2)
 
 
-@pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:DeprecationWarning")
+def test_run_mcmc_draws_follow_their_own_posterior_sample():
+    """Ground-truth draws of run_mcmc, sample-major: the 500 draws of sample b follow the
+    brute-force posterior at that sample's reliability (pooled chi-square), not at the
+    next sample's.  Prior-dominated data (one short trajectory) spreads the samples."""
+    mdp = tiny_mdp()
+    P, k = mdp.num_pairs, 500
+    o = [8, 4]
+    res = run_mcmc(mdp, noisy(mdp, [o]), theta=THETA, num_samples=6, warmup_steps=10,
+                   seed=3, draws_per_sample=k, max_tree_depth=3)
+    g = res.ground_truth.pairs.numpy()
+    assert g.shape == (6 * k, 1, 2)
+    rel = res.reliability
+    assert float(rel.std(0).max()) > 0.05
+    exact = [marginals(*brute_posterior(mdp, THETA, r, o), P) for r in rel]
+    stat, stat_wrong, df = 0.0, 0.0, 0
+    for b in range(6):
+        for t in range(2):
+            counts = np.bincount(g[b * k:(b + 1) * k, 0, t], minlength=P)
+            stat += ((counts - k * exact[b][t]) ** 2 / (k * exact[b][t])).sum()
+            w = exact[(b + 3) % 6][t]
+            stat_wrong += ((counts - k * w) ** 2 / (k * w)).sum()
+            df += P - 1
+    assert stats.chi2.sf(stat, df) > 1e-3
+    assert stats.chi2.sf(stat_wrong, df) < 1e-6
+
+
+@jit_warnings
 @pytest.mark.parametrize("enumerate", [False, True])
 def test_jit_compile_gives_the_same_samples(enumerate):
     mdp = tiny_mdp()
@@ -315,6 +442,7 @@ def test_full_bayesian_irl_theta_latent():
     both = run_mcmc(mdp, noisy(mdp, OBS_PAIRS[:2]), theta=default_theta_prior(2),
                     num_samples=5, warmup_steps=5, seed=1, max_tree_depth=3)
     assert both.latent_sites == ("reliability", "theta")
+    assert both.theta.shape == (5, 2) and both.reliability.shape == (5, 2)
 
 
 def test_run_mcmc_bad_inputs():
@@ -338,10 +466,14 @@ def test_run_mcmc_bad_inputs():
         run_mcmc(mdp, obs, theta=torch.ones(5), **kw)
     with pytest.raises(DataValidationError, match=r"empty"):
         run_mcmc(mdp, [], theta=THETA, **kw)
-    with pytest.raises(MDPValidationError, match=r"num_draws"):
-        draw_ground_truth(mdp, obs, theta=THETA, reliability=REL, num_draws=0)
-    with pytest.raises(MDPValidationError, match=r"not priors"):
-        draw_ground_truth(mdp, obs, theta=default_theta_prior(2), reliability=REL)
+    with pytest.raises(MDPValidationError, match=r"seed"):
+        run_mcmc(mdp, obs, theta=THETA, seed=-1, **kw)
+    batch = observed_batch(mdp, obs)
+    with pytest.raises(MDPValidationError, match=r"num_samples"):
+        draw_ground_truth(hmm_of(mdp, THETA, REL), batch, num_samples=0)
+    with pytest.raises(MDPValidationError, match=r"seed"):
+        draw_ground_truth(hmm_of(mdp, THETA, REL), batch, seed="x")
+    assert len(_PYRO_STACK) == 0
 
 
 def test_draws_match_exact_posterior_on_onion_sorting():
@@ -352,7 +484,6 @@ def test_draws_match_exact_posterior_on_onion_sorting():
     import importlib
 
     from rimeo_ppl.inference.posterior import ground_truth_posterior
-    from rimeo_ppl.models.observation import FeatureNoise
 
     om = importlib.import_module("domains.onion_sorting.mdp")
     mdp = om.mdp()
@@ -360,12 +491,149 @@ def test_draws_match_exact_posterior_on_onion_sorting():
     noisy_obs, _ = om.simulate(2, 3, generator=torch.Generator().manual_seed(0))
     exact = ground_truth_posterior(mdp, soft_policy(mdp, theta), FeatureNoise(None, rel),
                                    noisy_obs).pair_marginals
-    torch.manual_seed(3)
     n = 4000
-    draws = draw_ground_truth(mdp, noisy_obs, theta=theta, reliability=rel, num_draws=n)
+    draws = draw_ground_truth(hmm_of(mdp, theta, rel), observed_batch(mdp, noisy_obs),
+                              num_samples=n, seed=3)
     for i in range(2):
         for t in range(3):
             emp = torch.bincount(draws.pairs[:, i, t], minlength=mdp.num_pairs) / n
             assert tv(emp.numpy(), exact[i, t].numpy()) < 0.03
             # Pairs impossible under the exact posterior are never drawn.
             assert not bool((emp[exact[i, t] == 0] > 0).any())
+
+
+# ---------------------------------------------------------------------- random state
+def global_rng_states():
+    return torch.get_rng_state(), np.random.get_state(), random.getstate()  # noqa: NPY002
+
+
+def assert_same_states(before, after):
+    assert torch.equal(before[0], after[0]), "torch's global generator changed"
+    b, a = before[1], after[1]
+    assert b[0] == a[0] and np.array_equal(b[1], a[1]) and b[2:] == a[2:], \
+        "numpy's global generator changed"
+    assert before[2] == after[2], "random's global generator changed"
+
+
+def test_no_change_to_global_random_state_and_determinism():
+    """run_mcmc, draw_ground_truth and prior_predictive (int seed, Generator or None)
+    leave the global torch / numpy / random generators exactly as they were, and their
+    results depend on ``seed`` only."""
+    mdp = tiny_mdp()
+    obs = observed_batch(mdp, noisy(mdp, OBS_PAIRS[:2]))
+    hmm = hmm_of(mdp, THETA, REL)
+    torch.manual_seed(123)
+    np.random.seed(5)  # noqa: NPY002  the global state is what is checked
+    random.seed(7)
+    before = global_rng_states()
+    pyro_before = pyro.util.get_rng_state()
+    kw = dict(theta=THETA, num_samples=4, warmup_steps=4, max_tree_depth=2)
+    runs = [run_mcmc(mdp, obs, seed=9, **kw), run_mcmc(mdp, obs, seed=9, enumerate=False, **kw),
+            run_mcmc(mdp, obs, seed=None, **kw)]
+    drawn = [draw_ground_truth(hmm, obs, num_samples=50, seed=s) for s in
+             (9, 9, 10, torch.Generator().manual_seed(9), None)]
+    gen = torch.Generator().manual_seed(9)
+    drawn += [draw_ground_truth(hmm, obs, num_samples=50, seed=gen) for _ in range(2)]
+    sims = [prior_predictive(mdp, 3, 2, theta=THETA, seed=s) for s in (9, 9, 10, None)]
+    after = global_rng_states()
+    assert_same_states(before, after)
+    pyro_after = pyro.util.get_rng_state()
+    assert torch.equal(pyro_before["torch"], pyro_after["torch"])
+    assert pyro_before["random"] == pyro_after["random"]
+    # Determinism for an int seed, and the seed matters.
+    again = run_mcmc(mdp, obs, seed=9, **kw)
+    assert torch.equal(runs[0].samples["reliability"], again.samples["reliability"])
+    assert torch.equal(runs[0].ground_truth.pairs, again.ground_truth.pairs)
+    assert not torch.equal(runs[0].samples["reliability"], runs[2].samples["reliability"])
+    assert torch.equal(drawn[0].pairs, drawn[1].pairs)
+    assert not torch.equal(drawn[0].pairs, drawn[2].pairs)
+    assert torch.equal(drawn[3].pairs, draw_ground_truth(
+        hmm, obs, num_samples=50, seed=torch.Generator().manual_seed(9)).pairs)
+    assert not torch.equal(drawn[5].pairs, drawn[6].pairs)  # a Generator advances
+    assert torch.equal(sims[0].observed_pairs, sims[1].observed_pairs)
+    assert torch.equal(sims[0].reliability, sims[1].reliability)
+    assert all(x == y for x, y in zip(sims[0].observed, sims[1].observed))
+    assert not torch.equal(sims[0].reliability, sims[2].reliability)
+    assert not torch.equal(sims[0].reliability, sims[3].reliability)
+
+
+# ---------------------------------------------------------------------- threads
+class Boom(RuntimeError):
+    pass
+
+
+def failing_factory(after: int):
+    """An observation-model factory that raises inside the model on call ``after``."""
+    calls = itertools.count()
+
+    def factory(p):
+        if next(calls) >= after:
+            raise Boom("raised inside the model")
+        return FeatureNoise(None, p)
+
+    return factory
+
+
+def run_concurrently(calls):
+    """Start every call in its own thread at the same moment; ``(results, errors, threads)``."""
+    barrier = threading.Barrier(len(calls))
+    results, errors = {}, {}
+
+    def work(name):
+        barrier.wait()
+        try:
+            results[name] = calls[name]()
+        except BaseException as exc:  # noqa: BLE001  recorded, checked by the caller
+            errors[name] = exc
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in calls]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    return results, errors, threads
+
+
+def test_run_mcmc_from_two_threads():
+    """Concurrent run_mcmc calls (and draws, forward runs, a run that raises inside the
+    model) from several threads, three times over: no crash, the results of sequential
+    calls with the same seeds, and Pyro's handler stack empty afterwards."""
+    mdp = tiny_mdp()
+    obs = observed_batch(mdp, noisy(mdp, OBS_PAIRS[:2]))
+    hmm = hmm_of(mdp, THETA, REL)
+    kw = dict(theta=THETA, num_samples=5, warmup_steps=5, max_tree_depth=2)
+    jobs = {
+        "enumerated": lambda: run_mcmc(mdp, obs, seed=21, **kw).samples["reliability"],
+        "marginal": lambda: run_mcmc(mdp, obs, seed=22, enumerate=False,
+                                     **kw).samples["reliability"],
+        "draws": lambda: draw_ground_truth(hmm, obs, num_samples=40, seed=23).pairs,
+        "forward": lambda: prior_predictive(mdp, 3, 2, theta=THETA, seed=24).observed_pairs,
+    }
+    expected = {k: f() for k, f in jobs.items()}
+    rel_prior = default_reliability_prior(2)
+
+    def failing(after):
+        def run():
+            return run_mcmc(mdp, obs, theta=THETA, reliability=rel_prior, num_samples=5,
+                            warmup_steps=5, max_tree_depth=2, seed=25,
+                            obs_model_factory=failing_factory(after))
+        return run
+
+    # Raising at once (initialization) and during warmup (a run calls the factory ~40
+    # times): the error comes through as is.
+    for after in (0, 6):
+        with pytest.raises(Boom, match="inside the model"):
+            failing(after)()
+        assert len(_PYRO_STACK) == 0
+    for rep in range(3):
+        calls = {**jobs, "failing": failing(3 + rep)}
+        results, errors, threads = run_concurrently(calls)
+        assert not any(th.is_alive() for th in threads)
+        assert set(errors) == {"failing"}, errors
+        assert isinstance(errors["failing"], Boom)
+        for k in jobs:
+            assert torch.equal(results[k], expected[k]), (rep, k)
+        assert len(_PYRO_STACK) == 0
+    # Pyro still works normally afterwards.
+    assert torch.equal(jobs["enumerated"](), expected["enumerated"])
+    assert len(_PYRO_STACK) == 0

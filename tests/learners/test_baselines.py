@@ -229,7 +229,7 @@ def test_oracle_options(mdp, noisy_stream):
     a = RobustI2RL(mdp, reliability=p, confidence_scale=None)
     b = RobustI2RL(mdp, obs_model=FeatureNoise(mdp.obs_features, p), confidence_scale=None)
     c = RobustI2RL(mdp, obs_model=KnownObservation(FeatureNoise(mdp.obs_features, p)
-                                                   .matrix(mdp)), confidence_scale=None)
+                                                   .log_matrix(mdp).exp()), confidence_scale=None)
     for s in noisy_stream[:2]:
         ra, rb, rc = a.session(s), b.session(s), c.session(s)
     assert torch.allclose(ra.theta, rb.theta, atol=1e-8)
@@ -266,7 +266,7 @@ def test_oracle_beats_noise_blind_i2rl():
         for _ in range(6):
             tr = m.rollout(expert, 4, 4, generator=g)
             truth += tr
-            noisy.append(sample_observations(m, tr, rel, generator=g))
+            noisy.append(sample_observations(m, tr, rel, seed=g))
         i2rl, oracle = I2RL(m), RobustI2RL(m, reliability=rel)
         for s in noisy:
             i2rl.session(s)

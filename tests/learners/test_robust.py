@@ -48,12 +48,20 @@ def test_robust_methods_registered():
 def test_session_result_and_fixed_state_size(mdp, stream, method):
     learner = make_learner(method, mdp, seed=1)
     res = None
+    table = ("constraint_keys", "constraint_counts", "constraint_conf_sums")
+    steps = 0
     for i, data in enumerate(stream):
         res = learner.session(data)
+        steps += sum(len(t) for t in data)
+        fixed = {k: tuple(v.shape) for k, v in learner.state.items() if k not in table}
         if i == 0:
-            shapes = {k: tuple(v.shape) for k, v in learner.state.items()}
+            shapes = fixed
         else:  # the sufficient statistic does not grow with the number of sessions
-            assert {k: tuple(v.shape) for k, v in learner.state.items()} == shapes
+            assert fixed == shapes
+        # RIMEO's (o, g-hat) table is bounded by the data, never [P, P]
+        for k in table:
+            if k in learner.state:
+                assert learner.state[k].shape[0] <= min(steps, mdp.num_pairs ** 2)
     S, A, K, M = mdp.num_states, mdp.num_actions, mdp.num_reward_features, mdp.num_obs_features
     assert res.session == len(stream) == learner.num_sessions
     assert res.theta.shape == (K,) and res.policy.shape == (S, A)
@@ -70,8 +78,7 @@ def test_eq9_eq10_composition(mdp, stream, confidence_scale):
     """State after sessions = Eq. 10 blend of Eq. 9 posterior expectations under theta^{i-1}
     (with the confidences as per-step evidence when confidence_scale is set)."""
     from rimeo_ppl import soft_policy
-    from rimeo_ppl.inference.posterior import posterior_from_hmm
-    from rimeo_ppl.models.pair_hmm import observed_batch, pair_hmm
+    from rimeo_ppl.models.observation import ConfidenceEvidence
 
     learner = RIMEO(mdp, seed=0, confidence_scale=confidence_scale)
     expected, n = torch.zeros(mdp.num_reward_features, dtype=D), 0
@@ -84,15 +91,9 @@ def test_eq9_eq10_composition(mdp, stream, confidence_scale):
         if first:
             policy_prev = soft_policy(pmdp, prev["theta"])
         obs = FeatureNoise(pmdp.obs_features, res.reliability.clamp(RIMEO.CLIP, 1 - RIMEO.CLIP))
-        if confidence_scale is None:  # the paper's Eq. 9 as ground_truth_posterior has it
-            post = ground_truth_posterior(pmdp, policy_prev, obs, data)
-        else:  # evidence log N(log c; log k(o, g; P*), s^2), computed by hand
-            batch = observed_batch(pmdp, data)
-            logk = obs.log_kernel(pmdp).t()[batch.pairs]
-            ev = -0.5 * ((batch.confidence.log().unsqueeze(-1) - logk) / confidence_scale) ** 2
-            post = posterior_from_hmm(pair_hmm(pmdp, policy_prev, obs),
-                                      batch.with_evidence(ev), pmdp.num_states,
-                                      pmdp.num_actions)
+        if confidence_scale is not None:  # evidence log N(log c; log k(o, g; P*), s^2)
+            obs = ConfidenceEvidence(obs, confidence_scale)
+        post = ground_truth_posterior(pmdp, policy_prev, obs, data)
         phi_i = post.feature_expectations().mean
         expected = (n * expected + len(data) * phi_i) / (n + len(data))
         n += len(data)

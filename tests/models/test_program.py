@@ -17,13 +17,14 @@ from pyro.infer import TraceEnum_ELBO
 from pyro.infer.mcmc.util import initialize_model
 from scipy import stats
 
-from rimeo_ppl.data import DataValidationError, NoisyTrajectory
+from rimeo_ppl.data import DataValidationError, NoisyTrajectory, Trajectory, observed_batch
 from rimeo_ppl.mdp import MDPValidationError, TabularMDP
-from rimeo_ppl.models.observation import FeatureNoise, KnownObservation
-from rimeo_ppl.models.pair_hmm import observed_batch, pair_hmm
+from rimeo_ppl.models.observation import ConfidenceEvidence, FeatureNoise, KnownObservation
+from rimeo_ppl.models.pair_hmm import pair_hmm
 from rimeo_ppl.models.program import (
     default_reliability_prior,
     default_theta_prior,
+    dense_chain,
     discrete_hmm,
     prior_predictive,
     rimeo_marginal_model,
@@ -96,12 +97,36 @@ def brute_sequences(mdp, policy, L):
 
 def brute_log_likelihood(mdp, policy, O, obs_pairs):
     """log P(xi_o) per trajectory by summing P(xi_o | xi_g) P(xi_g) over all xi_g (Eq. 3)."""
+    return brute_log_likelihood_steps(mdp, policy, [O[:, o].T for o in obs_pairs])
+
+
+def brute_log_likelihood_steps(mdp, policy, emissions):
+    """The same from per-step emission values ``E_n[t, g] = P(o_t^n (, c_t^n) | g)``."""
     out = []
-    for o in obs_pairs:
-        seqs, prior = brute_sequences(mdp, policy, len(o))
-        lik = prior * np.prod(O[seqs, np.asarray(o)[None, :]], axis=1)
+    for E in emissions:
+        E = np.asarray(E)
+        seqs, prior = brute_sequences(mdp, policy, len(E))
+        lik = prior * np.prod(E[np.arange(len(E))[None, :], seqs], axis=1)
         out.append(math.log(lik.sum()))
     return np.array(out)
+
+
+def confidence_emissions(mdp, rel, trajectories, scale):
+    """Per-step ``P(o | g) N(log c; log k(o, g), scale^2)`` (ConfidenceEvidence, by loops
+    over the Eq. 6 reference); a step without a score has ``P(o | g)`` only."""
+    O = brute_obs_matrix(mdp, rel)
+    K = brute_obs_matrix(mdp, rel, normalized=False)
+    out = []
+    for tr in trajectories:
+        o = mdp.pair_index[tr.states, tr.actions].numpy()
+        c = getattr(tr, "confidence", None)
+        E = O[:, o].T.copy()  # [L, P]
+        if c is not None:
+            for t in range(len(o)):
+                E[t] *= stats.norm.pdf(math.log(float(c[t])), loc=np.log(K[:, o[t]]),
+                                       scale=scale)
+        out.append(E)
+    return out
 
 
 def empty_guide(*args, **kwargs):
@@ -122,20 +147,88 @@ def test_log_likelihood_matches_brute_force(horizon, normalized):
     # Enumerated program: -loss of an empty guide is log p(o) (no continuous latents).
     elbo = TraceEnum_ELBO(max_plate_nesting=1)
     assert -elbo.loss(rimeo_model, empty_guide, mdp, obs, **kw) == pytest.approx(
-        expected.sum(), abs=1e-6)
+        expected.sum(), abs=1e-10)
     # The same with a list of trajectories (converted internally).
     assert -elbo.loss(rimeo_model, empty_guide, mdp, noisy(mdp, OBS_PAIRS), **kw) == \
-        pytest.approx(expected.sum(), abs=1e-6)
+        pytest.approx(expected.sum(), abs=1e-10)
 
     # DiscreteHMM, per trajectory.
     hmm = pair_hmm(mdp, policy, FeatureNoise(None, REL, normalized=normalized))
-    d, value = discrete_hmm(hmm, obs, generative=normalized)
+    d, value = discrete_hmm(dense_chain(hmm, obs.max_length, obs), obs.mask)
     assert d.batch_shape == (4,)
-    np.testing.assert_allclose(d.log_prob(value).numpy(), expected, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(d.log_prob(value).numpy(), expected, atol=1e-10, rtol=0)
 
     # The marginal (DiscreteHMM) program's joint log density.
     tr = pyro.poutine.trace(rimeo_marginal_model).get_trace(mdp, obs, **kw)
-    assert float(tr.log_prob_sum()) == pytest.approx(expected.sum(), abs=1e-6)
+    assert float(tr.log_prob_sum()) == pytest.approx(expected.sum(), abs=1e-10)
+
+
+def test_dense_chain_matches_loops():
+    """DenseChain (what Pyro sees) entry by entry from the MDP: time-indexed policy,
+    ragged data (0 on padded steps) and the observation matrix of a forward run."""
+    mdp = tiny_mdp(horizon=4)
+    g = torch.Generator().manual_seed(4)
+    policy = torch.rand(4, 4, 3, generator=g, dtype=D) * mdp.allowed
+    policy /= policy.sum(-1, keepdim=True)
+    obs = observed_batch(mdp, noisy(mdp, OBS_PAIRS))
+    hmm = pair_hmm(mdp, policy, FeatureNoise(None, REL))
+    chain = dense_chain(hmm, 4, obs)
+    vp = mdp.valid_pairs.tolist()
+    pol, Tm, p0 = policy.numpy(), mdp.transitions.numpy(), mdp.initial.numpy()
+    O = brute_obs_matrix(mdp, REL)
+    P = len(vp)
+    init = np.array([p0[s] * pol[0, s, a] for s, a in vp])
+    trans = np.array([[[Tm[s, a, s2] * pol[t + 1, s2, a2] for s2, a2 in vp] for s, a in vp]
+                      for t in range(3)])
+    emis = np.zeros((4, 4, P))
+    for n, o in enumerate(OBS_PAIRS):
+        for t, ot in enumerate(o):
+            emis[n, t] = np.log(O[:, ot])
+    np.testing.assert_allclose(chain.log_initial.exp().numpy(), init, rtol=1e-12)
+    assert chain.log_transition.shape == (3, P, P)
+    np.testing.assert_allclose(chain.log_transition.exp().numpy(), trans, rtol=1e-12,
+                               atol=1e-300)
+    assert chain.log_emission.shape == (4, 4, P)
+    np.testing.assert_allclose(chain.log_emission.numpy(), emis, rtol=1e-12, atol=1e-14)
+    assert chain.log_matrix is None
+    forward = dense_chain(hmm, 2)
+    assert forward.log_emission is None and forward.log_transition.shape == (1, P, P)
+    np.testing.assert_allclose(forward.log_matrix.exp().numpy(), O, rtol=1e-12)
+    # One step: no transition at all.
+    assert dense_chain(hmm, 1, obs.select(slice(3, 4))).log_transition.shape == (0, P, P)
+
+
+def test_confidence_evidence_conditions_the_program():
+    """Observations condition the program through per-step factors: with the confidence
+    scores as evidence (ConfidenceEvidence), every likelihood equals the brute-force sum
+    over ground truths of P(o | g) N(log c; log k(o, g), s^2); a missing score (a plain
+    Trajectory, NaN in the batch) adds nothing."""
+    mdp = tiny_mdp()
+    scale = 0.4
+    data = noisy(mdp, OBS_PAIRS, seed=3)
+    data[2] = Trajectory(data[2].states, data[2].actions)  # no scores
+    obs = observed_batch(mdp, data)
+    assert torch.isnan(obs.confidence[2, :3]).all()
+    policy = soft_policy(mdp, THETA)
+    expected = brute_log_likelihood_steps(mdp, policy,
+                                          confidence_emissions(mdp, REL, data, scale))
+    # The scores are informative here: the likelihood is not that of the observations alone.
+    plain = brute_log_likelihood(mdp, policy, brute_obs_matrix(mdp, REL), OBS_PAIRS)
+    assert np.abs(plain - expected)[[0, 1, 3]].min() > 0.1
+    assert expected[2] == pytest.approx(plain[2], abs=1e-12)
+
+    def factory(p):
+        return ConfidenceEvidence(FeatureNoise(None, p), scale)
+
+    kw = dict(theta=THETA, reliability=REL, obs_model_factory=factory)
+    elbo = TraceEnum_ELBO(max_plate_nesting=1)
+    assert -elbo.loss(rimeo_model, empty_guide, mdp, obs, **kw) == pytest.approx(
+        expected.sum(), abs=1e-10)
+    tr = pyro.poutine.trace(rimeo_marginal_model).get_trace(mdp, data, **kw)
+    assert float(tr.log_prob_sum()) == pytest.approx(expected.sum(), abs=1e-10)
+    hmm = pair_hmm(mdp, policy, factory(REL))
+    d, value = discrete_hmm(dense_chain(hmm, obs.max_length, obs), obs.mask)
+    np.testing.assert_allclose(d.log_prob(value).numpy(), expected, atol=1e-10, rtol=0)
 
 
 def test_discrete_hmm_initial_state_is_before_first_observation():
@@ -146,11 +239,12 @@ def test_discrete_hmm_initial_state_is_before_first_observation():
     policy = soft_policy(mdp, THETA)
     hmm = pair_hmm(mdp, policy, FeatureNoise(None, REL))
     expected = brute_log_likelihood(mdp, policy, brute_obs_matrix(mdp, REL), OBS_PAIRS[:1])
-    naive = dist.DiscreteHMM(hmm.log_initial, hmm.log_transition.expand(4, 9, 9),
-                             dist.Categorical(logits=hmm.log_emission))
+    chain = dense_chain(hmm, 4, obs)
+    naive = dist.DiscreteHMM(chain.log_initial, chain.log_transition[0].expand(4, 9, 9),
+                             dist.Categorical(logits=hmm.obs_model.log_matrix(mdp)))
     assert abs(float(naive.log_prob(obs.pairs)) - expected[0]) > 1e-2
-    d, value = discrete_hmm(hmm, obs)
-    assert float(d.log_prob(value)) == pytest.approx(expected[0], abs=1e-6)
+    d, value = discrete_hmm(chain, obs.mask)
+    assert float(d.log_prob(value)) == pytest.approx(expected[0], abs=1e-10)
 
 
 @pytest.mark.parametrize("theta_latent", [False, True])
@@ -182,7 +276,7 @@ def test_nuts_potentials_enumerated_and_discrete_hmm_match_brute_force(theta_lat
         if theta_latent:
             expected -= float(default_theta_prior(2).log_prob(th))
         for pot in pots:
-            assert float(pot(z)) == pytest.approx(expected, abs=1e-6)
+            assert float(pot(z)) == pytest.approx(expected, abs=1e-9)
 
 
 def test_custom_observation_model_factory():
@@ -200,12 +294,20 @@ def test_custom_observation_model_factory():
     elbo = TraceEnum_ELBO(max_plate_nesting=1)
     kw = dict(theta=THETA, reliability=p, obs_model_factory=factory)
     assert -elbo.loss(rimeo_model, empty_guide, mdp, obs, **kw) == pytest.approx(
-        expected, abs=1e-6)
+        expected, abs=1e-10)
     # A prior on the factory's parameter samples a site of the right shape.
     tr = pyro.poutine.trace(rimeo_marginal_model).get_trace(
         mdp, obs, theta=THETA, reliability=dist.Uniform(0.5, 1.0).expand([1]).to_event(1),
         obs_model_factory=factory)
     assert tr.nodes["reliability"]["value"].shape == (1,)
+    # Forward runs draw from the factory's matrix; a model without an Eq. 6 kernel reports
+    # P(o | g) as the confidence.
+    pp = prior_predictive(mdp, 500, 2, theta=THETA, reliability=p, obs_model_factory=factory,
+                          seed=0)
+    g, o = pp.ground_truth_pairs.numpy(), pp.observed_pairs.numpy()
+    conf = np.stack([t.confidence.numpy() for t in pp.observed])
+    np.testing.assert_allclose(conf, O[g, o], rtol=1e-12)
+    assert 0.6 < (g == o).mean() < 0.85  # P(o = g) = 0.7 + 0.3 / 9 ~ 0.73
 
 
 # ---------------------------------------------------------------------- forward runs
