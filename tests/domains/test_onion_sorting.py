@@ -4,8 +4,8 @@ import pytest
 import torch
 from eq6_reference import brute_obs_matrix
 
-from domains import onion_sorting as D
 from rimeo_ppl import MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl.domains import onion_sorting as D
 from rimeo_ppl.models.observation import pair_obs_features
 
 # The 19 states derived by hand: every (onion, prediction, ee) reachable from an onion on

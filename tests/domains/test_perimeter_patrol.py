@@ -4,8 +4,8 @@ import pytest
 import torch
 from eq6_reference import brute_obs_matrix
 
-from domains import perimeter_patrol as D
 from rimeo_ppl import MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl.domains import perimeter_patrol as D
 from rimeo_ppl.models.observation import pair_obs_features
 
 EAST, NORTH, WEST, SOUTH = range(4)
