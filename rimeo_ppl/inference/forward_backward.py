@@ -133,6 +133,13 @@ class GroundTruthSamples:
         return out if sample is None else out[0]
 
 
+def _log_for(hmm: PairHMM, E: torch.Tensor):
+    """``torch.log``, or the NaN-free-gradient log when autograd sees the recursion."""
+    grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (E, hmm.log_initial, hmm.log_policy))
+    return _safe_log if grad else torch.log
+
+
 def _finite(x: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
 
@@ -151,16 +158,20 @@ def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True,
     mask = batch.mask.t()  # [T, N]
     T = mask.shape[0]
     ops = hmm.transitions
+    log = _log_for(hmm, E)
+    full = mask.all(1).tolist()  # steps where no trajectory has ended
     la = hmm.log_initial.unsqueeze(-1) + E[0]
     m = la.amax(0)
     la, scale = la - _finite(m), m
     alphas, scales, maxima = [la], [scale], [m]
     for t in range(1, T):
-        lu = _safe_log(ops.push(la.exp())) + hmm.log_policy_at(t).unsqueeze(-1) + E[t]
+        lu = log(ops.push(la.exp())) + hmm.log_policy_at(t).unsqueeze(-1) + E[t]
         m = lu.amax(0)
-        real = mask[t]
-        la = torch.where(real, lu - _finite(m), la)
-        scale = torch.where(real, scale + m, scale)
+        if full[t]:
+            la, scale = lu - _finite(m), scale + m
+        else:  # messages are frozen after a trajectory's last step
+            la = torch.where(mask[t], lu - _finite(m), la)
+            scale = torch.where(mask[t], scale + m, scale)
         alphas.append(la)
         scales.append(scale)
         maxima.append(m)
@@ -196,13 +207,17 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
     T, P, N = E.shape
     last = (batch.lengths - 1).to(E.device)
     ops = hmm.transitions
+    log = _log_for(hmm, E)
+    ended = (torch.arange(T, device=E.device)[:, None] >= last[None, :])  # [T, N]
+    reset = ended.any(1).tolist()
     lb = torch.zeros(P, N, dtype=E.dtype, device=E.device)
     betas = [lb]
     for t in range(T - 2, -1, -1):
         lv = hmm.log_policy_at(t + 1).unsqueeze(-1) + E[t + 1] + lb
-        w = _safe_log(ops.pull((lv - _finite(lv.amax(0))).exp()))
-        w = w - _finite(w.amax(0))
-        lb = torch.where(t >= last, torch.zeros_like(w), w)
+        w = log(ops.pull((lv - _finite(lv.amax(0))).exp()))
+        lb = w - _finite(w.amax(0))
+        if reset[t]:  # beta = 1 at (and after) a trajectory's last step
+            lb = torch.where(ended[t], torch.zeros_like(lb), lb)
         betas.append(lb)
     log_beta = torch.stack(betas[::-1])
     lg = filtering.log_alpha + log_beta

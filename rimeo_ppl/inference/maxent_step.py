@@ -123,7 +123,12 @@ class ObservationConstraints:
         """``log k_c`` (Eq. 6) at ``reliability`` ``[M]``: ``[C]``."""
         p = _probabilities(reliability, "reliability", self.num_features)
         a = self.agreement.to(DTYPE)
-        return a @ torch.log(p) + (1 - a) @ torch.log1p(-p)
+        one, zero = p >= 1, p <= 0
+        log_p = torch.log(torch.where(zero, 1.0, p))  # 0 log 0 = 0 ...
+        log_q = torch.log1p(-torch.where(one, 0.0, p))
+        out = a @ log_p + (1 - a) @ log_q
+        impossible = a @ zero.to(DTYPE) + (1 - a) @ one.to(DTYPE)  # ... unless it is used
+        return out.masked_fill(impossible > 0, float("-inf"))
 
     def residuals(self, reliability) -> torch.Tensor:
         """``k_c - target_c`` at ``reliability``: ``[C]``."""

@@ -125,10 +125,15 @@ class GroundTruthPosterior:
         per = discounted_feature_counts(self.hmm.mdp, self.pair_marginals, self.batch.mask)
         return FeatureExpectations(per, per.mean(0))
 
-    def sampled_feature_expectations(self, num_samples: int, seed: Seed = None
+    def sampled_feature_expectations(self, num_samples: int | None = None, seed: Seed = None,
+                                     samples: GroundTruthSamples | None = None
                                      ) -> FeatureExpectations:
-        """Eq. 9 estimated from ``num_samples`` FFBS draws (the paper samples ``xi_g``)."""
-        draws = self.sample(num_samples, seed)
+        """Eq. 9 estimated from ground-truth draws (the paper samples ``xi_g``): the given
+        ``samples``, or ``num_samples`` new FFBS draws."""
+        if (samples is None) == (num_samples is None):
+            raise DataValidationError("num_samples", "give exactly one of num_samples and "
+                                      "samples")
+        draws = self.sample(num_samples, seed) if samples is None else samples
         counts = discounted_feature_counts(self.hmm.mdp, draws.pairs, self.batch.mask)
         return FeatureExpectations.from_draws(counts)
 

@@ -19,6 +19,7 @@ adds the confidence score as a noisy reading of the kernel (``docs/DESIGN.md``, 
 from __future__ import annotations
 
 import math
+import weakref
 from abc import ABC, abstractmethod
 
 import torch
@@ -158,6 +159,22 @@ def kernel_log_rows(psi: torch.Tensor, psi_o: torch.Tensor, reliability: torch.T
     return out
 
 
+_GROUPS: dict[int, tuple] = {}
+
+
+def _distinct_vectors(psi: torch.Tensor):
+    """``(unique rows [U, M], inverse [P], counts [U])`` of ``psi``, cached per tensor (the
+    same ``psi`` serves every session of a learner)."""
+    hit = _GROUPS.get(id(psi))
+    if hit is not None and hit[0]() is psi and hit[1] == psi._version:
+        return hit[2]
+    out = torch.unique(psi, dim=0, return_inverse=True, return_counts=True)
+    if len(_GROUPS) > 64:
+        _GROUPS.clear()
+    _GROUPS[id(psi)] = (weakref.ref(psi), psi._version, out)
+    return out
+
+
 def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor:
     """``log Z(g) = log sum_{o valid} k(o, g)`` of the normalized Eq. 6 model, ``[B..., P]``.
 
@@ -171,7 +188,7 @@ def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor
     * directly over the distinct vectors, in blocks: ``O(U^2 M)`` time, ``O(U M + block)``
       memory (features with many distinct vectors, e.g. an identity code).
     """
-    uniq, inverse, counts = torch.unique(psi, dim=0, return_inverse=True, return_counts=True)
+    uniq, inverse, counts = _distinct_vectors(psi)
     U, M = uniq.shape
     log_c = torch.log(counts.to(psi.dtype))
     if M * 2**M <= min(_MAX_CUBE, U * U * M):
@@ -254,13 +271,21 @@ class FeatureNoise(ObservationModel):
         self.reliability = (_check_reliability(reliability, M) if M is not None
                             else as_tensor(reliability, "reliability"))
         self.normalized = bool(normalized)
+        self._cache: dict[str, tuple] = {}
 
     def with_reliability(self, reliability) -> FeatureNoise:
         return FeatureNoise(self.obs_features, reliability, self.normalized)
 
+    def _memo(self, key: str, mdp: TabularMDP, make):
+        hit = self._cache.get(key)
+        if hit is None or hit[0]() is not mdp:
+            hit = (weakref.ref(mdp), make())
+            self._cache[key] = hit
+        return hit[1]
+
     def features(self, mdp: TabularMDP) -> torch.Tensor:
-        """``psi`` over the valid pairs, ``[P, M]``."""
-        return pair_obs_features(mdp, self.obs_features)
+        """``psi`` over the valid pairs, ``[P, M]`` (computed once per MDP)."""
+        return self._memo("psi", mdp, lambda: pair_obs_features(mdp, self.obs_features))
 
     def log_kernel(self, mdp: TabularMDP, observed) -> torch.Tensor:
         """Raw Eq. 6 ``log k(o, g)`` for observed indices ``[...]``: ``[B.., ..., P]``."""
@@ -269,18 +294,25 @@ class FeatureNoise(ObservationModel):
         return kernel_log_rows(psi, psi[_check_observed(mdp, observed)], p)
 
     def log_normalizer(self, mdp: TabularMDP) -> torch.Tensor:
-        """``log Z(g)`` ``[B.., P]`` (:func:`log_normalizer`)."""
+        """``log Z(g)`` ``[B.., P]`` (:func:`log_normalizer`; once per MDP)."""
         psi = self.features(mdp)
-        return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]))
+
+        def make():
+            return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]))
+
+        # (not kept when it carries an autograd graph: a backward pass frees it)
+        return make() if self.reliability.requires_grad else self._memo("logz", mdp, make)
 
     def log_prob(self, mdp, observed, confidence=None):
-        logk = self.log_kernel(mdp, observed)
+        return self.normalize(mdp, self.log_kernel(mdp, observed))
+
+    def normalize(self, mdp: TabularMDP, logk: torch.Tensor) -> torch.Tensor:
+        """``log P(o | g)`` from ``log k(o, g)`` ``[B.., ..., P]`` (the raw kernel as is)."""
         if not self.normalized:
             return logk
         logz = self.log_normalizer(mdp)
-        lead = torch.as_tensor(observed).dim()
-        logz = logz.reshape(tuple(logz.shape[:-1]) + (1,) * lead + (logz.shape[-1],))
-        return logk - logz
+        lead = logk.dim() - logz.dim()
+        return logk - logz.reshape(tuple(logz.shape[:-1]) + (1,) * lead + (logz.shape[-1],))
 
     def sample(self, mdp, ground_truth, seed=None):
         # k is symmetric, so the row P(. | g) over o is log k(g, .) - log Z(g).
@@ -323,14 +355,13 @@ class ConfidenceEvidence(ObservationModel):
         self.base, self.scale = base, float(scale)
 
     def log_prob(self, mdp, observed, confidence=None):
-        out = self.base.log_prob(mdp, observed)
-        if confidence is None:
-            return out
-        return out + self.evidence(mdp, observed, confidence)
-
-    def evidence(self, mdp: TabularMDP, observed, confidence) -> torch.Tensor:
-        """``log N(log c; log k(o, g), scale^2)`` ``[..., P]`` (0 where ``c`` is NaN)."""
         logk = self.base.log_kernel(mdp, observed)
+        out = self.base.normalize(mdp, logk)
+        return out if confidence is None else out + self.evidence(logk, confidence)
+
+    def evidence(self, logk: torch.Tensor, confidence) -> torch.Tensor:
+        """``log N(log c; log k(o, g), scale^2)`` ``[..., P]`` from the kernel rows ``logk``
+        (0 where ``c`` is NaN)."""
         logc = torch.as_tensor(confidence, dtype=logk.dtype).log()
         have = ~torch.isnan(logc)
         z = (logc.where(have, 0.0).unsqueeze(-1) - logk) / self.scale

@@ -108,6 +108,7 @@ def test_maxent_recovers_true_reliabilities(objective, case):
     res = maxent_observation_step(cons, objective=objective)
     assert res.consistent and res.converged and res.local_maximum, res.message
     assert float((res.reliability - torch.as_tensor(p_true)).abs().max()) < RECOVERY_TOL
+    assert torch.isfinite(res.residuals).all() and res.max_residual < 1e-5
     if case == "noiseless":
         assert "forced to exactly 0 or 1" in res.message
         assert torch.equal(res.reliability[[0, 3]], torch.ones(2, dtype=DTYPE))

@@ -1,0 +1,199 @@
+"""How a robust session's cost grows with the MDP and with the data (issue 9).
+
+A family of N x N gridworlds: 4 actions with 10% slip to each other direction (walls keep
+the agent in place), K = 4 reward features (goal cell, two random binary terrain features,
+a per-step cost), M = 4 random binary observation features plus a binary identity code of
+the pair index (M = 4 + ceil(log2 P)), true reliability 0.9 (random features) and 0.97
+(code bits).  The expert is the soft-optimal policy for a fixed theta; each session is 10
+noisy trajectories x 20 steps drawn with :class:`~rimeo_ppl.models.observation.FeatureNoise`.
+
+Each (size, method) runs in a fresh process, single-threaded, and prints one JSON line:
+median seconds per session over ``--sessions`` sessions and the peak RSS of the process.
+``maxent_irl`` is timed on the ground-truth trajectories of the same data, in the same
+process as RIMEO's run (the ratio is the target: RIMEO at most 5x ``maxent_irl``).
+
+    python benchmarks/scaling.py                    # the size family, N = 5 .. 128
+    python benchmarks/scaling.py --data             # data growth at P = 400
+    python benchmarks/scaling.py --loaded           # default threads vs 1, one busy process
+    python benchmarks/scaling.py --sizes 5,10 --methods rimeo   # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import resource
+import statistics
+import sys
+import time
+
+SIZES = (5, 10, 16, 24, 32, 45, 64, 128)
+METHODS = ("rimeo", "rifom", "rimeo-bayes")
+MOVES = ((-1, 0), (0, 1), (1, 0), (0, -1))  # N, E, S, W
+
+
+def gridworld(n: int, seed: int = 0):
+    """The N x N gridworld MDP (sparse transitions), its expert policy and true P(psi)."""
+    import numpy as np
+    import torch
+
+    from rimeo_ppl.mdp import TabularMDP
+
+    rng = np.random.default_rng(seed)
+    S, A = n * n, 4
+    r, c = np.divmod(np.arange(S), n)
+    idx, vals = [], []
+    for a in range(A):
+        for b in range(A):
+            w = 0.9 if a == b else 0.1 / 3
+            dr, dc = MOVES[b]
+            rr, cc = np.clip(r + dr, 0, n - 1), np.clip(c + dc, 0, n - 1)
+            idx.append(np.stack([np.arange(S), np.full(S, a), rr * n + cc]))
+            vals.append(np.full(S, w))
+    idx, vals = np.concatenate(idx, 1), np.concatenate(vals)
+    T = torch.sparse_coo_tensor(torch.as_tensor(idx), torch.as_tensor(vals), (S, A, S)
+                                ).coalesce()
+    phi = np.zeros((S, A, 4))
+    phi[S - 1, :, 0] = 1.0  # the goal corner
+    terrain = rng.random((S, 2)) < 0.3
+    phi[:, :, 1:3] = terrain[:, None, :]
+    phi[:, :, 3] = 1.0
+    P = S * A
+    bits = max(1, math.ceil(math.log2(P)))
+    code = (np.arange(P)[:, None] >> np.arange(bits)) & 1
+    psi = np.concatenate([rng.random((P, 4)) < 0.5, code], 1).astype(float).reshape(S, A, -1)
+    mdp = TabularMDP(T, phi, np.full(S, 1.0 / S), 0.95, obs_features=psi)
+    theta = torch.tensor([5.0, -1.0, -0.5, -0.2], dtype=torch.float64)
+    rel = torch.tensor([0.9] * 4 + [0.97] * bits, dtype=torch.float64)
+    return mdp, theta, rel
+
+
+def sessions(mdp, theta, rel, num_sessions, num_trajectories, length, seed=0):
+    """Noisy sessions and their ground truth, from the expert's finite-horizon policy."""
+    import torch
+
+    from rimeo_ppl.data import NoisyTrajectory, observed_batch
+    from rimeo_ppl.models.observation import FeatureNoise
+    from rimeo_ppl.planning import soft_policy
+
+    gen = torch.Generator().manual_seed(seed)
+    policy = soft_policy(mdp.with_horizon(length), theta)
+    model = FeatureNoise(None, rel)
+    out = []
+    for _ in range(num_sessions):
+        truth = mdp.rollout(policy, num_trajectories, length, generator=gen)
+        batch = observed_batch(mdp, truth)
+        g = batch.pairs[batch.mask]
+        o = model.sample(mdp, g, gen)
+        c = model.log_kernel(mdp, o).gather(-1, g[:, None]).squeeze(-1).exp()
+        vp = mdp.valid_pairs
+        noisy = [NoisyTrajectory(vp[o[k * length:(k + 1) * length], 0],
+                                 vp[o[k * length:(k + 1) * length], 1],
+                                 c[k * length:(k + 1) * length])
+                 for k in range(num_trajectories)]
+        out.append((noisy, truth))
+    return out
+
+
+def _run(args) -> dict:
+    """One (size, method) measurement, in this (fresh) process."""
+    n, method, num_sessions, num_traj, length, threads = args
+    import torch
+
+    torch.set_num_threads(threads)
+    torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])  # one-time import cost
+    from rimeo_ppl.irl import maxent_irl
+    from rimeo_ppl.learners import make_learner
+
+    mdp, theta, rel = gridworld(n)
+    data = sessions(mdp, theta, rel, num_sessions, num_traj, length)
+    out = {"bench": "scaling", "N": n, "S": mdp.num_states, "pairs": mdp.num_pairs,
+           "M": mdp.num_obs_features, "nnz_T": int(mdp._T_flat._nnz()), "method": method,
+           "trajectories": num_traj, "length": length, "threads": threads}
+    if method == "maxent_irl":
+        pmdp = mdp.with_horizon(length)
+        secs = []
+        for _, truth in data:
+            t0 = time.perf_counter()
+            res = maxent_irl(pmdp, truth, l2=0.05)
+            secs.append(time.perf_counter() - t0)
+        out["converged"] = bool(res.converged)
+    else:
+        learner = make_learner(method, mdp, seed=0, horizon=length)
+        secs = [learner.session(noisy).seconds for noisy, _ in data]
+        res = learner.history[-1]
+        out["diagnostics"] = {k: v for k, v in res.diagnostics.items()
+                              if isinstance(v, int | float | bool)}
+    out["s_per_session"] = statistics.median(secs)
+    out["sessions_s"] = [round(s, 4) for s in secs]
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def _fresh(args) -> dict:
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        return pool.apply(_run, (args,))
+
+
+def _busy(stop):  # a competing process: one core of pure Python work
+    x = 0
+    while not stop.is_set():
+        x = (x * 31 + 7) % 1_000_003
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default=",".join(map(str, SIZES)), help="grid sides N")
+    ap.add_argument("--methods", default=",".join(("maxent_irl",) + METHODS))
+    ap.add_argument("--sessions", type=int, default=3)
+    ap.add_argument("--data", action="store_true", help="data growth at N = 10 (P = 400)")
+    ap.add_argument("--loaded", action="store_true",
+                    help="default threads vs 1 thread next to one busy process")
+    args = ap.parse_args(argv)
+    if args.data:
+        cases = [(10, m, args.sessions, nt, L, 1) for nt, L in
+                 ((2, 20), (20, 20), (200, 20), (2000, 20), (10, 400)) for m in ("rimeo",)]
+    elif args.loaded:
+        default = os.cpu_count() or 1
+        cases = [(n, "rimeo", args.sessions, 10, 20, t) for n in (16, 64) for t in
+                 (default, 1)]
+    else:
+        cases = [(int(n), m, args.sessions, 10, 20, 1) for n in args.sizes.split(",")
+                 for m in args.methods.split(",")]
+    stop = None
+    if args.loaded:
+        stop = mp.get_context("spawn").Event()
+        busy = mp.get_context("spawn").Process(target=_busy, args=(stop,), daemon=True)
+        busy.start()
+    rows = []
+    try:
+        for case in cases:
+            row = _fresh(case)
+            if args.loaded:
+                row["loaded"] = True
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    finally:
+        if stop is not None:
+            stop.set()
+    by = {(r["pairs"], r["method"]): r["s_per_session"] for r in rows}
+    for (P, m), s in sorted(by.items()):
+        if m != "maxent_irl" and (P, "maxent_irl") in by:
+            print(json.dumps({"bench": "ratio_to_maxent_irl", "pairs": P, "method": m,
+                              "ratio": s / by[(P, "maxent_irl")]}))
+    for m in METHODS:
+        pts = sorted((P, s) for (P, mm), s in by.items() if mm == m and P >= 1024)
+        if len(pts) >= 2:
+            (p0, s0), (p1, s1) = pts[0], pts[-1]
+            print(json.dumps({"bench": "growth_exponent", "method": m, "from_pairs": p0,
+                              "to_pairs": p1, "exponent": math.log(s1 / s0) / math.log(p1 / p0)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
