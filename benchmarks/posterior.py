@@ -1,25 +1,20 @@
-"""Benchmark: exact ground-truth posterior vs Pyro's infer_discrete (one posterior draw).
+"""Benchmark: the exact ground-truth posterior vs Pyro's infer_discrete (one posterior draw).
 
 For an onion-sized (~50 valid pairs) and a patrol-sized (~500 pairs) random sparse MDP with
 a FeatureNoise observation model (Eq. 6; reliability 0.7 on some features, 1 on the
 others, as in the paper's Figs. 3-4), 100 observed trajectories of length 20 are drawn,
-then timed:
+then timed (minimum over ``--repeats``; medians printed too):
 
-* ``exact_ms``: :func:`rimeo_ppl.inference.posterior.posterior_from_hmm` (forward-backward,
-  marginals) plus the exact Eq. 9 feature expectations, from the same inputs
-  ``infer_discrete`` gets (the pair-HMM tensors and the observed pair indices);
+* ``exact_ms``: :func:`~rimeo_ppl.inference.posterior.posterior_from_hmm` (forward-backward,
+  marginals) plus the exact Eq. 9 feature expectations;
 * ``end_to_end_ms``: the same through :func:`ground_truth_posterior` from the raw
-  trajectories (validation, :func:`observed_batch` and the pair-HMM build included);
-* ``filter_ms`` / ``ffbs_draw_ms``: the forward filter alone, one extra FFBS draw;
-* ``log_space_ms``: the posterior with ``method="log"`` (logsumexp throughout);
-* ``infer_discrete_draw_ms``: one posterior sample of the same data from
-  ``pyro.infer.infer_discrete(temperature=1)`` on an enumerated Pyro HMM (written below).
+  trajectories (validation and the pair-HMM build included);
+* ``filter_ms`` / ``ffbs_draw_ms``: the forward filter alone, one FFBS draw;
+* ``infer_discrete_draw_ms``: one posterior draw of the same data by
+  :func:`rimeo_ppl.inference.mcmc.draw_ground_truth` (Pyro's ``infer_discrete`` on the
+  enumerated program, dense ``[T, P, P]`` chain).
 
-Times are the minimum over ``--repeats`` runs (the machine is shared; medians are printed
-too).  ``speedup_vs_infer_discrete = infer_discrete_draw_ms / exact_ms`` (target >= 20)
-and the patrol-sized ``exact_ms`` (target < 50) are printed as one JSON line per case.
-
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/posterior.py [--threads 1]``.
+Run: ``.venv/bin/python benchmarks/posterior.py [--threads 1]`` (JSON lines).
 """
 
 from __future__ import annotations
@@ -33,20 +28,15 @@ import time
 
 import numpy as np
 import pyro
-import pyro.distributions as dist
 import torch
-from pyro.ops.indexing import Vindex
 
-from rimeo_ppl.data import Trajectory
-from rimeo_ppl.inference.posterior import (
-    _TransitionOps,
-    forward_filter,
-    ground_truth_posterior,
-    posterior_from_hmm,
-)
+from rimeo_ppl.data import Trajectory, observed_batch
+from rimeo_ppl.inference.forward_backward import forward_filter
+from rimeo_ppl.inference.mcmc import draw_ground_truth
+from rimeo_ppl.inference.posterior import ground_truth_posterior, posterior_from_hmm
 from rimeo_ppl.mdp import TabularMDP
 from rimeo_ppl.models.observation import FeatureNoise
-from rimeo_ppl.models.pair_hmm import observed_batch, pair_hmm
+from rimeo_ppl.models.pair_hmm import pair_hmm
 from rimeo_ppl.planning import soft_policy
 
 CASES = {
@@ -74,32 +64,12 @@ def random_sparse_mdp(S, A, allowed, succ, K, M, seed):
 def simulate(mdp, policy, obs, N, L, seed):
     g = torch.Generator().manual_seed(seed)
     truth = mdp.rollout(policy, N, L, generator=g)
-    O = obs.matrix(mdp)
     out = []
     for tr in truth:
-        o = torch.multinomial(O[mdp.pair_index[tr.states, tr.actions]], 1, generator=g)
-        pr = mdp.valid_pairs[o.squeeze(1)]
+        o = obs.sample(mdp, mdp.pair_index[tr.states, tr.actions], g)
+        pr = mdp.valid_pairs[o]
         out.append(Trajectory(pr[:, 0], pr[:, 1]))
     return out
-
-
-def pyro_hmm_model(obs, log_init, log_trans, log_emit):
-    """The pair-HMM as an enumerated Pyro model: one categorical ground truth per step."""
-    N, T = obs.shape
-    with pyro.plate("traj", N, dim=-1):
-        g = None
-        for t in pyro.markov(range(T)):
-            logits = log_init if g is None else Vindex(log_trans)[g]
-            g = pyro.sample(f"g_{t}", dist.Categorical(logits=logits),
-                            infer={"enumerate": "parallel"})
-            pyro.sample(f"o_{t}", dist.Categorical(logits=Vindex(log_emit)[g]), obs=obs[:, t])
-
-
-def infer_discrete_draw(obs, hmm):
-    sampler = pyro.infer.infer_discrete(pyro_hmm_model, first_available_dim=-2, temperature=1)
-    tr = pyro.poutine.trace(sampler).get_trace(obs, hmm.log_initial, hmm.log_transition,
-                                               hmm.log_emission)
-    return torch.stack([tr.nodes[f"g_{t}"]["value"] for t in range(obs.shape[1])], 1)
 
 
 def timed(fn, repeats):
@@ -112,7 +82,7 @@ def timed(fn, repeats):
     return out, 1e3 * min(times), 1e3 * statistics.median(times)
 
 
-def run_case(name, cfg, N, L, repeats, id_repeats, seed, with_log):
+def run_case(name, cfg, N, L, repeats, id_repeats, seed):
     mdp = random_sparse_mdp(cfg["S"], cfg["A"], cfg["allowed"], cfg["succ"], cfg["K"],
                             len(cfg["rel"]), seed)
     theta = torch.randn(cfg["K"], generator=torch.Generator().manual_seed(seed),
@@ -125,7 +95,7 @@ def run_case(name, cfg, N, L, repeats, id_repeats, seed, with_log):
     S, A = mdp.num_states, mdp.num_actions
 
     def exact():
-        post = posterior_from_hmm(hmm, batch, S, A)
+        post = posterior_from_hmm(hmm, batch)
         return post, post.feature_expectations()
 
     def end_to_end():
@@ -141,26 +111,18 @@ def run_case(name, cfg, N, L, repeats, id_repeats, seed, with_log):
     rec = {
         "benchmark": "posterior", "case": name, "states": S, "actions": A,
         "pairs": mdp.num_pairs, "trajectories": N, "length": L,
-        "transition_density": round(float((hmm.log_transition > float("-inf"))
-                                          .double().mean()), 4),
-        "sparse_operator": _TransitionOps(hmm)._get(0)[2] is not None,
-        "log_space_fallbacks": int(post.filtering.log_space.sum()),
+        "nnz_T_over_pairs": hmm.transitions.nnz, "sparse_operator": hmm.transitions.sparse,
         "exact_ms": round(exact_ms, 3), "exact_median_ms": round(exact_med, 3),
         "end_to_end_ms": round(e2e_ms, 3), "end_to_end_median_ms": round(e2e_med, 3),
         "filter_ms": round(filter_ms, 3), "ffbs_draw_ms": round(ffbs_ms, 3),
     }
-    if with_log:
-        post_log, log_ms, _ = timed(lambda: posterior_from_hmm(hmm, batch, S, A,
-                                                               method="log"), 1)
-        rec["log_space_ms"] = round(log_ms, 1)
-        rec["max_abs_marginal_diff_vs_log"] = float(
-            (post_log.pair_marginals - post.pair_marginals).abs().max())
     # Pyro infer_discrete, one posterior draw of the same data (same pair-HMM tensors).
-    with torch.no_grad():
-        infer_discrete_draw(batch.pairs, hmm)  # warm-up
-        draw, id_ms, id_med = timed(lambda: infer_discrete_draw(batch.pairs, hmm), id_repeats)
+    draw_ground_truth(hmm, batch, seed=0)  # warm-up
+    draw, id_ms, id_med = timed(lambda: draw_ground_truth(hmm, batch, seed=0).pairs[0],
+                                id_repeats)
     # sanity: the draw is a possible ground truth under the exact posterior
-    ok = bool(torch.all(post.pair_marginals.gather(2, draw.unsqueeze(-1)) > 0))
+    ok = bool(torch.all(post.pair_marginals.gather(2, draw.clamp_min(0).unsqueeze(-1))[
+        batch.mask] > 0))
     rec.update({
         "infer_discrete_draw_ms": round(id_ms, 1),
         "infer_discrete_draw_median_ms": round(id_med, 1),
@@ -189,13 +151,12 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--infer-discrete-repeats", type=int, default=3)
     ap.add_argument("--cases", nargs="*", default=list(CASES))
-    ap.add_argument("--no-log", action="store_true", help="skip the log-space reference")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     for name in args.cases:
         rec = run_case(name, CASES[name], args.trajectories, args.length, args.repeats,
-                       args.infer_discrete_repeats, args.seed, not args.no_log)
+                       args.infer_discrete_repeats, args.seed)
         print(json.dumps(rec), flush=True)
 
 

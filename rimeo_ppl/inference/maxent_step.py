@@ -180,6 +180,12 @@ def _probabilities(x, field: str, M: int) -> torch.Tensor:
     return p
 
 
+def _logsigmoid(z: torch.Tensor) -> torch.Tensor:
+    """``log sigmoid(z)`` as ``-softplus(-z)`` (torch's ``logsigmoid`` spins up threads even
+    for a handful of values, which collapses on a loaded machine)."""
+    return -F.softplus(-z)
+
+
 class _Problem:
     """The Eq. 8 program over groups of features with identical agreement columns.
 
@@ -218,12 +224,12 @@ class _Problem:
     def residual_jac(self, z):
         """``sqrt(w) h`` at ``p = sigmoid(z)``, its Jacobian in ``z``, and ``h``."""
         p = torch.sigmoid(z)
-        h = self.h(F.logsigmoid(z), F.logsigmoid(-z))
+        h = self.h(_logsigmoid(z), _logsigmoid(-z))
         return self.sw * h, self.sw[:, None] * (self.An * (1.0 - p) - self.Dn * p), h
 
     def parts(self, z, d):
         """``p = sigmoid(z)``, ``pbar = (1 - p) e^d`` (``d = 0``: ``p + pbar = 1``)."""
-        logp, logq = F.logsigmoid(z), F.logsigmoid(-z) + d.clamp(-D_CAP, D_CAP)
+        logp, logq = _logsigmoid(z), _logsigmoid(-z) + d.clamp(-D_CAP, D_CAP)
         p, pbar = torch.sigmoid(z), logq.exp()
         ent = -(self.n * (p * logp + pbar * logq)).sum()
         return p, pbar, logp, logq, self.h(logp, logq), ent, p + pbar - 1.0
@@ -499,7 +505,7 @@ def _maxent(constraints: ObservationConstraints, start: torch.Tensor, *, objecti
 
     # 1. Least squares: consistent or not, and the best achievable kernels.
     z_ls, iterations = _least_squares(prob, z0, max_iter, 0.1 * constraint_tol)
-    lp, lq = F.logsigmoid(z_ls), F.logsigmoid(-z_ls)
+    lp, lq = _logsigmoid(z_ls), _logsigmoid(-z_ls)
     ls_max = float(prob.h(lp, lq).abs().max())
     consistent = ls_max <= constraint_tol
 

@@ -343,7 +343,9 @@ class BayesianRIMEO(RobustIncrementalLearner):
         opt = torch.optim.LBFGS([z], max_iter=200, tolerance_grad=1e-10,
                                 tolerance_change=0.0, line_search_fn="strong_wolfe")
         am1, bm1 = beta.alpha - 1.0, beta.beta - 1.0
-        logsig = torch.nn.functional.logsigmoid
+
+        def logsig(x):  # -softplus(-x): see inference.maxent_step._logsigmoid
+            return -torch.nn.functional.softplus(-x)
 
         def closure():
             opt.zero_grad()
