@@ -45,6 +45,7 @@ import torch
 from .data import DataValidationError, NoisyTrajectory, Trajectory, validate_trajectories
 from .extras import require
 from .mdp import DTYPE, MDPValidationError, TabularMDP
+from .seeding import Seed, as_generator
 
 __all__ = [
     "TabularProblem",
@@ -158,21 +159,21 @@ class TabularProblem:
         return 1.0 - flips
 
     def simulate(self, num_trajectories: int, length: int,
-                 noise: float | Mapping[str, float] = 0.2,
-                 generator: torch.Generator | None = None,
+                 noise: float | Mapping[str, float] = 0.2, seed: Seed = None,
                  policy: torch.Tensor | None = None
                  ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
         """Simulated demonstrations ``(noisy, truth)``: the expert (or ``policy``) rolled out
         from the initial distribution, each pair perceived through the Eq. 6 observation
         model with :meth:`true_reliability` ``(noise)``; the confidence is the Eq. 6
-        kernel value (:func:`rimeo_ppl.domains.common.sample_observations`)."""
+        kernel value (:func:`rimeo_ppl.domains.common.sample_observations`).  A seeded
+        ``torch.Generator`` is advanced (a stream of sessions); an int seeds one call."""
         from .domains.common import sample_observations
 
+        gen = as_generator(seed)
         m = self._mdp
         pol = self.expert_policy() if policy is None else torch.as_tensor(policy, dtype=DTYPE)
-        truth = m.rollout(pol, num_trajectories, length, generator=generator)
-        noisy = sample_observations(m, truth, self.true_reliability(noise),
-                                    generator=generator)
+        truth = m.rollout(pol, num_trajectories, length, generator=gen)
+        noisy = sample_observations(m, truth, self.true_reliability(noise), gen)
         return noisy, truth
 
 
