@@ -101,6 +101,7 @@ class RobustIncrementalLearner(IncrementalLearner):
             raise MDPValidationError("sampler", f"expected one of {SAMPLERS}",
                                      value=self.options["sampler"])
         self._psi = pair_obs_features(mdp)  # [P, M]
+        self._models: dict[int, tuple] = {}
 
     # ------------------------------------------------------------ state
     def initial_state(self) -> dict[str, torch.Tensor]:
@@ -140,8 +141,12 @@ class RobustIncrementalLearner(IncrementalLearner):
         ``[CLIP, 1 - CLIP]``; with ``evidence`` and ``confidence_scale`` set, the
         confidences are evidence too."""
         rel = self.state["reliability"] if reliability is None else reliability
-        model = FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
-                             normalized=self.options["normalized"])
+        model = self._models.get(id(rel))
+        if model is None or model[0] is not rel:  # one model (and normalizer) per P*
+            model = (rel, FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
+                                       normalized=self.options["normalized"]))
+            self._models = {id(rel): model}
+        model = model[1]
         scale = self.options["confidence_scale"]
         return ConfidenceEvidence(model, scale) if evidence and scale is not None else model
 
