@@ -97,7 +97,7 @@ def _infer_discrete_pairs(chain: DenseChain, B: int, mask: torch.Tensor) -> torc
     return torch.stack([tr.nodes[f"g_{t}"]["value"].expand(B, N) for t in range(T)], -1)
 
 
-def draw_ground_truth(hmm: PairHMM | list[PairHMM], observed, *,
+def draw_ground_truth(hmm: PairHMM | list[PairHMM], trajectories, *,
                       num_samples: int = 1, seed: Seed = None) -> GroundTruthSamples:
     """Exact posterior draws ``xi_g ~ P(xi_g | xi_o)`` by Pyro's ``infer_discrete``.
 
@@ -109,7 +109,7 @@ def draw_ground_truth(hmm: PairHMM | list[PairHMM], observed, *,
     if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples <= 0:
         raise MDPValidationError("num_samples", "must be a positive int", value=num_samples)
     hmms = [hmm] if isinstance(hmm, PairHMM) else list(hmm)
-    observed = resolve_observed(hmms[0].mdp, observed)
+    observed = resolve_observed(hmms[0].mdp, trajectories)
     T, N, P = observed.max_length, observed.num_trajectories, hmms[0].num_pairs
     shared = all(h.log_initial is hmms[0].log_initial and h.log_policy is hmms[0].log_policy
                  for h in hmms)
@@ -126,11 +126,12 @@ def draw_ground_truth(hmm: PairHMM | list[PairHMM], observed, *,
     return GroundTruthSamples.from_pairs(torch.cat(parts), hmms[0].pairs, observed.lengths)
 
 
-def feature_expectations(hmm: PairHMM, observed: ObservedBatch,
-                         draws: GroundTruthSamples) -> FeatureExpectations:
+def feature_expectations(hmm: PairHMM, trajectories, draws: GroundTruthSamples
+                         ) -> FeatureExpectations:
     """Monte Carlo Eq. 9 from ground-truth draws (on ``hmm.mdp``'s scale)."""
+    batch = resolve_observed(hmm.mdp, trajectories)
     return FeatureExpectations.from_draws(
-        discounted_feature_counts(hmm.mdp, draws.pairs, observed.mask))
+        discounted_feature_counts(hmm.mdp, draws.pairs, batch.mask))
 
 
 @dataclass(frozen=True)

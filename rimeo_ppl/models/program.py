@@ -199,22 +199,22 @@ def _resolve(mdp: TabularMDP, reliability, theta, policy, obs_model_factory,
     return _Spec(reliability, theta, policy, factory)
 
 
-def resolve_observed(mdp: TabularMDP, observed) -> ObservedBatch:
+def resolve_observed(mdp: TabularMDP, trajectories) -> ObservedBatch:
     """An :class:`ObservedBatch` from a list of (noisy) trajectories, or as given."""
-    if isinstance(observed, ObservedBatch):
-        return observed
-    return observed_batch(mdp, observed, field="observed")
+    if isinstance(trajectories, ObservedBatch):
+        return trajectories
+    return observed_batch(mdp, trajectories)
 
 
 def _forward_mask(mdp: TabularMDP, num_trajectories, length) -> torch.Tensor:
     if isinstance(num_trajectories, bool) or not isinstance(num_trajectories, int) \
             or num_trajectories <= 0:
         raise MDPValidationError("num_trajectories", "must be a positive int (running the "
-                                 "program forward, observed=None)", value=num_trajectories)
+                                 "program forward, trajectories=None)", value=num_trajectories)
     if isinstance(length, (int,)) and not isinstance(length, bool):
         lengths = torch.full((num_trajectories,), length, dtype=torch.long)
     elif length is None:
-        raise MDPValidationError("length", "is required when observed is None")
+        raise MDPValidationError("length", "is required when trajectories is None")
     else:
         lengths = torch.as_tensor(length, dtype=torch.long).reshape(-1)
         if lengths.shape[0] != num_trajectories:
@@ -255,17 +255,17 @@ class DenseChain:
     log_matrix: torch.Tensor | None = None
 
 
-def dense_chain(hmm: PairHMM, num_steps: int, observed: ObservedBatch | None = None
+def dense_chain(hmm: PairHMM, num_steps: int, batch: ObservedBatch | None = None
                 ) -> DenseChain:
     """:class:`DenseChain` of ``hmm`` over ``num_steps`` (``O(T P^2)``)."""
     log_initial, log_transition = hmm.dense(num_steps)
-    if observed is None:
+    if batch is None:
         if not hmm.obs_model.generative:
-            raise MDPValidationError("observed", "an unnormalized observation model cannot "
+            raise MDPValidationError("trajectories", "an unnormalized observation model cannot "
                                      "generate observations")
         return DenseChain(log_initial, log_transition, None,
                           hmm.obs_model.log_matrix(hmm.mdp))
-    emission = emission_log_probs(hmm, observed).movedim(-1, -3)  # [..., N, T, P]
+    emission = emission_log_probs(hmm, batch).movedim(-1, -3)  # [..., N, T, P]
     return DenseChain(log_initial, log_transition, emission)
 
 
@@ -315,21 +315,21 @@ def ground_truth_model(chain: DenseChain, mask: torch.Tensor, observed: bool = T
                                 dist.Categorical(logits=Vindex(chain.log_matrix)[..., g, :]))
 
 
-def rimeo_model(mdp: TabularMDP, observed=None, *, theta, reliability=None,
+def rimeo_model(mdp: TabularMDP, trajectories=None, *, theta, reliability=None,
                 policy: torch.Tensor | None = None,
                 obs_model_factory: ObsModelFactory | None = None, normalized: bool = True,
                 num_trajectories: int | None = None,
                 length: int | Sequence[int] | None = None) -> None:
     """The RIMEO program with explicit (enumerable) ground truth ``g_t``.
 
-    Conditioned on data (``observed`` given) it is the likelihood
+    Conditioned on data (``trajectories`` given) it is the likelihood
     ``P(xi_o) = sum_{xi_g} P(xi_o | xi_g) P(xi_g; theta)`` of Eqs. 3-4 with ``P(o | g)``
-    from Eq. 6; run forward (``observed=None``) it generates ``num_trajectories``
+    from Eq. 6; run forward (``trajectories=None``) it generates ``num_trajectories``
     demonstrations of ``length`` steps.
 
     Args:
         mdp: the expert's MDP (with ``obs_features`` for the default observation model).
-        observed: an :class:`~rimeo_ppl.models.pair_hmm.ObservedBatch`, a list of
+        trajectories: an :class:`~rimeo_ppl.data.ObservedBatch`, a list of
             (noisy) trajectories, or ``None`` to run forward.
         theta: reward weights: a tensor ``[K]`` (fixed, no sample site; the RIMEO
             setting, theta from the previous session) or a distribution with event shape
@@ -347,18 +347,18 @@ def rimeo_model(mdp: TabularMDP, observed=None, *, theta, reliability=None,
         normalized: Eq. 6 reading of the default factory (see
             :mod:`rimeo_ppl.models.observation`); ``False`` only for conditioning.
         num_trajectories, length: size of the forward run (``length``: an int or one
-            length per trajectory); only with ``observed=None``.
+            length per trajectory); only with ``trajectories=None``.
 
     Sites: ``reliability``, ``theta`` (when latent), ``g_t`` (pair index of the ground
     truth at step ``t``), ``o_t`` (observed pair index; observed when conditioned).  Use
     ``max_plate_nesting=1``.
     """
     spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized)
-    if observed is not None:
+    if trajectories is not None:
         if num_trajectories is not None or length is not None:
             raise MDPValidationError("num_trajectories/length", "only for a forward run "
-                                     "(observed=None)", value=(num_trajectories, length))
-        obs = resolve_observed(mdp, observed)
+                                     "(trajectories=None)", value=(num_trajectories, length))
+        obs = resolve_observed(mdp, trajectories)
         mask = obs.mask
     else:
         obs, mask = None, _forward_mask(mdp, num_trajectories, length)
@@ -387,7 +387,7 @@ def discrete_hmm(chain: DenseChain, mask: torch.Tensor) -> tuple[dist.DiscreteHM
     return dist.DiscreteHMM(initial_logits, transition_logits, obs_dist), value
 
 
-def rimeo_marginal_model(mdp: TabularMDP, observed, *, theta, reliability=None,
+def rimeo_marginal_model(mdp: TabularMDP, trajectories, *, theta, reliability=None,
                          policy: torch.Tensor | None = None,
                          obs_model_factory: ObsModelFactory | None = None,
                          normalized: bool = True) -> None:
@@ -399,10 +399,10 @@ def rimeo_marginal_model(mdp: TabularMDP, observed, *, theta, reliability=None,
     NUTS runs on it without enumeration.
     """
     spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized)
-    if observed is None:
-        raise MDPValidationError("observed", "rimeo_marginal_model needs observations; use "
+    if trajectories is None:
+        raise MDPValidationError("trajectories", "rimeo_marginal_model needs observations; use "
                                  "rimeo_model or prior_predictive to run forward")
-    obs = resolve_observed(mdp, observed)
+    obs = resolve_observed(mdp, trajectories)
     hmm, _ = _sample_latents(mdp, spec)
     hmm_dist, value = discrete_hmm(dense_chain(hmm, obs.max_length, obs), obs.mask)
     with pyro.plate("demonstrations", obs.num_trajectories, dim=-1):

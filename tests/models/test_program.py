@@ -451,17 +451,17 @@ def test_bad_inputs_raise_clear_errors():
         trace(num_trajectories=2)
     with pytest.raises(MDPValidationError, match=r"length\[0\]: longer than the horizon"):
         prior_predictive(tiny_mdp(horizon=2), 1, 3, theta=THETA)
-    with pytest.raises(MDPValidationError, match=r"observed.*cannot generate"):
+    with pytest.raises(MDPValidationError, match=r"trajectories.*cannot generate"):
         trace(observed=None, num_trajectories=2, length=2, normalized=False)
     with pytest.raises(MDPValidationError, match=r"normalized.*default FeatureNoise"):
         trace(obs_model_factory=lambda p: FeatureNoise(None, p), normalized=False,
               reliability=REL)
     with pytest.raises(MDPValidationError, match=r"reliability.*custom obs_model_factory"):
         trace(obs_model_factory=lambda p: FeatureNoise(None, p))
-    with pytest.raises(MDPValidationError, match=r"observed.*needs observations"):
+    with pytest.raises(MDPValidationError, match=r"trajectories.*needs observations"):
         rimeo_marginal_model(mdp, None, theta=THETA)
     bad = [NoisyTrajectory([0, 0], [0, 2], [1.0, 1.0])]  # (s0, a2) is disallowed
-    with pytest.raises(DataValidationError, match=r"observed\[0\], step 1: observed pair "
+    with pytest.raises(DataValidationError, match=r"trajectories\[0\], step 1: observed pair "
                                                   r"is not a valid"):
         trace(observed=bad)
     no_psi = TabularMDP(mdp.transitions, mdp.reward_features, mdp.initial, 0.9,
