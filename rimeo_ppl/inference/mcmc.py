@@ -46,7 +46,7 @@ from ..models.program import (
 from ..planning import discounted_feature_counts, soft_policy
 from ..seeding import Seed, pyro_random_state
 from .forward_backward import GroundTruthSamples
-from .posterior import FeatureExpectations
+from .posterior import FeatureExpectations, log_likelihood
 
 __all__ = [
     "MCMCResult",
@@ -189,7 +189,6 @@ class MCMCResult:
         posterior draw (the exact pair-HMM forward pass, Eq. 3 marginalized over the
         ground truth); ``mdp``, ``trajectories`` and the observation model as given to
         :func:`run_mcmc`."""
-        from ..inference.posterior import ground_truth_posterior
         from ..models.observation import FeatureNoise
 
         C, S = self.num_chains, self.num_samples
@@ -200,9 +199,10 @@ class MCMCResult:
         factory = obs_model_factory or (lambda p: FeatureNoise(reliability=p,
                                                                normalized=normalized))
         # One exact forward pass per draw (the pair-HMM of each (theta, p)).
+        batch = resolve_observed(mdp, trajectories)
         out = torch.stack([
-            ground_truth_posterior(mdp, policies[i if theta_varies else 0], factory(rel[i]),
-                                   trajectories).log_likelihood
+            log_likelihood(pair_hmm(mdp, policies[i if theta_varies else 0], factory(rel[i])),
+                           batch)
             for i in range(C * S)])
         return out.reshape(C, S, -1)
 
@@ -330,7 +330,7 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
     model_kwargs = dict(theta=spec.theta, reliability=spec.reliability, policy=policy,
                         obs_model_factory=obs_model_factory, normalized=normalized)
     chains: list[dict[str, torch.Tensor]] = []
-    divergences, accept = [], []
+    divergences, accept, divergent = [], [], []
     t_mcmc = time.perf_counter()
     with pyro_random_state(seed):
         for _ in range(num_chains):
@@ -343,6 +343,9 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
             chains.append({k: v.detach() for k, v in mcmc.get_samples().items()})
             d = mcmc.diagnostics()
             divergences.append(len(d["divergences"]["chain 0"]))
+            flags = torch.zeros(num_samples, dtype=torch.bool)
+            flags[torch.as_tensor(d["divergences"]["chain 0"], dtype=torch.long)] = True
+            divergent.append(flags)
             accept.append(float(d["acceptance rate"]["chain 0"]))
         draw_seed = int(torch.randint(0, 2**62, (1,)))
     mcmc_seconds = time.perf_counter() - t_mcmc
@@ -362,6 +365,9 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
                         mdp) for r in rel]
     draws = draw_ground_truth(hmms, obs, num_samples=draws_per_sample, seed=draw_seed)
     fe = feature_expectations(hmms[0], obs, draws)
+    with torch.no_grad():  # pointwise log P(xi_o^n | theta, p) of every posterior draw
+        loglik = torch.stack([log_likelihood(h, obs) for h in hmms]).reshape(
+            num_chains, num_samples, -1)
     return MCMCResult(
         samples=samples, chain_samples=chain_samples, reliability=rel, theta=th,
         ground_truth=draws, feature_expectations=fe.mean,
@@ -369,4 +375,5 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
         summary=_summary(chain_samples, diag), divergences=tuple(divergences),
         acceptance_rate=tuple(accept), num_chains=num_chains, num_samples=num_samples,
         warmup_steps=warmup_steps, draws_per_sample=draws_per_sample,
-        seconds=time.perf_counter() - t0, mcmc_seconds=mcmc_seconds)
+        seconds=time.perf_counter() - t0, mcmc_seconds=mcmc_seconds,
+        divergent=torch.stack(divergent), log_likelihood=loglik)

@@ -267,6 +267,10 @@ class RIMEO(RobustIncrementalLearner):
         table = past.add(batch, g_hat)
         used = table if self.options["constraints"] == "cumulative" else \
             ConstraintTable.empty(P).add(batch, g_hat)
+        obs_state = {"constraint_keys": table.keys, "constraint_counts": table.counts,
+                     "constraint_conf_sums": table.conf_sums}
+        if used.keys.numel() == 0:  # no confidence score yet: nothing to match, keep P*
+            return state["reliability"], obs_state, {"obs_constraints": 0}
         target = (used.mean_confidence() if self.options["targets"] == "estimate"
                   else conf.o_hat()[used.observed])
         cons = ObservationConstraints.from_pairs(self._psi, used.observed, used.ground_truth,
@@ -274,8 +278,6 @@ class RIMEO(RobustIncrementalLearner):
         res = maxent_observation_step(cons, init=state["reliability"],
                                       objective=self.options["obs_objective"],
                                       **self.options["obs_options"])
-        obs_state = {"constraint_keys": table.keys, "constraint_counts": table.counts,
-                     "constraint_conf_sums": table.conf_sums}
         real = batch.mask
         diag = {"obs_max_residual": res.max_residual, "obs_consistent": res.consistent,
                 "obs_converged": res.converged, "obs_iterations": res.iterations,

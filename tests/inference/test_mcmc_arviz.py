@@ -89,7 +89,10 @@ def test_to_arviz_theta_latent_and_without_data():
     assert list(idata.posterior["theta"]["theta_dim"].values) == ["r0", "r1"]
     ref = brute_loglik(mdp, res.chain_samples["theta"][0, 2], np.array([0.8, 0.7]), obs[1])
     assert idata.log_likelihood["obs"].values[0, 2, 1] == pytest.approx(ref, rel=1e-10)
-    assert "log_likelihood" not in bare.groups() and "posterior" in bare.groups()
+    # run_mcmc records the pointwise log-likelihood and the divergences of every draw
+    np.testing.assert_allclose(bare.log_likelihood["obs"].values,
+                               idata.log_likelihood["obs"].values, rtol=1e-10)
+    assert bare.sample_stats["diverging"].values.shape == (1, 4)
 
 
 def test_to_arviz_names_the_extra_without_arviz(monkeypatch):

@@ -207,3 +207,23 @@ def test_noise_free_learning_recovers_expert(mdp):
     for s in sessions:
         res = learner.session(s)
     assert learned_behavior_accuracy(res.policy, expert, mdp) >= 0.9
+
+
+@pytest.mark.parametrize("method", ROBUST)
+def test_sessions_without_scores(mdp, stream, method):
+    """A missing score (NaN) is evidence only through the observation model: it adds
+    nothing to O-hat or the constraints; a session with no score at all keeps RIMEO's P*."""
+    def unscored(session, keep):
+        return [NoisyTrajectory(t.states, t.actions, torch.where(
+            torch.arange(len(t)) < keep, t.confidence, float("nan"))) for t in session]
+
+    learner = make_learner(method, mdp, seed=0)
+    res = learner.session(unscored(stream[0], 0))
+    assert torch.isfinite(res.theta).all() and np.isfinite(res.log_likelihood)
+    if method == "rimeo":
+        torch.testing.assert_close(res.reliability, torch.full_like(res.reliability, 0.9))
+        assert learner.state["constraint_keys"].numel() == 0
+    assert float(learner.state["conf_counts"].sum()) == 0
+    res = learner.session(unscored(stream[1], 1))  # one score per trajectory
+    assert float(learner.state["conf_counts"].sum()) == len(stream[1])
+    assert torch.isfinite(res.reliability).all()
