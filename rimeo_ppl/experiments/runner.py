@@ -58,15 +58,19 @@ from ..data import atomic_write
 
 __all__ = [
     "EVALUATIONS",
+    "ExperimentResult",
     "ExperimentSpec",
     "RunResult",
     "collect_results",
+    "config_key",
     "format_summary",
     "mean_ci",
+    "merge",
     "plot_results",
     "run_experiment",
     "run_one",
     "sorting_table",
+    "spec_from_config",
     "summarize",
     "tidy_rows",
     "write_results",
@@ -201,6 +205,7 @@ class RunResult:
             "M.policy": [S, A], "true_reliability": [M]}`` (numpy).
         evaluations: ``{method or "_expert": {key: value}}`` for ``spec.evaluate``.
         seconds: wall time of the run.
+        config: the spec's :meth:`ExperimentSpec.config` (what :func:`merge` checks).
     """
 
     run: int
@@ -208,6 +213,7 @@ class RunResult:
     arrays: dict[str, np.ndarray]
     evaluations: dict[str, dict] = field(default_factory=dict)
     seconds: float = 0.0
+    config: dict | None = None
 
 
 def _data_stream(spec: ExperimentSpec, dom, run: int) -> tuple[list, torch.Tensor]:
@@ -279,7 +285,8 @@ def run_one(spec: ExperimentSpec, run: int) -> RunResult:
                  rec["lba"][-1], _fmt_opt(rec["kl"][-1]), sum(rec["seconds"]))
     if spec.evaluate is not None:
         evaluations[_EXPERT] = _evaluate(spec, expert, run)
-    return RunResult(run, metrics, arrays, evaluations, time.perf_counter() - t0)
+    return RunResult(run, metrics, arrays, evaluations, time.perf_counter() - t0,
+                     spec.config())
 
 
 def _fmt_opt(x) -> str:
@@ -292,64 +299,117 @@ def _warm_up() -> None:
     torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
 
 
-def _init_worker() -> None:
-    """Worker processes of the pool (never the caller's): one thread each."""
-    torch.set_num_threads(1)
-
-
-def _run_task(args: tuple[ExperimentSpec, int]) -> RunResult:
-    return run_one(*args)
-
-
-class _NoBar:
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress_bar(spec: ExperimentSpec, progress: bool):
-    if not progress:
-        return _NoBar()  # (tqdm.auto is not even imported: no notebook widget warning)
-    from tqdm.auto import tqdm
-
-    return tqdm(total=spec.runs, desc=spec.name, unit="run")
-
-
 def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,
-                   jobs: int = 1, progress: bool = True,
-                   plots: bool = True) -> dict[str, Any]:
-    """Run ``spec`` (``jobs`` worker processes) and, with ``out``, write its files and
-    figures (:func:`write_results`); returns the results dict (``results.json``)."""
-    t0 = time.perf_counter()
-    tasks = [(spec, r) for r in range(spec.runs)]
-    per_run: list[RunResult] = []
-    log.info("%s: %d runs x %d sessions x %d trajectories of length %d, methods %s, "
-             "%d job(s)", spec.name, spec.runs, spec.sessions, spec.trajectories,
-             spec.length, ",".join(spec.methods), jobs)
-    bar = _progress_bar(spec, progress)
-    if jobs > 1 and spec.runs > 1:
-        import multiprocessing as mp
+                   jobs: int | None = None, progress: bool = True, plots: bool = True,
+                   executor: str | Any = "local", address: str | None = None,
+                   retries: int = 1, fresh: bool = False) -> dict[str, Any]:
+    """Run ``spec`` and, with ``out``, write its files and figures; returns the results
+    dict (``results.json``).
 
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(processes=min(jobs, spec.runs), initializer=_init_worker) as pool:
-            for res in pool.imap(_run_task, tasks):
-                per_run.append(res)
-                bar.update(1)
-                log.info("%s: run %d/%d done (%.2f s)", spec.name, len(per_run), spec.runs,
-                         res.seconds)
-    else:
-        for task in tasks:
-            per_run.append(_run_task(task))
-            bar.update(1)
-            log.info("%s: run %d/%d done (%.2f s)", spec.name, len(per_run), spec.runs,
-                     per_run[-1].seconds)
-    bar.close()
-    results = collect_results(spec, per_run, wall_seconds=time.perf_counter() - t0)
+    With ``out``, the folder is created and checked for writability before any run
+    starts; each run's shard is written to ``out/runs/`` as soon as it finishes, and a
+    rerun skips the runs whose shards are there (``fresh=True`` discards them), so an
+    interrupted experiment resumes where it stopped (:mod:`.schedule`).
+
+    Args:
+        jobs: worker processes for ``executor="local"`` (default 1: in this process), or
+            the cap on tasks in flight for ``"ray"``.
+        executor: ``"local"``, ``"ray"`` or an :class:`.executors.Executor`.
+        address: the Ray cluster (``"auto"``, ``"HOST:PORT"``; default: a local instance).
+        retries: times a failed run is tried again before it is reported (the other runs
+            go on; :class:`.schedule.RunsFailedError` at the end).
+    """
+    from .schedule import Cell, execute
+
+    t0 = time.perf_counter()
+    log.info("%s: %d runs x %d sessions x %d trajectories of length %d, methods %s",
+             spec.name, spec.runs, spec.sessions, spec.trajectories, spec.length,
+             ",".join(spec.methods))
+    per_run = execute([Cell(spec, None if out is None else Path(out))], executor, jobs=jobs,
+                      address=address, retries=retries, progress=progress, fresh=fresh)[0]
+    merged = merge(per_run, spec, wall_seconds=time.perf_counter() - t0)
+    results = merged.to_dict()
     if out is not None:
-        write_results(spec, per_run, out, results=results, plots=plots)
+        write_results(spec, merged.runs, out, results=results, plots=plots)
     return results
+
+
+@dataclass
+class ExperimentResult:
+    """The runs of one experiment, merged (:func:`merge`), in run order."""
+
+    spec: ExperimentSpec
+    runs: list[RunResult]
+    wall_seconds: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The nested results dict (``results.json``; :func:`collect_results`)."""
+        return collect_results(self.spec, self.runs, self.wall_seconds)
+
+    def tidy_rows(self) -> list[tuple]:
+        """The rows of ``results.csv`` (:func:`tidy_rows`)."""
+        return tidy_rows(self.to_dict())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of ``runs.npz`` (:func:`run_arrays`)."""
+        return run_arrays(self.spec, self.runs)
+
+    def write(self, out: str | os.PathLike, *, plots: bool = True) -> list[Path]:
+        """Write the experiment's files and figures (:func:`write_results`)."""
+        return write_results(self.spec, self.runs, out, results=self.to_dict(), plots=plots)
+
+
+def config_key(config: dict) -> str:
+    """What a run's result depends on: a digest of the spec's config without ``runs``
+    (run ``r`` of a 10-run and of a 50-run experiment are the same run)."""
+    import hashlib
+
+    rest = {k: v for k, v in config.items() if k != "runs"}
+    text = json.dumps(rest, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def spec_from_config(config: dict) -> ExperimentSpec:
+    """The spec of a config (:meth:`ExperimentSpec.config`); its domain must be an
+    importable module path (a domain object is saved by its name only)."""
+    names = {f.name for f in fields(ExperimentSpec)}
+    spec = ExperimentSpec(**{k: v for k, v in config.items() if k in names})
+    spec.methods = tuple(spec.methods)
+    try:
+        _load_domain(spec.domain)
+    except ImportError as exc:
+        raise ValueError(f"the runs' domain {spec.domain!r} is not an importable module "
+                         f"(a domain object): pass spec=") from exc
+    return spec
+
+
+def merge(results, spec: ExperimentSpec | None = None, *,
+          wall_seconds: float | None = None) -> ExperimentResult:
+    """Merge :func:`run_one` results, given in any order, into one experiment.
+
+    Checks that every result comes from the same configuration (that of ``spec``; by
+    default the one recorded in the results) and that the runs are exactly
+    ``0 .. spec.runs - 1``, once each; raises ``ValueError`` naming what differs."""
+    per_run = sorted(results, key=lambda r: r.run)
+    if spec is None:
+        if not per_run or per_run[0].config is None:
+            raise ValueError("merge: pass spec= (the results carry no configuration)")
+        spec = spec_from_config({**per_run[0].config, "runs": len(per_run)})
+    key = config_key(spec.config())
+    other = [r.run for r in per_run if r.config is not None and config_key(r.config) != key]
+    if other:
+        raise ValueError(f"merge: run(s) {other} come from another configuration than "
+                         f"{spec.name!r}")
+    got = [r.run for r in per_run]
+    if got != list(range(spec.runs)):
+        dup = sorted({r for r in got if got.count(r) > 1})
+        missing = sorted(set(range(spec.runs)) - set(got))
+        extra = sorted(set(got) - set(range(spec.runs)))
+        raise ValueError(f"merge: {spec.name} has runs 0..{spec.runs - 1}; "
+                         + "; ".join(f"{what} {v}" for what, v in (
+                             ("missing", missing), ("duplicated", dup), ("unknown", extra))
+                             if v))
+    return ExperimentResult(spec, per_run, wall_seconds)
 
 
 def collect_results(spec: ExperimentSpec, per_run: Sequence[RunResult],
