@@ -1,5 +1,5 @@
-"""The ``rimeo`` command line: ``rimeo demo``, ``rimeo experiment NAME ...``, ``rimeo plot
-RESULTS_DIR``, ``rimeo report``."""
+"""The ``rimeo`` command line: ``rimeo demo``, ``rimeo experiment NAME ...``, ``rimeo sweep
+NAME --grid KEY=V1,V2 ...``, ``rimeo plot RESULTS_DIR``, ``rimeo report``."""
 
 from __future__ import annotations
 
@@ -91,9 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=positive_int, default=2,
                    help="worker processes (default: 2)")
     p.set_defaults(func=_cmd_demo, parser=p)
-    from .experiments.cli import add_experiment_parser, add_plot_parser
+    from .experiments.cli import add_experiment_parser, add_plot_parser, add_sweep_parser
 
     add_experiment_parser(sub)
+    add_sweep_parser(sub)
     add_plot_parser(sub)
     p = sub.add_parser("report", help="write docs/results.md from experiment result files",
                        description="Tables and figures of every results.json found under "

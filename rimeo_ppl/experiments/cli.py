@@ -1,8 +1,12 @@
-"""``rimeo experiment NAME ...`` and ``rimeo plot RESULTS_DIR`` (also ``python -m rimeo_ppl``).
+"""``rimeo experiment NAME ...``, ``rimeo sweep NAME --grid ...`` and ``rimeo plot
+RESULTS_DIR`` (also ``python -m rimeo_ppl``).
 
 Every flag has help text and shows its default; values are checked by argparse (noise in
 [0, 0.5], positive sizes, non-negative seeds, known methods, learner options by name and
-by what the learners accept) before anything runs.
+by what the learners accept, grid keys and values) before anything runs, and the output
+folder is checked for writability before the first run.  Exit codes: 0 done, 1 some runs
+failed every try (the others are kept), 2 bad arguments or an unwritable / foreign output
+folder, 130 interrupted (finished runs kept: the same command resumes).
 """
 
 from __future__ import annotations
@@ -13,8 +17,10 @@ import math
 from pathlib import Path
 
 from . import EXPERIMENTS, experiment, format_summary, run_experiment
+from .executors import EXECUTORS
 
-__all__ = ["add_experiment_parser", "add_plot_parser", "parse_option"]
+__all__ = ["add_experiment_parser", "add_plot_parser", "add_sweep_parser", "grid_arg",
+           "learner_options", "parse_option"]
 
 #: Largest synthetic flip probability: above 0.5 a feature is more often wrong than right,
 #: and "reliability" would be read as its complement.
@@ -94,18 +100,14 @@ def _by_experiment(field: str) -> str:
     return "default per experiment: " + ", ".join(f"{n} {v}" for n, v in vals.items())
 
 
-def add_experiment_parser(sub) -> None:
-    p = sub.add_parser(
-        "experiment", help="run a named experiment (the paper's figures)",
-        description="Run a named experiment: every method on the same data streams, then "
-                    "results.csv, runs.npz, results.json and the figures in --out.")
-    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment")
+def _add_run_arguments(p, what: str) -> None:
+    """The flags ``experiment`` and ``sweep`` share (sizes, methods, options, executor)."""
     p.add_argument("--methods", type=_methods, default=None, metavar="M1,M2|all",
                    help="comma-separated method keys, or 'all' (default per experiment: "
                         + "; ".join(f"{n} {','.join(s.methods)}"
                                     for n, s in EXPERIMENTS.items()) + ")")
     p.add_argument("--runs", type=positive_int, default=None,
-                   help=f"independent runs ({_by_experiment('runs')})")
+                   help=f"independent runs{what} ({_by_experiment('runs')})")
     p.add_argument("--sessions", type=positive_int, default=None,
                    help=f"sessions per run ({_by_experiment('sessions')})")
     p.add_argument("--trajectories", type=positive_int, default=None,
@@ -122,13 +124,75 @@ def add_experiment_parser(sub) -> None:
                    help="a learner option (repeatable), VALUE as JSON; KEY=VALUE goes to "
                         "every selected method that has the option, METHOD:KEY=VALUE to "
                         "one (default: none, the learners' defaults)")
-    p.add_argument("--jobs", type=positive_int, default=1,
-                   help="worker processes (default: 1, in this process)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default: runs/NAME)")
+    p.add_argument("--executor", choices=EXECUTORS, default="local",
+                   help="where the runs run: 'local' (this machine's processes) or 'ray' "
+                        "(Ray tasks, the 'ray' extra; see --address) (default: local)")
+    p.add_argument("--address", default=None, metavar="auto|HOST:PORT",
+                   help="with --executor ray: the Ray cluster to join ('auto': the one "
+                        "this machine is part of, started by `ray start`) (default: a "
+                        "local Ray instance started for the command)")
+    p.add_argument("--jobs", type=positive_int, default=None,
+                   help="local: worker processes; ray: the most runs at once (and the "
+                        "CPUs of a local Ray instance) (default: local 1, in this "
+                        "process; ray every CPU of the cluster)")
+    p.add_argument("--retries", type=seed_int, default=1,
+                   help="further tries of a failed run before it is reported; the other "
+                        "runs go on (default: 1)")
+    p.add_argument("--fresh", action="store_true",
+                   help="discard the finished runs' shards in the output folder instead "
+                        "of resuming from them (default: resume)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (default: shown)")
+
+
+def add_experiment_parser(sub) -> None:
+    p = sub.add_parser(
+        "experiment", help="run a named experiment (the paper's figures)",
+        description="Run a named experiment: every method on the same data streams, then "
+                    "results.csv, runs.npz, results.json and the figures in --out. Each "
+                    "run's shard is kept in --out/runs/ as it finishes: the same command "
+                    "again resumes an interrupted experiment.")
+    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment")
+    _add_run_arguments(p, "")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: runs/NAME)")
     p.set_defaults(func=_cmd_experiment, parser=p)
+
+
+def grid_arg(text: str) -> tuple[str, tuple]:
+    """``--grid KEY=V1,V2,...`` (:func:`.sweep.parse_grid` with the flags' checks)."""
+    from .sweep import parse_grid
+
+    validators = {"noise": noise_float, "seed": seed_int, "sessions": positive_int,
+                  "trajectories": positive_int, "length": positive_int}
+    try:
+        return parse_grid(text, validators)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_sweep_parser(sub) -> None:
+    from .sweep import GRID_FIELDS
+
+    p = sub.add_parser(
+        "sweep", help="run a named experiment over a grid of parameters and options",
+        description="Run a named experiment at every point of a Cartesian grid over "
+                    "experiment parameters and learner options: one folder per cell under "
+                    "--out/cells/, a merged tidy table --out/results.csv (with a column per "
+                    "grid key) and figures of each final metric against each parameter "
+                    "(95% bands). Resumable as a whole: the same command again skips "
+                    "every finished run.")
+    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment")
+    p.add_argument("--grid", type=grid_arg, action="append", required=True,
+                   metavar="KEY=V1,V2,...",
+                   help=f"a grid axis (repeatable; cells are the Cartesian product): KEY "
+                        f"one of {', '.join(GRID_FIELDS)}, or option.KEY (every selected "
+                        f"method with that learner option) or option.METHOD:KEY; values "
+                        f"comma-separated, as JSON (default: none, at least one needed)")
+    _add_run_arguments(p, " per cell")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: runs/sweep-NAME)")
+    p.set_defaults(func=_cmd_sweep, parser=p)
 
 
 def learner_options(methods, options, parser=None) -> dict[str, dict]:
@@ -183,7 +247,7 @@ def _like(default, value):
     return value
 
 
-def _check_learners(spec, parser) -> None:
+def _check_learners(spec, parser, where: str = "") -> None:
     """Build each learner once with its options: the learners' own checks, before any run."""
     from ..learners import make_learner
     from .runner import _load_domain
@@ -198,27 +262,79 @@ def _check_learners(spec, parser) -> None:
         try:
             make_learner(m, mdp, seed=0, **opts)
         except (TypeError, ValueError) as exc:
-            parser.error(f"--option for {m}: {exc}")
+            parser.error(f"--option for {m}{where}: {exc}")
 
 
-def _cmd_experiment(args) -> int:
+def _base_spec(args):
     methods = args.methods or EXPERIMENTS[args.name].methods
     spec = experiment(args.name, methods=args.methods, runs=args.runs, sessions=args.sessions,
                       trajectories=args.trajectories, length=args.length, noise=args.noise,
                       seed=args.seed,
                       method_options=learner_options(methods, args.option, args.parser))
+    if args.address is not None and args.executor != "ray":
+        args.parser.error("--address applies to --executor ray only")
+    return spec
+
+
+def _executing(args, run):
+    """Run ``run()`` with the command's exit codes (module docstring)."""
+    import torch
+
+    from ..extras import MissingExtraError
+    from .schedule import Interrupted, OutputFolderError, RunsFailedError, ShardMismatchError
+
+    # This process is the command's own: one thread, as in the worker processes of
+    # --jobs N, so that the seconds per session mean the same whatever --jobs is.
+    torch.set_num_threads(1)
+    try:
+        return run()
+    except (OutputFolderError, ShardMismatchError, MissingExtraError) as exc:
+        args.parser.error(str(exc))
+    except RunsFailedError as exc:
+        args.parser.exit(1, f"rimeo {args.command}: error: {exc}\n")
+    except Interrupted as exc:
+        args.parser.exit(130, f"\nrimeo {args.command}: {exc}\n")
+
+
+def _cmd_experiment(args) -> int:
+    spec = _base_spec(args)
     if args.option:
         _check_learners(spec, args.parser)
     out = args.out or f"runs/{spec.name}"
-    # This process is the command's own: one thread, as in the worker processes of
-    # --jobs N, so that the seconds per session mean the same whatever --jobs is.
-    import torch
-
-    torch.set_num_threads(1)
-    results = run_experiment(spec, out, jobs=args.jobs, progress=not args.no_progress)
+    results = _executing(args, lambda: run_experiment(
+        spec, out, jobs=args.jobs, progress=not args.no_progress, executor=args.executor,
+        address=args.address, retries=args.retries, fresh=args.fresh))
     print(format_summary(results))
     print(f"wrote {out}/: results.csv, runs.npz, results.json and the figures "
           f"(redraw them with `rimeo plot {out}`)")
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    from .sweep import grid_cells, run_sweep
+
+    spec = _base_spec(args)
+    try:
+        cells = grid_cells(spec, args.grid, None, args.option)
+    except ValueError as exc:
+        args.parser.error(f"--grid: {exc}")
+    for cell in cells:  # every cell's learners, before any run
+        _check_learners(cell.spec, args.parser, f" ({cell.label})")
+    out = args.out or f"runs/sweep-{spec.name}"
+    res = _executing(args, lambda: run_sweep(
+        spec, args.grid, out, options=args.option, executor=args.executor, jobs=args.jobs,
+        address=args.address, retries=args.retries, progress=not args.no_progress,
+        fresh=args.fresh))
+    for cell in res["cells"]:
+        label = ", ".join(f"{k}={v}" for k, v in cell["params"].items())
+        lines = [f"  {m:<14} final LBA {row['lba']:.4f} ± {row.get('lba_ci', 0.0):.4f}"
+                 + ("" if math.isnan(row["kl"]) else
+                    f"   final KL {row['kl']:.4f} ± {row.get('kl_ci', 0.0):.4f}")
+                 for m, row in cell["summary"].items()]
+        print(f"{label}:\n" + "\n".join(lines))
+    print(f"wrote {out}/: results.csv (tidy, a column per grid key), sweep.json, the "
+          f"figures final_*_vs_*.png and one folder per cell under {out}/cells/ "
+          f"(redraw with `rimeo plot {out}`)")
     return 0
 
 
@@ -226,9 +342,11 @@ def add_plot_parser(sub) -> None:
     p = sub.add_parser(
         "plot", help="redraw an experiment's figures from its results.csv and runs.npz",
         description="Redraw every figure of a results folder (lba, kl, reliability and, "
-                    "where they apply, sorting and patrol) from results.csv and runs.npz.")
+                    "where they apply, sorting and patrol) from results.csv and runs.npz; "
+                    "of a sweep folder, the metric-vs-parameter figures from its "
+                    "results.csv.")
     p.add_argument("results_dir", metavar="RESULTS_DIR",
-                   help="a folder written by `rimeo experiment`")
+                   help="a folder written by `rimeo experiment` or `rimeo sweep`")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="where to write the figures (default: RESULTS_DIR)")
     p.set_defaults(func=_cmd_plot, parser=p)
@@ -240,7 +358,12 @@ def _cmd_plot(args) -> int:
     if not Path(args.results_dir).is_dir():
         args.parser.error(f"{args.results_dir}: not a folder")
     try:
-        written = plot_dir(args.results_dir, args.out)
+        if (Path(args.results_dir) / "sweep.json").exists():
+            from .sweep import plot_sweep
+
+            written = plot_sweep(args.results_dir, args.out)
+        else:
+            written = plot_dir(args.results_dir, args.out)
     except ResultsFileError as exc:
         args.parser.exit(1, f"rimeo plot: error: {exc}\n")
     print("wrote " + ", ".join(str(p) for p in written))

@@ -123,15 +123,17 @@ def shard_path(out: str | os.PathLike, run: int) -> Path:
     return Path(out) / SHARDS / f"run-{run:05d}.npz"
 
 
-def prepare_output(out: str | os.PathLike) -> Path:
-    """Create ``out`` and ``out/runs`` and check that files can be written there (a probe
-    file written atomically, then removed); :class:`OutputFolderError` otherwise."""
+def prepare_output(out: str | os.PathLike, *, shards: bool = True) -> Path:
+    """Create ``out`` (and ``out/runs`` for ``shards``) and check that files can be
+    written there (a probe file written atomically, then removed);
+    :class:`OutputFolderError` otherwise."""
     out = Path(out)
-    probe = out / SHARDS / f".write-check-{os.getpid()}"
+    where = out / SHARDS if shards else out
+    probe = where / f".write-check-{os.getpid()}"
     try:
         if out.exists() and not out.is_dir():
             raise NotADirectoryError(f"{out} is a file")
-        (out / SHARDS).mkdir(parents=True, exist_ok=True)
+        where.mkdir(parents=True, exist_ok=True)
         atomic_write(probe, lambda fh: fh.write(b"ok"))
         probe.unlink()
     except (OSError, ValueError) as exc:
