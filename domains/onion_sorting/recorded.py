@@ -6,15 +6,22 @@ calls for ``data="recorded"``: it records ``sessions * trajectories`` demonstrat
 follows the expert, the camera perception produces the noisy pairs and confidences) and
 cuts them, in order, into ``sessions`` sessions of ``trajectories`` each.
 
-Recordings are cached on disk so that replays skip the physics and rendering: JSON Lines
-files (:func:`rimeo_ppl.data.save_trajectories`) under :func:`cache_dir` (env
-``RIMEO_CACHE``, default ``~/.cache/rimeo_ppl/recorded``), named by the key (domain,
-number of trajectories, length, seed, recording version).  The version combines
-:data:`.perception.PERCEPTION_VERSION` with a digest of the simulator's, the perception's
-and the MDP's source files, so that a changed simulator never replays stale data.  Each
-file is written atomically (temporary file + rename); the noisy file, written last, marks
-a complete entry.  A cache entry is the same data as a fresh recording (JSON keeps float64
+Recordings are cached on disk so that replays skip the physics and rendering: one folder
+per key (domain, number of trajectories, length, seed, recording version) under
+:func:`cache_dir` (env ``RIMEO_CACHE``, default ``~/.cache/rimeo_ppl/recorded``) holding
+``noisy.jsonl`` and ``truth.jsonl`` (:func:`rimeo_ppl.data.save_trajectories`).  The
+version combines :data:`.perception.PERCEPTION_VERSION` with a digest of the simulator's,
+the perception's and the MDP's source files, so that a changed simulator never replays
+stale data.  A cache entry is the same data as a fresh recording (JSON keeps float64
 confidences exactly).
+
+The cache is shared by concurrent workers (the experiment runner's processes, Ray tasks
+on one node, several commands): an entry is written into a temporary folder and published
+by one ``rename`` of the folder, so a reader sees a complete entry or none, never the noisy
+file of one writer beside the truth of another; when two writers race, the first published
+entry wins and the other returns it.  A per-key lock file (``fcntl.flock``, where the file
+system has it) makes a second process wait for the first one's recording instead of
+recording the same key again.
 
 :func:`recorded_reliability` is the reference ``P(psi)`` of a recording (the runner uses it
 instead of ``true_reliability(noise)`` for ``data="recorded"``: the KL column and the
@@ -26,8 +33,11 @@ feature-factored model, so this is its best feature-wise summary, not a ground t
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import shutil
+import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -99,28 +109,92 @@ def _check_sizes(**sizes: int) -> None:
                                      value=v)
 
 
+def _read_entry(entry: Path) -> tuple[list, list] | None:
+    """A published entry's ``(noisy, truth)``, or ``None`` if absent or unreadable."""
+    noisy_path, truth_path = entry / "noisy.jsonl", entry / "truth.jsonl"
+    if not (noisy_path.exists() and truth_path.exists()):
+        return None
+    try:
+        return load_trajectories(noisy_path), load_trajectories(truth_path)
+    except (MDPValidationError, OSError):
+        return None
+
+
+@contextlib.contextmanager
+def _key_lock(path: Path):
+    """An exclusive lock on ``path`` (a file) while inside; a no-op where the platform or
+    the file system has no ``flock`` (correctness never depends on it: entries are
+    published atomically)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    try:
+        fh = open(path, "a")
+    except OSError:
+        yield
+        return
+    with fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        except OSError:  # e.g. a network file system without locks
+            pass
+        yield  # closing the file releases the lock
+
+
+def _publish(entry: Path, noisy: list, truth: list) -> tuple[list, list]:
+    """Write the entry into a temporary folder beside it and rename that into place; if
+    another writer published ``entry`` first, keep theirs (replacing only an unreadable
+    one).  Returns the published ``(noisy, truth)``."""
+    tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f".{entry.name}.{os.getpid()}.",
+                                suffix=".tmp"))
+    try:
+        save_trajectories(tmp / "truth.jsonl", truth)
+        save_trajectories(tmp / "noisy.jsonl", noisy)
+        for _ in range(3):
+            try:
+                os.rename(tmp, entry)  # atomic; fails if entry exists and is not empty
+                return noisy, truth
+            except OSError:
+                theirs = _read_entry(entry)
+                if theirs is not None:
+                    return theirs  # the first published entry wins
+                # an unreadable old entry (or a flat file): move it aside, then retry
+                aside = Path(tempfile.mkdtemp(dir=entry.parent, prefix=f".{entry.name}.old."))
+                try:
+                    os.rename(entry, aside / "entry")
+                except OSError:
+                    pass
+                shutil.rmtree(aside, ignore_errors=True)
+        raise OSError(f"could not publish the cache entry {entry}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def cached_recording(key: str, record: Callable[[], tuple[list, list]], *,
                      cache: bool | str | os.PathLike = True
                      ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
-    """``(noisy, truth)`` for ``key`` from the cache, else ``record()`` and store it.
+    """``(noisy, truth)`` for ``key`` from the cache, else ``record()`` and store it
+    (module docstring: safe with concurrent writers of the same key).
 
     ``cache``: ``True`` (the default :func:`cache_dir`), a directory, or ``False`` (always
-    record, store nothing).  An unreadable entry is re-recorded and overwritten.
+    record, store nothing).  An unreadable entry is re-recorded and replaced.
     """
     if cache is False:
         return record()
     root = cache_dir(None if cache is True else cache)
-    noisy_path, truth_path = root / f"{key}.noisy.jsonl", root / f"{key}.truth.jsonl"
-    if noisy_path.exists() and truth_path.exists():
-        try:
-            return load_trajectories(noisy_path), load_trajectories(truth_path)
-        except MDPValidationError:
-            pass  # corrupt entry: record again
-    noisy, truth = record()
+    entry = root / key
+    got = _read_entry(entry)
+    if got is not None:
+        return got
     root.mkdir(parents=True, exist_ok=True)
-    save_trajectories(truth_path, truth)
-    save_trajectories(noisy_path, noisy)  # last: its presence marks a complete entry
-    return noisy, truth
+    with _key_lock(root / f".{key}.lock"):
+        got = _read_entry(entry)  # recorded by another process while this one waited
+        if got is not None:
+            return got
+        noisy, truth = record()
+        return _publish(entry, noisy, truth)
 
 
 def chunk_sessions(noisy: Sequence[NoisyTrajectory], sessions: int, trajectories: int

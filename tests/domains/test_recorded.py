@@ -42,9 +42,10 @@ def test_onion_sessions_cache_and_determinism(tmp_path, monkeypatch):
     # the same data as a fresh recording, cut in order
     direct, truth = onion_sim.record_demonstrations(4, 3, seed=0)
     assert _same(flat, direct)
-    files = sorted(p.name for p in tmp_path.iterdir())
     key = f"onion_sorting-n4-len3-seed0-{onion_rec.recording_version()}"
-    assert files == [f"{key}.noisy.jsonl", f"{key}.truth.jsonl"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f".{key}.lock", key]
+    assert sorted(p.name for p in (tmp_path / key).iterdir()) == ["noisy.jsonl",
+                                                                   "truth.jsonl"]
     # a cache hit replays without the physics and returns equal data (truth included)
     _forbid_recording(monkeypatch, onion_sim)
     again = onion.recorded_sessions(2, 2, 3, seed=0)
@@ -68,7 +69,7 @@ def test_onion_other_seed_differs_and_corrupt_cache_is_rerecorded(tmp_path):
     a = _flat(onion.recorded_sessions(1, 2, 2, seed=3, cache=tmp_path))
     b = _flat(onion.recorded_sessions(1, 2, 2, seed=4, cache=tmp_path))
     assert not _same(a, b)
-    noisy = next(tmp_path.glob("onion_sorting-n2-len2-seed3-*.noisy.jsonl"))
+    noisy = next(tmp_path.glob("onion_sorting-n2-len2-seed3-*")) / "noisy.jsonl"
     noisy.write_text("{not json\n")
     c = _flat(onion.recorded_sessions(1, 2, 2, seed=3, cache=tmp_path))
     assert _same(a, c)
