@@ -53,6 +53,7 @@ __all__ = [
     "read_sweep_csv",
     "run_sweep",
     "split_values",
+    "sweep_bands",
 ]
 
 log = logging.getLogger("rimeo_ppl.experiments")
@@ -309,86 +310,94 @@ SWEEP_METRICS = (("lba", "final LBA"), ("kl", "final KL(P || P*)"),
                  ("breach_success_rate", "breach success rate"))
 
 
+def sweep_bands(cols: dict, keys: Sequence[str], key: str, metric: str) -> list[dict]:
+    """The points of ``final_<metric>_vs_<key>.png``: per combination of the other keys'
+    values (``others``), method and value of ``key`` (``x_text``; ``x`` numeric when
+    every value is a number, else its position), the mean and 95% band (``lo``, ``hi``;
+    :func:`.plots.session_band`) over runs of the final value, and ``n`` runs."""
+    from .plots import _methods, session_band
+
+    xs_text = list(dict.fromkeys(cols[key].tolist()))
+    numeric = _numeric(xs_text)
+    order = np.argsort(numeric, kind="stable") if numeric is not None \
+        else np.arange(len(xs_text))
+    xs_text = [xs_text[i] for i in order]
+    xs = [numeric[i] for i in order] if numeric is not None else list(range(len(xs_text)))
+    others = [k for k in keys if k != key]
+    combos = list(dict.fromkeys(zip(*(cols[k].tolist() for k in others)))) if others \
+        else [()]
+    points = []
+    for combo in combos:
+        base = np.ones(len(cols["run"]), dtype=bool)
+        for k, v in zip(others, combo):
+            base &= cols[k] == v
+        for m in _methods(cols):
+            for x, xt in zip(xs, xs_text):
+                v = final_values(cols, base & (cols[key] == xt) & (cols["method"] == m),
+                                 metric)
+                if not v.size:
+                    continue
+                mu, lo, hi = session_band(v[:, None], metric)
+                points.append({"others": dict(zip(others, combo)), "method": m,
+                               "x_text": xt, "x": x, "mean": float(mu[0]),
+                               "lo": float(lo[0]), "hi": float(hi[0]), "n": int(v.size)})
+    return points
+
+
 def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = None
                ) -> list[Path]:
     """``final_<metric>_vs_<key>.png`` of a sweep folder (module docstring), from its
-    ``results.csv`` alone; returns the paths written."""
-    from .plots import (
-        _colors,
-        _figure,
-        _legend_outside,
-        _methods,
-        _save,
-        kl_linthresh,
-        session_band,
-    )
+    ``results.csv`` alone (:func:`sweep_bands`); returns the paths written."""
+    from .plots import _colors, _figure, _legend_outside, _methods, _save, kl_linthresh
 
     keys, cols = read_sweep_csv(Path(sweep_dir) / "results.csv")
     out = Path(sweep_dir if dest is None else dest)
     out.mkdir(parents=True, exist_ok=True)
     name = str(cols["experiment"][0]) if len(cols["experiment"]) else ""
-    methods = _methods(cols)
-    colors = _colors(methods)
+    colors = _colors(_methods(cols))
     written = []
     for key in keys:
-        xs_text = list(dict.fromkeys(cols[key].tolist()))
-        numeric = _numeric(xs_text)
-        order = np.argsort(numeric) if numeric is not None else np.arange(len(xs_text))
-        xs_text = [xs_text[i] for i in order]
-        xs = [numeric[i] for i in order] if numeric is not None else list(range(len(xs_text)))
-        others = [k for k in keys if k != key]
-        combos = list(dict.fromkeys(zip(*(cols[k].tolist() for k in others)))) if others \
-            else [()]
         for metric, label in SWEEP_METRICS:
             if not (cols["metric"] == metric).any():
                 continue
+            points = sweep_bands(cols, keys, key, metric)
+            combos = list(dict.fromkeys(tuple(p["others"].items()) for p in points))
             ncols = min(len(combos), 3)
             nrows = math.ceil(len(combos) / ncols)
             fig = _figure(width=3.6 * ncols + 1.8, height=3.0 * nrows + 0.8)
             fig.set_layout_engine("constrained")
             axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
-            nmax = 0
             for ax, combo in zip(axes, combos):
-                base = np.ones(len(cols["run"]), dtype=bool)
-                for k, v in zip(others, combo):
-                    base &= cols[k] == v
+                mine = [p for p in points if tuple(p["others"].items()) == combo]
                 means = []
-                for m in methods:
-                    mean, lo, hi, xv = [], [], [], []
-                    for x, xt in zip(xs, xs_text):
-                        v = final_values(cols, base & (cols[key] == xt)
-                                         & (cols["method"] == m), metric)
-                        if not v.size:
-                            continue
-                        mu, low, high = session_band(v[:, None], metric)
-                        mean.append(mu[0])
-                        lo.append(low[0])
-                        hi.append(high[0])
-                        xv.append(x)
-                        nmax = max(nmax, v.size)
-                    if xv:
-                        means.append(np.asarray(mean))
-                        ax.plot(xv, mean, marker="o", ms=3, label=m, color=colors[m])
-                        ax.fill_between(xv, lo, hi, alpha=0.2, color=colors[m])
-                if numeric is None:
-                    ax.set_xticks(xs)
-                    ax.set_xticklabels(xs_text, rotation=30, ha="right", fontsize=7)
+                for m in dict.fromkeys(p["method"] for p in mine):
+                    line = [p for p in mine if p["method"] == m]
+                    x = [p["x"] for p in line]
+                    means.append(np.array([p["mean"] for p in line]))
+                    ax.plot(x, means[-1], marker="o", ms=3, label=m, color=colors[m])
+                    ax.fill_between(x, [p["lo"] for p in line], [p["hi"] for p in line],
+                                    alpha=0.2, color=colors[m])
+                if not isinstance(mine[0]["x"], float):  # categorical values
+                    ticks = list(dict.fromkeys((p["x"], p["x_text"]) for p in mine))
+                    ax.set_xticks([t for t, _ in ticks])
+                    ax.set_xticklabels([t for _, t in ticks], rotation=30, ha="right",
+                                       fontsize=7)
                 ax.set_xlabel(key)
                 ax.set_ylabel(label)
                 if metric in ("lba", "breach_success_rate"):
                     ax.set_ylim(-0.02, 1.02)
-                elif metric == "kl" and means:  # as kl.png: the oracle's ~0 stays visible
+                elif metric == "kl":  # as kl.png: the oracle's ~0 stays visible
                     ax.set_yscale("symlog", linthresh=kl_linthresh(means), linscale=0.5)
                     ax.set_ylim(bottom=0.0)
-                if others:
-                    ax.set_title(", ".join(f"{k}={v}" for k, v in zip(others, combo)),
-                                 fontsize=8)
+                if combo:
+                    ax.set_title(", ".join(f"{k}={v}" for k, v in combo), fontsize=8)
                 ax.grid(alpha=0.3)
             for ax in axes[len(combos):]:
                 ax.set_visible(False)
-            _legend_outside(axes[min(len(combos), ncols) - 1])
-            fig.suptitle(f"{name}: {label} vs {key}\nmean ± 95% CI over {nmax} run"
-                         f"{'s' if nmax != 1 else ''} per point", fontsize=10)
+            _legend_outside(axes[ncols - 1])
+            n = max(p["n"] for p in points)
+            fig.suptitle(f"{name}: {label} vs {key}\nmean ± 95% CI over {n} run"
+                         f"{'s' if n != 1 else ''} per point", fontsize=10)
             safe = re.sub(r"[^A-Za-z0-9._=+\-]", "_", key)
             written.append(_save(fig, out / f"final_{metric}_vs_{safe}.png"))
     return written
