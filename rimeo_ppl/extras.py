@@ -3,7 +3,7 @@
 ``pip install "rimeo_ppl[sim]"`` (pybullet: the PyBullet simulators), ``[gym]``
 (gymnasium: :mod:`rimeo_ppl.interop` and the gym environments), ``[arviz]``
 (:meth:`rimeo_ppl.inference.mcmc.MCMCResult.to_arviz`), ``[peers]`` (seals / imitation
-converters and cross-checks).
+converters and cross-checks), ``[ray]`` (``--executor ray``).
 """
 
 from __future__ import annotations
