@@ -16,18 +16,30 @@ from __future__ import annotations
 import hashlib
 import itertools
 import warnings
-from collections.abc import Callable, Hashable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from .errors import MDPValidationError
+
 DTYPE = torch.float64
-PROB_TOL = 1e-8
-#: Looser tolerance for probabilities given in single (or lower) precision, which cannot
-#: sum to 1 within 1e-8; such inputs are renormalized after the check.
+#: Tolerance on the sums of probability vectors (transition rows, initial distribution,
+#: policies): ``|sum - 1| <= PROB_TOL``; rows within it are renormalized.  1e-6 accepts
+#: probabilities computed or stored in single precision (or printed with 7 digits) in
+#: every dtype alike; inputs of half precision get ``4 * eps`` of their dtype.
+PROB_TOL = 1e-6
+#: Kept for compatibility: the tolerance used for single-precision inputs (= PROB_TOL).
 PROB_TOL_LOW_PRECISION = 1e-6
+#: Rows whose sum is within this of 1 are kept bit for bit (not renormalized), so that
+#: exactly normalized inputs keep their fingerprint.
+_RENORMALIZE_ABOVE = 1e-12
+#: The largest finite horizon: planning materializes ``[H, S, A]`` tensors, so both ``H``
+#: and ``H * S * A`` are capped (MAX_POLICY_ELEMENTS float64 values are 2 GiB).
+MAX_HORIZON = 1_000_000
+MAX_POLICY_ELEMENTS = 2**28
 
 __all__ = [
     "DTYPE",
@@ -35,68 +47,95 @@ __all__ = [
     "MDPValidationError",
     "TabularMDP",
     "as_tensor",
+    "check_horizon",
     "factored_mdp",
     "rollout",
 ]
 
 
-class MDPValidationError(ValueError):
-    """Invalid input, naming the offending field, index and value.
-
-    ``MDPValidationError(text)`` with a single argument rebuilds an error from its full
-    message (what ``pickle`` and ``pyro.poutine.trace`` do); ``field``, ``index`` and
-    ``value`` are then ``None`` unless restored (pickle restores them).
-    """
-
-    def __init__(self, field: str, message: str | None = None, index: Any = None,
-                 value: Any = None):
-        if message is None:
-            ValueError.__init__(self, field)
-            self.field = self.index = self.value = None
-            return
-        self.field = field
-        self.index = index
-        self.value = value
-        where = f"{field}" if index is None else f"{field}[{_fmt_index(index)}]"
-        text = f"{where}: {message}"
-        if value is not None:
-            text += f" (got {value!r})"
-        super().__init__(text)
-
-
-def _fmt_index(index: Any) -> str:
-    if isinstance(index, tuple):
-        return ", ".join(str(int(i)) if _is_int(i) else str(i) for i in index)
-    return str(int(index)) if _is_int(index) else str(index)
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, (int, np.integer)) or (torch.is_tensor(x) and x.numel() == 1)
-
-
 def as_tensor(x: Any, field: str, dtype: torch.dtype = DTYPE) -> torch.Tensor:
-    """Convert numpy arrays, lists or tensors to a tensor of ``dtype`` (no copy if possible)."""
+    """Convert numpy arrays, lists or tensors to a CPU tensor of ``dtype`` (no copy if
+    possible).
+
+    Sparse COO tensors stay sparse (coalesced); CSR/CSC/BSR/BSC tensors become COO.
+    Raises :class:`MDPValidationError` naming ``field`` for ragged, non-numeric (strings,
+    ``None``, objects), complex or hybrid-sparse input.
+    """
     if torch.is_tensor(x):
-        if x.is_sparse:
-            return x.coalesce().to(dtype)
+        if x.is_complex():
+            raise MDPValidationError(field, "complex values are not supported",
+                                     value=str(x.dtype))
+        if x.layout != torch.strided:
+            x = _sparse_coo(x, field)
+            return x.to(dtype) if x.dtype != dtype else x
+        if x.device.type != "cpu":
+            x = x.cpu()
         return x.to(dtype)
+    if _is_scipy_sparse(x):
+        raise MDPValidationError(field, "scipy sparse matrices are not supported: pass a "
+                                 "dense array or a torch sparse COO tensor",
+                                 value=type(x).__name__)
     try:
         arr = np.asarray(x)
-    except Exception as exc:  # pragma: no cover - exotic inputs
-        raise MDPValidationError(field, f"cannot convert to an array: {exc}") from exc
+    except Exception as exc:
+        raise MDPValidationError(field, f"ragged or non-numeric array ({exc})") from exc
     if arr.dtype.kind not in "biuf":
         raise MDPValidationError(field, "ragged or non-numeric array", value=str(arr.dtype))
+    if arr.dtype.byteorder not in "=|":
+        arr = arr.astype(arr.dtype.newbyteorder("="))
+    if arr.dtype.kind == "u" and arr.dtype.itemsize == 8:
+        arr = arr.astype(np.float64)  # torch has no uint64 conversion for every op
     return torch.as_tensor(arr).to(dtype)
+
+
+def _is_scipy_sparse(x: Any) -> bool:
+    return (type(x).__module__ or "").startswith("scipy.sparse")
+
+
+def _sparse_coo(x: torch.Tensor, field: str) -> torch.Tensor:
+    """A coalesced COO version of a sparse tensor of any layout (every dimension sparse)."""
+    if x.layout != torch.sparse_coo:
+        try:
+            x = x.to_sparse_coo()
+        except Exception as exc:
+            raise MDPValidationError(field, f"cannot convert this sparse layout to COO "
+                                     f"({exc})", value=str(x.layout)) from exc
+    if x.sparse_dim() != x.dim():
+        raise MDPValidationError(field, "hybrid sparse tensors (dense value dimensions) "
+                                 "are not supported: every dimension must be sparse "
+                                 "(e.g. t.to_dense().to_sparse())",
+                                 value=(x.sparse_dim(), x.dim()))
+    if x.device.type != "cpu":
+        x = x.cpu()
+    return x.coalesce()
+
+
+def _dense(x: Any, field: str, dtype: torch.dtype = DTYPE) -> torch.Tensor:
+    """``as_tensor`` made dense, detached and owned (a copy of the caller's data)."""
+    t = as_tensor(x, field, dtype)
+    if t.is_sparse:
+        t = t.to_dense()
+    return t.detach().clone().contiguous()
+
+
+def _input_eps(x: Any) -> float:
+    """Machine epsilon of the floating-point dtype of ``x`` (that of float64 otherwise)."""
+    if torch.is_tensor(x):
+        return float(torch.finfo(x.dtype).eps) if x.is_floating_point() else 2.0**-52
+    dt = getattr(x, "dtype", None)
+    if dt is not None and isinstance(dt, np.dtype) and dt.kind == "f":
+        return float(np.finfo(dt).eps)
+    return 2.0**-52
 
 
 def _low_precision(x: Any) -> bool:
     """Whether ``x`` holds floating-point data of less than double precision."""
-    dt = getattr(x, "dtype", None)
-    if dt is None:
-        return False
-    if torch.is_tensor(x):
-        return x.is_floating_point() and torch.finfo(x.dtype).bits < 64
-    return np.issubdtype(dt, np.floating) and np.finfo(dt).bits < 64
+    return _input_eps(x) > 2.0**-52
+
+
+def _prob_tol(*inputs: Any) -> float:
+    """``PROB_TOL``, or ``4 eps`` of the lowest-precision input if that is larger."""
+    return max(PROB_TOL, 4 * max(_input_eps(x) for x in inputs))
 
 
 def _check_finite(t: torch.Tensor, field: str) -> None:
@@ -116,13 +155,96 @@ def _check_shape(t: torch.Tensor, field: str, shape: tuple) -> None:
         raise MDPValidationError(field, f"expected shape {tuple(shape)}", value=tuple(t.shape))
 
 
+def _real_scalar(x: Any, field: str) -> float:
+    """A real number (int, float, numpy or 0-d tensor scalar); not a bool or a string."""
+    if isinstance(x, (bool, np.bool_)):
+        raise MDPValidationError(field, "must be a number, not a bool", value=x)
+    if torch.is_tensor(x) or isinstance(x, np.ndarray):
+        if x.ndim != 0 or x.dtype in (torch.bool, np.bool_) or (
+                torch.is_tensor(x) and x.is_complex()) or (
+                isinstance(x, np.ndarray) and x.dtype.kind not in "iuf"):
+            raise MDPValidationError(field, "must be a real number", value=x)
+        return float(x)
+    if not isinstance(x, (int, float, np.integer, np.floating)):
+        raise MDPValidationError(field, "must be a number", value=x)
+    return float(x)
+
+
+def check_horizon(horizon: Any, field: str = "horizon", *, num_states: int = 1,
+                  num_actions: int = 1) -> int:
+    """A finite horizon: a positive int of at most ``MAX_HORIZON`` whose ``[H, S, A]``
+    policy has at most ``MAX_POLICY_ELEMENTS`` entries; raises MDPValidationError."""
+    if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, (int, np.integer)) \
+            or horizon <= 0:
+        raise MDPValidationError(field, "must be a positive int or None", value=horizon)
+    h = int(horizon)
+    if h > MAX_HORIZON:
+        raise MDPValidationError(field, f"at most {MAX_HORIZON:,} steps (finite-horizon "
+                                 "planning is a loop over the steps)", value=horizon)
+    if h * num_states * num_actions > MAX_POLICY_ELEMENTS:
+        raise MDPValidationError(
+            field, f"a [{h}, {num_states}, {num_actions}] policy would have more than "
+            f"{MAX_POLICY_ELEMENTS:,} entries (2 GiB): use a shorter horizon or "
+            "horizon=None", value=horizon)
+    return h
+
+
+def _bool_mask(x: Any, field: str, shape: tuple) -> torch.Tensor:
+    """A boolean ``[S, A]`` mask from bools or 0/1 numbers (list, array or tensor)."""
+    if torch.is_tensor(x):
+        t = x.detach()
+        if t.layout != torch.strided:
+            t = _sparse_coo(t, field).to_dense()
+        if t.is_complex():
+            raise MDPValidationError(field, "must be boolean (0/1)", value=str(t.dtype))
+        t = t.cpu()
+    else:
+        try:
+            arr = np.asarray(x)
+        except Exception as exc:
+            raise MDPValidationError(field, f"ragged or non-numeric array ({exc})") from exc
+        if arr.dtype.kind not in "biuf":
+            raise MDPValidationError(field, "must be boolean (0/1): ragged or non-numeric "
+                                     "array", value=str(arr.dtype))
+        if arr.dtype.byteorder not in "=|":
+            arr = arr.astype(arr.dtype.newbyteorder("="))
+        if arr.dtype.kind == "u" and arr.dtype.itemsize == 8:
+            arr = arr.astype(np.float64)
+        t = torch.as_tensor(arr)
+    _check_shape(t, field, shape)
+    if t.dtype != torch.bool:
+        nonbin = ~((t == 0) | (t == 1))
+        if nonbin.any():
+            idx = tuple(int(i) for i in nonbin.nonzero()[0])
+            raise MDPValidationError(field, "must be boolean (0/1)", idx, t[idx].item())
+        t = t != 0
+    return t.clone().contiguous()
+
+
+def _renormalize_rows(T: torch.Tensor, row_sums: torch.Tensor,
+                      allowed: torch.Tensor) -> torch.Tensor:
+    """Divide the rows of allowed actions whose sum is off by more than round-off by their
+    sum (already checked to be within the tolerance); other rows are kept bit for bit."""
+    fix = allowed & ((row_sums - 1).abs() > _RENORMALIZE_ABOVE)
+    if not fix.any():
+        return T
+    div = torch.where(fix, row_sums, torch.ones_like(row_sums))
+    if T.is_sparse:
+        i = T.indices()
+        return torch.sparse_coo_tensor(i, T.values() / div[i[0], i[1]], T.shape).coalesce()
+    return T / div[..., None]
+
+
 class TabularMDP:
     """A finite MDP with reward features and (optionally) observation features.
 
     Args:
         transitions: ``T[s, a, s'] = P(s' | s, a)``, shape ``[S, A, S]`` (dense array/tensor,
-            or a sparse COO torch tensor for large MDPs).  Rows of disallowed actions are
-            ignored (they may be all zero).
+            or a sparse torch tensor for large MDPs: COO, or CSR/CSC/BSR/BSC converted to
+            COO; hybrid sparse tensors are refused).  Rows of disallowed actions are
+            ignored (they may be all zero).  Rows of allowed actions must sum to 1 within
+            ``PROB_TOL`` (1e-6; ``4 eps`` of the dtype for half precision) and are then
+            renormalized, in every dtype alike.
         reward_features: ``phi[s, a, k]``, shape ``[S, A, K]``; the reward is ``phi @ theta``.
         initial: ``p0[s]``, shape ``[S]``.
         discount: ``gamma`` in ``[0, 1]``.
@@ -133,8 +255,14 @@ class TabularMDP:
             (default: all).
         state_names, action_names, reward_feature_names, obs_feature_names: optional labels.
 
+    Every array is copied (float64, CPU; ``allowed`` bool), so later changes to the
+    caller's arrays do not reach the MDP; treat the attributes as read-only.
+
     Raises:
-        MDPValidationError: naming the field, the index and the value of the first problem.
+        MDPValidationError: naming the field, the index and the value of the first problem
+            (including ``K = 0`` reward features, ``M = 0`` observation features and a
+            horizon above ``MAX_HORIZON`` or with more than ``MAX_POLICY_ELEMENTS``
+            policy entries).
     """
 
     def __init__(
@@ -151,8 +279,7 @@ class TabularMDP:
         reward_feature_names: Sequence[str] | None = None,
         obs_feature_names: Sequence[str] | None = None,
     ):
-        low_precision = _low_precision(transitions) or _low_precision(initial)
-        tol = PROB_TOL_LOW_PRECISION if low_precision else PROB_TOL
+        tol = _prob_tol(transitions, initial)
         T = as_tensor(transitions, "transitions")
         if T.dim() != 3:
             raise MDPValidationError("transitions", "expected 3 dimensions [S, A, S]",
@@ -161,18 +288,12 @@ class TabularMDP:
         if S != S2 or S == 0 or A == 0:
             raise MDPValidationError("transitions", "expected shape [S, A, S] with S, A > 0",
                                      value=tuple(T.shape))
+        # An owned copy: later changes to the caller's array must not bypass validation.
+        T = T.detach().coalesce().clone() if T.is_sparse else T.detach().clone().contiguous()
         _check_finite(T, "transitions")
 
-        if allowed is None:
-            allowed_t = torch.ones(S, A, dtype=torch.bool)
-        else:
-            allowed_t = torch.as_tensor(np.asarray(allowed) if not torch.is_tensor(allowed)
-                                        else allowed)
-            _check_shape(allowed_t, "allowed", (S, A))
-            if allowed_t.dtype != torch.bool:
-                if not torch.all((allowed_t == 0) | (allowed_t == 1)):
-                    raise MDPValidationError("allowed", "must be boolean (0/1)")
-                allowed_t = allowed_t.to(torch.bool)
+        allowed_t = (torch.ones(S, A, dtype=torch.bool) if allowed is None
+                     else _bool_mask(allowed, "allowed", (S, A)))
         no_action = ~allowed_t.any(dim=1)
         if no_action.any():
             s = int(no_action.nonzero()[0, 0])
@@ -187,7 +308,8 @@ class TabularMDP:
                 idx = tuple(int(i) for i in T.indices()[:, pos])
                 raise MDPValidationError("transitions", "must be non-negative", idx,
                                          float(vals[pos]))
-            row_sums = torch.sparse.sum(T, dim=2).to_dense()
+            row_sums = torch.sparse.sum(T, dim=2).to_dense() if T._nnz() else \
+                torch.zeros(S, A, dtype=DTYPE)
         else:
             neg = T < 0
             if neg.any():
@@ -200,51 +322,51 @@ class TabularMDP:
             s, a = (int(i) for i in bad_rows.nonzero()[0])
             raise MDPValidationError("transitions", "row of an allowed action must sum to 1",
                                      (s, a), float(row_sums[s, a]))
+        T = _renormalize_rows(T, row_sums, allowed_t)
 
-        phi = as_tensor(reward_features, "reward_features")
+        phi = _dense(reward_features, "reward_features")
         if phi.dim() != 3 or tuple(phi.shape[:2]) != (S, A):
             raise MDPValidationError("reward_features", f"expected shape [{S}, {A}, K]",
                                      value=tuple(phi.shape))
+        if phi.shape[2] == 0:
+            raise MDPValidationError("reward_features", "need at least one reward feature "
+                                     "(K >= 1)", value=tuple(phi.shape))
         _check_finite(phi, "reward_features")
 
-        p0 = as_tensor(initial, "initial")
+        p0 = _dense(initial, "initial")
         _check_shape(p0, "initial", (S,))
         _check_finite(p0, "initial")
         if (p0 < 0).any():
             s = int((p0 < 0).nonzero()[0, 0])
             raise MDPValidationError("initial", "must be non-negative", s, float(p0[s]))
-        if abs(float(p0.sum()) - 1) > tol:
-            raise MDPValidationError("initial", "must sum to 1", value=float(p0.sum()))
-        if low_precision:
-            p0 = p0 / p0.sum()
-            safe = torch.where(row_sums > 0, row_sums, torch.ones_like(row_sums))
-            if T.is_sparse:
-                i = T.indices()
-                T = torch.sparse_coo_tensor(i, T.values() / safe[i[0], i[1]], T.shape).coalesce()
-            else:
-                T = T / safe[..., None]
+        total = float(p0.sum())
+        if abs(total - 1) > tol:
+            raise MDPValidationError("initial", "must sum to 1", value=total)
+        if abs(total - 1) > _RENORMALIZE_ABOVE:
+            p0 = p0 / total
 
         try:
-            gamma = float(discount)
-        except (TypeError, ValueError) as exc:
-            raise MDPValidationError("discount", "must be a number", value=discount) from exc
+            gamma = _real_scalar(discount, "discount")
+        except MDPValidationError as exc:
+            raise MDPValidationError("discount", "must be a number in [0, 1]",
+                                     value=discount) from exc
         if not (0.0 <= gamma <= 1.0) or not np.isfinite(gamma):
             raise MDPValidationError("discount", "must lie in [0, 1]", value=discount)
         if horizon is not None:
-            if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) \
-                    or horizon <= 0:
-                raise MDPValidationError("horizon", "must be a positive int or None",
-                                         value=horizon)
-            horizon = int(horizon)
+            horizon = check_horizon(horizon, num_states=S, num_actions=A)
         elif gamma >= 1.0:
             raise MDPValidationError("discount", "an infinite horizon (horizon=None) needs "
                                      "discount < 1", value=discount)
 
         psi = None
         if obs_features is not None:
-            psi = as_tensor(obs_features, "obs_features")
+            psi = _dense(obs_features, "obs_features")
             if psi.dim() != 3 or tuple(psi.shape[:2]) != (S, A):
                 raise MDPValidationError("obs_features", f"expected shape [{S}, {A}, M]",
+                                         value=tuple(psi.shape))
+            if psi.shape[2] == 0:
+                raise MDPValidationError("obs_features", "need at least one observation "
+                                         "feature (M >= 1), or obs_features=None",
                                          value=tuple(psi.shape))
             nonbin = (psi != 0) & (psi != 1)
             if nonbin.any():
@@ -357,17 +479,27 @@ class TabularMDP:
     def rewards(self, theta: torch.Tensor) -> torch.Tensor:
         """``r = phi @ theta``: ``[S, A]`` for ``theta [K]``, ``[B, S, A]`` for ``[B, K]``."""
         theta = self.check_theta(theta)
-        return torch.einsum("sak,...k->...sa", self.reward_features, theta)
+        r = torch.einsum("sak,...k->...sa", self.reward_features, theta)
+        with torch.no_grad():
+            finite = bool(torch.isfinite(r).all())
+        if not finite:
+            raise MDPValidationError(
+                "theta", "the rewards phi @ theta overflow (not finite): scale theta down",
+                value=float(theta.detach().abs().max()))
+        return r
 
     def check_theta(self, theta) -> torch.Tensor:
-        theta = as_tensor(theta, "theta", self.dtype) if not torch.is_tensor(theta) else theta
-        if theta.dtype != self.dtype:
-            theta = theta.to(self.dtype)
+        """``theta`` as a float64 ``[K]`` or ``[B, K]`` tensor (autograd kept); finite."""
+        theta = as_tensor(theta, "theta", self.dtype)
+        if theta.is_sparse:
+            theta = theta.to_dense()
         K = self.num_reward_features
         if theta.dim() not in (1, 2) or theta.shape[-1] != K:
             raise MDPValidationError("theta", f"expected shape [{K}] or [B, {K}]",
                                      value=tuple(theta.shape))
-        if not torch.isfinite(theta).all():
+        with torch.no_grad():
+            finite = bool(torch.isfinite(theta).all())
+        if not finite:
             raise MDPValidationError("theta", "must be finite")
         return theta
 
@@ -418,6 +550,10 @@ class TabularMDP:
 def _names(names, n: int, field: str, prefix: str) -> list[str]:
     if names is None:
         return [f"{prefix}{i}" for i in range(n)]
+    if isinstance(names, (str, bytes)) or not isinstance(names, Iterable):
+        raise MDPValidationError(field, "expected a sequence of names",
+                                 value=type(names).__name__ if not isinstance(
+                                     names, (str, bytes)) else names)
     names = [str(x) for x in names]
     if len(names) != n:
         raise MDPValidationError(field, f"expected {n} names", value=len(names))
@@ -425,20 +561,74 @@ def _names(names, n: int, field: str, prefix: str) -> list[str]:
 
 
 # ---------------------------------------------------------------------- rollouts
+def check_policy_values(mdp: TabularMDP, policy: torch.Tensor, field: str = "policy",
+                        tol: float | None = None) -> None:
+    """Check the values of a policy ``[..., S, A]`` (shapes are the caller's business):
+    finite, non-negative, exactly 0 on disallowed actions, and summing to 1 over the
+    actions of every state within ``tol`` (default ``PROB_TOL``).  Raises an
+    MDPValidationError naming the first bad entry."""
+    tol = PROB_TOL if tol is None else tol
+    with torch.no_grad():
+        p = policy.detach()
+
+        def first(mask):
+            return tuple(int(i) for i in mask.nonzero()[0])
+
+        bad = ~torch.isfinite(p)
+        if bad.any():
+            i = first(bad)
+            raise MDPValidationError(field, "must be finite", i, float(p[i]))
+        bad = p < 0
+        if bad.any():
+            i = first(bad)
+            raise MDPValidationError(field, "probabilities must be non-negative", i, float(p[i]))
+        bad = (p != 0) & ~mdp.allowed
+        if bad.any():
+            i = first(bad)
+            raise MDPValidationError(field, "disallowed actions must have probability 0", i,
+                                     float(p[i]))
+        sums = p.sum(-1)
+        bad = (sums - 1).abs() > tol
+        if bad.any():
+            i = first(bad)
+            raise MDPValidationError(field, "must sum to 1 over the actions of each state",
+                                     i, float(sums[i]))
+
+
+def _positive_int(x: Any, field: str) -> int:
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x <= 0:
+        raise MDPValidationError(field, "must be a positive int", value=x)
+    return int(x)
+
+
+#: The most steps ``rollout`` draws in one call (``num_trajectories * length``).
+MAX_ROLLOUT_STEPS = 2**28
+
+
 def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length: int,
-            generator: torch.Generator | None = None, initial=None):
+            generator=None, initial=None):
     """Sample ``num_trajectories`` trajectories of ``length`` pairs under ``policy``.
 
-    ``policy`` is ``[S, A]`` (stationary) or ``[H, S, A]`` (time-indexed, ``H >= length``).
-    Vectorized over trajectories; deterministic for a seeded ``torch.Generator``.
+    ``policy`` is ``[S, A]`` (stationary) or ``[H, S, A]`` (time-indexed, ``H >= length``),
+    checked by :func:`check_policy_values`; ``initial`` (default ``mdp.initial``) a
+    distribution ``[S]``.  ``generator``: a seed (``int | torch.Generator | None``, see
+    :mod:`rimeo_ppl.seeding`).  Vectorized over trajectories; deterministic for a seed.
     Returns a list of :class:`rimeo_ppl.data.Trajectory`.
     """
     from .data import Trajectory
+    from .seeding import as_generator
 
-    if num_trajectories <= 0 or length <= 0:
-        raise MDPValidationError("num_trajectories/length", "must be positive",
-                                 value=(num_trajectories, length))
-    pol = torch.as_tensor(policy, dtype=mdp.dtype)
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+    N = _positive_int(num_trajectories, "num_trajectories")
+    length = _positive_int(length, "length")
+    if N * length > MAX_ROLLOUT_STEPS:
+        raise MDPValidationError("num_trajectories", f"num_trajectories * length must be at "
+                                 f"most {MAX_ROLLOUT_STEPS:,}", value=(N, length))
+    generator = as_generator(generator)
+    tol = _prob_tol(policy) if torch.is_tensor(policy) or isinstance(policy, np.ndarray) \
+        else PROB_TOL
+    pol = _dense(policy, "policy", mdp.dtype)
     S, A = mdp.num_states, mdp.num_actions
     if pol.dim() == 2:
         _check_shape(pol, "policy", (S, A))
@@ -446,10 +636,22 @@ def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length
         if pol.shape[1:] != (S, A) or pol.shape[0] < length:
             raise MDPValidationError("policy", f"expected [H>={length}, {S}, {A}]",
                                      value=tuple(pol.shape))
+        pol = pol[:length]
     else:
         raise MDPValidationError("policy", "expected [S, A] or [H, S, A]",
                                  value=tuple(pol.shape))
-    p0 = mdp.initial if initial is None else as_tensor(initial, "initial")
+    check_policy_values(mdp, pol, "policy", tol)
+    if initial is None:
+        p0 = mdp.initial
+    else:
+        p0 = _dense(initial, "initial", mdp.dtype)
+        _check_shape(p0, "initial", (S,))
+        _check_finite(p0, "initial")
+        if (p0 < 0).any():
+            s = int((p0 < 0).nonzero()[0, 0])
+            raise MDPValidationError("initial", "must be non-negative", s, float(p0[s]))
+        if abs(float(p0.sum()) - 1) > _prob_tol(initial):
+            raise MDPValidationError("initial", "must sum to 1", value=float(p0.sum()))
     T = mdp.dense_transitions() if not mdp.is_sparse else None
     if T is None:
         # Sparse MDP: sample the next state from the selected CSR rows only, padded to the
@@ -459,7 +661,6 @@ def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length
         val = mdp._T_csr.values()
         width = max(int((crow[1:] - crow[:-1]).max()), 1)
         offs = torch.arange(width)
-    N = num_trajectories
     states = torch.empty(N, length, dtype=torch.long)
     actions = torch.empty(N, length, dtype=torch.long)
     s = torch.multinomial(p0.expand(N, S), 1, generator=generator).squeeze(1)
@@ -502,12 +703,27 @@ class FactoredMDP:
 
     def state(self, i: int) -> dict[str, Hashable]:
         """The factor values of state ``i`` as a dict."""
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) \
+                or not 0 <= i < len(self.states):
+            raise MDPValidationError("i", f"expected a state index in [0, {len(self.states)})",
+                                     value=i)
         return dict(zip(self.factor_names, self.states[i]))
 
     def state_index(self, **values) -> int:
         """The index of the state with the given factor values."""
+        missing = [n for n in self.factor_names if n not in values]
+        extra = sorted(set(values) - set(self.factor_names))
+        if missing or extra:
+            raise MDPValidationError("state", f"expected exactly the factors "
+                                     f"{list(self.factor_names)} (missing {missing}, "
+                                     f"unknown {extra})", value=values)
         key = tuple(values[n] for n in self.factor_names)
-        if key not in self.index:
+        try:
+            known = key in self.index
+        except TypeError as exc:  # an unhashable factor value
+            raise MDPValidationError("state", f"unhashable factor value ({exc})",
+                                     value=values) from exc
+        if not known:
             raise MDPValidationError("state", "not a reachable state", value=values)
         return self.index[key]
 
@@ -538,10 +754,21 @@ def factored_mdp(
     ``"uniform"`` over the reachable states, ``"start"`` (uniform over ``start``) or a
     function giving an unnormalized weight per state.
     """
+    if not isinstance(factors, Mapping):
+        raise MDPValidationError("factors", "expected a mapping name -> list of values",
+                                 value=type(factors).__name__)
     names = tuple(factors)
     if not names:
         raise MDPValidationError("factors", "need at least one factor")
+    for n, vals in factors.items():
+        if isinstance(vals, (str, bytes)) or not isinstance(vals, Iterable):
+            raise MDPValidationError(f"factors[{n!r}]", "expected a list of values",
+                                     value=vals)
+    if isinstance(actions, (str, bytes)) or not isinstance(actions, Iterable):
+        raise MDPValidationError("actions", "expected a list of action names", value=actions)
     actions = list(actions)
+    if not actions:
+        raise MDPValidationError("actions", "need at least one action")
     allowed = allowed or (lambda s, a: True)
     all_states = [dict(zip(names, vals)) for vals in itertools.product(*factors.values())]
     if valid is not None:
@@ -550,7 +777,7 @@ def factored_mdp(
     valid_keys = {key(s) for s in all_states}
     roots = [dict(s) for s in start] if start is not None else all_states
     for r in roots:
-        if key(r) not in valid_keys:
+        if any(n not in r for n in names) or key(r) not in valid_keys:
             raise MDPValidationError("start", "not a valid state", value=r)
 
     # Breadth-first reachability under allowed actions.
@@ -571,12 +798,12 @@ def factored_mdp(
                 if not allowed(st, a):
                     continue
                 outs = []
-                for p, ns in dynamics(dict(st), a):
+                for p, ns in _outcomes(dynamics, st, a, names):
                     nk = key(ns)
                     if nk not in valid_keys:
                         raise MDPValidationError("dynamics", f"action {a!r} from {st} leads "
                                                  "to an invalid state", value=ns)
-                    outs.append((float(p), nk))
+                    outs.append((_real_scalar(p, "dynamics"), nk))
                     if nk not in seen:
                         nxt_frontier.append(nk)
                 succ[k][a] = outs
@@ -596,11 +823,12 @@ def factored_mdp(
                 allow[i, j] = True
                 for p, nk in succ[k][a]:
                     T[i, j, index[nk]] += p
-            phi_rows.append(np.asarray(reward_features(st, a), dtype=float))
+            phi_rows.append(_feature_row(reward_features, st, a, "reward_features"))
             if obs_features is not None:
-                psi_rows.append(np.asarray(obs_features(st, a), dtype=float))
-    phi = np.stack(phi_rows).reshape(S, A, -1)
-    psi = np.stack(psi_rows).reshape(S, A, -1) if obs_features is not None else None
+                psi_rows.append(_feature_row(obs_features, st, a, "obs_features"))
+    phi = _stack_rows(phi_rows, "reward_features").reshape(S, A, -1)
+    psi = (_stack_rows(psi_rows, "obs_features").reshape(S, A, -1)
+           if obs_features is not None else None)
     if initial == "uniform":
         p0 = np.ones(S)
     elif initial == "start":
@@ -608,7 +836,10 @@ def factored_mdp(
         for r in roots:
             p0[index[key(r)]] = 1.0
     elif callable(initial):
-        p0 = np.array([float(initial(dict(zip(names, k)))) for k in order])
+        p0 = np.array([_real_scalar(initial(dict(zip(names, k))), "initial") for k in order])
+        if not np.all(np.isfinite(p0)) or (p0 < 0).any():
+            raise MDPValidationError("initial", "weights must be finite and non-negative",
+                                     value=p0[~np.isfinite(p0) | (p0 < 0)][0])
     else:
         raise MDPValidationError("initial", "expected 'uniform', 'start' or a function",
                                  value=initial)
@@ -621,3 +852,36 @@ def factored_mdp(
                      reward_feature_names=reward_feature_names,
                      obs_feature_names=obs_feature_names)
     return FactoredMDP(mdp, names, tuple(order), index)
+
+
+def _outcomes(dynamics, st: dict, a, names) -> list[tuple[Any, dict]]:
+    """``dynamics(state, action)`` as a list of ``(prob, next_state)`` with dict states."""
+    out = dynamics(dict(st), a)
+    try:
+        pairs = [tuple(x) for x in out]
+    except TypeError as exc:
+        raise MDPValidationError("dynamics", f"must return [(prob, next_state), ...] for "
+                                 f"{st}, {a!r}", value=type(out).__name__) from exc
+    for pr in pairs:
+        if len(pr) != 2 or not isinstance(pr[1], Mapping) or any(n not in pr[1]
+                                                                   for n in names):
+            raise MDPValidationError("dynamics", f"must return [(prob, next_state), ...] "
+                                     f"with next_state a dict of the factors {list(names)}, "
+                                     f"for {st}, {a!r}", value=pr)
+    return pairs
+
+
+def _feature_row(fn, st: dict, a, field: str) -> np.ndarray:
+    try:
+        return np.asarray(fn(dict(st), a), dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise MDPValidationError(field, f"must return a numeric vector for {st}, {a!r} "
+                                 f"({exc})") from exc
+
+
+def _stack_rows(rows: list[np.ndarray], field: str) -> np.ndarray:
+    sizes = {r.shape[0] for r in rows}
+    if len(sizes) != 1:
+        raise MDPValidationError(field, "every (state, action) must give a vector of the "
+                                 "same length", value=sorted(sizes))
+    return np.stack(rows)

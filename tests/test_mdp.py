@@ -84,13 +84,15 @@ def test_transition_errors():
     bad[0, 1, 1], bad[0, 1, 0] = -0.25, 0.75
     _raises("non-negative", "transitions", (0, 1, 1), -0.25, transitions=bad)
     bad = T.copy()
-    bad[2, 1, 0] += 1e-7
+    bad[2, 1, 0] += 1e-5
     e = _raises("must sum to 1", "transitions", (2, 1), transitions=bad)
-    assert e.value == pytest.approx(1 + 1e-7)
-    # within 1e-8: accepted
+    assert e.value == pytest.approx(1 + 1e-5)
+    # within PROB_TOL = 1e-6: accepted and renormalized (in float64 as in float32)
     ok = T.copy()
-    ok[2, 1, 0] += 5e-9
-    TabularMDP(ok, phi, p0, 0.9, 3)
+    ok[2, 1, 0] += 5e-7
+    m = TabularMDP(ok, phi, p0, 0.9, 3)
+    assert abs(float(m.transitions[2, 1].sum()) - 1) <= 1e-15
+    assert torch.equal(m.transitions[0], torch.as_tensor(T[0]))  # exact rows kept bit for bit
     # sparse input: the same checks
     sp = torch.as_tensor(T).to_sparse()
     vals = sp.values().clone()
@@ -442,10 +444,12 @@ def test_rollout_stationary_policy_and_initial(make_mdp, make_theta):
 def test_rollout_errors(make_mdp, make_theta):
     mdp = make_mdp(4, 3, 2, 5, 0.9, seed=0)
     pol = soft_policy(mdp, make_theta(2, 0))
-    for n, L in ((0, 3), (3, 0), (-1, 2)):
-        with pytest.raises(MDPValidationError, match="must be positive") as e:
+    for n, L, field, value in ((0, 3, "num_trajectories", 0), (3, 0, "length", 0),
+                               (-1, 2, "num_trajectories", -1),
+                               (2.0, 2, "num_trajectories", 2.0), (2, True, "length", True)):
+        with pytest.raises(MDPValidationError, match="must be a positive int") as e:
             rollout(mdp, pol, n, L)
-        assert e.value.field == "num_trajectories/length" and e.value.value == (n, L)
+        assert e.value.field == field and e.value.value is value
     with pytest.raises(MDPValidationError, match="expected \\[H>=6, 4, 3\\]") as e:
         rollout(mdp, pol, 2, 6)
     assert e.value.field == "policy" and e.value.value == (5, 4, 3)
