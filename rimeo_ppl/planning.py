@@ -19,10 +19,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .mdp import MDPValidationError, TabularMDP
+from .errors import ConvergenceError, ConvergenceWarning
+from .mdp import (
+    PROB_TOL,
+    MDPValidationError,
+    TabularMDP,
+    _input_eps,
+    _positive_int,
+    _real_scalar,
+    as_tensor,
+    check_policy_values,
+)
 
 __all__ = [
     "ConvergenceError",
+    "ConvergenceWarning",
     "SoftSolution",
     "feature_expectations",
     "occupancy",
@@ -37,14 +48,24 @@ __all__ = [
 #: divided by ``1 + max |V|``).
 INFINITE_HORIZON_TOL = 1e-12
 #: A residual below this (relative) that stops decreasing is accepted as the round-off
-#: floor of the policy-evaluation solves.
+#: floor of the policy-evaluation solves ...
 ROUNDOFF_FLOOR_TOL = 1e-8
+#: ... or below this times the condition bound ``(1 + gamma) / (1 - gamma)`` of
+#: ``I - gamma P_pi``, whichever is larger: the solves lose that factor of precision, so
+#: for ``gamma`` near 1 (0.9999: 2e-6) the floor is higher than 1e-8.
+ROUNDOFF_PER_CONDITION = 1e-10
 #: Iteration cap of soft / hard policy iteration; exceeding it raises ConvergenceError.
 MAX_POLICY_ITERATIONS = 500
+#: Soft policy iteration stops with ConvergenceError when its residual has not reached a
+#: new minimum for this many iterations (a stall: no progress is coming).
+STALL_ITERATIONS = 25
 
 
-class ConvergenceError(RuntimeError):
-    """An iterative solver did not reach its documented tolerance within its cap."""
+def roundoff_floor(discount: float) -> float:
+    """The relative residual accepted as round-off once it stops halving (see above)."""
+    if discount >= 1.0:
+        return float("inf")
+    return max(ROUNDOFF_FLOOR_TOL, ROUNDOFF_PER_CONDITION * (1 + discount) / (1 - discount))
 
 
 @dataclass(frozen=True)
@@ -154,7 +175,13 @@ def _sparse_solve(M, b: np.ndarray) -> np.ndarray:
     if np.all(np.isfinite(x)) and np.abs(r).max() <= SPARSE_SOLVE_RTOL * (
             nb + np.abs(x).max()):
         return x
-    return spla.splu(M.tocsc()).solve(b)
+    try:
+        x = spla.splu(M.tocsc()).solve(b)
+    except RuntimeError as exc:  # "Factor is exactly singular": only for non-finite input
+        raise ConvergenceError(f"sparse policy-evaluation solve failed ({exc})") from exc
+    if not np.all(np.isfinite(x)):
+        raise ConvergenceError("sparse policy-evaluation solve gave non-finite values")
+    return x
 
 
 def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = None,
@@ -170,18 +197,31 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
     iteration (exact policy evaluation by a linear solve, then soft improvement), which
     converges quadratically near the solution, unlike value iteration whose rate is
     ``gamma``.  It stops when ``max |V_new - V| <= tol * (1 + max |V|)``, or when a
-    residual below ``ROUNDOFF_FLOOR_TOL * (1 + max |V|)`` stops halving (the round-off
-    floor of the solves, reached for large rewards with ``gamma`` near 1), and raises
-    :class:`ConvergenceError` after ``max_iter`` steps.  The returned tensors are
+    residual below :func:`roundoff_floor` ``* (1 + max |V|)`` stops halving (the round-off
+    floor of the solves, reached for large rewards with ``gamma`` near 1).  It raises
+    :class:`ConvergenceError` after ``max_iter`` steps, or earlier when the residual has
+    made no new minimum for ``STALL_ITERATIONS`` steps.  The returned tensors are
     differentiable in ``theta`` on dense MDPs: the last step is an implicit-function
     step (policy held at the fixed point), which gives the exact gradient by the
     envelope theorem, without backpropagating through the iterations.
 
     Args:
-        init_policy: optional warm start for the infinite-horizon iteration.
+        init_policy: optional warm start for the infinite-horizon iteration (a policy of
+            the MDP, ``[S, A]`` or batched like ``theta``; checked like any policy).
+        tol: relative tolerance, a positive number.
+        max_iter: iteration cap, a positive int.
+
+    Raises:
+        MDPValidationError: ``theta`` not finite, rewards ``phi @ theta`` or the soft
+            values overflowing, bad ``init_policy``, ``tol`` or ``max_iter``.
+        ConvergenceError: the infinite-horizon iteration did not converge.
     """
     theta = mdp.check_theta(theta)
-    r = mdp.rewards(theta)  # [..., S, A]
+    tol = _real_scalar(tol, "tol")
+    if not (tol > 0 and np.isfinite(tol)):
+        raise MDPValidationError("tol", "must be a positive finite number", value=tol)
+    max_iter = _positive_int(max_iter, "max_iter")
+    r = mdp.rewards(theta)  # [..., S, A], finite
     allowed = mdp.allowed
     gamma = mdp.discount
     if mdp.horizon is not None:
@@ -194,6 +234,7 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
             V = torch.logsumexp(Q, dim=-1)
             qs.append(Q)
             vs.append(V)
+        _check_values_finite(V, theta)
         q = torch.stack(qs[::-1], dim=-3)
         v = torch.stack(vs[::-1], dim=-2)
         log_pi = q - v.unsqueeze(-1)
@@ -203,43 +244,67 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
 
     r_d = r.detach()
     if init_policy is not None:
-        pi = torch.as_tensor(init_policy, dtype=r.dtype).detach().expand_as(r_d).clone()
-        pi = pi.masked_fill(~allowed, 0.0)
-        pi = pi / pi.sum(-1, keepdim=True).clamp_min(1e-300)
+        init = _policy_tensor(mdp, init_policy, "init_policy")
+        if init.shape[-2:] != r_d.shape[-2:] or init.dim() > r_d.dim() or (
+                init.dim() == r_d.dim() and init.shape != r_d.shape):
+            raise MDPValidationError("init_policy", f"expected {list(r_d.shape)} or "
+                                     f"{list(r_d.shape[-2:])}", value=tuple(init.shape))
+        pi = init.detach().expand_as(r_d).clone()
+        pi = pi / pi.sum(-1, keepdim=True)
     else:
         pi = allowed.to(r.dtype).expand_as(r_d) / allowed.sum(-1, keepdim=True)
     log_pi = torch.where(allowed, pi.clamp_min(1e-300).log(), float("-inf"))
     it = 0
-    prev_resid = float("inf")
+    prev_resid = best_resid = float("inf")
+    since_best = 0
+    floor = roundoff_floor(gamma)
     with torch.no_grad():
         while True:
             it += 1
             V = _evaluate_soft(mdp, r_d, pi, log_pi)
             Q = _masked(r_d + gamma * mdp.expected_next(V), allowed)
             V_new = torch.logsumexp(Q, dim=-1)
+            _check_values_finite(V_new, theta)
             log_pi = Q - V_new.unsqueeze(-1)
             pi = log_pi.exp()
-            resid = (V_new - V).abs().max()
-            scale = 1.0 + V_new.abs().max()
+            resid = float((V_new - V).abs().max())
+            scale = 1.0 + float(V_new.abs().max())
             if resid <= tol * scale:
                 break
             # Round-off floor: near the fixed point Newton's error squares each step, so a
             # small residual that no longer halves is rounding noise of the linear solves
             # (large |r| with gamma near 1 makes I - gamma P_pi ill-conditioned).
-            if resid <= ROUNDOFF_FLOOR_TOL * scale and resid >= 0.5 * prev_resid:
+            if resid <= floor * scale and resid >= 0.5 * prev_resid:
                 break
-            prev_resid = float(resid)
-            if it >= max_iter:
+            prev_resid = resid
+            if resid < best_resid:
+                best_resid, since_best = resid, 0
+            else:
+                since_best += 1
+            if it >= max_iter or since_best >= STALL_ITERATIONS:
+                why = (f"after {max_iter} iterations" if it >= max_iter else
+                       f"stalled: no progress in {STALL_ITERATIONS} iterations")
                 raise ConvergenceError(
-                    f"soft policy iteration: residual {float(resid):.3g} > tol "
-                    f"{tol * float(scale):.3g} after {max_iter} iterations")
+                    f"soft policy iteration: residual {resid:.3g} (relative "
+                    f"{resid / scale:.3g}) > tol {tol * scale:.3g} {why}; rewards up to "
+                    f"|r| = {float(r_d.abs().max()):.3g} with discount {gamma}")
     # Implicit-function step: exact value and exact gradient at the fixed point.
     V = _evaluate_soft(mdp, r, pi, log_pi)
     Q = _masked(r + gamma * mdp.expected_next(V), allowed)
     V = torch.logsumexp(Q, dim=-1)
+    _check_values_finite(V, theta)
     log_pi = (Q - V.unsqueeze(-1)).masked_fill(~allowed, float("-inf"))
     logZ = (V * mdp.initial).sum(-1)
     return SoftSolution(log_pi.exp(), log_pi, Q, V, logZ, it)
+
+
+def _check_values_finite(V: torch.Tensor, theta: torch.Tensor) -> None:
+    with torch.no_grad():
+        finite = bool(torch.isfinite(V).all())
+    if not finite:
+        raise MDPValidationError("theta", "the soft values overflow (rewards too large for "
+                                 "this horizon / discount): scale theta down",
+                                 value=float(theta.detach().abs().max()))
 
 
 def _evaluate_soft(mdp: TabularMDP, r: torch.Tensor, pi: torch.Tensor,
@@ -268,6 +333,10 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
     solve), ``[S, A]``.
     """
     theta = mdp.check_theta(theta)
+    tie_tol = _real_scalar(tie_tol, "tie_tol")
+    if not (tie_tol >= 0 and np.isfinite(tie_tol)):
+        raise MDPValidationError("tie_tol", "must be a non-negative finite number",
+                                 value=tie_tol)
     r = mdp.rewards(theta).detach()
     allowed = mdp.allowed
     gamma = mdp.discount
@@ -286,10 +355,12 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
             Q = r if t == 0 else r + gamma * mdp.expected_next(V)
             pi, V = greedy(Q)
             pols.append(pi)
+        _check_values_finite(V, theta)
         return torch.stack(pols[::-1], dim=-3)
     pi, _ = greedy(r)
     for _ in range(MAX_POLICY_ITERATIONS):
         V = _solve_flow(mdp, pi, (pi * r.masked_fill(~allowed, 0.0)).sum(-1), transpose=False)
+        _check_values_finite(V, theta)
         Q = _masked(r + gamma * mdp.expected_next(V), allowed)
         # Keep the current action unless another is strictly better (no cycling on ties).
         q_cur = (Q.masked_fill(~allowed, 0.0) * pi).sum(-1)
@@ -303,24 +374,43 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
     raise ConvergenceError(f"policy iteration did not converge in {MAX_POLICY_ITERATIONS}")
 
 
-def _check_policy(mdp: TabularMDP, policy: torch.Tensor) -> tuple[torch.Tensor, bool]:
-    """Validate a policy's shape; returns it and whether it is time-indexed."""
-    pol = torch.as_tensor(policy, dtype=mdp.dtype) if not torch.is_tensor(policy) else policy
+def _policy_tensor(mdp: TabularMDP, policy, field: str = "policy",
+                   check_values: bool = True) -> torch.Tensor:
+    """``policy`` as a float64 tensor (autograd kept) with checked values: finite,
+    non-negative, 0 on disallowed actions, rows summing to 1 (``PROB_TOL``, or ``4 eps``
+    of a half-precision input)."""
+    tol = max(PROB_TOL, 4 * _input_eps(policy))
+    pol = as_tensor(policy, field, mdp.dtype)
+    if pol.is_sparse:
+        pol = pol.to_dense()
     S, A = mdp.num_states, mdp.num_actions
-    if pol.shape[-2:] != (S, A):
-        raise MDPValidationError("policy", f"expected trailing dimensions [{S}, {A}]",
+    if pol.dim() < 2 or pol.shape[-2:] != (S, A):
+        raise MDPValidationError(field, f"expected trailing dimensions [{S}, {A}]",
                                  value=tuple(pol.shape))
+    if check_values:
+        check_policy_values(mdp, pol, field, tol)
+    return pol
+
+
+def _check_policy(mdp: TabularMDP, policy, field: str = "policy"
+                  ) -> tuple[torch.Tensor, bool]:
+    """Validate a policy (shape and values, :func:`_policy_tensor`); returns it as float64
+    and whether it is time-indexed."""
+    pol = _policy_tensor(mdp, policy, field, check_values=False)
     if mdp.horizon is None:
         if pol.dim() not in (2, 3):
-            raise MDPValidationError("policy", "infinite horizon: expected [S, A] or "
+            raise MDPValidationError(field, "infinite horizon: expected [S, A] or "
                                      "[B, S, A]", value=tuple(pol.shape))
-        return pol, False
-    if pol.dim() == 2:
-        return pol, False
-    if pol.dim() in (3, 4) and pol.shape[-3] == mdp.horizon:
-        return pol, True
-    raise MDPValidationError("policy", f"finite horizon: expected [S, A], [H={mdp.horizon}, "
-                             "S, A] or [B, H, S, A]", value=tuple(pol.shape))
+        timed = False
+    elif pol.dim() == 2:
+        timed = False
+    elif pol.dim() in (3, 4) and pol.shape[-3] == mdp.horizon:
+        timed = True
+    else:
+        raise MDPValidationError(field, f"finite horizon: expected [S, A], [H={mdp.horizon}"
+                                 ", S, A] or [B, H, S, A]", value=tuple(pol.shape))
+    check_policy_values(mdp, pol, field, max(PROB_TOL, 4 * _input_eps(policy)))
+    return pol, timed
 
 
 def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
@@ -330,7 +420,9 @@ def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
     (``sum rho = (1 - gamma^H) / (1 - gamma)``, or ``H`` for ``gamma = 1``).  Infinite
     horizon: the exact solution of the flow equations
     ``d = p0 + gamma P_pi^T d``, ``rho = d * pi`` (``sum rho = 1 / (1 - gamma)``).
-    Returns ``[S, A]`` (or ``[B, S, A]``).
+    Returns ``[S, A]`` (or ``[B, S, A]``).  ``policy`` is checked: finite, non-negative,
+    0 on disallowed actions and normalized (MDPValidationError naming the entry); any
+    float dtype is accepted and computed in float64.
     """
     pol, timed = _check_policy(mdp, policy)
     gamma = mdp.discount
@@ -364,7 +456,17 @@ def policy_values(mdp: TabularMDP, policy, reward: torch.Tensor) -> torch.Tensor
     stationary or time-indexed policy); returns ``V_0``, shape ``[S]``.
     """
     pol, timed = _check_policy(mdp, policy)
-    r = torch.as_tensor(reward, dtype=mdp.dtype).masked_fill(~mdp.allowed, 0.0)
+    r = as_tensor(reward, "reward", mdp.dtype)
+    if r.is_sparse:
+        r = r.to_dense()
+    if tuple(r.shape) != (mdp.num_states, mdp.num_actions):
+        raise MDPValidationError("reward", f"expected shape [{mdp.num_states}, "
+                                 f"{mdp.num_actions}]", value=tuple(r.shape))
+    r = r.masked_fill(~mdp.allowed, 0.0)
+    with torch.no_grad():
+        finite = bool(torch.isfinite(r).all())
+    if not finite:
+        raise MDPValidationError("reward", "must be finite on allowed actions")
     if mdp.horizon is None:
         return _solve_flow(mdp, pol, (pol * r).sum(-1), transpose=False)
     V = torch.zeros(pol.shape[:-3] + (mdp.num_states,) if timed else
@@ -383,7 +485,11 @@ def trajectory_feature_scale(mdp: TabularMDP, lengths) -> torch.Tensor:
     average is compared with the infinite-horizon expectation (whose total mass is
     ``1 / (1 - gamma)``), as the normalized constraint of Lemma 2 does.
     """
-    L = torch.as_tensor(lengths, dtype=mdp.dtype)
+    L = as_tensor(lengths, "lengths", mdp.dtype)
+    with torch.no_grad():
+        bad = ~torch.isfinite(L) | (L < 1) | (L != L.round())
+    if L.is_sparse or bad.any():
+        raise MDPValidationError("lengths", "expected positive integer lengths")
     if mdp.horizon is not None:
         return torch.ones_like(L)
     g = mdp.discount
