@@ -13,20 +13,68 @@ soft policy, :func:`rimeo_ppl.feature_expectations`).  We minimize ``-g`` with
 ``torch.optim.LBFGS`` (strong Wolfe line search), supplying the analytic gradient; if it
 stalls above ``tol`` (its line search compares objective values, whose rounding noise hides
 the decrease near the optimum), a few Newton steps that use gradients only finish the job.
+
+Which targets have a solution (docs/DESIGN.md, "MaxEnt IRL targets"): with ``l2 = 0`` the
+dual has a finite maximizer only for targets in the relative interior of the set of
+attainable feature expectations.  Noise-free demonstrations of a deterministic expert, a
+feature never visited, or finitely many demonstrations whose start states do not follow
+``p0`` put the target on (or just outside) its boundary, where ``theta`` runs off to
+infinity.  The default (``l2=None``) therefore uses a small ridge, which always has a
+unique finite maximizer (it solves the MaxEnt problem with the constraint relaxed to a
+quadratic penalty on the mismatch), and refuses targets far from anything attainable
+(:class:`~rimeo_ppl.errors.UnattainableTargetError`), measured exactly by a linear
+program over occupancy measures (:func:`attainable_distance`).
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from .data import Trajectory, validate_trajectories
-from .mdp import MDPValidationError, TabularMDP
+from .data import DataValidationError, Trajectory, validate_trajectories
+from .errors import (
+    ConvergenceError,
+    ConvergenceWarning,
+    DemonstrationHorizonWarning,
+    UnattainableTargetError,
+)
+from .mdp import MDPValidationError, TabularMDP, _positive_int, _real_scalar, as_tensor
 from .planning import feature_expectations, soft_bellman, trajectory_feature_scale
 
-__all__ = ["MaxEntIRLResult", "empirical_feature_expectations", "maxent_irl"]
+__all__ = [
+    "DEFAULT_L2",
+    "AttainableDistance",
+    "MaxEntIRLResult",
+    "attainable_distance",
+    "empirical_feature_expectations",
+    "maxent_irl",
+]
+
+#: The default ridge (``l2=None``) is ``DEFAULT_L2 * (max |phi|)^2``: scaled with the
+#: features' units so that the fit does not depend on them.  Small enough to bias an
+#: interior target by about ``1e-3 |theta|``; large enough that a target on the boundary
+#: converges in tens of iterations (``|theta|`` stays near ``log(1 / l2)``).
+DEFAULT_L2 = 1e-3
+#: With ``l2=None`` a target farther than ``UNATTAINABLE_RTOL * scale`` (sup norm) from
+#: every attainable feature expectation is refused; ``scale = max(max |phi_hat|,
+#: mass * max |phi|)`` with ``mass`` the total occupancy (``H`` or ``1 / (1 - gamma)``).
+#: Sampling noise of a few demonstrations stays well inside; a target of the wrong scale
+#: (counts of a 6-step demonstration against infinite-horizon occupancies, a multiple of
+#: an attainable target) does not.
+UNATTAINABLE_RTOL = 0.05
+#: With ``l2=0`` (exact matching) any target farther than this (relative, as above) is
+#: refused: exact matching is impossible there.  The linear program's own tolerance.
+EXACT_ATTAINABLE_RTOL = 1e-6
+#: A demonstration set covering less than this share of the discounted mass of an
+#: infinite-horizon MDP (``1 - gamma^L``) gets a DemonstrationHorizonWarning.
+DEMONSTRATION_COVERAGE = 0.9
+#: The linear program of :func:`attainable_distance` is skipped above this many variables.
+MAX_LP_VARIABLES = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -41,9 +89,13 @@ class MaxEntIRLResult:
         error: ``max_k |mu_k - phi_hat_k|`` (the feature-matching error).
         grad_norm: sup norm of the dual's gradient (includes the l2 term).
         objective: the minimized ``-g(theta)``.
-        iterations: L-BFGS iterations; ``function_evals``: soft-Bellman solves.
-        converged: ``grad_norm <= 10 * tol`` (L-BFGS may also stop on a stalled
-            objective; then this says whether the gradient test is met).
+        iterations: L-BFGS iterations plus Newton steps; ``function_evals``: soft-Bellman
+            solves (both capped by ``max_iter``).
+        converged: ``grad_norm <= 10 * tol`` (else a ConvergenceWarning was issued).
+        l2: the ridge actually used.
+        attainable_distance: the sup-norm distance from the target to the attainable set
+            when it was computed (the fit missed the target by more than the tolerance),
+            else ``None``.
     """
 
     theta: torch.Tensor
@@ -56,6 +108,8 @@ class MaxEntIRLResult:
     iterations: int
     function_evals: int
     converged: bool
+    l2: float = 0.0
+    attainable_distance: float | None = None
 
 
 def empirical_feature_expectations(mdp: TabularMDP,
@@ -66,10 +120,137 @@ def empirical_feature_expectations(mdp: TabularMDP,
     :func:`rimeo_ppl.planning.trajectory_feature_scale`, so that short demonstrations are
     comparable with the infinite-horizon expectations.
     """
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+    trajectories = _trajectory_list(trajectories)
     validate_trajectories(mdp, trajectories)
     counts = torch.stack([t.feature_counts(mdp) for t in trajectories])
     scale = trajectory_feature_scale(mdp, [len(t) for t in trajectories])
     return (counts * scale[:, None]).mean(0)
+
+
+def _trajectory_list(trajectories) -> list:
+    if isinstance(trajectories, Trajectory):
+        raise DataValidationError("trajectories", "expected a list of trajectories, got one "
+                                  "trajectory")
+    if isinstance(trajectories, (str, bytes, dict)) or trajectories is None:
+        raise DataValidationError("trajectories", "expected a list of trajectories",
+                                  value=type(trajectories).__name__)
+    try:
+        return list(trajectories)
+    except TypeError as exc:
+        raise DataValidationError("trajectories", "expected a list of trajectories",
+                                  value=type(trajectories).__name__) from exc
+
+
+# ---------------------------------------------------------------------- attainability
+@dataclass(frozen=True)
+class AttainableDistance:
+    """The attainable feature expectation nearest a target (sup norm), from an LP.
+
+    Attributes:
+        distance: ``min over policies of max_k |mu_k - target_k|``.
+        nearest: that ``mu`` ``[K]``.
+    """
+
+    distance: float
+    nearest: torch.Tensor
+
+
+def attainable_distance(mdp: TabularMDP, target) -> AttainableDistance | None:
+    """The sup-norm distance from ``target`` ``[K]`` to the set of feature expectations
+    that some policy of ``mdp`` attains (on the scale of :func:`feature_expectations`).
+
+    A linear program over occupancy measures (non-negative ``rho`` satisfying the flow
+    equations from ``mdp.initial``; time-indexed for a finite horizon), solved by HiGHS to
+    about 1e-7.  Returns ``None`` if the program has more than ``MAX_LP_VARIABLES``
+    variables or the solver fails.
+    """
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    tgt = _target_vector(mdp, target)
+    S, P = mdp.num_states, mdp.num_pairs
+    ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]
+    H = mdp.horizon or 1
+    n = H * P
+    if n > MAX_LP_VARIABLES:
+        return None
+    rows = (ps * mdp.num_actions + pa).numpy()
+    if mdp.is_sparse:
+        flat = mdp._T_flat.coalesce()
+        idx, vals = flat.indices().numpy(), flat.values().numpy()
+        T_flat = sp.csr_matrix((vals, (idx[0], idx[1])), shape=(S * mdp.num_actions, S))
+    else:
+        T_flat = sp.csr_matrix(mdp._T_flat.numpy())
+    Tp = T_flat[rows]  # [P, S]
+    E = sp.csr_matrix((np.ones(P), (ps.numpy(), np.arange(P))), shape=(S, P))
+    phi = mdp.reward_features[ps, pa].numpy()  # [P, K]
+    g = mdp.discount
+    if mdp.horizon is None:
+        A_eq = (E - g * Tp.T).tocsr()
+        b_eq = mdp.initial.numpy()
+        F = phi
+    else:
+        sub = sp.eye(H, k=-1, format="csr")
+        A_eq = (sp.kron(sp.eye(H), E) - sp.kron(sub, Tp.T)).tocsr()
+        b_eq = np.concatenate([mdp.initial.numpy(), np.zeros((H - 1) * S)])
+        F = np.concatenate([(g ** t) * phi for t in range(H)])
+    K = F.shape[1]
+    t_col = sp.csr_matrix(-np.ones((K, 1)))
+    Ft = sp.csr_matrix(F.T)
+    A_ub = sp.vstack([sp.hstack([Ft, t_col]), sp.hstack([-Ft, t_col])]).tocsr()
+    b_ub = np.concatenate([tgt.numpy(), -tgt.numpy()])
+    A_eq = sp.hstack([A_eq, sp.csr_matrix((A_eq.shape[0], 1))]).tocsr()
+    c = np.zeros(n + 1)
+    c[-1] = 1.0
+    try:
+        res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b_eq,
+                      bounds=(0, None), method="highs")
+    except Exception:  # pragma: no cover - solver failure
+        return None
+    if res.status != 0 or res.x is None:
+        return None
+    rho = res.x[:n]
+    nearest = torch.as_tensor(F.T @ rho, dtype=mdp.dtype)
+    return AttainableDistance(float((nearest - tgt).abs().max()), nearest)
+
+
+def _target_vector(mdp: TabularMDP, target) -> torch.Tensor:
+    t = as_tensor(target, "target_features", mdp.dtype)
+    if t.is_sparse:
+        t = t.to_dense()
+    t = t.detach()
+    if t.shape != (mdp.num_reward_features,):
+        raise MDPValidationError("target_features", f"expected shape "
+                                 f"[{mdp.num_reward_features}]", value=tuple(t.shape))
+    if not torch.isfinite(t).all():
+        raise MDPValidationError("target_features", "must be finite")
+    return t
+
+
+def _occupancy_mass(mdp: TabularMDP) -> float:
+    g = mdp.discount
+    if mdp.horizon is None:
+        return 1.0 / (1.0 - g)
+    return float(mdp.horizon) if g == 1.0 else (1.0 - g ** mdp.horizon) / (1.0 - g)
+
+
+def _feature_box(mdp: TabularMDP) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-feature bounds every attainable expectation satisfies: mass * [min, max] of
+    ``phi_k`` over the valid pairs."""
+    phi = mdp.reward_features[mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]]
+    m = _occupancy_mass(mdp)
+    return m * phi.min(0).values, m * phi.max(0).values
+
+
+# ---------------------------------------------------------------------- the solve
+class _SolveFailed(Exception):
+    """A soft-Bellman solve inside the optimizer failed (overflow, no convergence)."""
+
+    def __init__(self, theta: torch.Tensor, cause: Exception):
+        super().__init__(str(cause))
+        self.theta, self.cause = theta, cause
 
 
 def maxent_irl(
@@ -77,7 +258,7 @@ def maxent_irl(
     target_features,
     init=None,
     *,
-    l2: float = 0.0,
+    l2: float | None = None,
     tol: float = 1e-8,
     max_iter: int = 500,
     history_size: int = 20,
@@ -91,102 +272,251 @@ def maxent_irl(
             :class:`~rimeo_ppl.Trajectory` (converted by
             :func:`empirical_feature_expectations`).
         init: warm start for ``theta`` (default zeros).
-        l2: optional ridge term; use a small value when ``phi_hat`` lies on the boundary
-            of the feasible set (e.g. a feature never seen), where the unregularized dual
-            has no finite maximizer.
+        l2: the ridge.  ``None`` (default): ``DEFAULT_L2 * (max |phi|)^2``, and targets
+            farther than ``UNATTAINABLE_RTOL`` from the attainable set are refused
+            (module docs).  ``0``: exact matching; a target off the attainable set is
+            refused, one on its boundary ends with ``converged=False`` and a warning.
+            A positive number: that ridge, for any target (the relaxed problem; the
+            learners' ``irl_l2``).
         tol: convergence threshold on the sup norm of the dual's gradient.
-        max_iter: L-BFGS iteration cap.
+        max_iter: cap on the whole solve: L-BFGS iterations plus Newton steps, with at
+            most ``2 * max_iter`` soft-Bellman solves in the line searches and ``2K + 1``
+            per Newton step.
+
+    Warns:
+        ConvergenceWarning: whenever the result has ``converged=False``.
+        DemonstrationHorizonWarning: trajectories given on an infinite-horizon MDP cover
+            less than ``DEMONSTRATION_COVERAGE`` of its discounted mass (fit in
+            ``mdp.with_horizon(L)`` to match them as finite-horizon demonstrations).
+
+    Raises:
+        MDPValidationError / DataValidationError: bad arguments.
+        UnattainableTargetError: (``l2`` None or 0) no policy attains the target.
+        ConvergenceError: a soft-Bellman solve failed inside the optimizer (with a
+            positive ``l2`` and an attainable target this does not happen in practice).
     """
-    if isinstance(target_features, (list, tuple)) and target_features and isinstance(
-            target_features[0], Trajectory):
-        target = empirical_feature_expectations(mdp, target_features)
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+    trajectories = None
+    if isinstance(target_features, Trajectory) or (
+            isinstance(target_features, (list, tuple)) and target_features
+            and any(isinstance(t, Trajectory) for t in target_features)):
+        trajectories = _trajectory_list(target_features)
+        target = empirical_feature_expectations(mdp, trajectories)
     else:
-        target = torch.as_tensor(target_features, dtype=mdp.dtype)
-        if target.shape != (mdp.num_reward_features,):
-            raise MDPValidationError("target_features",
-                                     f"expected shape [{mdp.num_reward_features}]",
-                                     value=tuple(target.shape))
-        if not torch.isfinite(target).all():
-            raise MDPValidationError("target_features", "must be finite")
-    theta0 = (torch.zeros(mdp.num_reward_features, dtype=mdp.dtype) if init is None
-              else mdp.check_theta(init).detach().clone())
-    if theta0.dim() != 1:
-        raise MDPValidationError("init", f"expected shape [{mdp.num_reward_features}]",
-                                 value=tuple(theta0.shape))
-    param = torch.nn.Parameter(theta0)
-    opt = torch.optim.LBFGS([param], lr=1.0, max_iter=max_iter, max_eval=max_iter * 2,
-                            tolerance_grad=tol, tolerance_change=0.0,
-                            history_size=history_size, line_search_fn="strong_wolfe")
-    cache: dict = {"policy": None, "evals": 0}
+        target = _target_vector(mdp, target_features)
+    K = mdp.num_reward_features
+    if init is None:
+        theta0 = torch.zeros(K, dtype=mdp.dtype)
+    else:
+        theta0 = mdp.check_theta(init).detach().clone()
+        if theta0.dim() != 1:
+            raise MDPValidationError("init", f"expected shape [{K}]", value=tuple(theta0.shape))
+    tol = _real_scalar(tol, "tol")
+    if not (tol > 0 and math.isfinite(tol)):
+        raise MDPValidationError("tol", "must be a positive finite number", value=tol)
+    max_iter = _positive_int(max_iter, "max_iter")
+    history_size = _positive_int(history_size, "history_size")
+    strict = l2 is None
+    feature_scale = float(mdp.reward_features.abs().max())
+    if l2 is None:
+        l2v = DEFAULT_L2 * max(feature_scale, 1e-300) ** 2
+    else:
+        l2v = _real_scalar(l2, "l2")
+        if not (l2v >= 0 and math.isfinite(l2v)):
+            raise MDPValidationError("l2", "must be a non-negative finite number", value=l2)
+    exact = l2v == 0.0
+    scale = max(float(target.abs().max()), _occupancy_mass(mdp) * feature_scale, 1e-300)
+    attain_tol = (UNATTAINABLE_RTOL if strict else EXACT_ATTAINABLE_RTOL) * scale
+    hint = _horizon_hint(mdp, trajectories)
+    if hint:
+        warnings.warn(DemonstrationHorizonWarning(hint), stacklevel=2)
 
-    def closure():
-        th = param.detach()
-        sol = soft_bellman(mdp, th, init_policy=cache["policy"])
-        mu = feature_expectations(mdp, sol.policy)
-        cache.update(policy=sol.policy, evals=cache["evals"] + 1)
-        loss = sol.log_partition - th @ target + 0.5 * l2 * (th @ th)
-        param.grad = (mu - target + l2 * th).detach()
-        return loss
+    if strict or exact:  # cheap necessary test: the per-feature bounds of mu
+        lo, hi = _feature_box(mdp)
+        out = torch.maximum(lo - target, target - hi)
+        if float(out.max()) > attain_tol:
+            k = int(out.argmax())
+            raise UnattainableTargetError(
+                "target_features", f"no policy attains it: feature {k} "
+                f"({mdp.reward_feature_names[k]}) = {float(target[k]):.6g} lies outside "
+                f"[{float(lo[k]):.6g}, {float(hi[k]):.6g}], the range any policy can reach"
+                + _advice(hint, strict), k, float(target[k]),
+                distance=float(out.max()))
 
-    opt.step(closure)
-    theta = param.detach().clone()
-    sol = soft_bellman(mdp, theta, init_policy=cache["policy"])
-    mu = feature_expectations(mdp, sol.policy)
-    grad = mu - target + l2 * theta
-    if float(grad.abs().max()) > tol:
-        # L-BFGS's line search compares objective values, whose rounding noise (~1e-13
-        # relative) hides the decrease once the gradient is ~1e-7: it stalls there.
-        # Polish with Newton steps that use gradients only.
-        theta, sol, mu, grad = _newton_polish(mdp, target, l2, tol, theta, sol, mu, grad,
-                                              cache)
-    objective = float(sol.log_partition - theta @ target + 0.5 * l2 * (theta @ theta))
-    state = opt.state[opt._params[0]]
+    run = _Solve(mdp, target, l2v, tol, max_iter, history_size)
+    failure = None
+    try:
+        run.lbfgs(theta0)
+        run.polish()
+    except _SolveFailed as exc:
+        failure = exc
+    theta, sol, mu, grad = run.best()
+    error = float((mu - target).abs().max())
     gnorm = float(grad.abs().max())
+    converged = failure is None and gnorm <= 10 * tol
+
+    distance = None
+    if failure is not None or (strict and error > attain_tol) or (exact and not converged):
+        lp = attainable_distance(mdp, target)
+        distance = None if lp is None else lp.distance
+        if lp is not None and (strict or exact) and lp.distance > attain_tol:
+            k = int((lp.nearest - target).abs().argmax())
+            raise UnattainableTargetError(
+                "target_features", f"no policy attains it: the nearest attainable feature "
+                f"expectations are at sup-distance {lp.distance:.6g} (feature {k} "
+                f"({mdp.reward_feature_names[k]}): target {float(target[k]):.6g}, "
+                f"nearest {float(lp.nearest[k]):.6g})" + _advice(hint, strict),
+                distance=lp.distance, nearest=lp.nearest) from (
+                    failure.cause if failure is not None else None)
+        if failure is not None:
+            raise ConvergenceError(
+                f"maxent_irl: a soft-Bellman solve failed at |theta| = "
+                f"{float(failure.theta.abs().max()):.3g} ({failure.cause}); "
+                + ("the target is attainable (distance "
+                   f"{distance:.3g}): " if distance is not None else "")
+                + "try a larger l2") from failure.cause
+
+    if not converged:
+        if run.iterations >= max_iter or run.evals >= 2 * max_iter:
+            why = f"the budget is spent: raise max_iter (now {max_iter})"
+        elif exact and distance is not None:
+            why = ("the target is on the boundary of the attainable set (distance "
+                   f"{distance:.3g}), where the unregularized dual has no maximizer: pass "
+                   "l2 > 0 or leave the default l2=None")
+        else:
+            why = "the optimizer stalled: loosen tol or pass a larger l2"
+        warnings.warn(ConvergenceWarning(
+            f"maxent_irl did not converge: gradient {gnorm:.3g} > 10 * tol = {10 * tol:.3g} "
+            f"after {run.iterations} iterations ({run.evals} solves), feature-matching "
+            f"error {error:.3g}; {why}"), stacklevel=2)
+    objective = float(sol.log_partition - theta @ target + 0.5 * l2v * (theta @ theta))
     return MaxEntIRLResult(
         theta=theta,
         policy=sol.policy,
         feature_expectations=mu,
         target=target,
-        error=float((mu - target).abs().max()),
+        error=error,
         grad_norm=gnorm,
         objective=objective,
-        iterations=int(state.get("n_iter", 0)),
-        function_evals=int(cache["evals"]),
-        converged=gnorm <= 10 * tol,
+        iterations=run.iterations,
+        function_evals=run.evals,
+        converged=converged,
+        l2=l2v,
+        attainable_distance=distance,
     )
 
 
-def _newton_polish(mdp, target, l2, tol, theta, sol, mu, grad, cache, max_steps: int = 5):
-    """Newton steps on ``grad(theta) = mu(theta) - phi_hat + l2 theta = 0``.
+def _horizon_hint(mdp: TabularMDP, trajectories) -> str:
+    """A warning text when short demonstrations are matched to infinite-horizon
+    occupancies (``""`` otherwise)."""
+    if trajectories is None or mdp.horizon is not None:
+        return ""
+    L = max(len(t) for t in trajectories)
+    covered = 1.0 - mdp.discount ** L
+    if covered >= DEMONSTRATION_COVERAGE:
+        return ""
+    return (f"demonstrations of at most {L} steps on an infinite-horizon MDP (discount "
+            f"{mdp.discount}) cover {100 * covered:.0f}% of its discounted mass; their counts "
+            "are extrapolated to the infinite horizon (trajectory_feature_scale), which no "
+            f"policy may match. To fit them as {L}-step demonstrations, pass "
+            f"mdp.with_horizon({L}) instead")
 
-    The Jacobian ``d grad / d theta`` (the Hessian of the dual) is taken by central
-    differences of the gradient, which, unlike the objective, stays accurate near the
-    optimum; least squares handles linearly dependent features.  A step is kept only if
-    it lowers the sup norm of the gradient.
-    """
 
-    def evaluate(th):
-        s = soft_bellman(mdp, th, init_policy=cache["policy"])
-        m = feature_expectations(mdp, s.policy)
-        cache.update(policy=s.policy, evals=cache["evals"] + 1)
-        return s, m, m - target + l2 * th
+def _advice(hint: str, strict: bool) -> str:
+    text = "; " + hint if hint else ""
+    if strict:
+        text += ("; to fit the closest compromise anyway, pass an explicit ridge "
+                 "(e.g. l2=0.05)")
+    else:
+        text += "; exact matching (l2=0) is impossible: pass l2 > 0 or leave l2=None"
+    return text
 
-    K = theta.shape[0]
-    for _ in range(max_steps):
+
+class _Solve:
+    """L-BFGS then Newton polish on the ridge dual, with one budget and a record of the
+    best point evaluated (the lowest gradient norm)."""
+
+    def __init__(self, mdp, target, l2, tol, max_iter, history_size):
+        self.mdp, self.target, self.l2, self.tol = mdp, target, l2, tol
+        self.max_iter, self.history_size = max_iter, history_size
+        self.iterations = 0
+        self.evals = 0
+        self.policy = None  # warm start of the infinite-horizon iteration
+        self._best = None  # (gnorm, theta, sol, mu, grad)
+        self._last = None
+
+    def evaluate(self, theta: torch.Tensor):
+        try:
+            sol = soft_bellman(self.mdp, theta, init_policy=self.policy)
+            mu = feature_expectations(self.mdp, sol.policy)
+        except (MDPValidationError, ConvergenceError) as exc:
+            raise _SolveFailed(theta, exc) from exc
+        self.evals += 1
+        self.policy = sol.policy
+        grad = mu - self.target + self.l2 * theta
         gnorm = float(grad.abs().max())
-        if gnorm <= tol:
-            break
-        h = 1e-5 * (1.0 + float(theta.abs().max()))
-        J = torch.empty(K, K, dtype=theta.dtype)
-        for k in range(K):
-            e = torch.zeros_like(theta)
-            e[k] = h
-            J[:, k] = (evaluate(theta + e)[2] - evaluate(theta - e)[2]) / (2 * h)
-        J = 0.5 * (J + J.T)
-        step = torch.linalg.lstsq(J, grad.unsqueeze(-1), rcond=1e-10).solution.squeeze(-1)
-        new = theta - step
-        s_new, m_new, g_new = evaluate(new)
-        if not torch.isfinite(g_new).all() or float(g_new.abs().max()) >= gnorm:
-            break
-        theta, sol, mu, grad = new, s_new, m_new, g_new
-    return theta, sol, mu, grad
+        entry = (gnorm, theta.clone(), sol, mu, grad)
+        self._last = entry
+        if self._best is None or gnorm < self._best[0]:
+            self._best = entry
+        return sol, mu, grad
+
+    def best(self):
+        if self._best is None:  # pragma: no cover - evaluate always runs once
+            raise ConvergenceError("maxent_irl: no evaluation")
+        _, theta, sol, mu, grad = self._best
+        return theta, sol, mu, grad
+
+    def lbfgs(self, theta0: torch.Tensor) -> None:
+        param = torch.nn.Parameter(theta0.clone())
+        opt = torch.optim.LBFGS([param], lr=1.0, max_iter=self.max_iter,
+                                max_eval=2 * self.max_iter, tolerance_grad=self.tol,
+                                tolerance_change=0.0, history_size=self.history_size,
+                                line_search_fn="strong_wolfe")
+        target, l2 = self.target, self.l2
+
+        def closure():
+            th = param.detach().clone()
+            sol, mu, grad = self.evaluate(th)
+            loss = sol.log_partition - th @ target + 0.5 * l2 * (th @ th)
+            if not torch.isfinite(loss):
+                raise _SolveFailed(th, MDPValidationError("theta", "objective overflow"))
+            param.grad = grad.detach().clone()
+            return loss
+
+        try:
+            opt.step(closure)
+        finally:
+            self.iterations = int(opt.state[opt._params[0]].get("n_iter", 0))
+
+    def polish(self, max_steps: int = 5) -> None:
+        """Newton steps on ``grad(theta) = mu(theta) - phi_hat + l2 theta = 0``.
+
+        The Jacobian (the Hessian of the dual) is taken by central differences of the
+        gradient, which, unlike the objective, stays accurate near the optimum; least
+        squares handles linearly dependent features.  A step is kept only if it lowers the
+        sup norm of the gradient.  Runs only within the budget of ``max_iter``.
+        """
+        theta, sol, mu, grad = self.best()
+        K = theta.shape[0]
+        for _ in range(max_steps):
+            gnorm = float(grad.abs().max())
+            if gnorm <= self.tol or self.iterations >= self.max_iter:
+                return
+            self.iterations += 1
+            h = 1e-5 * (1.0 + float(theta.abs().max()))
+            J = torch.empty(K, K, dtype=theta.dtype)
+            for k in range(K):
+                e = torch.zeros_like(theta)
+                e[k] = h
+                J[:, k] = (self.evaluate(theta + e)[2] - self.evaluate(theta - e)[2]) / (2 * h)
+            J = 0.5 * (J + J.T)
+            step = torch.linalg.lstsq(J, grad.unsqueeze(-1), rcond=1e-10).solution.squeeze(-1)
+            if not torch.isfinite(step).all():
+                return
+            new = theta - step
+            _, _, g_new = self.evaluate(new)
+            if float(g_new.abs().max()) >= gnorm:
+                return
+            theta, sol, mu, grad = self.best()

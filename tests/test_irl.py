@@ -24,7 +24,7 @@ def test_recovers_feature_expectations_of_known_theta(make_mdp, make_theta, hori
     mdp = make_mdp(6, 3, 3, horizon, gamma, seed)
     theta_true = make_theta(3, seed)
     target = feature_expectations(mdp, soft_policy(mdp, theta_true))
-    res = maxent_irl(mdp, target)
+    res = maxent_irl(mdp, target, l2=0)  # exact matching
     assert res.converged and res.grad_norm <= 1e-8  # the default tol
     assert res.error <= 1e-6
     torch.testing.assert_close(res.feature_expectations, target, rtol=0, atol=1e-6)
@@ -49,13 +49,13 @@ def test_recovers_empirical_features_from_trajectories(make_mdp, make_theta, hor
     pol = soft_policy(mdp, theta_true)
     trajs = rollout(mdp, pol, 300, 6, torch.Generator().manual_seed(0))
     phi_hat = empirical_feature_expectations(mdp, trajs)
-    res = maxent_irl(mdp, trajs)
+    res = maxent_irl(mdp, trajs, l2=0)
     assert res.converged and res.error <= 1e-6
     torch.testing.assert_close(res.target, phi_hat, rtol=0, atol=0)
     torch.testing.assert_close(feature_expectations(mdp, res.policy), phi_hat, rtol=0,
                                atol=1e-6)
     # the same from a tuple of trajectories
-    res2 = maxent_irl(mdp, tuple(trajs))
+    res2 = maxent_irl(mdp, tuple(trajs), l2=0)
     torch.testing.assert_close(res2.theta, res.theta, rtol=0, atol=1e-8)
 
 
@@ -82,14 +82,14 @@ def test_empirical_feature_expectations(make_mdp):
 def test_warm_start(make_mdp, make_theta, horizon):
     mdp = make_mdp(5, 3, 3, horizon, 0.9, seed=7)
     target = feature_expectations(mdp, soft_policy(mdp, make_theta(3, 7)))
-    cold = maxent_irl(mdp, target)
-    warm = maxent_irl(mdp, target, init=cold.theta)
+    cold = maxent_irl(mdp, target, l2=0)
+    warm = maxent_irl(mdp, target, init=cold.theta, l2=0)
     assert warm.converged and warm.error <= 1e-6
     assert warm.iterations <= 1 < cold.iterations
     assert warm.function_evals < cold.function_evals
     torch.testing.assert_close(warm.theta, cold.theta, rtol=0, atol=1e-7)
     # an init as a list and from a nearby point
-    near = maxent_irl(mdp, target, init=(cold.theta + 0.05).tolist())
+    near = maxent_irl(mdp, target, init=(cold.theta + 0.05).tolist(), l2=0)
     assert near.converged and near.iterations < cold.iterations
 
 
