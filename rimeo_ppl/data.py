@@ -4,15 +4,19 @@ A trajectory is the sequence of pairs ``(s_0, a_0), ..., (s_{T-1}, a_{T-1})``.  
 :class:`NoisyTrajectory` is what the learner's perception reports: observed pairs and a
 confidence score ``c(<s, a>) in (0, 1]`` per step (the paper's Fig. 2 and Eq. 7).
 
-Files: JSON Lines (one object per trajectory, human readable) or ``.npz`` (compact,
-ragged lengths kept through an offsets array).
+Files: JSON Lines (one object per trajectory, human readable, then a footer line with the
+count and a SHA-256 checksum) or ``.npz`` (compact, ragged lengths kept through an offsets
+array, with a count and a checksum), always written atomically (:func:`atomic_write`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import tempfile
+import time
 import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -21,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .mdp import DTYPE, MDPValidationError, TabularMDP
+from .errors import DataValidationError, MDPValidationError
+from .mdp import DTYPE, TabularMDP
 
 __all__ = [
     "DataValidationError",
@@ -30,54 +35,67 @@ __all__ = [
     "Trajectory",
     "as_index_batch",
     "load_trajectories",
+    "read_npz",
     "save_trajectories",
+    "trajectory_list",
     "validate_trajectories",
 ]
 
-FORMAT_VERSION = 1
 
-
-class DataValidationError(MDPValidationError):
-    """Invalid trajectory data, naming the field (with the trajectory), the step and the value.
-
-    Messages read ``"trajectories[3], step 2: action not allowed in its state (got ...)"``.
-    """
-
-    def __init__(self, field: str, message: str | None = None, index=None, value=None):
-        if message is None:  # rebuilt from its full message (pickle, pyro.poutine.trace)
-            MDPValidationError.__init__(self, field)
-            return
-        ValueError.__init__(self)
-        self.field, self.index, self.value = field, index, value
-        text = field if index is None else f"{field}, step {index}"
-        text += f": {message}"
-        if value is not None:
-            text += f" (got {value!r})"
-        self.args = (text,)
+#: Indices must fit an int64 comfortably (a float of 1e19 is not an index).
+_INDEX_LIMIT = 2**62
 
 
 def _numeric_tensor(x, field: str) -> torch.Tensor:
+    """A dense CPU tensor of real numbers from a list, array or tensor (a copy)."""
     if torch.is_tensor(x):
-        return x
+        t = x.detach()
+        if t.layout != torch.strided:
+            t = t.to_dense()
+        if t.is_complex():
+            raise DataValidationError(field, "expected real numbers", value=str(t.dtype))
+        return t.cpu().clone()
     try:
         arr = np.asarray(x)
-        if arr.dtype == object or arr.dtype.kind in "USV":
-            raise TypeError(f"non-numeric values of dtype {arr.dtype}")
-        return torch.as_tensor(arr)
-    except (TypeError, ValueError) as exc:
-        raise DataValidationError(field, f"expected a numeric sequence: {exc}") from exc
+    except Exception as exc:  # ragged nested lists, objects numpy cannot convert
+        raise DataValidationError(field, f"expected a numeric sequence ({exc})") from exc
+    if arr.dtype == object and arr.size and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in arr.flat):
+        big = next(v for v in arr.flat if abs(v) >= _INDEX_LIMIT)
+        raise DataValidationError(field, "index out of the int64 range", value=big)
+    if arr.dtype.kind not in "biuf":
+        raise DataValidationError(field, f"expected a numeric sequence: non-numeric values "
+                                  f"of dtype {arr.dtype}")
+    if arr.dtype.byteorder not in "=|":
+        arr = arr.astype(arr.dtype.newbyteorder("="))
+    if arr.dtype.kind == "u" and arr.dtype.itemsize == 8:
+        if arr.size and int(arr.max()) >= _INDEX_LIMIT:
+            raise DataValidationError(field, "index out of the int64 range",
+                                      value=int(arr.max()))
+        arr = arr.astype(np.int64)
+    return torch.as_tensor(arr).clone()
 
 
 def _long_vector(x, field: str) -> torch.Tensor:
     t = _numeric_tensor(x, field)
     if t.dim() != 1:
         raise DataValidationError(field, "expected a 1-D sequence", value=tuple(t.shape))
-    if t.is_floating_point():
-        if not torch.isfinite(t).all() or not torch.equal(t, t.round()):
-            raise DataValidationError(field, "expected integer indices")
-    elif t.dtype == torch.bool:
+    if t.dtype == torch.bool:
         raise DataValidationError(field, "expected integer indices, got booleans")
-    return t.to(torch.long)
+    if t.is_floating_point():
+        t64 = t.to(torch.float64)
+        bad = ~torch.isfinite(t64) | (t64 != t64.round())
+        if bad.any():
+            i = int(bad.nonzero()[0, 0])
+            raise DataValidationError(field, "expected integer indices", i, float(t64[i]))
+        big = t64.abs() >= _INDEX_LIMIT
+    else:
+        big = (t.abs() >= _INDEX_LIMIT) if t.dtype == torch.int64 else torch.zeros_like(
+            t, dtype=torch.bool)
+    if big.any():
+        i = int(big.nonzero()[0, 0])
+        raise DataValidationError(field, "index out of the int64 range", i, t[i].item())
+    return t.to(torch.long).contiguous()
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,6 +165,24 @@ class NoisyTrajectory(Trajectory):
         return d
 
 
+def trajectory_list(trajectories, field: str = "trajectories") -> list:
+    """``trajectories`` (any iterable of Trajectory) as a list; a DataValidationError for a
+    single trajectory, ``None``, a string, a mapping or a non-iterable.  Elements are not
+    checked here."""
+    if isinstance(trajectories, Trajectory):
+        raise DataValidationError(field, "expected a list of trajectories, got one trajectory")
+    if trajectories is None or isinstance(trajectories, (str, bytes, dict)):
+        raise DataValidationError(field, "expected a list of trajectories",
+                                  value=type(trajectories).__name__)
+    if isinstance(trajectories, list):
+        return trajectories
+    try:
+        return list(trajectories)
+    except TypeError as exc:
+        raise DataValidationError(field, "expected a list of trajectories",
+                                  value=type(trajectories).__name__) from exc
+
+
 def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
                           field: str = "trajectories", allow_disallowed: bool = False) -> None:
     """Check index ranges and allowed actions of every trajectory against ``mdp``.
@@ -154,14 +190,16 @@ def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     Raises a :class:`DataValidationError` naming the trajectory and step.  Observed pairs
     of a NoisyTrajectory may be disallowed pairs only if ``allow_disallowed`` is set.
     """
-    if isinstance(trajectories, Trajectory):
-        raise DataValidationError(field, "expected a list of trajectories, got one trajectory")
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+    trajectories = trajectory_list(trajectories, field)
     if len(trajectories) == 0:
         raise DataValidationError(field, "empty: a session needs at least one trajectory")
     S, A = mdp.num_states, mdp.num_actions
     for n, tr in enumerate(trajectories):
         if not isinstance(tr, Trajectory):
-            raise DataValidationError(field, "expected a Trajectory", n, type(tr).__name__)
+            raise DataValidationError(f"{field}[{n}]", "expected a Trajectory",
+                                      value=type(tr).__name__)
         s, a = tr.states, tr.actions
         bad = (s < 0) | (s >= S)
         if bad.any():
@@ -218,122 +256,455 @@ def as_index_batch(trajectories: Sequence[Trajectory]) -> IndexBatch:
     return IndexBatch(states, actions, mask, lengths, conf)
 
 
-# ---------------------------------------------------------------------- I/O
-def atomic_write(path: str | os.PathLike, write) -> None:
-    """Write a file atomically: ``write(binary_file)`` into a temporary file beside ``path``,
-    fsync, then rename over ``path``; on any error the temporary file is removed and
-    ``path`` is untouched."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+# ---------------------------------------------------------------------- files
+def _as_path(path, field: str = "path") -> Path:
+    if isinstance(path, (bytes, bytearray)):
+        path = os.fsdecode(path)
+    if not isinstance(path, (str, os.PathLike)):
+        raise DataValidationError(field, "expected a file path (str or os.PathLike)",
+                                  value=type(path).__name__)
+    p = Path(path)
+    if str(p) in ("", "."):
+        raise DataValidationError(field, "expected a file path", value=str(path))
+    return p
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where possible (Linux)."""
     try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # pragma: no cover - other systems
+    os.umask(mask)  # pragma: no cover
+    return mask  # pragma: no cover
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (POSIX); a no-op where unsupported."""
+    if not hasattr(os, "O_DIRECTORY"):  # pragma: no cover - Windows
+        return
+    try:
+        fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:  # pragma: no cover
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover - file systems without directory fsync
+        pass
+    finally:
+        os.close(fd)
+
+
+#: A temporary file of a save whose writer is gone is removed by the next save of the same
+#: target; one of an unknown writer (another naming scheme) once it is this old (seconds).
+STALE_TEMPORARY_SECONDS = 3600.0
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove ``.<name>.<pid>.<random>.tmp`` files left beside ``path`` by saves that were
+    killed (their process is gone), and older ones of unknown origin."""
+    prefix, suffix = f".{path.name}.", ".tmp"
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return
+    now = time.time()
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(prefix) and name.endswith(suffix)) or len(name) <= len(
+                prefix) + len(suffix):
+            continue
+        middle = name[len(prefix):-len(suffix)]
+        pid_text, _, rest = middle.partition(".")
+        try:
+            if pid_text.isdigit() and rest:
+                pid = int(pid_text)
+                stale = pid != os.getpid() and not _pid_alive(pid)
+            else:
+                stale = now - entry.stat(follow_symlinks=False).st_mtime > \
+                    STALE_TEMPORARY_SECONDS
+            if stale and entry.is_file(follow_symlinks=False):
+                os.unlink(entry.path)
+        except OSError:
+            continue  # raced with another cleaner or writer
+
+
+def atomic_write(path: str | os.PathLike, write) -> None:
+    """Write a file atomically: ``write(binary_file)`` into a temporary file beside ``path``
+    (``.<name>.<pid>.<random>.tmp``), fsync, rename over ``path``, fsync the directory.
+
+    On any error the temporary file is removed and ``path`` is untouched; after a crash
+    (even SIGKILL) ``path`` holds the old or the new content, never a mix, and the next
+    save of the same target removes temporaries whose process is gone.  The file gets the
+    permissions of a new file under the process umask (0644 under umask 022), also when it
+    replaces an existing file.
+    """
+    path = _as_path(path)
+    if path.is_dir():
+        raise DataValidationError("path", "is a directory", value=str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.",
+                               suffix=".tmp")
+    try:
+        if hasattr(os, "fchmod"):
+            os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except BaseException:
-        if os.path.exists(tmp):
+        try:
             os.unlink(tmp)
+        except FileNotFoundError:
+            pass
         raise
+
+
+# ---------------------------------------------------------------------- safe npz reading
+class CorruptFileError(Exception):
+    """Internal: a file that is not a valid archive; callers turn it into their typed error."""
+
+
+#: The largest member :func:`read_npz` decompresses (bytes).
+MAX_NPZ_MEMBER_BYTES = 2**31
+
+
+def read_npz(path: str | os.PathLike, names: Iterable[str] | None = None,
+             *, max_member_bytes: int = MAX_NPZ_MEMBER_BYTES) -> dict[str, np.ndarray]:
+    """Read arrays of an ``.npz`` without pickle, trusting nothing in the file.
+
+    Every member read is CRC-checked by ``zipfile``; its ``.npy`` header is parsed and its
+    size checked against the data before any array is made (a flipped shape cannot ask
+    for terabytes); object dtypes, duplicate or non-``.npy`` members, unknown compression
+    and oversized members are refused.  ``names``: only these members are read (others
+    are ignored), absent ones are simply missing from the result.  Raises
+    :class:`CorruptFileError` (and ``FileNotFoundError``) only.
+    """
+    try:
+        zf = zipfile.ZipFile(path)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:
+        raise CorruptFileError(f"not a valid .npz archive ({type(exc).__name__}: {exc})") \
+            from exc
+    out: dict[str, np.ndarray] = {}
+    try:
+        with zf:
+            infos = zf.infolist()
+            seen: set[str] = set()
+            for info in infos:
+                if not info.filename.endswith(".npy") or info.is_dir():
+                    raise CorruptFileError(f"unexpected member {info.filename!r}")
+                key = info.filename[:-4]
+                if key in seen:
+                    raise CorruptFileError(f"duplicate member {info.filename!r}")
+                seen.add(key)
+            wanted = None if names is None else set(names)
+            for info in infos:
+                key = info.filename[:-4]
+                if wanted is not None and key not in wanted:
+                    continue
+                if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                    raise CorruptFileError(f"member {key!r}: unsupported compression "
+                                           f"{info.compress_type}")
+                if info.file_size > max_member_bytes:
+                    raise CorruptFileError(f"member {key!r}: {info.file_size} bytes is more "
+                                           f"than the limit {max_member_bytes}")
+                data = zf.read(info)
+                if len(data) != info.file_size:
+                    raise CorruptFileError(f"member {key!r}: size mismatch")
+                out[key] = _parse_npy(data, key)
+    except CorruptFileError:
+        raise
+    except Exception as exc:
+        raise CorruptFileError(f"corrupt .npz archive ({type(exc).__name__}: {exc})") \
+            from exc
+    return out
+
+
+def _parse_npy(data: bytes, key: str) -> np.ndarray:
+    import numpy.lib.format as npf
+
+    fp = io.BytesIO(data)
+    try:
+        version = npf.read_magic(fp)
+        if version == (1, 0):
+            shape, fortran, dtype = npf.read_array_header_1_0(fp)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = npf.read_array_header_2_0(fp)
+        else:
+            raise CorruptFileError(f"member {key!r}: unsupported .npy version {version}")
+    except CorruptFileError:
+        raise
+    except Exception as exc:
+        raise CorruptFileError(f"member {key!r}: bad .npy header ({exc})") from exc
+    if dtype.hasobject:
+        raise CorruptFileError(f"member {key!r}: object arrays are not allowed")
+    count = 1
+    for n in shape:
+        count *= int(n)
+    offset = fp.tell()
+    if count * dtype.itemsize != len(data) - offset:
+        raise CorruptFileError(f"member {key!r}: header says {tuple(shape)} {dtype}, "
+                               f"data has {len(data) - offset} bytes")
+    arr = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+    arr = arr.reshape(shape[::-1]).transpose() if fortran else arr.reshape(shape)
+    return np.array(arr)  # an owned, writable copy
+
+
+def _digest(items: Iterable[tuple[str, np.ndarray]]) -> str:
+    """SHA-256 over names, dtypes, shapes and bytes of arrays (a content checksum)."""
+    h = hashlib.sha256()
+    for name, arr in items:
+        a = np.ascontiguousarray(arr)
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------- trajectories
+#: Version of the trajectory files: 2 adds the JSONL footer and the npz checksum.
+FORMAT_VERSION = 2
+#: The key of the last line of a JSON Lines file written by :func:`save_trajectories`.
+JSONL_FOOTER_KEY = "rimeo_ppl_trajectories"
+_JSONL_KEYS = {"states", "actions", "confidence"}
+
+
+def _kind(trajs: Sequence[Trajectory]) -> str:
+    if not trajs:
+        return "empty"
+    noisy = [isinstance(t, NoisyTrajectory) for t in trajs]
+    if any(noisy) != all(noisy):
+        raise DataValidationError("trajectories", "cannot mix Trajectory and NoisyTrajectory")
+    return "noisy" if noisy[0] else "plain"
 
 
 def save_trajectories(path: str | os.PathLike, trajectories: Iterable[Trajectory]) -> None:
     """Save trajectories to ``.jsonl`` (JSON Lines) or ``.npz``, chosen by the suffix.
 
-    Writes atomically (a temporary file renamed into place).
+    JSON Lines: one object per trajectory, then a footer line
+    ``{"rimeo_ppl_trajectories": {"format_version": 2, "count": N, "kind": ...,
+    "sha256": ...}}`` (the SHA-256 of the preceding bytes), so that truncation (also at a
+    line boundary) and corruption are detected on loading.  ``.npz``: flat arrays with the
+    lengths, a count and a checksum.  Writes atomically (:func:`atomic_write`).
     """
-    path = Path(path)
-    trajs = list(trajectories)
+    path = _as_path(path)
+    trajs = trajectory_list(trajectories)
     for n, t in enumerate(trajs):
         if not isinstance(t, Trajectory):
-            raise DataValidationError("trajectories", "expected a Trajectory", n,
-                                      type(t).__name__)
-    noisy = [isinstance(t, NoisyTrajectory) for t in trajs]
-    if trajs and any(noisy) != all(noisy):
-        raise DataValidationError("trajectories", "cannot mix Trajectory and NoisyTrajectory")
-    if path.suffix == ".jsonl":
-        def write(fh):
-            for t in trajs:
-                fh.write((json.dumps(t.to_dict()) + "\n").encode())
-        atomic_write(path, write)
-    elif path.suffix == ".npz":
-        lengths = np.array([len(t) for t in trajs], dtype=np.int64)
+            raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
+                                      value=type(t).__name__)
+    kind = _kind(trajs)
+    suffix = path.suffix.lower()
+    if suffix == ".jsonl":
+        body = b"".join((json.dumps(t.to_dict()) + "\n").encode() for t in trajs)
+        footer = {JSONL_FOOTER_KEY: {"format_version": FORMAT_VERSION, "count": len(trajs),
+                                     "kind": kind,
+                                     "sha256": hashlib.sha256(body).hexdigest()}}
+        data = body + (json.dumps(footer) + "\n").encode()
+        atomic_write(path, lambda fh: fh.write(data))
+    elif suffix == ".npz":
         arrays = {
-            "format_version": np.array(FORMAT_VERSION),
-            "lengths": lengths,
+            "lengths": np.array([len(t) for t in trajs], dtype=np.int64),
             "states": np.concatenate([t.states.numpy() for t in trajs]) if trajs
             else np.zeros(0, np.int64),
             "actions": np.concatenate([t.actions.numpy() for t in trajs]) if trajs
             else np.zeros(0, np.int64),
         }
-        if trajs and all(noisy):
+        if kind == "noisy":
             arrays["confidence"] = np.concatenate([t.confidence.numpy() for t in trajs])
+        checksum = _digest(sorted(arrays.items()))
+        arrays.update(format_version=np.array(FORMAT_VERSION), count=np.array(len(trajs)),
+                      sha256=np.frombuffer(checksum.encode(), dtype=np.uint8))
         atomic_write(path, lambda fh: np.savez(fh, **arrays))
     else:
         raise DataValidationError("path", "expected a .jsonl or .npz file", value=str(path))
 
 
-def load_trajectories(path: str | os.PathLike) -> list[Trajectory]:
+def load_trajectories(path: str | os.PathLike, *, strict: bool = True) -> list[Trajectory]:
     """Load trajectories saved by :func:`save_trajectories`.
 
-    Returns NoisyTrajectory objects when confidences are present.  Raises a
-    :class:`DataValidationError` naming the file and line (or array) on malformed input.
+    Returns NoisyTrajectory objects when confidences are present.  Every problem raises
+    a :class:`DataValidationError` naming the file and line (or array): a truncated,
+    corrupt or foreign file, a checksum or count mismatch, a file mixing noisy and plain
+    trajectories, unknown keys, bad values.  ``strict=False`` also reads JSON Lines
+    without a footer (older files, files written by other tools); truncation at a line
+    boundary is then undetectable.
     """
-    path = Path(path)
+    path = _as_path(path)
     if not path.exists():
         raise DataValidationError("path", "file not found", value=str(path))
-    out: list[Trajectory] = []
-    if path.suffix == ".jsonl":
-        with open(path, "rb") as fh:
-            for lineno, raw in enumerate(fh, start=1):
-                try:
-                    line = raw.decode("utf-8")
-                    if not line.strip():
-                        continue
-                    d = json.loads(line)
-                    if not isinstance(d, dict) or "states" not in d or "actions" not in d:
-                        raise ValueError("expected an object with 'states' and 'actions'")
-                    if "confidence" in d:
-                        out.append(NoisyTrajectory(d["states"], d["actions"], d["confidence"]))
-                    else:
-                        out.append(Trajectory(d["states"], d["actions"]))
-                except (ValueError, TypeError) as exc:
-                    raise DataValidationError(f"{path.name} line {lineno}",
-                                              f"malformed trajectory: {exc}") from exc
-    elif path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                version = int(z["format_version"])
-                if version != FORMAT_VERSION:
-                    raise ValueError(f"unsupported format_version {version}")
-                lengths = z["lengths"]
-                states, actions = z["states"], z["actions"]
-                conf = z["confidence"] if "confidence" in z.files else None
-        except (OSError, KeyError, ValueError, TypeError, EOFError,
-                zipfile.BadZipFile) as exc:
-            raise DataValidationError(path.name, f"malformed trajectory file: {exc}") from exc
-        for name, arr in (("lengths", lengths), ("states", states), ("actions", actions),
-                          ("confidence", conf)):
-            if arr is not None and arr.ndim != 1:
-                raise DataValidationError(f"{path.name} {name}", "expected a 1-D array",
-                                          value=tuple(arr.shape))
-        if lengths.dtype.kind not in "iu" or (lengths < 1).any():
-            raise DataValidationError(f"{path.name} lengths", "expected positive integers",
-                                      value=lengths.tolist()[:10])
-        if lengths.sum() != len(states) or len(states) != len(actions) or (
-                conf is not None and len(conf) != len(states)):
-            raise DataValidationError(path.name, "array lengths do not match 'lengths'")
-        offsets = np.concatenate([[0], np.cumsum(lengths)])
-        for i in range(len(lengths)):
-            sl = slice(offsets[i], offsets[i + 1])
+    if not path.is_file():
+        raise DataValidationError("path", "not a regular file", value=str(path))
+    suffix = path.suffix.lower()
+    if suffix == ".jsonl":
+        return _load_jsonl(path, strict)
+    if suffix == ".npz":
+        return _load_npz(path)
+    raise DataValidationError("path", "expected a .jsonl or .npz file", value=str(path))
+
+
+def _load_jsonl(path: Path, strict: bool) -> list[Trajectory]:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise DataValidationError("path", f"cannot read ({exc})", value=str(path)) from exc
+    lines = raw.splitlines(keepends=True)
+    footer, body_end = None, len(raw)
+    for i in range(len(lines) - 1, -1, -1):
+        if lines[i].strip():
             try:
-                if conf is not None:
-                    out.append(NoisyTrajectory(states[sl], actions[sl], conf[sl]))
-                else:
-                    out.append(Trajectory(states[sl], actions[sl]))
-            except DataValidationError as exc:
-                raise DataValidationError(f"{path.name} trajectory {i}", str(exc)) from exc
-    else:
-        raise DataValidationError("path", "expected a .jsonl or .npz file", value=str(path))
+                obj = _json_line(path, i + 1, lines[i])
+            except DataValidationError:
+                obj = None  # reported below: no footer (strict) or a malformed line
+            if isinstance(obj, dict) and set(obj) == {JSONL_FOOTER_KEY}:
+                footer = obj[JSONL_FOOTER_KEY]
+                body_end = sum(len(x) for x in lines[:i])
+                lines = lines[:i]
+            break
+    if footer is None and strict:
+        raise DataValidationError(path.name, "no footer line: the file is truncated or was "
+                                  "not written by save_trajectories (load_trajectories(..., "
+                                  "strict=False) reads plain JSON Lines)")
+    out: list[Trajectory] = []
+    for lineno, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        d = _json_line(path, lineno, line)
+        field = f"{path.name} line {lineno}"
+        if isinstance(d, dict) and JSONL_FOOTER_KEY in d:
+            raise DataValidationError(field, "a footer before the end of the file (files "
+                                      "concatenated?)")
+        if not isinstance(d, dict) or "states" not in d or "actions" not in d:
+            raise DataValidationError(field, "malformed trajectory: expected an object "
+                                      "with 'states' and 'actions'")
+        unknown = sorted(set(d) - _JSONL_KEYS)
+        if unknown:
+            raise DataValidationError(field, f"malformed trajectory: unknown keys {unknown}")
+        try:
+            if "confidence" in d:
+                out.append(NoisyTrajectory(d["states"], d["actions"], d["confidence"]))
+            else:
+                out.append(Trajectory(d["states"], d["actions"]))
+        except DataValidationError as exc:
+            raise DataValidationError(field, f"malformed trajectory: {exc}") from exc
+    try:
+        kind = _kind(out)
+    except DataValidationError as exc:
+        raise DataValidationError(path.name, "mixes Trajectory and NoisyTrajectory lines "
+                                  "(save_trajectories refuses to write such a file)") from exc
+    if footer is not None:
+        _check_jsonl_footer(path, footer, raw[:body_end], len(out), kind)
+    return out
+
+
+def _json_line(path: Path, lineno: int, line: bytes):
+    try:
+        return json.loads(line.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        msg = "nested too deeply" if isinstance(exc, RecursionError) else str(exc)
+        raise DataValidationError(f"{path.name} line {lineno}",
+                                  f"malformed trajectory: {msg}") from None
+
+
+def _check_jsonl_footer(path: Path, footer, body: bytes, count: int, kind: str) -> None:
+    field = f"{path.name} footer"
+    if not isinstance(footer, dict):
+        raise DataValidationError(field, "malformed footer")
+    version = footer.get("format_version")
+    if type(version) is not int or version != FORMAT_VERSION:
+        raise DataValidationError(field, f"unsupported format_version (this version reads "
+                                  f"{FORMAT_VERSION})", value=version)
+    if footer.get("sha256") != hashlib.sha256(body).hexdigest():
+        raise DataValidationError(field, "checksum mismatch: the file is corrupt or was "
+                                  "edited")
+    if type(footer.get("count")) is not int or footer["count"] != count:
+        raise DataValidationError(field, f"holds {count} trajectories, the footer says "
+                                  f"{footer.get('count')!r}")
+    if footer.get("kind") != kind:
+        raise DataValidationError(field, f"holds {kind} trajectories, the footer says "
+                                  f"{footer.get('kind')!r}")
+
+
+def _load_npz(path: Path) -> list[Trajectory]:
+    names = ("format_version", "count", "sha256", "lengths", "states", "actions",
+             "confidence")
+    try:
+        z = read_npz(path, names)
+    except CorruptFileError as exc:
+        raise DataValidationError(path.name, f"malformed trajectory file: {exc}") from None
+    except OSError as exc:
+        raise DataValidationError("path", f"cannot read ({exc})", value=str(path)) from exc
+    for key in ("format_version", "lengths", "states", "actions"):
+        if key not in z:
+            raise DataValidationError(path.name, f"malformed trajectory file: no {key!r} "
+                                      "array")
+    v = z["format_version"]
+    if v.shape != () or v.dtype.kind not in "iu":
+        raise DataValidationError(path.name, "malformed trajectory file: format_version "
+                                  "must be an integer scalar", value=v.tolist())
+    version = int(v)
+    if version not in (1, FORMAT_VERSION):
+        raise DataValidationError(path.name, f"unsupported format_version {version} (this "
+                                  f"version reads 1 and {FORMAT_VERSION})")
+    lengths, states, actions = z["lengths"], z["states"], z["actions"]
+    conf = z.get("confidence")
+    if version >= 2:
+        for key in ("count", "sha256"):
+            if key not in z:
+                raise DataValidationError(path.name, f"malformed trajectory file: no {key!r}"
+                                          " array")
+        payload = {k: z[k] for k in ("lengths", "states", "actions", "confidence") if k in z}
+        try:
+            stored = bytes(z["sha256"].astype(np.uint8, casting="equiv")).decode("ascii")
+        except (TypeError, ValueError, UnicodeDecodeError):
+            stored = None
+        if z["sha256"].dtype != np.uint8 or stored != _digest(sorted(payload.items())):
+            raise DataValidationError(path.name, "checksum mismatch: the file is corrupt or "
+                                      "was edited")
+        c = z["count"]
+        if c.shape != () or c.dtype.kind not in "iu" or int(c) != len(lengths):
+            raise DataValidationError(path.name, "count does not match 'lengths'",
+                                      value=c.tolist())
+    for name, arr in (("lengths", lengths), ("states", states), ("actions", actions),
+                      ("confidence", conf)):
+        if arr is not None and arr.ndim != 1:
+            raise DataValidationError(f"{path.name} {name}", "expected a 1-D array",
+                                      value=tuple(arr.shape))
+    if lengths.dtype.kind not in "iu" or (lengths < 1).any():
+        raise DataValidationError(f"{path.name} lengths", "expected positive integers",
+                                  value=lengths.tolist()[:10])
+    if int(lengths.sum()) != len(states) or len(states) != len(actions) or (
+            conf is not None and len(conf) != len(states)):
+        raise DataValidationError(path.name, "array lengths do not match 'lengths'")
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    out: list[Trajectory] = []
+    for i in range(len(lengths)):
+        sl = slice(int(offsets[i]), int(offsets[i + 1]))
+        try:
+            if conf is not None:
+                out.append(NoisyTrajectory(states[sl], actions[sl], conf[sl]))
+            else:
+                out.append(Trajectory(states[sl], actions[sl]))
+        except DataValidationError as exc:
+            raise DataValidationError(f"{path.name} trajectory {i}", str(exc)) from exc
     return out

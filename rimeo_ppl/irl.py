@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .data import DataValidationError, Trajectory, validate_trajectories
+from .data import Trajectory, trajectory_list, validate_trajectories
 from .errors import (
     ConvergenceError,
     ConvergenceWarning,
@@ -122,25 +122,11 @@ def empirical_feature_expectations(mdp: TabularMDP,
     """
     if not isinstance(mdp, TabularMDP):
         raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
-    trajectories = _trajectory_list(trajectories)
+    trajectories = trajectory_list(trajectories)
     validate_trajectories(mdp, trajectories)
     counts = torch.stack([t.feature_counts(mdp) for t in trajectories])
     scale = trajectory_feature_scale(mdp, [len(t) for t in trajectories])
     return (counts * scale[:, None]).mean(0)
-
-
-def _trajectory_list(trajectories) -> list:
-    if isinstance(trajectories, Trajectory):
-        raise DataValidationError("trajectories", "expected a list of trajectories, got one "
-                                  "trajectory")
-    if isinstance(trajectories, (str, bytes, dict)) or trajectories is None:
-        raise DataValidationError("trajectories", "expected a list of trajectories",
-                                  value=type(trajectories).__name__)
-    try:
-        return list(trajectories)
-    except TypeError as exc:
-        raise DataValidationError("trajectories", "expected a list of trajectories",
-                                  value=type(trajectories).__name__) from exc
 
 
 # ---------------------------------------------------------------------- attainability
@@ -301,7 +287,7 @@ def maxent_irl(
     if isinstance(target_features, Trajectory) or (
             isinstance(target_features, (list, tuple)) and target_features
             and any(isinstance(t, Trajectory) for t in target_features)):
-        trajectories = _trajectory_list(target_features)
+        trajectories = trajectory_list(target_features)
         target = empirical_feature_expectations(mdp, trajectories)
     else:
         target = _target_vector(mdp, target_features)

@@ -144,7 +144,8 @@ def test_validate_trajectories(mdp):
     _check(e, "trajectories", substr="empty")
     with pytest.raises(DataValidationError) as e:
         validate_trajectories(mdp, [Trajectory([0], [0]), ([0], [0])])
-    _check(e, "trajectories", index=1, value="tuple", substr="expected a Trajectory")
+    _check(e, "trajectories[1]", value="tuple", substr="expected a Trajectory")
+    assert e.value.index is None and "step" not in str(e.value)  # a trajectory, not a step
 
 
 def test_as_index_batch():
@@ -205,7 +206,8 @@ def test_save_errors(tmp_path):
     _check(e, "path", value=str(tmp_path / "x.csv"), substr="expected a .jsonl or .npz")
     with pytest.raises(DataValidationError) as e:
         save_trajectories(tmp_path / "x.npz", [_plain()[0], {"states": [0]}])
-    _check(e, "trajectories", index=1, value="dict")
+    _check(e, "trajectories[1]", value="dict")
+    assert e.value.index is None
     assert list(tmp_path.iterdir()) == []
 
 
@@ -231,8 +233,11 @@ def test_load_path_errors(tmp_path):
 def test_load_malformed_jsonl(tmp_path, lines, lineno, substr):
     path = tmp_path / "bad.jsonl"
     path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(DataValidationError) as e:
+    with pytest.raises(DataValidationError) as e:  # strict: no footer
         load_trajectories(path)
+    _check(e, "bad.jsonl", substr="no footer")
+    with pytest.raises(DataValidationError) as e:
+        load_trajectories(path, strict=False)
     _check(e, f"bad.jsonl line {lineno}", substr=substr)
 
 
@@ -240,7 +245,7 @@ def test_load_non_utf8_jsonl(tmp_path):
     path = tmp_path / "bin.jsonl"
     path.write_bytes(b"\xff\xfe\x00garbage\n")
     with pytest.raises(DataValidationError) as e:
-        load_trajectories(path)
+        load_trajectories(path, strict=False)
     _check(e, "bin.jsonl line 1", substr="malformed")
 
 
@@ -254,7 +259,9 @@ GOOD = {"format_version": np.array(1), "lengths": np.array([2, 1]),
 
 
 @pytest.mark.parametrize("change,field,substr", [
-    ({"format_version": np.array(2)}, "bad.npz", "unsupported format_version 2"),
+    ({"format_version": np.array(99)}, "bad.npz", "unsupported format_version 99"),
+    ({"format_version": np.array("1")}, "bad.npz", "integer scalar"),
+    ({"format_version": np.array(2)}, "bad.npz", "no 'count'"),
     ({"format_version": None}, "bad.npz", "format_version"),
     ({"format_version": np.array([1, 1])}, "bad.npz", "malformed"),
     ({"states": None}, "bad.npz", "states"),
@@ -296,8 +303,11 @@ def test_load_corrupt_npz(tmp_path):
 def test_jsonl_is_human_readable(tmp_path):
     path = tmp_path / "d.jsonl"
     save_trajectories(path, _noisy()[:1])
-    assert [json.loads(x) for x in path.read_text().splitlines()] == [
-        {"states": [0, 1], "actions": [1, 0], "confidence": [0.1, 1.0]}]
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    assert lines[0] == {"states": [0, 1], "actions": [1, 0], "confidence": [0.1, 1.0]}
+    footer = lines[1]["rimeo_ppl_trajectories"]
+    assert footer["count"] == 1 and footer["kind"] == "noisy" and footer["format_version"] == 2
+    assert len(lines) == 2 and len(footer["sha256"]) == 64
 
 
 def test_failed_save_is_atomic(tmp_path, monkeypatch):
