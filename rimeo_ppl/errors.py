@@ -53,6 +53,16 @@ class RimeoError(Exception):
     """Base class of every error rimeo_ppl raises deliberately."""
 
 
+class _Unset:
+    """No offending value given (``None`` itself can be the offending value)."""
+
+    def __repr__(self) -> str:  # pragma: no cover - never shown
+        return "<unset>"
+
+
+_UNSET: Any = _Unset()
+
+
 class MDPValidationError(RimeoError, ValueError):
     """Invalid input, naming the offending field, index and value.
 
@@ -62,17 +72,17 @@ class MDPValidationError(RimeoError, ValueError):
     """
 
     def __init__(self, field: str, message: str | None = None, index: Any = None,
-                 value: Any = None):
+                 value: Any = _UNSET):
         if message is None:
             ValueError.__init__(self, field)
             self.field = self.index = self.value = None
             return
         self.field = field
         self.index = index
-        self.value = value
+        self.value = None if value is _UNSET else value
         where = f"{field}" if index is None else f"{field}[{_fmt_index(index)}]"
         text = f"{where}: {message}"
-        if value is not None:
+        if value is not _UNSET:
             text += f" (got {_fmt_value(value)})"
         ValueError.__init__(self, text)
 
@@ -87,14 +97,15 @@ class DataValidationError(MDPValidationError):
     ``index`` is always a time step (the trajectory is part of ``field``).
     """
 
-    def __init__(self, field: str, message: str | None = None, index=None, value=None):
+    def __init__(self, field: str, message: str | None = None, index=None, value=_UNSET):
         if message is None:  # rebuilt from its full message (pickle, pyro.poutine.trace)
             MDPValidationError.__init__(self, field)
             return
-        self.field, self.index, self.value = field, index, value
+        self.field, self.index = field, index
+        self.value = None if value is _UNSET else value
         text = field if index is None else f"{field}, step {index}"
         text += f": {message}"
-        if value is not None:
+        if value is not _UNSET:
             text += f" (got {_fmt_value(value)})"
         ValueError.__init__(self, text)
 
@@ -120,7 +131,7 @@ class UnattainableTargetError(MDPValidationError):
     that point ``[K]`` (``None`` if the error was found without the linear program).
     """
 
-    def __init__(self, field: str, message: str | None = None, index=None, value=None, *,
+    def __init__(self, field: str, message: str | None = None, index=None, value=_UNSET, *,
                  distance: float | None = None, nearest: torch.Tensor | None = None):
         super().__init__(field, message, index, value)
         self.distance = distance

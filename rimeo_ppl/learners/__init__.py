@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..errors import UnknownMethodError
 from .base import IncrementalLearner, LearnerStateError, SessionResult
 from .baselines import AIRL, I2RL, MLIRL, RobustI2RL
 from .robust import RIFOM, RIMEO, BayesianRIMEO, RobustIncrementalLearner
@@ -39,7 +40,9 @@ LEARNER_CLASSES: dict[str, type[IncrementalLearner]] = {c.__name__: c for c in M
 
 
 def make_learner(method: str, mdp, *, seed: int = 0, **options) -> IncrementalLearner:
-    """A learner by its method key (``rimeo``, ``rifom``, ``rimeo-bayes``, ...)."""
-    if method not in METHODS:
-        raise KeyError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+    """A learner by its method key (``rimeo``, ``rifom``, ``rimeo-bayes``, ...); an unknown
+    key raises :class:`~rimeo_ppl.errors.UnknownMethodError` (also a ``KeyError``)."""
+    if not isinstance(method, str) or method not in METHODS:
+        raise UnknownMethodError("method", f"unknown method; choose from "
+                                 f"{', '.join(METHODS)}", value=method)
     return METHODS[method](mdp, seed=seed, **options)

@@ -4,8 +4,12 @@ A learner holds an MDP and a *state*: a flat dict of tensors (the sufficient sta
 ``alpha_{1:i}`` and ``theta^{i}``), whose size does not grow with the number of sessions.
 ``learner.session(trajectories)`` validates the batch *before* touching the state, computes
 a new state, and only then replaces the old one, so a failed call leaves the learner
-exactly as it was.  ``save``/``load`` write and read the state atomically in a versioned
-``.npz`` (arrays only, no pickle) with a JSON header.
+exactly as it was; the returned :class:`SessionResult` holds copies, so changing it never
+changes the learner.  Options are checked when the learner is built
+(:mod:`rimeo_ppl.learners.options`).  ``save``/``load`` write and read the state
+atomically in a versioned ``.npz`` (arrays only, no pickle) with a JSON header and a
+checksum; ``load`` checks every array against the learner's own initial state and raises
+:class:`LearnerStateError` for anything it cannot trust (docs/errors.md).
 """
 
 from __future__ import annotations
@@ -15,29 +19,42 @@ import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
-from ..data import DataValidationError, Trajectory, atomic_write
-from ..mdp import MDPValidationError, TabularMDP
+from ..data import (
+    CorruptFileError,
+    DataValidationError,
+    Trajectory,
+    _as_path,
+    _digest,
+    atomic_write,
+    read_npz,
+    trajectory_list,
+)
+from ..errors import (
+    LearnerOptionError,
+    LearnerStateError,
+    MDPValidationError,
+    UnknownOptionError,
+)
+from ..mdp import TabularMDP, check_horizon
 from ..models.pair_hmm import ObservedBatch, observed_batch
+from .options import SHARED_CHECKS, Check, check_seed
 
-__all__ = ["IncrementalLearner", "LearnerStateError", "SessionResult", "STATE_VERSION"]
+__all__ = ["IncrementalLearner", "LearnerStateError", "STATE_RULES", "SessionResult",
+           "STATE_VERSION"]
 
-#: Version of the saved learner-state format.
-STATE_VERSION = 1
-
-
-class LearnerStateError(ValueError):
-    """A saved learner state cannot be used (version, class, MDP mismatch, corrupt file)."""
+#: Version of the saved learner-state format (2 adds the state checksum; 1 is still read).
+STATE_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True)
 class SessionResult:
-    """What one session returns.
+    """What one session returns (copies: changing them never changes the learner).
 
     Attributes:
         session: 1-based index of the session.
@@ -60,22 +77,72 @@ class SessionResult:
     diagnostics: dict[str, Any] = field(default_factory=dict)
 
 
+def _copy(x):
+    """A deep copy of tensors inside dicts, lists and tuples (other values as they are)."""
+    if torch.is_tensor(x):
+        return x.detach().clone()
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    if isinstance(x, dict):
+        return {k: _copy(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_copy(v) for v in x)
+    return x
+
+
+#: Rules for the values of state arrays, by name (shared by the learners that use the
+#: name): ``"count"`` a non-negative integer scalar, ``"nonneg"`` non-negative, ``"positive"``
+#: positive, ``"unit"`` in [0, 1].  Every float array must also be finite.
+STATE_RULES: dict[str, str] = {
+    "num_sessions": "count",
+    "num_trajectories": "count",
+    "reliability": "unit",
+    "conf_sums": "nonneg",
+    "conf_counts": "nonneg",
+    "constraint_counts": "nonneg",
+    "constraint_conf_sums": "nonneg",
+    "freq_activations": "nonneg",
+    "freq_steps": "nonneg",
+    "freq_session_frequencies": "nonneg",
+    "freq_trajectories": "nonneg",
+    "beta_alpha": "positive",
+    "beta_beta": "positive",
+    "counts": "nonneg",
+}
+
+
 class IncrementalLearner:
     """Base class: validation, the state swap, timing, save/load.
 
     Subclasses set ``method`` (the CLI key), implement :meth:`initial_state` and
     :meth:`_session` (a pure function of the old state and the batch returning the new
-    state and the result fields), and list their constructor options in ``_options``.
+    state and the result fields), list their constructor options' defaults in
+    ``_options`` and a check per option in ``_option_checks``
+    (:mod:`rimeo_ppl.learners.options`; options shared by several learners are found in
+    ``SHARED_CHECKS`` by name).  Bad values raise
+    :class:`~rimeo_ppl.errors.LearnerOptionError` naming the option at construction.
     """
 
     method: ClassVar[str] = "base"
     requires_noisy: ClassVar[bool] = True
 
+    def __new__(cls, *args, **kwargs):
+        # Checked here, before any subclass __init__ touches the MDP (RIMEO(None) must be
+        # a typed error, not an AttributeError).  No arguments: unpickling / copying.
+        if args or kwargs:
+            mdp = args[0] if args else kwargs.get("mdp")
+            if not isinstance(mdp, TabularMDP):
+                raise MDPValidationError("mdp", "expected a TabularMDP",
+                                         value=type(mdp).__name__)
+            if "seed" in kwargs:
+                check_seed(kwargs["seed"])
+        return super().__new__(cls)
+
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
             raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
         self.mdp = mdp
-        self.seed = int(seed)
+        self.seed = check_seed(seed)
         self._planning_cache: dict[int, TabularMDP] = {}
         self.options = self._check_options(options)
         self.state: dict[str, torch.Tensor] = self.initial_state()
@@ -83,13 +150,28 @@ class IncrementalLearner:
 
     # ------------------------------------------------------------ to override
     _options: ClassVar[dict[str, Any]] = {}
+    _option_checks: ClassVar[dict[str, Check]] = {}
+
+    @classmethod
+    def option_checks(cls) -> dict[str, Check]:
+        """The check of every option: ``_option_checks`` merged along the class hierarchy
+        (a subclass's entry wins), then ``SHARED_CHECKS`` for the remaining names."""
+        out: dict[str, Check] = {}
+        for klass in reversed(cls.__mro__):
+            out.update(klass.__dict__.get("_option_checks", {}))
+        return {name: out.get(name, SHARED_CHECKS.get(name)) for name in cls._options
+                if name in out or name in SHARED_CHECKS}
 
     def _check_options(self, options: dict) -> dict:
         unknown = set(options) - set(self._options)
         if unknown:
-            raise TypeError(f"{type(self).__name__}: unknown option(s) {sorted(unknown)}; "
-                            f"known: {sorted(self._options)}")
-        return {**self._options, **options}
+            raise UnknownOptionError(
+                sorted(unknown)[0], f"{type(self).__name__}: unknown option(s) "
+                f"{sorted(unknown)}; known: {sorted(self._options)}")
+        merged = {**self._options, **options}
+        checks = self.option_checks()
+        return {name: (checks[name](value, name, self.mdp) if name in checks else value)
+                for name, value in merged.items()}
 
     def initial_state(self) -> dict[str, torch.Tensor]:
         raise NotImplementedError
@@ -104,9 +186,10 @@ class IncrementalLearner:
     def horizon_code(option) -> int:
         """The state's ``horizon`` entry for a ``horizon`` option: -1 = the MDP's own,
         0 = the demonstration length, not fixed yet, ``H > 0`` = that horizon."""
-        if not (option is None or option == "mdp"
-                or (isinstance(option, int) and not isinstance(option, bool) and option > 0)):
-            raise MDPValidationError("horizon", "expected None, 'mdp' or a positive int",
+        if not (option is None or (isinstance(option, str) and option == "mdp")
+                or (isinstance(option, (int, np.integer)) and not isinstance(option, bool)
+                    and option > 0)):
+            raise LearnerOptionError("horizon", "expected None, 'mdp' or a positive int",
                                      value=option)
         return -1 if option == "mdp" else (0 if option is None else int(option))
 
@@ -135,6 +218,10 @@ class IncrementalLearner:
         """Fix the demonstration horizon on the first session (in ``state``) and return the
         planning MDP; raises for trajectories longer than it (before any state change)."""
         if int(state["horizon"]) == 0:
+            L = int(batch.lengths.max())
+            if self.mdp.horizon is None:
+                check_horizon(L, "trajectories", num_states=self.mdp.num_states,
+                              num_actions=self.mdp.num_actions)
             state["horizon"] = (torch.tensor(-1) if self.mdp.horizon is not None
                                 else batch.lengths.max().clone())
         mdp = self.planning_mdp(state)
@@ -153,17 +240,19 @@ class IncrementalLearner:
 
     @property
     def theta(self) -> torch.Tensor:
-        return self.state["theta"]
+        """A copy of the current reward weights ``[K]``."""
+        return self.state["theta"].detach().clone()
 
     def validate(self, trajectories: Sequence[Trajectory]) -> ObservedBatch:
         """Check a session's data against the MDP (raises before any state change)."""
-        if isinstance(trajectories, Trajectory):
-            raise DataValidationError("trajectories", "expected a list of trajectories, got "
-                                      "one trajectory")
-        trajectories = list(trajectories)
+        trajectories = trajectory_list(trajectories)
         if not trajectories:
             raise DataValidationError("trajectories", "empty session: a session needs at "
                                       "least one trajectory")
+        for n, t in enumerate(trajectories):
+            if not isinstance(t, Trajectory):
+                raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
+                                          value=type(t).__name__)
         if self.requires_noisy:
             for n, t in enumerate(trajectories):
                 if getattr(t, "confidence", None) is None:
@@ -175,12 +264,12 @@ class IncrementalLearner:
     def session_generator(self, session_index: int) -> torch.Generator:
         """The random stream of session ``i``: a pure function of (seed, i), so that a
         resumed learner draws exactly what an uninterrupted one would."""
-        return torch.Generator().manual_seed(1_000_003 * self.seed + 7919 * session_index + 1)
+        return torch.Generator().manual_seed(
+            (1_000_003 * self.seed + 7919 * session_index + 1) % 2**64)
 
     def session(self, trajectories: Sequence[Trajectory]) -> SessionResult:
         """Run one I2RL session on ``trajectories`` and return its result."""
-        trajectories = list(trajectories) if not isinstance(trajectories, Trajectory) \
-            else trajectories
+        trajectories = trajectory_list(trajectories)
         batch = self.validate(trajectories)
         t0 = time.perf_counter()
         index = self.num_sessions + 1
@@ -188,20 +277,114 @@ class IncrementalLearner:
                                        self.session_generator(index))
         new_state["num_sessions"] = torch.tensor(index)
         seconds = time.perf_counter() - t0
-        result = SessionResult(session=index, seconds=seconds, **out)
+        new_state = {k: v.detach().clone() for k, v in new_state.items()}
         self.state = new_state
-        self.history.append(result)
-        return result
+        self.history.append(SessionResult(session=index, seconds=seconds, **_copy(out)))
+        return SessionResult(session=index, seconds=seconds, **_copy(out))
 
     def fit(self, sessions: Sequence[Sequence[Trajectory]]) -> list[SessionResult]:
         """Run one session per element of ``sessions``."""
+        if isinstance(sessions, Trajectory) or sessions is None or isinstance(
+                sessions, (str, bytes, dict)):
+            raise DataValidationError("sessions", "expected a list of sessions (lists of "
+                                      "trajectories)", value=type(sessions).__name__)
         return [self.session(s) for s in sessions]
 
+    # ------------------------------------------------------------ state checks
+    def expected_state_shape(self, name: str, state: dict[str, torch.Tensor],
+                             initial: torch.Tensor) -> tuple[int, ...]:
+        """The shape ``state[name]`` must have (default: that of the initial state);
+        learners whose state shape is fixed by the first session override this."""
+        return tuple(initial.shape)
+
+    def check_state(self, state: dict[str, Any]) -> None:
+        """Raise :class:`LearnerStateError` unless ``state`` could be a state of this
+        learner: the names, dtypes and shapes of :meth:`initial_state`, finite values,
+        the value rules of ``STATE_RULES``, session counts, the horizon entry consistent
+        with the options, and a state with no sessions equal to the initial one."""
+        ref = self.initial_state()
+        missing, extra = sorted(set(ref) - set(state)), sorted(set(state) - set(ref))
+        if missing or extra:
+            raise LearnerStateError(f"state arrays missing {missing}, unexpected {extra}",
+                                    field="state")
+        for name in ("horizon", "num_sessions", "num_trajectories"):
+            if name in ref:
+                self._check_array(name, state[name], ref[name], tuple(ref[name].shape))
+        self._check_horizon_entry(state)
+        for name, value in state.items():
+            self._check_array(name, value, ref[name],
+                              self.expected_state_shape(name, state, ref[name]))
+        n_sess = int(state["num_sessions"]) if "num_sessions" in state else None
+        if n_sess is not None and "num_trajectories" in state and \
+                int(state["num_trajectories"]) < n_sess:
+            raise LearnerStateError(f"num_trajectories={int(state['num_trajectories'])} is "
+                                    f"less than num_sessions={n_sess}",
+                                    field="state/num_trajectories")
+        if n_sess == 0:
+            for name, value in state.items():
+                if not torch.equal(value, ref[name]):
+                    raise LearnerStateError(f"num_sessions=0 but state/{name} differs from "
+                                            "the initial state", field=f"state/{name}")
+
+    def _check_array(self, name: str, value: Any, ref: torch.Tensor,
+                     shape: tuple[int, ...]) -> None:
+        where = f"state/{name}"
+        if not torch.is_tensor(value):
+            raise LearnerStateError(f"{where}: expected a tensor", field=where)
+        if value.dtype != ref.dtype:
+            raise LearnerStateError(f"{where}: dtype {value.dtype}, expected {ref.dtype}",
+                                    field=where)
+        if tuple(value.shape) != tuple(shape):
+            raise LearnerStateError(f"{where}: shape {tuple(value.shape)}, expected "
+                                    f"{tuple(shape)}", field=where)
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise LearnerStateError(f"{where}: values must be finite", field=where)
+        rule = STATE_RULES.get(name)
+        bad = None
+        if rule == "count":
+            bad = value < 0
+        elif rule == "nonneg":
+            bad = value < 0
+        elif rule == "positive":
+            bad = value <= 0
+        elif rule == "unit":
+            bad = (value < 0) | (value > 1)
+        if bad is not None and bool(bad.any()):
+            desc = {"count": "a non-negative count", "nonneg": "non-negative",
+                    "positive": "positive", "unit": "in [0, 1]"}[rule]
+            v = value[bad][0].item() if value.dim() else value.item()
+            raise LearnerStateError(f"{where}: values must be {desc} (got {v!r})",
+                                    field=where)
+
+    def _check_horizon_entry(self, state: dict[str, torch.Tensor]) -> None:
+        if "horizon" not in state:
+            return
+        code, n = int(state["horizon"]), int(state.get("num_sessions", torch.tensor(1)))
+        opt = self.options.get("horizon")
+        expected = self.horizon_code(opt)
+        if expected == 0:  # fixed by the first session
+            if n == 0:
+                ok = code == 0
+            elif self.mdp.horizon is not None:
+                ok = code == -1
+            else:
+                ok = code > 0
+        else:
+            ok = code == expected
+        if ok and code > 0:
+            try:
+                check_horizon(code, num_states=self.mdp.num_states,
+                              num_actions=self.mdp.num_actions)
+            except MDPValidationError:
+                ok = False
+        if not ok:
+            raise LearnerStateError(f"state/horizon={code} does not fit the option "
+                                    f"horizon={opt!r} with num_sessions={n} and this MDP "
+                                    f"(horizon {self.mdp.horizon})", field="state/horizon")
+
     # ------------------------------------------------------------ persistence
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the state atomically (temporary file + rename) as a versioned ``.npz``."""
-        path = Path(path)
-        header = {
+    def _header(self) -> dict:
+        return {
             "format_version": STATE_VERSION,
             "class": type(self).__name__,
             "method": self.method,
@@ -212,7 +395,14 @@ class IncrementalLearner:
                     "num_obs_features": self.mdp.num_obs_features,
                     "fingerprint": self.mdp.fingerprint()},
         }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the state atomically (:func:`rimeo_ppl.data.atomic_write`) as a versioned
+        ``.npz``: the state arrays and a JSON header with their checksum."""
+        path = _as_path(path)
         arrays = {f"state/{k}": v.detach().cpu().numpy() for k, v in self.state.items()}
+        header = self._header()
+        header["state_sha256"] = _digest(sorted(arrays.items()))
         arrays["header"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
         atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
@@ -220,54 +410,119 @@ class IncrementalLearner:
     def load(cls, path: str | os.PathLike, mdp: TabularMDP) -> IncrementalLearner:
         """Restore a learner saved by :meth:`save` for the same MDP.
 
-        Checks the format version, the learner class and that ``mdp`` matches the saved one
-        (shapes and fingerprint); raises :class:`LearnerStateError` otherwise.
+        Checks the file (a readable ``.npz`` without pickle, with a well-formed header),
+        the format version, the learner class, that ``mdp`` matches the saved one (shapes
+        and fingerprint), the saved options (as at construction), the checksum, and every
+        state array against the learner's own initial state (:meth:`check_state`).
+        Raises :class:`LearnerStateError` naming what is wrong (``MDPValidationError``
+        for a bad ``mdp`` or ``path`` argument); never returns a partial learner.
         """
-        path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                header = json.loads(bytes(z["header"]).decode())
-                arrays = {k[len("state/"):]: torch.from_numpy(np.array(z[k]))
-                          for k in z.files if k.startswith("state/")}
-        except FileNotFoundError as exc:
-            raise LearnerStateError(f"{path}: file not found") from exc
-        except (OSError, KeyError, ValueError) as exc:
-            raise LearnerStateError(f"{path}: not a learner state file ({exc})") from exc
-        if header.get("format_version") != STATE_VERSION:
-            raise LearnerStateError(f"{path}: format_version {header.get('format_version')} "
-                                    f"is not supported (expected {STATE_VERSION})")
-        target = cls
-        if cls is IncrementalLearner or header["class"] != cls.__name__:
-            from . import LEARNER_CLASSES
+        if not isinstance(mdp, TabularMDP):
+            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        path = _as_path(path)
 
-            if header["class"] not in LEARNER_CLASSES:
-                raise LearnerStateError(f"{path}: unknown learner class {header['class']!r}")
-            target = LEARNER_CLASSES[header["class"]]
-            if cls is not IncrementalLearner and not issubclass(target, cls):
-                raise LearnerStateError(f"{path}: holds a {header['class']}, not a "
-                                        f"{cls.__name__}")
+        def fail(message: str, where: str = "file") -> LearnerStateError:
+            return LearnerStateError(f"{path}: {message}", path=path, field=where)
+
+        if not path.exists():
+            raise fail("file not found")
+        if not path.is_file():
+            raise fail("not a regular file")
+        try:
+            raw = read_npz(path)
+        except FileNotFoundError as exc:  # removed meanwhile
+            raise fail("file not found") from exc
+        except CorruptFileError as exc:
+            raise fail(f"not a learner state file or corrupt ({exc})") from None
+        except OSError as exc:
+            raise fail(f"cannot read ({exc})") from exc
+        header = _parse_header(raw, fail)
+        target = _resolve_class(cls, header["class"], fail)
+        if header["method"] != target.method:
+            raise fail(f"header method {header['method']!r} does not match class "
+                       f"{header['class']} ({target.method!r})", "header.method")
         saved = header["mdp"]
         now = {"num_states": mdp.num_states, "num_actions": mdp.num_actions,
                "num_reward_features": mdp.num_reward_features,
                "num_obs_features": mdp.num_obs_features}
         for k, v in now.items():
             if saved[k] != v:
-                raise LearnerStateError(f"{path}: saved for an MDP with {k}={saved[k]}, "
-                                        f"this MDP has {v}")
+                raise fail(f"saved for an MDP with {k}={saved[k]}, this MDP has {v}",
+                           f"header.mdp.{k}")
         if saved["fingerprint"] != mdp.fingerprint():
-            raise LearnerStateError(f"{path}: the MDP's fingerprint differs from the saved "
-                                    "one (same shapes, different transitions/features)")
-        learner = target(mdp, seed=header["seed"], **header["options"])
-        missing = set(learner.state) - set(arrays)
-        if missing:
-            raise LearnerStateError(f"{path}: state arrays missing: {sorted(missing)}")
+            raise fail("the MDP's fingerprint differs from the saved one (same shapes, "
+                       "different transitions/features)", "header.mdp.fingerprint")
+        try:
+            learner = target(mdp, seed=header["seed"], **header["options"])
+        except (MDPValidationError, TypeError, ValueError) as exc:
+            raise fail(f"the saved options or seed are not valid for {target.__name__} "
+                       f"({exc})", "header.options") from exc
+        others = sorted(k for k in raw if k != "header" and not k.startswith("state/"))
+        if others:
+            raise fail(f"unexpected arrays {others}", "state")
+        arrays = {k: v for k, v in raw.items() if k.startswith("state/")}
+        if header["format_version"] >= 2 and header.get("state_sha256") != _digest(
+                sorted(arrays.items())):
+            raise fail("state checksum mismatch: the file is corrupt or was edited",
+                       "header.state_sha256")
+        state = {}
         for k, v in arrays.items():
-            ref = learner.state.get(k)
-            if ref is not None and ref.dtype != v.dtype:
-                v = v.to(ref.dtype)
-            arrays[k] = v
-        learner.state = arrays
+            if v.dtype.kind not in "biuf" or v.dtype.byteorder not in "=|":
+                raise fail(f"{k}: unsupported dtype {v.dtype}", k)
+            state[k[len("state/"):]] = torch.from_numpy(v)
+        try:
+            learner.check_state(state)
+        except LearnerStateError as exc:
+            raise LearnerStateError(f"{path}: {exc}", path=path, field=exc.field) from None
+        learner.state = state
         return learner
+
+
+def _parse_header(raw: dict[str, np.ndarray], fail) -> dict:
+    """The JSON header of a state file, checked for the keys and types ``load`` uses."""
+    if "header" not in raw:
+        raise fail("not a learner state file (no header)", "header")
+    h = raw["header"]
+    if h.dtype != np.uint8 or h.ndim != 1:
+        raise fail("malformed header array", "header")
+    try:
+        header = json.loads(h.tobytes().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        raise fail("the header is not valid JSON", "header") from None
+    if not isinstance(header, dict):
+        raise fail("the header is not a JSON object", "header")
+    version = header.get("format_version")
+    if type(version) is not int or version not in _READABLE_VERSIONS:
+        raise fail(f"format_version {version!r} is not supported (this version reads "
+                   f"{', '.join(map(str, _READABLE_VERSIONS))})", "header.format_version")
+    types = {"class": str, "method": str, "seed": int, "options": dict, "mdp": dict}
+    for key, typ in types.items():
+        if key not in header:
+            raise fail(f"the header has no {key!r}", f"header.{key}")
+        if type(header[key]) is not typ:
+            raise fail(f"header {key!r} must be a {typ.__name__}, got "
+                       f"{type(header[key]).__name__}", f"header.{key}")
+    for key in ("num_states", "num_actions", "num_reward_features", "num_obs_features"):
+        if type(header["mdp"].get(key)) is not int:
+            raise fail(f"header mdp.{key} must be an int", f"header.mdp.{key}")
+    if type(header["mdp"].get("fingerprint")) is not str:
+        raise fail("header mdp.fingerprint must be a string", "header.mdp.fingerprint")
+    if version >= 2 and type(header.get("state_sha256")) is not str:
+        raise fail("the header has no state checksum", "header.state_sha256")
+    return header
+
+
+def _resolve_class(cls, name: str, fail):
+    from . import LEARNER_CLASSES
+
+    if cls is not IncrementalLearner and name == cls.__name__:
+        return cls
+    if name not in LEARNER_CLASSES:
+        raise fail(f"unknown learner class {name!r}", "header.class")
+    target = LEARNER_CLASSES[name]
+    if cls is not IncrementalLearner and not issubclass(target, cls):
+        raise fail(f"holds a {name}, not a {cls.__name__}", "header.class")
+    return target
 
 
 def _jsonable(options: dict) -> dict:
@@ -280,3 +535,4 @@ def _jsonable(options: dict) -> dict:
         json.dumps(v)  # raises for options that cannot be saved
         out[k] = v
     return out
+

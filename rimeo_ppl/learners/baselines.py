@@ -46,11 +46,13 @@ from typing import Any, ClassVar
 import torch
 
 from ..data import DataValidationError, Trajectory
+from ..errors import LearnerOptionError
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, as_tensor
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..models.pair_hmm import ObservedBatch
 from ..planning import soft_bellman, trajectory_feature_scale
+from . import options as opt
 from .base import IncrementalLearner
 from .robust import RobustIncrementalLearner
 
@@ -112,6 +114,7 @@ class _NoiseBlindLearner(IncrementalLearner):
 
     requires_noisy: ClassVar[bool] = False
     _options: ClassVar[dict[str, Any]] = {"horizon": None}
+    _option_checks: ClassVar[dict[str, opt.Check]] = {"horizon": opt.horizon_option()}
 
     def initial_state(self) -> dict[str, torch.Tensor]:
         K = self.mdp.num_reward_features
@@ -150,6 +153,8 @@ class I2RL(_NoiseBlindLearner):
     method = "i2rl"
     _options = {**_NoiseBlindLearner._options, "irl_l2": 0.05, "irl_tol": 1e-7,
                 "irl_max_iter": 200}
+    _option_checks = {"irl_l2": opt.optional(opt.real(0.0)),
+                      "irl_tol": opt.real(0.0, low_open=True), "irl_max_iter": opt.integer(1)}
 
     def initial_state(self):
         return {**super().initial_state(),
@@ -221,6 +226,8 @@ class MLIRL(_NoiseBlindLearner):
 
     method = "mlirl"
     _options = {**_NoiseBlindLearner._options, "l2": 0.05, "tol": 1e-7, "max_iter": 100}
+    _option_checks = {"l2": opt.real(0.0), "tol": opt.real(0.0, low_open=True),
+                      "max_iter": opt.integer(1)}
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         super().__init__(mdp, seed=seed, **options)
@@ -235,6 +242,15 @@ class MLIRL(_NoiseBlindLearner):
             self.mdp.horizon if h < 0 else h)  # 0 until the first session fixes H
         return {**super().initial_state(),
                 "counts": torch.zeros(rows, S, A, dtype=self.mdp.dtype)}
+
+    def expected_state_shape(self, name, state, initial):
+        """``counts`` has one row per step of the planning horizon (1 for an infinite one),
+        fixed by the first session."""
+        if name != "counts" or int(state["num_sessions"]) == 0:
+            return tuple(initial.shape)
+        mdp = self.planning_mdp(state)
+        rows = 1 if mdp.horizon is None else mdp.horizon
+        return (rows, self.mdp.num_states, self.mdp.num_actions)
 
     def objective(self, theta: torch.Tensor, counts: torch.Tensor | None = None,
                   num_trajectories: int | None = None,
@@ -349,15 +365,12 @@ class AIRL(_NoiseBlindLearner):
     _options = {**_NoiseBlindLearner._options, "rounds": 10, "disc_steps": 1, "lr": 3.0,
                 "lr_decay": 1.0, "optimizer": "sgd", "l2": 1e-2, "l2_h": None,
                 "last_step": "expected"}
-
-    def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
-        super().__init__(mdp, seed=seed, **options)
-        if self.options["optimizer"] not in ("sgd", "adam"):
-            raise MDPValidationError("optimizer", "expected 'sgd' or 'adam'",
-                                     value=self.options["optimizer"])
-        if self.options["last_step"] not in ("expected", "drop"):
-            raise MDPValidationError("last_step", "expected 'expected' or 'drop'",
-                                     value=self.options["last_step"])
+    _option_checks = {"rounds": opt.integer(1, 1_000_000),
+                      "disc_steps": opt.integer(1, 1_000_000),
+                      "lr": opt.real(0.0, low_open=True), "lr_decay": opt.real(0.0),
+                      "optimizer": opt.choice("sgd", "adam"), "l2": opt.real(0.0),
+                      "l2_h": opt.optional(opt.real(0.0)),
+                      "last_step": opt.choice("expected", "drop")}
 
     def initial_state(self):
         return {**super().initial_state(),
@@ -445,6 +458,56 @@ class AIRL(_NoiseBlindLearner):
 
 
 # ---------------------------------------------------------------- the oracle
+def _reliability_vector() -> opt.Check:
+    """The true reliabilities ``[M]`` in ``[0, 1]`` (a list of floats)."""
+    inner = opt.probability_vector(open_interval=False)
+
+    def check(value, name, mdp):
+        out = inner(value, name, mdp)
+        if not isinstance(out, list):
+            raise LearnerOptionError(name, f"expected [{mdp.num_obs_features}] numbers in "
+                                     "[0, 1]", value=value)
+        return out
+
+    check.doc = "[M] numbers in [0, 1]"
+    return check
+
+
+def _pair_matrix() -> opt.Check:
+    """A confusion matrix ``[P, P]`` over the valid pairs (rows sum to 1), as lists."""
+
+    def check(value, name, mdp):
+        P = mdp.num_pairs
+        try:
+            M = as_tensor(value, name)
+        except MDPValidationError as exc:
+            raise LearnerOptionError(name, f"expected a [{P}, {P}] matrix ({exc})",
+                                     value=type(value).__name__) from None
+        if M.is_sparse:
+            M = M.to_dense()
+        if tuple(M.shape) != (P, P):
+            raise LearnerOptionError(name, f"expected a [{P}, {P}] matrix over the valid "
+                                     "pairs", value=tuple(M.shape))
+        bad = ~torch.isfinite(M) | (M < 0)
+        if bad.any() or ((M.sum(-1) - 1).abs() > 1e-6).any():
+            raise LearnerOptionError(name, "entries must be finite, non-negative, rows "
+                                     "summing to 1", value=f"[{P}, {P}] matrix")
+        return M.tolist()
+
+    check.doc = "[P, P] row-stochastic matrix"
+    return check
+
+
+def _consumed() -> opt.Check:
+    def check(value, name, mdp):
+        if value is not None:  # pragma: no cover - popped by __init__ before the checks
+            raise LearnerOptionError(name, "internal: should have been consumed", value=value)
+        return None
+
+    check.doc = "ObservationModel (stored as obs_matrix)"
+    return check
+
+
 class RobustI2RL(RobustIncrementalLearner):
     """Robust I2RL with the *true*, known observation model (the oracle upper bound).
 
@@ -469,37 +532,35 @@ class RobustI2RL(RobustIncrementalLearner):
     requires_noisy = False
     _options = {**RobustIncrementalLearner._options, "reliability": None, "obs_model": None,
                 "obs_matrix": None}
+    _option_checks = {"reliability": opt.optional(_reliability_vector()),
+                      "obs_model": _consumed(), "obs_matrix": opt.optional(_pair_matrix())}
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         model = options.pop("obs_model", None)
         if model is not None:
             if not isinstance(model, ObservationModel):
-                raise MDPValidationError("obs_model", "expected an ObservationModel",
+                raise LearnerOptionError("obs_model", "expected an ObservationModel",
                                          value=type(model).__name__)
             if options.get("reliability") is not None or options.get("obs_matrix") is not None:
-                raise MDPValidationError("obs_model", "give one of obs_model, reliability, "
+                raise LearnerOptionError("obs_model", "give one of obs_model, reliability, "
                                          "obs_matrix")
             options["obs_matrix"] = model.matrix(mdp).detach().tolist()
             if isinstance(model, FeatureNoise):
                 options["reliability"] = model.reliability.detach().tolist()
-        rel, mat = options.get("reliability"), options.get("obs_matrix")
-        if rel is None and mat is None:
-            raise MDPValidationError("reliability", "the oracle needs the true observation "
+        if options.get("reliability") is None and options.get("obs_matrix") is None:
+            raise LearnerOptionError("reliability", "the oracle needs the true observation "
                                      "model: pass reliability=P(psi) [M] or obs_model=...")
-        if torch.is_tensor(rel):
-            options["reliability"] = rel.detach().tolist()
         super().__init__(mdp, seed=seed, **options)
         self._known = None
-        if mat is not None:
+        if self.options["obs_matrix"] is not None:
             self._known = KnownObservation(torch.as_tensor(self.options["obs_matrix"],
                                                            dtype=mdp.dtype))
-            self._known.log_matrix(mdp)  # checks the shape against the valid pairs
-        if rel is not None:
-            r = self._given_reliability()
-            if r.shape != (mdp.num_obs_features,) or ((r < 0) | (r > 1)).any():
-                raise MDPValidationError("reliability", f"expected [{mdp.num_obs_features}] "
-                                         "in [0, 1]", value=self.options["reliability"])
-            self.state["reliability"] = r.clone()
+
+    def initial_state(self):
+        state = super().initial_state()
+        if self.options["reliability"] is not None:
+            state["reliability"] = self._given_reliability().clone()
+        return state
 
     def _given_reliability(self) -> torch.Tensor:
         return torch.as_tensor(self.options["reliability"], dtype=self.mdp.dtype)
