@@ -11,6 +11,15 @@ from .data import (
     save_trajectories,
     validate_trajectories,
 )
+from .errors import (
+    ConvergenceWarning,
+    DemonstrationHorizonWarning,
+    LearnerOptionError,
+    LearnerStateError,
+    RimeoError,
+    RimeoWarning,
+    UnattainableTargetError,
+)
 from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
 from .learners import (  # noqa: E402
     RIFOM,
@@ -43,7 +52,14 @@ __all__ = [
     "make_learner",
     "metrics",
     "ConvergenceError",
+    "ConvergenceWarning",
     "DataValidationError",
+    "DemonstrationHorizonWarning",
+    "LearnerOptionError",
+    "LearnerStateError",
+    "RimeoError",
+    "RimeoWarning",
+    "UnattainableTargetError",
     "FactoredMDP",
     "MDPValidationError",
     "MaxEntIRLResult",

@@ -5,12 +5,13 @@ All metrics take plain tensors (policies ``[S, A]``), so any learner's output ca
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from .mdp import MDPValidationError, TabularMDP, as_tensor
+from .mdp import MDPValidationError, TabularMDP, _real_scalar, as_tensor
 from .planning import optimal_policy, policy_values
 
 __all__ = [
@@ -25,10 +26,29 @@ __all__ = [
 
 def _policy(x, field: str, S: int, A: int) -> torch.Tensor:
     p = as_tensor(x, field)
+    if p.is_sparse:
+        p = p.to_dense()
     if p.shape != (S, A):
         raise MDPValidationError(field, f"expected a stationary policy [{S}, {A}]",
                                  value=tuple(p.shape))
     return p
+
+
+def _check_mdp(mdp) -> None:
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+
+
+def _check_finite(t: torch.Tensor, field: str) -> None:
+    if not torch.isfinite(t).all():
+        raise MDPValidationError(field, "must be finite")
+
+
+def _nonneg_number(x, field: str) -> float:
+    v = _real_scalar(x, field)
+    if not (v >= 0 and math.isfinite(v)):
+        raise MDPValidationError(field, "must be a non-negative finite number", value=x)
+    return v
 
 
 def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | None = None,
@@ -44,12 +64,22 @@ def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | N
     average to a subset (default: all states); with ``mdp``, disallowed actions are
     ignored.
     """
-    learned = as_tensor(learned_policy, "learned_policy")
-    expert = as_tensor(expert_policy, "expert_policy")
-    if learned.dim() != 2 or learned.shape != expert.shape:
+    learned = as_tensor(learned_policy, "learned_policy").detach()
+    expert = as_tensor(expert_policy, "expert_policy").detach()
+    learned = learned.to_dense() if learned.is_sparse else learned
+    expert = expert.to_dense() if expert.is_sparse else expert
+    if learned.dim() != 2 or learned.shape != expert.shape or learned.numel() == 0:
         raise MDPValidationError("learned_policy", "expected [S, A] matching expert_policy",
                                  value=(tuple(learned.shape), tuple(expert.shape)))
+    _check_finite(learned, "learned_policy")
+    _check_finite(expert, "expert_policy")
+    tie_tol = _nonneg_number(tie_tol, "tie_tol")
     if mdp is not None:
+        _check_mdp(mdp)
+        if tuple(learned.shape) != (mdp.num_states, mdp.num_actions):
+            raise MDPValidationError("learned_policy", f"expected [{mdp.num_states}, "
+                                     f"{mdp.num_actions}] for this MDP",
+                                     value=tuple(learned.shape))
         learned = learned.masked_fill(~mdp.allowed, float("-inf"))
         expert = expert.masked_fill(~mdp.allowed, float("-inf"))
     expert_action = expert.argmax(-1)
@@ -58,7 +88,12 @@ def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | N
     credit = tied.gather(-1, expert_action[:, None]).squeeze(-1).to(torch.float64)
     credit = credit / tied.sum(-1)
     if states is not None:
-        credit = credit[torch.as_tensor(states, dtype=torch.long)]
+        idx = as_tensor(states, "states", torch.float64)
+        if idx.dim() != 1 or idx.numel() == 0 or not torch.isfinite(idx).all() or (
+                idx != idx.round()).any() or (idx < 0).any() or (idx >= credit.numel()).any():
+            raise MDPValidationError("states", f"expected a non-empty list of state indices "
+                                     f"in [0, {credit.numel()})")
+        credit = credit[idx.to(torch.long)]
     return float(credit.mean())
 
 
@@ -70,8 +105,14 @@ def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
     while an estimate of exactly 0 or 1 against a noisy truth stays finite (about
     ``-log eps`` per feature).  This is the metric of Fig. 3 (left) and Fig. 4 (middle).
     """
+    eps = _real_scalar(eps, "eps")
+    if not 0 < eps < 0.5:
+        raise MDPValidationError("eps", "must lie in (0, 0.5)", value=eps)
+    q_raw = as_tensor(p_est, "p_est")
+    if ((q_raw < 0) | (q_raw > 1) | ~torch.isfinite(q_raw)).any():
+        raise MDPValidationError("p_est", "must lie in [0, 1]")
     p = as_tensor(p_true, "p_true")
-    q = as_tensor(p_est, "p_est").clamp(eps, 1 - eps)
+    q = q_raw.clamp(eps, 1 - eps)
     if p.shape != q.shape:
         raise MDPValidationError("p_est", f"expected shape {tuple(p.shape)}",
                                  value=tuple(q.shape))
@@ -83,6 +124,7 @@ def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
 
 
 def _true_reward(mdp: TabularMDP, true_theta) -> torch.Tensor:
+    _check_mdp(mdp)
     return mdp.rewards(mdp.check_theta(as_tensor(true_theta, "true_theta"))).detach()
 
 
@@ -131,7 +173,18 @@ class LikelihoodTrend:
 
 
 def log_likelihood_trend(values: Sequence[float], tol: float = 1e-9) -> LikelihoodTrend:
-    vals = tuple(float(v) for v in values)
+    """The :class:`LikelihoodTrend` of a sequence of finite session log-likelihoods."""
+    tol = _nonneg_number(tol, "tol")
+    if isinstance(values, (str, bytes)) or values is None:
+        raise MDPValidationError("values", "expected a sequence of numbers",
+                                 value=type(values).__name__)
+    try:
+        vals = tuple(_real_scalar(v, "values") for v in values)
+    except TypeError as exc:
+        raise MDPValidationError("values", "expected a sequence of numbers",
+                                 value=type(values).__name__) from exc
+    if not all(math.isfinite(v) for v in vals):
+        raise MDPValidationError("values", "must be finite", value=vals)
     inc = tuple(b - a for a, b in zip(vals[:-1], vals[1:]))
     start = None
     for i in range(len(inc), -1, -1):
