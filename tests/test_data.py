@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pickle
+import stat
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from rimeo_ppl.data import (
     DataValidationError,
@@ -339,3 +346,310 @@ def test_data_error_pickles_and_rebuilds_from_message():
     again = type(e)(f"{e}\nshapes")
     assert isinstance(again, DataValidationError) and str(again) == f"{e}\nshapes"
     assert again.field is None
+
+
+# ---------------------------------------------------------------------- issue 13
+def test_index_overflow_is_reported_with_its_value():
+    for bad in ([0, 1e19], np.array([0, 2**63 + 5], dtype=np.uint64), [0, 10**25],
+                torch.tensor([0, 2**62 + 1])):
+        with pytest.raises(DataValidationError) as e:
+            Trajectory(bad, [0, 0])
+        assert "int64 range" in str(e.value) and "-9223372036854775808" not in str(e.value)
+    with pytest.raises(DataValidationError) as e:
+        Trajectory([0, float("inf")], [0, 0])
+    _check(e, "states", index=1, substr="integer indices")
+
+
+def test_trajectory_copies_its_input():
+    s = torch.tensor([0, 1, 2])
+    t = Trajectory(s, np.array([1, 0, 1]))
+    s[0] = 99
+    assert t.states.tolist() == [0, 1, 2]
+    c = torch.tensor([0.5, 0.5])
+    n = NoisyTrajectory([0, 1], [0, 0], c)
+    c[0] = 7.0
+    assert n.confidence.tolist() == [0.5, 0.5]
+
+
+@pytest.mark.parametrize("bad", [lambda: None, lambda: 5, lambda: "ab",
+                                 lambda: {"states": [0]}, lambda: (x for x in [3])])
+def test_validate_and_save_reject_non_lists(tmp_path, mdp, bad):
+    with pytest.raises(DataValidationError) as e:
+        validate_trajectories(mdp, bad())
+    assert e.value.field.startswith("trajectories")
+    with pytest.raises(DataValidationError):
+        save_trajectories(tmp_path / "x.jsonl", bad())
+    assert not list(tmp_path.iterdir())
+
+
+def test_jsonl_truncated_at_a_line_boundary_is_detected(tmp_path):
+    path = tmp_path / "d.jsonl"
+    save_trajectories(path, _plain())
+    lines = path.read_bytes().splitlines(keepends=True)
+    for k in range(len(lines)):  # drop the footer, or the last lines with it
+        path.write_bytes(b"".join(lines[:k]))
+        with pytest.raises(DataValidationError, match="no footer") as e:
+            load_trajectories(path)
+        assert e.value.field == "d.jsonl"
+    # a line removed before the footer: checksum (and count) mismatch
+    path.write_bytes(b"".join(lines[1:]))
+    with pytest.raises(DataValidationError, match="checksum"):
+        load_trajectories(path)
+    # the same count and checksum of a different body: count and kind are checked too
+    path.write_bytes(b"".join(lines[:-1] + lines[:1] + lines[-1:]))
+    with pytest.raises(DataValidationError, match="checksum"):
+        load_trajectories(path)
+    # strict=False reads footer-less files, and still checks a footer that is there
+    path.write_bytes(b"".join(lines[:-1]))
+    assert load_trajectories(path, strict=False) == _plain()
+    path.write_bytes(b"".join(lines[1:]))
+    with pytest.raises(DataValidationError, match="checksum"):
+        load_trajectories(path, strict=False)
+
+
+@pytest.mark.parametrize("text,substr", [
+    ('{"states": [0], "actions": [0]}\n{"states": [1], "actions": [0], "confidence": [0.5]}',
+     "mixes Trajectory and NoisyTrajectory"),
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+    ('{"states": [0], "actions": [0], "confidences": [0.5]}', "unknown keys"),
+    ('{"states": [0, 1e19], "actions": [0, 0]}', "int64 range"),
+    ('{"states": [0, 123456789012345678901234567890], "actions": [0, 0]}', "int64 range"),
+    ('{"rimeo_ppl_trajectories": {}}\n{"states": [0], "actions": [0]}', "footer before"),
+    ('{"states": [0], "actions": [0], "confidence": [NaN]}', "(0, 1]"),
+])
+def test_load_rejects_bad_jsonl(tmp_path, text, substr):
+    path = tmp_path / "bad.jsonl"
+    path.write_text(text + "\n")
+    with pytest.raises(DataValidationError, match="no footer"):
+        load_trajectories(path)
+    with pytest.raises(DataValidationError) as e:
+        load_trajectories(path, strict=False)
+    assert substr in str(e.value)
+
+
+def test_jsonl_footer_fields_are_checked(tmp_path):
+    path = tmp_path / "d.jsonl"
+    save_trajectories(path, _noisy())
+    lines = path.read_text().splitlines()
+    footer = json.loads(lines[-1])
+    for change, substr in (({"format_version": "2"}, "format_version"),
+                           ({"format_version": 3}, "format_version"),
+                           ({"count": 2}, "footer says 2"), ({"count": "3"}, "footer says"),
+                           ({"kind": "plain"}, "footer says 'plain'"),
+                           ({"sha256": "0" * 64}, "checksum")):
+        f = {"rimeo_ppl_trajectories": {**footer["rimeo_ppl_trajectories"], **change}}
+        path.write_text("\n".join(lines[:-1] + [json.dumps(f)]) + "\n")
+        with pytest.raises(DataValidationError, match=substr):
+            load_trajectories(path)
+    path.write_text("\n".join(lines[:-1] + ['{"rimeo_ppl_trajectories": 5}']) + "\n")
+    with pytest.raises(DataValidationError, match="malformed footer"):
+        load_trajectories(path)
+
+
+def test_npz_checksum_and_version_1(tmp_path):
+    path = tmp_path / "d.npz"
+    save_trajectories(path, _noisy())
+    with np.load(path) as z:
+        arrays = dict(z)
+    assert int(arrays["format_version"]) == 2 and int(arrays["count"]) == 3
+    edited = {**arrays, "states": arrays["states"][::-1].copy()}
+    _npz(tmp_path / "e.npz", **edited)
+    with pytest.raises(DataValidationError, match="checksum"):
+        load_trajectories(tmp_path / "e.npz")
+    _npz(tmp_path / "c.npz", **{**arrays, "count": np.array(4)})
+    with pytest.raises(DataValidationError, match="count"):
+        load_trajectories(tmp_path / "c.npz")
+    v1 = {k: v for k, v in arrays.items() if k not in ("count", "sha256")}
+    _npz(tmp_path / "v1.npz", **{**v1, "format_version": np.array(1)})
+    assert load_trajectories(tmp_path / "v1.npz") == _noisy()
+
+
+def test_npz_header_claiming_a_huge_array_is_refused_without_allocating(tmp_path):
+    path = tmp_path / "d.npz"
+    save_trajectories(path, _plain())
+    raw = bytearray(path.read_bytes())
+    i = raw.find(b"'shape': (")
+    assert i > 0
+    j = raw.find(b")", i)
+    huge = b"'shape': (999999999999,"
+    raw[i:j] = huge.ljust(j - i, b" ")[: j - i]
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DataValidationError, match="malformed trajectory file"):
+        load_trajectories(path)
+
+
+def _fuzz_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fuzz")
+    files = {}
+    for suffix in (".jsonl", ".npz"):
+        p = d / f"good{suffix}"
+        save_trajectories(p, _noisy())
+        files[suffix] = p.read_bytes()
+    return files
+
+
+@pytest.fixture(scope="module")
+def good_files(tmp_path_factory):
+    return _fuzz_files(tmp_path_factory)
+
+
+DATA_OUTCOMES: dict = {}
+
+
+@settings(max_examples=200, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_trajectory_file_bytes(tmp_path, good_files, data):
+    """Byte flips, truncations and garbage: the same trajectories, or DataValidationError."""
+    suffix = data.draw(st.sampled_from([".jsonl", ".npz"]))
+    buf = bytearray(good_files[suffix])
+    kind = data.draw(st.sampled_from(["bitflip", "truncate", "garbage"]))
+    if kind == "bitflip":
+        for _ in range(data.draw(st.integers(1, 3))):
+            bit = data.draw(st.integers(0, 8 * len(buf) - 1))
+            buf[bit // 8] ^= 1 << (bit % 8)
+    elif kind == "truncate":
+        buf = buf[:data.draw(st.integers(0, len(buf) - 1))]
+    else:
+        buf = bytearray(data.draw(st.binary(max_size=200)))
+    path = tmp_path / f"f{suffix}"
+    path.write_bytes(bytes(buf))
+    try:
+        out = load_trajectories(path)
+    except DataValidationError:
+        outcome = "error"
+    else:
+        assert out == _noisy(), "a corrupt file loaded different trajectories"
+        outcome = "ok"
+    DATA_OUTCOMES.setdefault((suffix, kind), {}).setdefault(outcome, 0)
+    DATA_OUTCOMES[(suffix, kind)][outcome] += 1
+
+
+def test_fuzz_trajectory_file_outcomes():
+    if not DATA_OUTCOMES:
+        pytest.skip("run with the fuzz test")
+    assert any(v.get("error") for v in DATA_OUTCOMES.values())
+    print("trajectory-file fuzz outcomes:", DATA_OUTCOMES)
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70)
+    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=5),
+    lambda children: st.lists(children, max_size=4)
+    | st.dictionaries(st.sampled_from(["states", "actions", "confidence", "x"]), children,
+                      max_size=4),
+    max_leaves=20)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=st.lists(_json, max_size=4), strict=st.booleans())
+def test_fuzz_jsonl_contents(tmp_path, lines, strict):
+    """Arbitrary JSON lines: a list of trajectories or DataValidationError."""
+    path = tmp_path / "f.jsonl"
+    path.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    try:
+        out = load_trajectories(path, strict=strict)
+    except DataValidationError:
+        return
+    assert not strict or not lines
+    assert all(isinstance(t, Trajectory) for t in out)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_fuzz_npz_contents(tmp_path, data):
+    """Arbitrary arrays under the expected names: trajectories or DataValidationError."""
+    import hypothesis.extra.numpy as hnp
+
+    names = data.draw(st.sets(st.sampled_from(["format_version", "lengths", "states",
+                                               "actions", "confidence", "count", "sha256",
+                                               "other"]), max_size=8))
+    dtypes = st.sampled_from([np.int64, np.int8, np.uint64, np.float64, np.float16,
+                              np.bool_, np.complex128, "U3"])
+    arrays = {}
+    for name in names:
+        dt = data.draw(dtypes)
+        shape = data.draw(hnp.array_shapes(min_dims=0, max_dims=2, max_side=5))
+        arrays[name] = data.draw(hnp.arrays(dt, shape))
+    if data.draw(st.booleans()):
+        arrays["format_version"] = np.array(data.draw(st.sampled_from([1, 2])))
+    path = tmp_path / "f.npz"
+    _npz(path, **arrays)
+    try:
+        out = load_trajectories(path)
+    except DataValidationError:
+        return
+    assert all(isinstance(t, Trajectory) for t in out)
+
+
+def test_atomic_write_permissions_follow_the_umask(tmp_path):
+    from rimeo_ppl.data import atomic_write
+
+    old = os.umask(0o022)
+    try:
+        p = tmp_path / "a.bin"
+        atomic_write(p, lambda fh: fh.write(b"x"))
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+        os.chmod(p, 0o600)
+        atomic_write(p, lambda fh: fh.write(b"y"))  # a replaced file too
+        assert stat.S_IMODE(p.stat().st_mode) == 0o644
+        os.umask(0o077)
+        atomic_write(p, lambda fh: fh.write(b"z"))
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600
+    finally:
+        os.umask(old)
+    with pytest.raises(DataValidationError, match="is a directory"):
+        atomic_write(tmp_path, lambda fh: None)
+    with pytest.raises(DataValidationError, match="file path"):
+        atomic_write(None, lambda fh: None)
+
+
+def test_atomic_write_fsyncs_the_directory(tmp_path, monkeypatch):
+    from rimeo_ppl.data import atomic_write
+
+    synced = []
+    real = os.fsync
+
+    def spy(fd):
+        synced.append(stat.S_ISDIR(os.fstat(fd).st_mode))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    atomic_write(tmp_path / "f", lambda fh: fh.write(b"x"))
+    assert synced == [False, True]  # the file, then its directory after the rename
+
+
+def test_stale_temporaries_are_removed_by_the_next_save(tmp_path):
+    from rimeo_ppl.data import STALE_TEMPORARY_SECONDS, atomic_write
+
+    target = tmp_path / "d.jsonl"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".d.jsonl.{dead.pid}.abc123.tmp"
+    mine = tmp_path / f".d.jsonl.{os.getpid()}.xyz.tmp"  # a live writer's: kept
+    legacy_old = tmp_path / ".d.jsonl.k2j3h4.tmp"
+    legacy_new = tmp_path / ".d.jsonl.q9w8e7.tmp"
+    other = tmp_path / f".e.jsonl.{dead.pid}.abc.tmp"  # another target's: kept
+    for p in (stale, mine, legacy_old, legacy_new, other):
+        p.write_bytes(b"partial")
+    old_time = time.time() - 2 * STALE_TEMPORARY_SECONDS
+    os.utime(legacy_old, (old_time, old_time))
+    atomic_write(target, lambda fh: fh.write(b"x"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [mine.name, legacy_new.name, other.name, "d.jsonl"])
+
+
+def test_path_arguments_are_checked(tmp_path):
+    for bad in (None, 3, ""):
+        with pytest.raises(DataValidationError) as e:
+            load_trajectories(bad)
+        assert e.value.field == "path"
+        with pytest.raises(DataValidationError):
+            save_trajectories(bad, _plain())
+    with pytest.raises(DataValidationError, match="not a regular file"):
+        (tmp_path / "dir.jsonl").mkdir()
+        load_trajectories(tmp_path / "dir.jsonl")
+    save_trajectories(tmp_path / "UPPER.JSONL", _plain())  # suffixes in any case
+    assert load_trajectories(tmp_path / "UPPER.JSONL") == _plain()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import pickle
+import warnings
 
 import numpy as np
 import pytest
@@ -459,3 +460,164 @@ def test_rollout_errors(make_mdp, make_theta):
     with pytest.raises(MDPValidationError, match="expected \\[S, A\\] or \\[H, S, A\\]"):
         rollout(mdp, pol[0, 0], 2, 2)
     assert len(rollout(mdp, pol, 2, 3)) == 2  # a time-indexed policy longer than needed
+
+
+# ---------------------------------------------------------------------- issue 13
+def test_sparse_layouts():
+    T, phi, p0 = _arrays()
+    dense = TabularMDP(T, phi, p0, 0.9, 3)
+    Tt = torch.as_tensor(T)
+    for layout in (Tt.to_sparse_csr(), Tt.to_sparse()):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's "sparse CSR is beta"
+            m = TabularMDP(layout, phi, p0, 0.9, 3)
+        assert m.is_sparse and m.fingerprint() == dense.fingerprint()
+    _raises("hybrid sparse", "transitions", value=(2, 3), transitions=Tt.to_sparse(2))
+    import scipy.sparse
+
+    _raises("scipy sparse", "reward_features", value="csr_matrix",
+            reward_features=scipy.sparse.csr_matrix(np.eye(3)))
+    m = TabularMDP(T, torch.as_tensor(phi).to_sparse(), p0, 0.9, 3)  # small arrays: dense
+    assert not m.reward_features.is_sparse and m.fingerprint() == dense.fingerprint()
+
+
+@pytest.mark.parametrize("allowed,substr", [
+    ([[None, 1]] * 3, "non-numeric"), ([["a", "b"]] * 3, "non-numeric"),
+    ([[1, 1], [1], [1, 1]], "ragged"), (np.full((3, 2), 0.5), "boolean"),
+    (np.full((3, 2), np.nan), "boolean"), (torch.ones(3, 2, dtype=torch.complex64), "boolean"),
+])
+def test_allowed_bad_entries_are_typed_errors(allowed, substr):
+    _raises(substr, "allowed", allowed=allowed)
+
+
+def test_probability_tolerance_is_the_same_in_every_dtype():
+    T, phi, p0 = _arrays()
+    rng = np.random.default_rng(0)
+    T = rng.dirichlet(np.ones(3), size=(3, 2))
+    # the issue's seals case: float32 probabilities cast to float64 (row sums off ~1e-8)
+    T32 = (T + rng.normal(scale=3e-8, size=T.shape)).astype(np.float32)
+    m32 = TabularMDP(T32, phi, p0, 0.9, 3)
+    m64 = TabularMDP(T32.astype(np.float64), phi, p0, 0.9, 3)
+    torch.testing.assert_close(m32.transitions, m64.transitions, rtol=0, atol=1e-15)
+    assert (m64.transitions.sum(-1) - 1).abs().max() <= 1e-15
+    # correctly rounded half precision is accepted (and renormalized)
+    m16 = TabularMDP(T.astype(np.float16), phi, p0.astype(np.float16), 0.9, 3)
+    assert (m16.transitions.sum(-1) - 1).abs().max() <= 1e-15
+    assert abs(float(m16.initial.sum()) - 1) <= 1e-15
+    bad = T.copy()
+    bad[0, 0] *= 1.01
+    _raises("must sum to 1", "transitions", (0, 0), transitions=bad.astype(np.float16))
+
+
+def test_empty_feature_sets_and_horizon_caps():
+    from rimeo_ppl.mdp import MAX_HORIZON
+
+    T, phi, p0 = _arrays()
+    _raises("K >= 1", "reward_features", value=(3, 2, 0), reward_features=np.zeros((3, 2, 0)))
+    _raises("M >= 1", "obs_features", value=(3, 2, 0), obs_features=np.zeros((3, 2, 0)))
+    _raises("at most", "horizon", value=10**15, horizon=10**15)
+    _raises("at most", "horizon", horizon=MAX_HORIZON + 1)
+    S = 100_000  # a sparse self-loop MDP whose [H, S, A] policy would not fit
+    idx = torch.stack([torch.arange(S), torch.zeros(S, dtype=torch.long), torch.arange(S)])
+    big = torch.sparse_coo_tensor(idx, torch.ones(S, dtype=DTYPE), (S, 1, S))
+    with pytest.raises(MDPValidationError, match="2 GiB") as e:
+        TabularMDP(big, np.zeros((S, 1, 1)), np.full(S, 1 / S), 0.9, 3000)
+    assert e.value.field == "horizon"
+    m = TabularMDP(T, phi, p0, 0.9, 3)
+    with pytest.raises(MDPValidationError, match="at most"):
+        m.with_horizon(10**15)
+
+
+def test_strict_scalars_and_names():
+    T, phi, p0 = _arrays()
+    for d in (True, "0.9", [0.9], np.array([0.9]), 0.9j):
+        e = _raises("must be a number", "discount", discount=d)
+        assert e.value is d
+    assert TabularMDP(T, phi, p0, np.float32(0.5), 3).discount == 0.5
+    assert TabularMDP(T, phi, p0, torch.tensor(0.25), 3).discount == 0.25
+    _raises("sequence of names", "state_names", value="abc", state_names="abc")
+    _raises("sequence of names", "action_names", value="int", action_names=3)
+
+
+def test_mdp_owns_its_arrays():
+    T, phi, p0 = _arrays()
+    Tt, phit, p0t = torch.as_tensor(T), torch.as_tensor(phi), torch.as_tensor(p0)
+    m = TabularMDP(Tt, phit, p0t, 0.9, 3)
+    fp = m.fingerprint()
+    Tt.zero_()
+    phit.fill_(float("nan"))
+    p0t.fill_(-1.0)
+    T[:] = 0.0  # numpy inputs too (torch.as_tensor shares their memory)
+    assert m.fingerprint() == fp
+    assert torch.isfinite(m.reward_features).all() and (m.initial > 0).all()
+    theta = torch.tensor([1.0, -1.0], requires_grad=True)
+    assert m.rewards(theta).requires_grad  # rewards stay differentiable
+
+
+def test_rewards_that_overflow_are_refused():
+    T, phi, p0 = _arrays()
+    m = TabularMDP(T, phi * 0 + 1.0, p0, 0.9, 3)
+    with pytest.raises(MDPValidationError, match="overflow"):
+        m.rewards(torch.tensor([1e308, 1e308], dtype=DTYPE))
+
+
+@pytest.mark.parametrize("bad,substr", [
+    (lambda p: p.fill_(float("nan")), "must be finite"),
+    (lambda p: p.__setitem__((0, 0, 0), -0.5), "non-negative"),
+    (lambda p: p.mul_(2.0), "must sum to 1"),
+])
+def test_rollout_rejects_bad_policies(make_mdp, make_theta, bad, substr):
+    mdp = make_mdp(4, 3, 2, 5, 0.9, seed=0)
+    pol = soft_policy(mdp, make_theta(2, 0)).clone()
+    bad(pol)
+    with pytest.raises(MDPValidationError, match=substr) as e:
+        rollout(mdp, pol, 3, 4, 0)
+    assert e.value.field == "policy"
+
+
+def test_rollout_rejects_disallowed_actions_and_bad_initial(make_mdp):
+    mdp = make_mdp(4, 3, 2, None, 0.9, seed=1, disallow=0.4)
+    assert not mdp.allowed.all()
+    uniform = torch.full((4, 3), 1 / 3, dtype=DTYPE)  # ignores the allowed mask
+    with pytest.raises(MDPValidationError, match="disallowed actions must have probability 0"):
+        rollout(mdp, uniform, 2, 2, 0)
+    ok = mdp.allowed.to(DTYPE) / mdp.allowed.sum(-1, keepdim=True)
+    assert len(rollout(mdp, ok.float(), 2, 2, seed := 3)) == 2  # float32 accepted
+    assert rollout(mdp, ok, 2, 2, seed)[0] == rollout(mdp, ok, 2, 2, seed)[0]
+    for init in ([0.5, 0.5], [1.5, -0.5, 0, 0], [float("nan")] * 4, [0.2] * 4):
+        with pytest.raises(MDPValidationError) as e:
+            rollout(mdp, ok, 2, 2, 0, initial=init)
+        assert e.value.field == "initial"
+    with pytest.raises(MDPValidationError, match="seed"):
+        rollout(mdp, ok, 2, 2, "seven")
+    with pytest.raises(MDPValidationError, match="at most"):
+        rollout(mdp, ok, 10**6, 10**6, 0)
+    with pytest.raises(MDPValidationError, match="mdp"):
+        rollout(None, ok, 2, 2)
+
+
+def test_factored_mdp_bad_callbacks():
+    base = dict(factors={"x": [0, 1]}, actions=["a"], discount=0.9,
+                dynamics=lambda s, a: [(1.0, {"x": 1 - s["x"]})],
+                reward_features=lambda s, a: [float(s["x"])])
+    f = factored_mdp(**base)
+    with pytest.raises(MDPValidationError, match="exactly the factors"):
+        f.state_index(y=1)
+    with pytest.raises(MDPValidationError, match="unhashable"):
+        f.state_index(x=[1])
+    with pytest.raises(MDPValidationError, match="state index"):
+        f.state(5)
+    for change, field in (({"dynamics": lambda s, a: None}, "dynamics"),
+                          ({"dynamics": lambda s, a: [(1.0, 3)]}, "dynamics"),
+                          ({"dynamics": lambda s, a: [("p", {"x": 0})]}, "dynamics"),
+                          ({"reward_features": lambda s, a: [1.0] * (1 + s["x"])},
+                           "reward_features"),
+                          ({"reward_features": lambda s, a: "ab"}, "reward_features"),
+                          ({"factors": [("x", [0, 1])]}, "factors"),
+                          ({"factors": {"x": "01"}}, "factors['x']"),
+                          ({"actions": []}, "actions"), ({"actions": "ab"}, "actions"),
+                          ({"start": [{"y": 0}]}, "start"),
+                          ({"initial": lambda s: -1.0}, "initial")):
+        with pytest.raises(MDPValidationError) as e:
+            factored_mdp(**{**base, **change})
+        assert e.value.field == field, (change, e.value)

@@ -630,3 +630,152 @@ def test_property_soft_value_bounds_and_normalization(make_mdp, make_theta, p):
     assert (v_hard >= policy_values(mdp, sol.policy, r) - slack).all()
     # grad log Z = mu, cross-checked against the soft policy's occupancy
     assert torch.isfinite(feature_expectations(mdp, sol.policy)).all()
+
+
+# ---------------------------------------------------------------------- issue 13
+def _bad_policies(mdp, pol):
+    """(policy, substring) pairs of invalid policies derived from a valid one."""
+    out = []
+    p = pol.clone()
+    p.view(-1)[0] = float("nan")
+    out.append((p, "must be finite"))
+    p = pol.clone()
+    p[..., 0, :] = -p[..., 0, :]
+    out.append((p, "non-negative"))
+    out.append((pol * 0.5, "must sum to 1"))
+    out.append((pol * -2.5, "non-negative"))  # the issue's total occupancy of -2.5
+    uni = torch.full_like(pol, 1.0 / mdp.num_actions)  # mass on disallowed actions
+    out.append((uni, "disallowed actions"))
+    return out
+
+
+@pytest.mark.parametrize("horizon", [3, None])
+def test_occupancy_and_values_validate_policies(make_mdp, make_theta, horizon):
+    mdp = make_mdp(5, 3, 2, horizon, 0.9, seed=2, disallow=0.4)
+    assert not mdp.allowed.all()
+    pol = soft_policy(mdp, make_theta(2, 2))
+    r = mdp.rewards(make_theta(2, 3))
+    for bad, substr in _bad_policies(mdp, pol):
+        for fn in (lambda p: occupancy(mdp, p), lambda p: feature_expectations(mdp, p),
+                   lambda p: policy_values(mdp, p, r)):
+            with pytest.raises(MDPValidationError, match=substr) as e:
+                fn(bad)
+            assert e.value.field == "policy"
+    # float32 (and float16) policies: accepted and computed in float64, same result
+    ref = occupancy(mdp, pol)
+    got32 = occupancy(mdp, pol.float())
+    assert got32.dtype == DTYPE
+    torch.testing.assert_close(got32, ref, rtol=0, atol=1e-6)
+    occupancy(mdp, pol.half())
+    with pytest.raises(MDPValidationError, match="reward"):
+        policy_values(mdp, pol, torch.full((5, 3), float("nan")))
+    with pytest.raises(MDPValidationError, match="reward: expected shape"):
+        policy_values(mdp, pol, torch.zeros(5))
+
+
+def test_non_finite_rewards_fail_fast(make_mdp):
+    mdp = make_mdp(4, 2, 2, None, 0.9, seed=0)
+    big = torch.tensor([1e308, 1e308], dtype=DTYPE)
+    for fn in (soft_bellman, optimal_policy):
+        with pytest.raises(MDPValidationError, match="overflow"):
+            fn(mdp, big)
+    # finite rewards whose soft values overflow (1/(1 - gamma) * 1e306)
+    m = make_mdp(4, 2, 2, None, 0.999, seed=0)
+    with pytest.raises((MDPValidationError, ConvergenceError)):
+        soft_bellman(m, torch.tensor([1e306, 0.0], dtype=DTYPE) / m.reward_features.abs().max())
+    fin = make_mdp(4, 2, 2, 400, 1.0, seed=0)
+    with pytest.raises(MDPValidationError, match="soft values overflow"):
+        soft_bellman(fin, torch.tensor([1e306, 1e306], dtype=DTYPE))
+
+
+def test_soft_bellman_argument_checks(make_mdp, make_theta):
+    mdp = make_mdp(4, 3, 2, None, 0.9, seed=1, disallow=0.3)
+    theta = make_theta(2, 1)
+    for kw, field in (({"tol": 0.0}, "tol"), ({"tol": float("nan")}, "tol"),
+                      ({"tol": "1e-9"}, "tol"), ({"max_iter": 0}, "max_iter"),
+                      ({"max_iter": 2.5}, "max_iter"),
+                      ({"init_policy": torch.ones(4, 3)}, "init_policy"),
+                      ({"init_policy": torch.zeros(2, 3)}, "init_policy")):
+        with pytest.raises(MDPValidationError) as e:
+            soft_bellman(mdp, theta, **kw)
+        assert e.value.field == field, kw
+    with pytest.raises(MDPValidationError, match="tie_tol"):
+        optimal_policy(mdp, theta, tie_tol=-1.0)
+    with pytest.raises(MDPValidationError, match="lengths"):
+        trajectory_feature_scale(mdp, [3, 0])
+    with pytest.raises(MDPValidationError, match="lengths"):
+        trajectory_feature_scale(mdp, [2.5])
+
+
+#: The reward weights at which RIFOM's session 2 failed in issue 13 (onion sorting,
+#: discount 0.9999, horizon="mdp").
+THETA_09999 = [
+    54999.46952039457,
+    -7.168091522245787,
+    54995.03743439429,
+    -2.736063628008109,
+    1.8507247251718744,
+    -49998.01355089122,
+    -2.3501495892004987e-05,
+    -49997.1827630674,
+    -4.432109637096093,
+    -1.8932012228257186e-16,
+    -49993.027956832324,
+]
+
+
+def test_roundoff_floor_near_discount_one(monkeypatch):
+    """Issue 13: at gamma = 0.9999 with rewards ~5e4 the residual of soft policy iteration
+    stops at 1.3e-8 relative, just above the old fixed floor of 1e-8; the floor now scales
+    with the condition bound (1 + gamma) / (1 - gamma) of I - gamma P_pi."""
+    import domains.onion_sorting as onion
+    import rimeo_ppl.planning as planning
+
+    assert planning.roundoff_floor(0.9) == planning.ROUNDOFF_FLOOR_TOL
+    assert planning.roundoff_floor(0.9999) == pytest.approx(1e-10 * 1.9999 / 1e-4)
+    o = onion.mdp()
+    mdp = TabularMDP(o.transitions, o.reward_features, o.initial, 0.9999,
+                     obs_features=o.obs_features, allowed=o.allowed)
+    theta = torch.tensor(THETA_09999, dtype=DTYPE)
+    sol = soft_bellman(mdp, theta)
+    Q = torch.where(mdp.allowed, mdp.rewards(theta) + 0.9999 * mdp.expected_next(sol.v),
+                    float("-inf"))
+    resid = (torch.logsumexp(Q, -1) - sol.v).abs().max() / (1 + sol.v.abs().max())
+    assert resid <= planning.roundoff_floor(0.9999)
+    monkeypatch.setattr(planning, "ROUNDOFF_PER_CONDITION", 0.0)  # the old fixed floor
+    with pytest.raises(ConvergenceError, match="stalled"):
+        soft_bellman(mdp, theta)
+
+
+def test_soft_policy_iteration_stall_is_reported_early(make_mdp, make_theta, monkeypatch):
+    import rimeo_ppl.planning as planning
+
+    mdp = make_mdp(5, 3, 2, None, 0.9, seed=3)
+    theta = make_theta(2, 3)
+    real = planning._evaluate_soft
+    noise = torch.Generator().manual_seed(0)
+
+    def noisy(*args):  # an evaluation that never gets better than 1e-3
+        V = real(*args)
+        return V + 1e-3 * torch.rand(V.shape, generator=noise, dtype=V.dtype)
+
+    monkeypatch.setattr(planning, "_evaluate_soft", noisy)
+    with pytest.raises(ConvergenceError, match="stalled") as e:
+        soft_bellman(mdp, theta)
+    assert "discount 0.9" in str(e.value)
+
+
+def test_sparse_lu_failure_is_a_convergence_error(make_mdp, make_theta, monkeypatch):
+    import scipy.sparse.linalg as spla
+
+    from rimeo_ppl.planning import _sparse_solve
+
+    def broken(*a, **k):
+        raise RuntimeError("Factor is exactly singular")
+
+    monkeypatch.setattr(spla, "splu", broken)
+    monkeypatch.setattr(spla, "gmres", lambda *a, **k: (np.full(3, np.nan), 1))
+    import scipy.sparse as sp
+
+    with pytest.raises(ConvergenceError, match="singular"):
+        _sparse_solve(sp.identity(3, format="csr"), np.ones(3))
