@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import DataValidationError, MDPValidationError
+from .errors import CorruptFileError, DataValidationError, MDPValidationError
 from .mdp import DTYPE, TabularMDP
 
 __all__ = [
@@ -128,6 +128,7 @@ class Trajectory:
 
     def feature_counts(self, mdp: TabularMDP) -> torch.Tensor:
         """Discounted feature count ``f(xi) = sum_t gamma^t phi(s_t, a_t)`` (Section 3)."""
+        validate_trajectories(mdp, [self], allow_disallowed=True)
         disc = mdp.discount ** torch.arange(len(self), dtype=mdp.dtype)
         return (disc[:, None] * mdp.reward_features[self.states, self.actions]).sum(0)
 
@@ -237,9 +238,14 @@ class IndexBatch:
 
 def as_index_batch(trajectories: Sequence[Trajectory]) -> IndexBatch:
     """Stack ragged trajectories into padded ``[N, T]`` tensors with a mask."""
+    trajectories = trajectory_list(trajectories)
     N = len(trajectories)
     if N == 0:
         raise DataValidationError("trajectories", "empty: need at least one trajectory")
+    for n, tr in enumerate(trajectories):
+        if not isinstance(tr, Trajectory):
+            raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
+                                      value=type(tr).__name__)
     lengths = torch.tensor([len(t) for t in trajectories], dtype=torch.long)
     T = int(lengths.max())
     states = torch.zeros(N, T, dtype=torch.long)
@@ -356,6 +362,9 @@ def atomic_write(path: str | os.PathLike, write) -> None:
     replaces an existing file.
     """
     path = _as_path(path)
+    if not callable(write):
+        raise MDPValidationError("write", "expected a function of a binary file",
+                                 value=type(write).__name__)
     if path.is_dir():
         raise DataValidationError("path", "is a directory", value=str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -380,10 +389,6 @@ def atomic_write(path: str | os.PathLike, write) -> None:
 
 
 # ---------------------------------------------------------------------- safe npz reading
-class CorruptFileError(Exception):
-    """Internal: a file that is not a valid archive; callers turn it into their typed error."""
-
-
 #: The largest member :func:`read_npz` decompresses (bytes).
 MAX_NPZ_MEMBER_BYTES = 2**31
 

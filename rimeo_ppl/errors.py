@@ -36,6 +36,7 @@ import torch
 __all__ = [
     "ConvergenceError",
     "ConvergenceWarning",
+    "CorruptFileError",
     "DataValidationError",
     "DemonstrationHorizonWarning",
     "LearnerOptionError",
@@ -150,6 +151,11 @@ class LearnerStateError(RimeoError, ValueError):
         ValueError.__init__(self, message)
         self.path = None if path is None else str(path)
         self.field = field
+
+
+class CorruptFileError(RimeoError, ValueError):
+    """:func:`rimeo_ppl.data.read_npz` found a file that is not a valid ``.npz`` (callers
+    such as ``load`` turn it into their own typed error)."""
 
 
 class ConvergenceError(RimeoError, RuntimeError):

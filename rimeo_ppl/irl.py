@@ -63,10 +63,12 @@ DEFAULT_L2 = 1e-3
 #: With ``l2=None`` a target farther than ``UNATTAINABLE_RTOL * scale`` (sup norm) from
 #: every attainable feature expectation is refused; ``scale = max(max |phi_hat|,
 #: mass * max |phi|)`` with ``mass`` the total occupancy (``H`` or ``1 / (1 - gamma)``).
-#: Sampling noise of a few demonstrations stays well inside; a target of the wrong scale
-#: (counts of a 6-step demonstration against infinite-horizon occupancies, a multiple of
-#: an attainable target) does not.
-UNATTAINABLE_RTOL = 0.05
+#: Finitely many demonstrations are often a little outside the attainable set (their
+#: start states do not follow ``p0`` exactly: a few percent of the scale, up to ~20% for
+#: two demonstrations from a start state of probability 1/2); those get the ridge's
+#: closest compromise.  A target of the wrong scale (a multiple of an attainable target,
+#: counts where occupancies are expected) is farther out and is refused.
+UNATTAINABLE_RTOL = 0.25
 #: With ``l2=0`` (exact matching) any target farther than this (relative, as above) is
 #: refused: exact matching is impossible there.  The linear program's own tolerance.
 EXACT_ATTAINABLE_RTOL = 1e-6
@@ -155,6 +157,8 @@ def attainable_distance(mdp: TabularMDP, target) -> AttainableDistance | None:
     import scipy.sparse as sp
     from scipy.optimize import linprog
 
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
     tgt = _target_vector(mdp, target)
     S, P = mdp.num_states, mdp.num_pairs
     ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]

@@ -48,6 +48,7 @@ __all__ = [
     "TabularMDP",
     "as_tensor",
     "check_horizon",
+    "check_policy_values",
     "factored_mdp",
     "rollout",
 ]
@@ -457,6 +458,11 @@ class TabularMDP:
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """``sum_s' T(s' | s, a) V(s')`` for ``V`` ``[..., S]``; returns ``[..., S, A]``."""
         S, A = self.num_states, self.num_actions
+        if not torch.is_tensor(values) or values.dim() < 1 or values.shape[-1] != S:
+            raise MDPValidationError("values", f"expected a tensor [..., {S}]",
+                                     value=tuple(getattr(values, "shape", ())))
+        if values.dtype != self.dtype:
+            values = values.to(self.dtype)
         batch = values.shape[:-1]
         v = values.reshape(-1, S).t()  # [S, B]
         if self.is_sparse:
@@ -468,6 +474,12 @@ class TabularMDP:
     def push_forward(self, pair_mass: torch.Tensor) -> torch.Tensor:
         """``sum_{s,a} m(s, a) T(s' | s, a)`` for ``m`` of shape ``[..., S, A]``; ``[..., S]``."""
         S, A = self.num_states, self.num_actions
+        if not torch.is_tensor(pair_mass) or pair_mass.dim() < 2 or \
+                tuple(pair_mass.shape[-2:]) != (S, A):
+            raise MDPValidationError("pair_mass", f"expected a tensor [..., {S}, {A}]",
+                                     value=tuple(getattr(pair_mass, "shape", ())))
+        if pair_mass.dtype != self.dtype:
+            pair_mass = pair_mass.to(self.dtype)
         batch = pair_mass.shape[:-2]
         m = pair_mass.reshape(-1, S * A)  # [B, SA]
         if self.is_sparse:

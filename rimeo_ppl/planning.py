@@ -90,6 +90,11 @@ class SoftSolution:
     iterations: int
 
 
+def _check_mdp(mdp) -> None:
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+
+
 def _masked(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
     return q.masked_fill(~allowed, float("-inf"))
 
@@ -216,6 +221,7 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
             values overflowing, bad ``init_policy``, ``tol`` or ``max_iter``.
         ConvergenceError: the infinite-horizon iteration did not converge.
     """
+    _check_mdp(mdp)
     theta = mdp.check_theta(theta)
     tol = _real_scalar(tol, "tol")
     if not (tol > 0 and np.isfinite(tol)):
@@ -332,6 +338,7 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
     ``[H, S, A]``.  Infinite horizon: exact policy iteration (policy evaluation by linear
     solve), ``[S, A]``.
     """
+    _check_mdp(mdp)
     theta = mdp.check_theta(theta)
     tie_tol = _real_scalar(tie_tol, "tie_tol")
     if not (tie_tol >= 0 and np.isfinite(tie_tol)):
@@ -424,6 +431,7 @@ def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
     0 on disallowed actions and normalized (MDPValidationError naming the entry); any
     float dtype is accepted and computed in float64.
     """
+    _check_mdp(mdp)
     pol, timed = _check_policy(mdp, policy)
     gamma = mdp.discount
     p0 = mdp.initial
@@ -445,6 +453,7 @@ def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
 
 def feature_expectations(mdp: TabularMDP, policy) -> torch.Tensor:
     """``mu = sum_{s,a} rho(s, a) phi(s, a)``: the expected discounted feature count."""
+    _check_mdp(mdp)
     rho = occupancy(mdp, policy)
     return torch.einsum("...sa,sak->...k", rho, mdp.reward_features)
 
@@ -455,6 +464,7 @@ def policy_values(mdp: TabularMDP, policy, reward: torch.Tensor) -> torch.Tensor
     Infinite horizon: exact linear solve; finite horizon: backward evaluation (for a
     stationary or time-indexed policy); returns ``V_0``, shape ``[S]``.
     """
+    _check_mdp(mdp)
     pol, timed = _check_policy(mdp, policy)
     r = as_tensor(reward, "reward", mdp.dtype)
     if r.is_sparse:
@@ -485,6 +495,7 @@ def trajectory_feature_scale(mdp: TabularMDP, lengths) -> torch.Tensor:
     average is compared with the infinite-horizon expectation (whose total mass is
     ``1 / (1 - gamma)``), as the normalized constraint of Lemma 2 does.
     """
+    _check_mdp(mdp)
     L = as_tensor(lengths, "lengths", mdp.dtype)
     with torch.no_grad():
         bad = ~torch.isfinite(L) | (L < 1) | (L != L.round())

@@ -264,6 +264,10 @@ class IncrementalLearner:
     def session_generator(self, session_index: int) -> torch.Generator:
         """The random stream of session ``i``: a pure function of (seed, i), so that a
         resumed learner draws exactly what an uninterrupted one would."""
+        if isinstance(session_index, (bool, np.bool_)) or not isinstance(
+                session_index, (int, np.integer)) or session_index < 0:
+            raise MDPValidationError("session_index", "expected a non-negative int",
+                                     value=session_index)
         return torch.Generator().manual_seed(
             (1_000_003 * self.seed + 7919 * session_index + 1) % 2**64)
 

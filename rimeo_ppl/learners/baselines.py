@@ -79,9 +79,15 @@ def observed_step_counts(mdp: TabularMDP, batch: ObservedBatch, horizon: int) ->
 
     ``horizon=1`` pools all time steps (for a stationary policy).
     """
+    _check_batch(mdp, batch)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise MDPValidationError("horizon", "expected a positive int", value=horizon)
     S, A = mdp.num_states, mdp.num_actions
     s, a = _steps(mdp, batch)
     T = batch.max_length
+    if horizon != 1 and T > horizon:
+        raise MDPValidationError("horizon", f"shorter than the batch's trajectories ({T})",
+                                 value=horizon)
     t = torch.arange(T).expand_as(s)
     if horizon == 1:
         t = torch.zeros_like(t)
@@ -89,6 +95,16 @@ def observed_step_counts(mdp: TabularMDP, batch: ObservedBatch, horizon: int) ->
     flat = (t[m] * S + s[m]) * A + a[m]
     return torch.zeros(horizon * S * A, dtype=mdp.dtype).index_add_(
         0, flat, torch.ones(flat.shape[0], dtype=mdp.dtype)).reshape(horizon, S, A)
+
+
+def _check_batch(mdp: TabularMDP, batch) -> None:
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+    if not isinstance(batch, ObservedBatch):
+        raise MDPValidationError("batch", "expected an ObservedBatch (from observed_batch)",
+                                 value=type(batch).__name__)
+    if batch.num_trajectories and int(batch.pairs.max()) >= mdp.num_pairs:
+        raise MDPValidationError("batch", "pair indices beyond this MDP's valid pairs")
 
 
 def _time_indexed(log_policy: torch.Tensor) -> torch.Tensor:
@@ -198,9 +214,13 @@ def mlirl_log_likelihood(mdp: TabularMDP, theta: torch.Tensor,
     stationary policy.  Differentiable in ``theta`` (dense MDPs for the infinite horizon).
     """
     lp = _time_indexed(soft_bellman(mdp, theta).log_policy)
-    if lp.shape[0] != counts.shape[0]:
-        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, S, A]",
+    counts = as_tensor(counts, "counts", mdp.dtype)
+    if tuple(counts.shape) != tuple(lp.shape[-3:]) or lp.dim() != 3:
+        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, {mdp.num_states}, "
+                                 f"{mdp.num_actions}] (theta [K] only)",
                                  value=tuple(counts.shape))
+    if not torch.isfinite(counts).all() or (counts < 0).any():
+        raise MDPValidationError("counts", "must be finite and non-negative")
     pos = counts > 0
     return (torch.where(pos, lp, torch.zeros_like(lp)) * counts).sum()
 
@@ -314,8 +334,16 @@ def airl_discriminator_loss(mdp: TabularMDP, theta: torch.Tensor, h: torch.Tenso
         generator_weights: ``W`` ``[H', S, A, S]`` (sum 1): the generator's occupancy of
             ``(t, s, a, s')`` with the expert's distribution over ``t``.
     """
+    S, A = mdp.num_states, mdp.num_actions
     lp = _time_indexed(log_policy.detach())
     E, W = expert_weights, generator_weights
+    if E.dim() != 4 or W.dim() != 4 or tuple(E.shape[1:]) != (S, A, S) or \
+            tuple(W.shape[1:]) != (S, A, S):
+        raise MDPValidationError("expert_weights/generator_weights", f"expected "
+                                 f"[T, {S}, {A}, {S}]", value=(tuple(E.shape), tuple(W.shape)))
+    if tuple(h.shape) != (S,) or tuple(lp.shape[1:]) != (S, A):
+        raise MDPValidationError("h/log_policy", f"expected h [{S}] and log_policy "
+                                 f"[..., {S}, {A}]", value=(tuple(h.shape), tuple(lp.shape)))
     Hg = W.shape[0]
     if lp.shape[0] == 1:  # stationary generator
         lp = lp.expand(Hg, *lp.shape[1:])
