@@ -386,6 +386,9 @@ class TabularMDP:
         self.action_names = _names(action_names, A, "action_names", "a")
         self.reward_feature_names = _names(reward_feature_names, phi.shape[2],
                                            "reward_feature_names", "phi")
+        if psi is None and obs_feature_names is not None:
+            raise MDPValidationError("obs_feature_names", "given without obs_features",
+                                     value=obs_feature_names)
         self.obs_feature_names = (
             _names(obs_feature_names, psi.shape[2], "obs_feature_names", "psi")
             if psi is not None else []
@@ -461,8 +464,13 @@ class TabularMDP:
         if not torch.is_tensor(values) or values.dim() < 1 or values.shape[-1] != S:
             raise MDPValidationError("values", f"expected a tensor [..., {S}]",
                                      value=tuple(getattr(values, "shape", ())))
+        if values.is_sparse:
+            values = values.to_dense()
         if values.dtype != self.dtype:
             values = values.to(self.dtype)
+        with torch.no_grad():
+            if not bool(torch.isfinite(values).all()):
+                raise MDPValidationError("values", "must be finite")
         batch = values.shape[:-1]
         v = values.reshape(-1, S).t()  # [S, B]
         if self.is_sparse:
@@ -478,8 +486,13 @@ class TabularMDP:
                 tuple(pair_mass.shape[-2:]) != (S, A):
             raise MDPValidationError("pair_mass", f"expected a tensor [..., {S}, {A}]",
                                      value=tuple(getattr(pair_mass, "shape", ())))
+        if pair_mass.is_sparse:
+            pair_mass = pair_mass.to_dense()
         if pair_mass.dtype != self.dtype:
             pair_mass = pair_mass.to(self.dtype)
+        with torch.no_grad():
+            if not bool(torch.isfinite(pair_mass).all()):
+                raise MDPValidationError("pair_mass", "must be finite")
         batch = pair_mass.shape[:-2]
         m = pair_mass.reshape(-1, S * A)  # [B, SA]
         if self.is_sparse:
@@ -522,7 +535,8 @@ class TabularMDP:
             horizon=horizon, obs_features=self.obs_features, allowed=self.allowed,
             state_names=self.state_names, action_names=self.action_names,
             reward_feature_names=self.reward_feature_names,
-            obs_feature_names=self.obs_feature_names)
+            obs_feature_names=self.obs_feature_names if self.obs_features is not None
+            else None)
 
     def fingerprint(self) -> str:
         """A SHA-256 digest of the arrays and constants that define this MDP."""

@@ -9,6 +9,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .mdp import MDPValidationError, TabularMDP, _real_scalar, as_tensor
@@ -32,6 +33,27 @@ def _policy(x, field: str, S: int, A: int) -> torch.Tensor:
         raise MDPValidationError(field, f"expected a stationary policy [{S}, {A}]",
                                  value=tuple(p.shape))
     return p
+
+
+def _state_selection(states, S: int) -> torch.Tensor:
+    """State indices (any shape, e.g. ``mask.nonzero()``) or a boolean mask ``[S]``, as a
+    long index vector; a typed error for anything else or an empty selection."""
+    is_bool = getattr(states, "dtype", None) in (torch.bool, np.bool_) or (
+        isinstance(states, (list, tuple)) and states and all(
+            isinstance(x, (bool, np.bool_)) for x in states))
+    if is_bool:
+        mask = as_tensor(states, "states", torch.float64)
+        if tuple(mask.shape) != (S,):
+            raise MDPValidationError("states", f"a boolean mask must have shape [{S}]",
+                                     value=tuple(mask.shape))
+        idx = mask.nonzero().reshape(-1).to(torch.float64)
+    else:
+        idx = as_tensor(states, "states", torch.float64).reshape(-1)
+    if idx.numel() == 0 or not torch.isfinite(idx).all() or (idx != idx.round()).any() or (
+            idx < 0).any() or (idx >= S).any():
+        raise MDPValidationError("states", f"expected a non-empty selection of state indices "
+                                 f"in [0, {S})")
+    return idx.to(torch.long)
 
 
 def _check_mdp(mdp) -> None:
@@ -88,12 +110,7 @@ def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | N
     credit = tied.gather(-1, expert_action[:, None]).squeeze(-1).to(torch.float64)
     credit = credit / tied.sum(-1)
     if states is not None:
-        idx = as_tensor(states, "states", torch.float64)
-        if idx.dim() != 1 or idx.numel() == 0 or not torch.isfinite(idx).all() or (
-                idx != idx.round()).any() or (idx < 0).any() or (idx >= credit.numel()).any():
-            raise MDPValidationError("states", f"expected a non-empty list of state indices "
-                                     f"in [0, {credit.numel()})")
-        credit = credit[idx.to(torch.long)]
+        credit = credit[_state_selection(states, credit.numel())]
     return float(credit.mean())
 
 
@@ -109,9 +126,11 @@ def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
     if not 0 < eps < 0.5:
         raise MDPValidationError("eps", "must lie in (0, 0.5)", value=eps)
     q_raw = as_tensor(p_est, "p_est")
+    q_raw = q_raw.to_dense() if q_raw.is_sparse else q_raw
     if ((q_raw < 0) | (q_raw > 1) | ~torch.isfinite(q_raw)).any():
         raise MDPValidationError("p_est", "must lie in [0, 1]")
     p = as_tensor(p_true, "p_true")
+    p = p.to_dense() if p.is_sparse else p
     q = q_raw.clamp(eps, 1 - eps)
     if p.shape != q.shape:
         raise MDPValidationError("p_est", f"expected shape {tuple(p.shape)}",

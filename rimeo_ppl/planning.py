@@ -496,10 +496,15 @@ def trajectory_feature_scale(mdp: TabularMDP, lengths) -> torch.Tensor:
     ``1 / (1 - gamma)``), as the normalized constraint of Lemma 2 does.
     """
     _check_mdp(mdp)
+    if isinstance(lengths, (bool, np.bool_)) or getattr(lengths, "dtype", None) in (
+            torch.bool, np.bool_):
+        raise MDPValidationError("lengths", "expected positive integer lengths, not bools")
     L = as_tensor(lengths, "lengths", mdp.dtype)
+    if L.is_sparse:
+        L = L.to_dense()
     with torch.no_grad():
         bad = ~torch.isfinite(L) | (L < 1) | (L != L.round())
-    if L.is_sparse or bad.any():
+    if bad.any():
         raise MDPValidationError("lengths", "expected positive integer lengths")
     if mdp.horizon is not None:
         return torch.ones_like(L)

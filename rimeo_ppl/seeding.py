@@ -30,10 +30,10 @@ def _check(seed) -> None:
 
         raise MDPValidationError("seed", "expected an int, a torch.Generator or None",
                                  value=seed)
-    if seed < 0:
+    if seed < 0 or seed >= 2**64:
         from .mdp import MDPValidationError
 
-        raise MDPValidationError("seed", "must be non-negative", value=int(seed))
+        raise MDPValidationError("seed", "must be in [0, 2**64)", value=int(seed))
 
 
 def as_generator(seed: Seed = None) -> torch.Generator:

@@ -621,3 +621,18 @@ def test_factored_mdp_bad_callbacks():
         with pytest.raises(MDPValidationError) as e:
             factored_mdp(**{**base, **change})
         assert e.value.field == field, (change, e.value)
+
+
+def test_operators_and_names_check_their_inputs():
+    T, phi, p0 = _arrays()
+    m = TabularMDP(T, phi, p0, 0.9, 3)
+    for bad in (torch.zeros(2), torch.full((3,), float("nan")), [0.0, 0.0, 0.0]):
+        with pytest.raises(MDPValidationError, match="values"):
+            m.expected_next(bad)
+    for bad in (torch.zeros(3), torch.full((3, 2), float("inf"))):
+        with pytest.raises(MDPValidationError, match="pair_mass"):
+            m.push_forward(bad)
+    torch.testing.assert_close(m.expected_next(torch.ones(3, dtype=torch.float32)),
+                               torch.ones(3, 2, dtype=DTYPE))
+    _raises("without obs_features", "obs_feature_names", obs_feature_names=["u"])
+    assert m.with_horizon(None).obs_feature_names == []

@@ -102,3 +102,30 @@ def test_log_likelihood_trend():
     assert tr.monotone_from == 1
     assert log_likelihood_trend([-1.0, -2.0]).monotone_from == 1
     assert log_likelihood_trend([-3.0, -2.0]).monotone_from == 0
+
+
+def test_metric_input_checks():
+    import pytest as _pytest
+
+    from rimeo_ppl.mdp import MDPValidationError
+    from rimeo_ppl.metrics import kl_reliability, learned_behavior_accuracy, log_likelihood_trend
+
+    p = torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.5, 0.5]])
+    e = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    # index lists, nonzero() columns and boolean masks select the same states
+    for states in ([0, 1], torch.tensor([[0], [1]]), torch.tensor([True, True, False])):
+        assert learned_behavior_accuracy(p, e, states=states) == 0.5
+    for bad in ([], [3], [0.5], [True], "a"):
+        with _pytest.raises(MDPValidationError, match="states"):
+            learned_behavior_accuracy(p, e, states=bad)
+    with _pytest.raises(MDPValidationError, match="learned_policy: must be finite"):
+        learned_behavior_accuracy(torch.full((3, 2), float("nan")), e)
+    for bad in ([float("nan"), 0.5], [1.5, 0.5], [-0.1, 0.5]):
+        with _pytest.raises(MDPValidationError, match="p_est"):
+            kl_reliability([0.5, 0.5], bad)  # was a silent NaN for a NaN estimate
+    with _pytest.raises(MDPValidationError, match="eps"):
+        kl_reliability([0.5], [0.5], eps=0.0)
+    with _pytest.raises(MDPValidationError, match="values: must be finite"):
+        log_likelihood_trend([1.0, float("nan")])
+    with _pytest.raises(MDPValidationError, match="values"):
+        log_likelihood_trend(None)

@@ -779,3 +779,16 @@ def test_sparse_lu_failure_is_a_convergence_error(make_mdp, make_theta, monkeypa
 
     with pytest.raises(ConvergenceError, match="singular"):
         _sparse_solve(sp.identity(3, format="csr"), np.ones(3))
+
+
+def test_feature_scale_and_seed_ranges(make_mdp):
+    from rimeo_ppl.seeding import as_generator
+
+    mdp = make_mdp(3, 2, 2, None, 0.9, seed=0)
+    for bad in (True, [True, False], torch.tensor([True])):
+        with pytest.raises(MDPValidationError, match="lengths"):
+            trajectory_feature_scale(mdp, bad)
+    for bad in (-1, 2**64, 10**30):
+        with pytest.raises(MDPValidationError, match="seed"):
+            as_generator(bad)
+    as_generator(2**64 - 1)

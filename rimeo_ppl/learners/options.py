@@ -152,6 +152,8 @@ def probability_vector(*, open_interval: bool, size: str = "M") -> Check:
         if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
             raise _fail(name, f"expected a number or [{M}] numbers in {lo_b}0, 1{hi_b}", value)
         try:
+            if torch.is_tensor(value) and value.layout != torch.strided:
+                value = value.to_dense()
             arr = (value.detach().cpu().numpy() if torch.is_tensor(value)
                    else np.asarray(value))
         except Exception:
@@ -176,6 +178,8 @@ def positive_pair() -> Check:
         if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence) \
                 and not (torch.is_tensor(value) or isinstance(value, np.ndarray)):
             raise _fail(name, "expected two positive numbers (alpha, beta)", value)
+        if torch.is_tensor(value) and value.layout != torch.strided:
+            value = value.to_dense()
         items = list(value.tolist() if hasattr(value, "tolist") else value)
         if len(items) != 2:
             raise _fail(name, "expected two positive numbers (alpha, beta)", value)
