@@ -238,9 +238,9 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
             Q = r if t == 0 else r + gamma * mdp.expected_next(V)
             Q = _masked(Q, allowed)
             V = torch.logsumexp(Q, dim=-1)
+            _check_values_finite(V, theta)
             qs.append(Q)
             vs.append(V)
-        _check_values_finite(V, theta)
         q = torch.stack(qs[::-1], dim=-3)
         v = torch.stack(vs[::-1], dim=-2)
         log_pi = q - v.unsqueeze(-1)
@@ -361,8 +361,8 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
         for t in range(mdp.horizon):
             Q = r if t == 0 else r + gamma * mdp.expected_next(V)
             pi, V = greedy(Q)
+            _check_values_finite(V, theta)
             pols.append(pi)
-        _check_values_finite(V, theta)
         return torch.stack(pols[::-1], dim=-3)
     pi, _ = greedy(r)
     for _ in range(MAX_POLICY_ITERATIONS):
