@@ -44,7 +44,7 @@ from .errors import (
     UnattainableTargetError,
 )
 from .mdp import MDPValidationError, TabularMDP, _positive_int, _real_scalar, as_tensor
-from .planning import feature_expectations, soft_bellman, trajectory_feature_scale
+from .planning import _feature_expectations, soft_bellman, trajectory_feature_scale
 
 __all__ = [
     "DEFAULT_L2",
@@ -439,7 +439,7 @@ class _Solve:
     def evaluate(self, theta: torch.Tensor):
         try:
             sol = soft_bellman(self.mdp, theta, init_policy=self.policy)
-            mu = feature_expectations(self.mdp, sol.policy)
+            mu = _feature_expectations(self.mdp, sol.policy)
         except (MDPValidationError, ConvergenceError) as exc:
             raise _SolveFailed(theta, exc) from exc
         self.evals += 1

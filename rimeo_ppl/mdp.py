@@ -460,7 +460,7 @@ class TabularMDP:
 
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """``sum_s' T(s' | s, a) V(s')`` for ``V`` ``[..., S]``; returns ``[..., S, A]``."""
-        S, A = self.num_states, self.num_actions
+        S = self.num_states
         if not torch.is_tensor(values) or values.dim() < 1 or values.shape[-1] != S:
             raise MDPValidationError("values", f"expected a tensor [..., {S}]",
                                      value=tuple(getattr(values, "shape", ())))
@@ -471,6 +471,11 @@ class TabularMDP:
         with torch.no_grad():
             if not bool(torch.isfinite(values).all()):
                 raise MDPValidationError("values", "must be finite")
+        return self._expected_next(values)
+
+    def _expected_next(self, values: torch.Tensor) -> torch.Tensor:
+        """:meth:`expected_next` without the checks (for the planning loops)."""
+        S, A = self.num_states, self.num_actions
         batch = values.shape[:-1]
         v = values.reshape(-1, S).t()  # [S, B]
         if self.is_sparse:
@@ -493,6 +498,11 @@ class TabularMDP:
         with torch.no_grad():
             if not bool(torch.isfinite(pair_mass).all()):
                 raise MDPValidationError("pair_mass", "must be finite")
+        return self._push_forward(pair_mass)
+
+    def _push_forward(self, pair_mass: torch.Tensor) -> torch.Tensor:
+        """:meth:`push_forward` without the checks (for the planning loops)."""
+        S, A = self.num_states, self.num_actions
         batch = pair_mass.shape[:-2]
         m = pair_mass.reshape(-1, S * A)  # [B, SA]
         if self.is_sparse:

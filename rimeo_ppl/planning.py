@@ -235,12 +235,12 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
         V = torch.zeros(r.shape[:-1], dtype=r.dtype)
         qs, vs = [], []
         for t in range(H):
-            Q = r if t == 0 else r + gamma * mdp.expected_next(V)
+            Q = r if t == 0 else r + gamma * mdp._expected_next(V)
             Q = _masked(Q, allowed)
             V = torch.logsumexp(Q, dim=-1)
-            _check_values_finite(V, theta)
             qs.append(Q)
             vs.append(V)
+        _check_values_finite(V, theta)  # an overflow at any step propagates to V_0
         q = torch.stack(qs[::-1], dim=-3)
         v = torch.stack(vs[::-1], dim=-2)
         log_pi = q - v.unsqueeze(-1)
@@ -268,7 +268,7 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
         while True:
             it += 1
             V = _evaluate_soft(mdp, r_d, pi, log_pi)
-            Q = _masked(r_d + gamma * mdp.expected_next(V), allowed)
+            Q = _masked(r_d + gamma * mdp._expected_next(V), allowed)
             V_new = torch.logsumexp(Q, dim=-1)
             _check_values_finite(V_new, theta)
             log_pi = Q - V_new.unsqueeze(-1)
@@ -296,7 +296,7 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
                     f"|r| = {float(r_d.abs().max()):.3g} with discount {gamma}")
     # Implicit-function step: exact value and exact gradient at the fixed point.
     V = _evaluate_soft(mdp, r, pi, log_pi)
-    Q = _masked(r + gamma * mdp.expected_next(V), allowed)
+    Q = _masked(r + gamma * mdp._expected_next(V), allowed)
     V = torch.logsumexp(Q, dim=-1)
     _check_values_finite(V, theta)
     log_pi = (Q - V.unsqueeze(-1)).masked_fill(~allowed, float("-inf"))
@@ -359,16 +359,16 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
         V = torch.zeros(r.shape[:-1], dtype=r.dtype)
         pols = []
         for t in range(mdp.horizon):
-            Q = r if t == 0 else r + gamma * mdp.expected_next(V)
+            Q = r if t == 0 else r + gamma * mdp._expected_next(V)
             pi, V = greedy(Q)
-            _check_values_finite(V, theta)
             pols.append(pi)
+        _check_values_finite(V, theta)
         return torch.stack(pols[::-1], dim=-3)
     pi, _ = greedy(r)
     for _ in range(MAX_POLICY_ITERATIONS):
         V = _solve_flow(mdp, pi, (pi * r.masked_fill(~allowed, 0.0)).sum(-1), transpose=False)
         _check_values_finite(V, theta)
-        Q = _masked(r + gamma * mdp.expected_next(V), allowed)
+        Q = _masked(r + gamma * mdp._expected_next(V), allowed)
         # Keep the current action unless another is strictly better (no cycling on ties).
         q_cur = (Q.masked_fill(~allowed, 0.0) * pi).sum(-1)
         best = Q.max(-1).values
@@ -433,6 +433,11 @@ def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
     """
     _check_mdp(mdp)
     pol, timed = _check_policy(mdp, policy)
+    return _occupancy(mdp, pol, timed)
+
+
+def _occupancy(mdp: TabularMDP, pol: torch.Tensor, timed: bool) -> torch.Tensor:
+    """:func:`occupancy` of an already checked policy."""
     gamma = mdp.discount
     p0 = mdp.initial
     if mdp.horizon is None:
@@ -447,7 +452,7 @@ def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
         m = d.unsqueeze(-1) * pi_t
         rho = m if rho is None else rho + (gamma ** t) * m
         if t + 1 < H:
-            d = mdp.push_forward(m)
+            d = mdp._push_forward(m)
     return rho
 
 
@@ -455,6 +460,13 @@ def feature_expectations(mdp: TabularMDP, policy) -> torch.Tensor:
     """``mu = sum_{s,a} rho(s, a) phi(s, a)``: the expected discounted feature count."""
     _check_mdp(mdp)
     rho = occupancy(mdp, policy)
+    return torch.einsum("...sa,sak->...k", rho, mdp.reward_features)
+
+
+def _feature_expectations(mdp: TabularMDP, policy: torch.Tensor) -> torch.Tensor:
+    """:func:`feature_expectations` of a policy from :func:`soft_bellman` (not checked)."""
+    timed = mdp.horizon is not None and policy.dim() >= 3
+    rho = _occupancy(mdp, policy, timed)
     return torch.einsum("...sa,sak->...k", rho, mdp.reward_features)
 
 
@@ -483,7 +495,7 @@ def policy_values(mdp: TabularMDP, policy, reward: torch.Tensor) -> torch.Tensor
                     pol.shape[:-2] + (mdp.num_states,), dtype=mdp.dtype)
     for t in reversed(range(mdp.horizon)):
         pi_t = pol[..., t, :, :] if timed else pol
-        V = (pi_t * (r + mdp.discount * mdp.expected_next(V))).sum(-1)
+        V = (pi_t * (r + mdp.discount * mdp._expected_next(V))).sum(-1)
     return V
 
 
