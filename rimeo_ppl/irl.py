@@ -341,7 +341,7 @@ def maxent_irl(
         run.polish()
     except _SolveFailed as exc:
         failure = exc
-    theta, sol, mu, grad = run.best()
+    theta, sol, mu, grad = run.best() if failure is not None else run.result()
     error = float((mu - target).abs().max())
     gnorm = float(grad.abs().max())
     converged = failure is None and gnorm <= 10 * tol
@@ -424,8 +424,9 @@ def _advice(hint: str, strict: bool) -> str:
 
 
 class _Solve:
-    """L-BFGS then Newton polish on the ridge dual, with one budget and a record of the
-    best point evaluated (the lowest gradient norm)."""
+    """L-BFGS then Newton polish on the ridge dual, with one budget.  ``current`` is the
+    point the optimizer stands at (the result); ``best`` the evaluated point with the
+    lowest gradient norm (the fallback when a solve fails midway)."""
 
     def __init__(self, mdp, target, l2, tol, max_iter, history_size):
         self.mdp, self.target, self.l2, self.tol = mdp, target, l2, tol
@@ -434,7 +435,8 @@ class _Solve:
         self.evals = 0
         self.policy = None  # warm start of the infinite-horizon iteration
         self._best = None  # (gnorm, theta, sol, mu, grad)
-        self._last = None
+        self._recent: list = []  # the last few evaluations, to find the final point
+        self.current = None  # (theta, sol, mu, grad)
 
     def evaluate(self, theta: torch.Tensor):
         try:
@@ -447,7 +449,7 @@ class _Solve:
         grad = mu - self.target + self.l2 * theta
         gnorm = float(grad.abs().max())
         entry = (gnorm, theta.clone(), sol, mu, grad)
-        self._last = entry
+        self._recent = self._recent[-7:] + [entry]
         if self._best is None or gnorm < self._best[0]:
             self._best = entry
         return sol, mu, grad
@@ -457,6 +459,9 @@ class _Solve:
             raise ConvergenceError("maxent_irl: no evaluation")
         _, theta, sol, mu, grad = self._best
         return theta, sol, mu, grad
+
+    def result(self):
+        return self.current if self.current is not None else self.best()
 
     def lbfgs(self, theta0: torch.Tensor) -> None:
         param = torch.nn.Parameter(theta0.clone())
@@ -479,6 +484,13 @@ class _Solve:
             opt.step(closure)
         finally:
             self.iterations = int(opt.state[opt._params[0]].get("n_iter", 0))
+        theta = param.detach().clone()
+        for _, th, sol, mu, grad in reversed(self._recent):
+            if torch.equal(th, theta):
+                self.current = (th, sol, mu, grad)
+                return
+        sol, mu, grad = self.evaluate(theta)  # the line search ended between evaluations
+        self.current = (theta, sol, mu, grad)
 
     def polish(self, max_steps: int = 5) -> None:
         """Newton steps on ``grad(theta) = mu(theta) - phi_hat + l2 theta = 0``.
@@ -488,7 +500,7 @@ class _Solve:
         squares handles linearly dependent features.  A step is kept only if it lowers the
         sup norm of the gradient.  Runs only within the budget of ``max_iter``.
         """
-        theta, sol, mu, grad = self.best()
+        theta, sol, mu, grad = self.current
         K = theta.shape[0]
         for _ in range(max_steps):
             gnorm = float(grad.abs().max())
@@ -506,7 +518,8 @@ class _Solve:
             if not torch.isfinite(step).all():
                 return
             new = theta - step
-            _, _, g_new = self.evaluate(new)
+            s_new, m_new, g_new = self.evaluate(new)
             if float(g_new.abs().max()) >= gnorm:
                 return
-            theta, sol, mu, grad = self.best()
+            theta, sol, mu, grad = new, s_new, m_new, g_new
+            self.current = (theta, sol, mu, grad)
