@@ -367,10 +367,14 @@ def atomic_write(path: str | os.PathLike, write) -> None:
                                  value=type(write).__name__)
     if path.is_dir():
         raise DataValidationError("path", "is a directory", value=str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temporaries(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.",
-                               suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temporaries(path)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.",
+                                   suffix=".tmp")
+    except OSError as exc:  # a parent that is a file, no permission, ...
+        raise DataValidationError("path", f"cannot write there ({type(exc).__name__}: "
+                                  f"{exc.strerror or exc})", value=str(path)) from exc
     try:
         if hasattr(os, "fchmod"):
             os.fchmod(fd, 0o666 & ~_umask())
@@ -402,11 +406,12 @@ def read_npz(path: str | os.PathLike, names: Iterable[str] | None = None,
     for terabytes); object dtypes, duplicate or non-``.npy`` members, unknown compression
     and oversized members are refused.  ``names``: only these members are read (others
     are ignored), absent ones are simply missing from the result.  Raises
-    :class:`CorruptFileError` (and ``FileNotFoundError``) only.
+    :class:`~rimeo_ppl.errors.CorruptFileError` for a bad file and ``OSError`` when it
+    cannot be opened.
     """
     try:
         zf = zipfile.ZipFile(path)
-    except FileNotFoundError:
+    except OSError:  # not found, no permission, a directory: the caller reports it
         raise
     except Exception as exc:
         raise CorruptFileError(f"not a valid .npz archive ({type(exc).__name__}: {exc})") \

@@ -653,3 +653,13 @@ def test_path_arguments_are_checked(tmp_path):
         load_trajectories(tmp_path / "dir.jsonl")
     save_trajectories(tmp_path / "UPPER.JSONL", _plain())  # suffixes in any case
     assert load_trajectories(tmp_path / "UPPER.JSONL") == _plain()
+
+
+def test_unwritable_and_unreadable_paths_are_typed_errors(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(DataValidationError, match="cannot write there"):
+        save_trajectories(f / "a.jsonl", _plain())
+    (tmp_path / "d.npz").mkdir()
+    with pytest.raises(DataValidationError, match="not a regular file"):
+        load_trajectories(tmp_path / "d.npz")
