@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .data import Trajectory, trajectory_list, validate_trajectories
+from .data import Trajectory, observed_batch, trajectory_list
 from .errors import (
     ConvergenceError,
     ConvergenceWarning,
@@ -44,7 +44,7 @@ from .errors import (
     UnattainableTargetError,
 )
 from .mdp import MDPValidationError, TabularMDP, _positive_int, _real_scalar, as_tensor
-from .planning import _feature_expectations, soft_bellman, trajectory_feature_scale
+from .planning import _feature_expectations, discounted_feature_counts, soft_bellman
 
 __all__ = [
     "DEFAULT_L2",
@@ -124,11 +124,8 @@ def empirical_feature_expectations(mdp: TabularMDP,
     """
     if not isinstance(mdp, TabularMDP):
         raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
-    trajectories = trajectory_list(trajectories)
-    validate_trajectories(mdp, trajectories)
-    counts = torch.stack([t.feature_counts(mdp) for t in trajectories])
-    scale = trajectory_feature_scale(mdp, [len(t) for t in trajectories])
-    return (counts * scale[:, None]).mean(0)
+    batch = observed_batch(mdp, trajectory_list(trajectories))
+    return discounted_feature_counts(mdp, batch.pairs, batch.mask).mean(0)
 
 
 # ---------------------------------------------------------------------- attainability

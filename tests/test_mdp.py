@@ -519,7 +519,8 @@ def test_empty_feature_sets_and_horizon_caps():
     _raises("at most", "horizon", horizon=MAX_HORIZON + 1)
     S = 100_000  # a sparse self-loop MDP whose [H, S, A] policy would not fit
     idx = torch.stack([torch.arange(S), torch.zeros(S, dtype=torch.long), torch.arange(S)])
-    big = torch.sparse_coo_tensor(idx, torch.ones(S, dtype=DTYPE), (S, 1, S))
+    big = torch.sparse_coo_tensor(idx, torch.ones(S, dtype=DTYPE), (S, 1, S),
+                                  check_invariants=True)
     with pytest.raises(MDPValidationError, match="2 GiB") as e:
         TabularMDP(big, np.zeros((S, 1, 1)), np.full(S, 1 / S), 0.9, 3000)
     assert e.value.field == "horizon"

@@ -728,7 +728,7 @@ def test_roundoff_floor_near_discount_one(monkeypatch):
     """Issue 13: at gamma = 0.9999 with rewards ~5e4 the residual of soft policy iteration
     stops at 1.3e-8 relative, just above the old fixed floor of 1e-8; the floor now scales
     with the condition bound (1 + gamma) / (1 - gamma) of I - gamma P_pi."""
-    import domains.onion_sorting as onion
+    import rimeo_ppl.domains.onion_sorting as onion
     import rimeo_ppl.planning as planning
 
     assert planning.roundoff_floor(0.9) == planning.ROUNDOFF_FLOOR_TOL

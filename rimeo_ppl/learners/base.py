@@ -25,27 +25,28 @@ import numpy as np
 import torch
 
 from ..data import (
-    CorruptFileError,
     DataValidationError,
+    ObservedBatch,
     Trajectory,
     _as_path,
     _digest,
     atomic_write,
+    observed_batch,
     read_npz,
     trajectory_list,
 )
 from ..errors import (
+    CorruptFileError,
     LearnerOptionError,
     LearnerStateError,
     MDPValidationError,
     UnknownOptionError,
 )
 from ..mdp import TabularMDP, check_horizon
-from ..models.pair_hmm import ObservedBatch, observed_batch
 from .options import SHARED_CHECKS, Check, check_seed
 
-__all__ = ["IncrementalLearner", "LearnerStateError", "STATE_RULES", "SessionResult",
-           "STATE_VERSION"]
+__all__ = ["IncrementalLearner", "LearnerStateError", "STATE_RULES", "STATE_TABLES",
+           "SessionResult", "STATE_VERSION"]
 
 #: Version of the saved learner-state format (2 adds the state checksum; 1 is still read).
 STATE_VERSION = 2
@@ -108,6 +109,15 @@ STATE_RULES: dict[str, str] = {
     "beta_alpha": "positive",
     "beta_beta": "positive",
     "counts": "nonneg",
+}
+
+
+#: Sparse tables in the state: arrays whose first dimension grows with the data (at most
+#: ``bound(mdp)`` rows), which must all have the same number of rows; the ``keys`` array
+#: holds strictly increasing integers in ``[0, bound)``.
+STATE_TABLES: dict[str, dict[str, Any]] = {
+    "constraint": {"arrays": ("constraint_keys", "constraint_counts", "constraint_conf_sums"),
+                   "keys": "constraint_keys", "bound": lambda mdp: mdp.num_pairs ** 2},
 }
 
 
@@ -297,9 +307,28 @@ class IncrementalLearner:
     # ------------------------------------------------------------ state checks
     def expected_state_shape(self, name: str, state: dict[str, torch.Tensor],
                              initial: torch.Tensor) -> tuple[int, ...]:
-        """The shape ``state[name]`` must have (default: that of the initial state);
-        learners whose state shape is fixed by the first session override this."""
+        """The shape ``state[name]`` must have (default: that of the initial state, or a
+        row count of its own for the sparse tables of ``STATE_TABLES``); learners whose
+        state shape is fixed by the first session override this."""
+        for table in STATE_TABLES.values():
+            if name in table["arrays"]:
+                first = state.get(table["arrays"][0])
+                rows = first.shape[0] if torch.is_tensor(first) and first.dim() else 0
+                return (rows, *initial.shape[1:])
         return tuple(initial.shape)
+
+    def _check_tables(self, state: dict[str, torch.Tensor]) -> None:
+        for table in STATE_TABLES.values():
+            key = table["keys"]
+            if key not in state:
+                continue
+            keys, bound = state[key], int(table["bound"](self.mdp))
+            where = f"state/{key}"
+            if keys.shape[0] > bound or (keys.numel() and (
+                    int(keys.min()) < 0 or int(keys.max()) >= bound
+                    or bool((keys[1:] <= keys[:-1]).any()))):
+                raise LearnerStateError(f"{where}: expected at most {bound} strictly "
+                                        f"increasing keys in [0, {bound})", field=where)
 
     def check_state(self, state: dict[str, Any]) -> None:
         """Raise :class:`LearnerStateError` unless ``state`` could be a state of this
@@ -318,6 +347,7 @@ class IncrementalLearner:
         for name, value in state.items():
             self._check_array(name, value, ref[name],
                               self.expected_state_shape(name, state, ref[name]))
+        self._check_tables(state)
         n_sess = int(state["num_sessions"]) if "num_sessions" in state else None
         if n_sess is not None and "num_trajectories" in state and \
                 int(state["num_trajectories"]) < n_sess:

@@ -248,12 +248,26 @@ def check_seed(seed: Any) -> int:
 
 def _observation_step_options() -> Check:
     def check(value, name, mdp):
-        from ..inference.observation import maxent_observation_step
+        from ..inference.maxent_step import maxent_observation_step
 
         return keyword_options(maxent_observation_step,
                                exclude=("constraints", "init", "objective"))(value, name, mdp)
 
     check.doc = "dict of maxent_observation_step keyword options"
+    return check
+
+
+def lazy_choice(module: str, attribute: str) -> Check:
+    """One of the names in ``module.attribute`` (read when checking, so that the list
+    stays the one the code uses)."""
+
+    def check(value, name, mdp):
+        import importlib
+
+        values = tuple(getattr(importlib.import_module(module), attribute))
+        return choice(*values)(value, name, mdp)
+
+    check.doc = f"one of {module}.{attribute}"
     return check
 
 
@@ -267,12 +281,13 @@ SHARED_CHECKS: dict[str, Check] = {
     "irl_tol": real(0.0, low_open=True),
     "irl_max_iter": integer(1),
     # the robust learners (learners/robust.py)
-    "sampler": choice("exact", "ffbs", "mcmc"),
+    "sampler": lazy_choice("rimeo_ppl.learners.robust", "SAMPLERS"),
     "num_samples": integer(1),
+    "nuts_concentration": real(0.0, low_open=True),
     "init_reliability": probability_vector(open_interval=True),
     "normalized": boolean(),
     "confidence_scale": optional(real(0.0, low_open=True)),
-    "obs_objective": choice("lagrangian-gradient", "penalty", "augmented-lagrangian"),
+    "obs_objective": lazy_choice("rimeo_ppl.inference.maxent_step", "OBJECTIVES"),
     "constraints": choice("cumulative", "session"),
     "targets": choice("estimate", "observation"),
     "obs_options": _observation_step_options(),

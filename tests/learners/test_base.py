@@ -18,7 +18,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import domains.onion_sorting as onion
+import rimeo_ppl.domains.onion_sorting as onion
 from rimeo_ppl import TabularMDP
 from rimeo_ppl.errors import (
     DataValidationError,
@@ -73,13 +73,14 @@ def _bad_values(M: int, P: int) -> dict[str, list]:
         "irl_l2": [-1, NAN, INF, "0.05", True],
         "irl_tol": [0, -1e-3, NAN, INF, None],
         "irl_max_iter": [0, -1, 2.5, True, 10**15, None],
-        "sampler": ["gibbs", None, 1],
+        "sampler": ["gibbs", "mcmc", None, 1],
+        "nuts_concentration": [0, -1, NAN, INF, "5", None],
         "num_samples": [0, 2.5, True, -3, "10", 10**15],
         "init_reliability": [NAN, 0, 1, 1.5, -0.1, [0.5] * (M + 1), "0.9", None, [NAN] * M,
                              True],
         "normalized": [1, "yes", None],
         "confidence_scale": [0, -1, NAN, INF, "0.5"],
-        "obs_objective": ["bogus", None],
+        "obs_objective": ["bogus", "penalty", None],
         "constraints": ["all", None],
         "targets": ["x", None],
         "obs_options": [None, {"nope": 1}, {"max_iter": 0}, {"tol": -1.0}, "max_iter=3",
@@ -416,7 +417,7 @@ KILL_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, sys.argv[2])
     from rimeo_ppl.data import load_trajectories, save_trajectories
     from rimeo_ppl.learners import I2RL, IncrementalLearner
-    import domains.onion_sorting as onion
+    import rimeo_ppl.domains.onion_sorting as onion
     d = sys.argv[1]
     kills = int(sys.argv[3])
     mdp = onion.mdp()
