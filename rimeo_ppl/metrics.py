@@ -38,6 +38,8 @@ def _policy(x, field: str, S: int, A: int) -> torch.Tensor:
 def _state_selection(states, S: int) -> torch.Tensor:
     """State indices (any shape, e.g. ``mask.nonzero()``) or a boolean mask ``[S]``, as a
     long index vector; a typed error for anything else or an empty selection."""
+    if torch.is_tensor(states) and states.layout != torch.strided:
+        states = states.to_dense()
     is_bool = getattr(states, "dtype", None) in (torch.bool, np.bool_) or (
         isinstance(states, (list, tuple)) and states and all(
             isinstance(x, (bool, np.bool_)) for x in states))
