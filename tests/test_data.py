@@ -426,7 +426,8 @@ def test_jsonl_truncated_at_a_line_boundary_is_detected(tmp_path):
     ('{"states": [0, 1e19], "actions": [0, 0]}', "int64 range"),
     ('{"states": [0, 123456789012345678901234567890], "actions": [0, 0]}', "int64 range"),
     ('{"rimeo_ppl_trajectories": {}}\n{"states": [0], "actions": [0]}', "footer before"),
-    ('{"states": [0], "actions": [0], "confidence": [NaN]}', "(0, 1]"),
+    ('{"states": [0], "actions": [0], "confidence": [1.5]}', "(0, 1]"),
+    ('{"states": [0, 1], "actions": [0, 0], "confidence": [0.5, "high"]}', "numeric"),
 ])
 def test_load_rejects_bad_jsonl(tmp_path, text, substr):
     path = tmp_path / "bad.jsonl"
@@ -674,3 +675,13 @@ def test_unwritable_and_unreadable_paths_are_typed_errors(tmp_path):
     (tmp_path / "d.npz").mkdir()
     with pytest.raises(DataValidationError, match="not a regular file"):
         load_trajectories(tmp_path / "d.npz")
+
+
+@pytest.mark.parametrize("suffix", [".jsonl", ".npz"])
+def test_missing_scores_round_trip_with_the_checksums(tmp_path, suffix):
+    trajs = [NoisyTrajectory([0, 1], [0, 0], [0.5, float("nan")]),
+             NoisyTrajectory([2], [0])]  # no score at all
+    path = tmp_path / f"m{suffix}"
+    save_trajectories(path, trajs)
+    back = load_trajectories(path)
+    assert back == trajs and math.isnan(float(back[1].confidence[0]))
