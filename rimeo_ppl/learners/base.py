@@ -43,6 +43,7 @@ from ..errors import (
     UnknownOptionError,
 )
 from ..mdp import TabularMDP, check_horizon
+from ..threads import run_with_threads
 from .options import SHARED_CHECKS, Check, check_seed
 
 __all__ = ["IncrementalLearner", "LearnerStateError", "STATE_RULES", "STATE_TABLES",
@@ -159,7 +160,9 @@ class IncrementalLearner:
         self.history: list[SessionResult] = []
 
     # ------------------------------------------------------------ to override
-    _options: ClassVar[dict[str, Any]] = {}
+    #: ``threads``: intra-op threads of a session (default 1: robust on a shared machine;
+    #: ``None``: the caller's setting); see :mod:`rimeo_ppl.threads`.
+    _options: ClassVar[dict[str, Any]] = {"threads": 1}
     _option_checks: ClassVar[dict[str, Check]] = {}
 
     @classmethod
@@ -287,8 +290,9 @@ class IncrementalLearner:
         batch = self.validate(trajectories)
         t0 = time.perf_counter()
         index = self.num_sessions + 1
-        new_state, out = self._session(batch, trajectories, dict(self.state),
-                                       self.session_generator(index))
+        new_state, out = run_with_threads(self.options["threads"], self._session, batch,
+                                          trajectories, dict(self.state),
+                                          self.session_generator(index))
         new_state["num_sessions"] = torch.tensor(index)
         seconds = time.perf_counter() - t0
         new_state = {k: v.detach().clone() for k, v in new_state.items()}

@@ -128,7 +128,7 @@ class _NoiseBlindLearner(IncrementalLearner):
     """Shared parts of the baselines that take observations as ground truth."""
 
     requires_noisy: ClassVar[bool] = False
-    _options: ClassVar[dict[str, Any]] = {"horizon": None}
+    _options: ClassVar[dict[str, Any]] = {**IncrementalLearner._options, "horizon": None}
     _option_checks: ClassVar[dict[str, opt.Check]] = {"horizon": opt.horizon_option()}
 
     def initial_state(self) -> dict[str, torch.Tensor]:

@@ -246,51 +246,11 @@ def check_seed(seed: Any) -> int:
     return int(seed)
 
 
-def _observation_step_options() -> Check:
-    def check(value, name, mdp):
-        from ..inference.maxent_step import maxent_observation_step
-
-        return keyword_options(maxent_observation_step,
-                               exclude=("constraints", "init", "objective"))(value, name, mdp)
-
-    check.doc = "dict of maxent_observation_step keyword options"
-    return check
-
-
-def lazy_choice(module: str, attribute: str) -> Check:
-    """One of the names in ``module.attribute`` (read when checking, so that the list
-    stays the one the code uses)."""
-
-    def check(value, name, mdp):
-        import importlib
-
-        values = tuple(getattr(importlib.import_module(module), attribute))
-        return choice(*values)(value, name, mdp)
-
-    check.doc = f"one of {module}.{attribute}"
-    return check
-
-
-#: Checks of options shared by several learners (or of learners whose module does not
-#: declare its own ``_option_checks`` yet), matched by name.  TODO(lead): the robust
-#: learners' entries (sampler ... em_iterations) can move into ``_option_checks`` of
-#: learners/robust.py.
+#: Checks of options shared by several learners, matched by name.
 SHARED_CHECKS: dict[str, Check] = {
+    "threads": optional(integer(1, 4096)),
     "horizon": horizon_option(),
     "irl_l2": optional(real(0.0)),
     "irl_tol": real(0.0, low_open=True),
     "irl_max_iter": integer(1),
-    # the robust learners (learners/robust.py)
-    "sampler": lazy_choice("rimeo_ppl.learners.robust", "SAMPLERS"),
-    "num_samples": integer(1),
-    "nuts_concentration": real(0.0, low_open=True),
-    "init_reliability": probability_vector(open_interval=True),
-    "normalized": boolean(),
-    "confidence_scale": optional(real(0.0, low_open=True)),
-    "obs_objective": lazy_choice("rimeo_ppl.inference.maxent_step", "OBJECTIVES"),
-    "constraints": choice("cumulative", "session"),
-    "targets": choice("estimate", "observation"),
-    "obs_options": _observation_step_options(),
-    "prior": positive_pair(),
-    "em_iterations": integer(1, 10_000),
 }

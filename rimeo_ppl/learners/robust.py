@@ -42,13 +42,18 @@ from ..inference.counts import (
     confidence_moments,
     expected_agreement_counts,
 )
-from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
+from ..inference.maxent_step import (
+    OBJECTIVES,
+    ObservationConstraints,
+    maxent_observation_step,
+)
 from ..inference.ohat import ConfidenceStats, ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
 from ..irl import maxent_irl
 from ..mdp import MDPValidationError, TabularMDP
 from ..models.observation import ConfidenceEvidence, FeatureNoise, pair_obs_features
 from ..models.pair_hmm import PairHMM, pair_hmm
+from . import options as opt
 from .base import IncrementalLearner
 
 __all__ = ["RIFOM", "RIMEO", "SAMPLERS", "BayesianRIMEO", "RobustIncrementalLearner"]
@@ -78,6 +83,7 @@ class RobustIncrementalLearner(IncrementalLearner):
     """
 
     _options: ClassVar[dict[str, Any]] = {
+        **IncrementalLearner._options,
         "sampler": "exact",
         "num_samples": 200,
         "nuts_concentration": 50.0,
@@ -90,6 +96,15 @@ class RobustIncrementalLearner(IncrementalLearner):
         "irl_max_iter": 200,
     }
 
+    _option_checks: ClassVar[dict[str, opt.Check]] = {
+        "sampler": opt.choice(*SAMPLERS),
+        "num_samples": opt.integer(1),
+        "nuts_concentration": opt.real(0.0, low_open=True),
+        "init_reliability": opt.probability_vector(open_interval=True),
+        "normalized": opt.boolean(),
+        "confidence_scale": opt.optional(opt.real(0.0, low_open=True)),
+    }
+
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
             raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
@@ -97,9 +112,6 @@ class RobustIncrementalLearner(IncrementalLearner):
             raise MDPValidationError("mdp.obs_features", f"{type(self).__name__} needs an MDP "
                                      "with observation features psi [S, A, M]")
         super().__init__(mdp, seed=seed, **options)
-        if self.options["sampler"] not in SAMPLERS:
-            raise MDPValidationError("sampler", f"expected one of {SAMPLERS}",
-                                     value=self.options["sampler"])
         self._psi = pair_obs_features(mdp)  # [P, M]
         self._models: dict[int, tuple] = {}
 
@@ -129,7 +141,8 @@ class RobustIncrementalLearner(IncrementalLearner):
 
     @property
     def reliability(self) -> torch.Tensor:
-        return self.state["reliability"]
+        """``P*`` (a copy: changing it does not change the learner)."""
+        return self.state["reliability"].clone()
 
     #: The observation model used for inference clips ``P*`` to ``[CLIP, 1 - CLIP]``, so a
     #: feature estimated noiseless never makes a later flip an impossible observation.
@@ -244,13 +257,13 @@ class RIMEO(RobustIncrementalLearner):
                 "constraints": "cumulative", "targets": "estimate",
                 "obs_options": {"max_iter": 100, "max_escapes": 0}}
 
-    def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
-        super().__init__(mdp, seed=seed, **options)
-        for name, allowed in (("constraints", ("cumulative", "session")),
-                              ("targets", ("estimate", "observation"))):
-            if self.options[name] not in allowed:
-                raise MDPValidationError(name, f"expected one of {allowed}",
-                                         value=self.options[name])
+    _option_checks = {
+        "obs_objective": opt.choice(*OBJECTIVES),
+        "constraints": opt.choice("cumulative", "session"),
+        "targets": opt.choice("estimate", "observation"),
+        "obs_options": opt.keyword_options(maxent_observation_step,
+                                           exclude=("constraints", "init", "objective")),
+    }
 
     def _initial_obs_state(self):
         table = ConstraintTable.empty(self.mdp.num_pairs)
@@ -329,6 +342,7 @@ class BayesianRIMEO(RobustIncrementalLearner):
 
     method = "rimeo-bayes"
     _options = {**RobustIncrementalLearner._options, "prior": (8.0, 2.0), "em_iterations": 3}
+    _option_checks = {"prior": opt.positive_pair(), "em_iterations": opt.integer(1, 10_000)}
 
     def _initial_obs_state(self):
         a, b = self.options["prior"]

@@ -69,6 +69,7 @@ def _same_state(a: dict, b: dict) -> bool:
 def _bad_values(M: int, P: int) -> dict[str, list]:
     """Bad values of every option name used by the registered learners."""
     return {
+        "threads": [0, -1, 2.5, True, "2"],
         "horizon": [0, -1, 2.5, True, "3", "MDP", 10**15],
         "irl_l2": [-1, NAN, INF, "0.05", True],
         "irl_tol": [0, -1e-3, NAN, INF, None],
