@@ -46,10 +46,12 @@ from typing import Any, ClassVar
 import torch
 
 from ..data import DataValidationError, ObservedBatch, Trajectory
+from ..errors import LearnerOptionError
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, as_tensor
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..planning import discounted_feature_counts, soft_bellman
+from . import options as opt
 from .base import IncrementalLearner
 from .robust import RobustIncrementalLearner
 
@@ -76,9 +78,15 @@ def observed_step_counts(mdp: TabularMDP, batch: ObservedBatch, horizon: int) ->
 
     ``horizon=1`` pools all time steps (for a stationary policy).
     """
+    _check_batch(mdp, batch)
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise MDPValidationError("horizon", "expected a positive int", value=horizon)
     S, A = mdp.num_states, mdp.num_actions
     s, a = _steps(mdp, batch)
     T = batch.max_length
+    if horizon != 1 and T > horizon:
+        raise MDPValidationError("horizon", f"shorter than the batch's trajectories ({T})",
+                                 value=horizon)
     t = torch.arange(T).expand_as(s)
     if horizon == 1:
         t = torch.zeros_like(t)
@@ -86,6 +94,16 @@ def observed_step_counts(mdp: TabularMDP, batch: ObservedBatch, horizon: int) ->
     flat = (t[m] * S + s[m]) * A + a[m]
     return torch.zeros(horizon * S * A, dtype=mdp.dtype).index_add_(
         0, flat, torch.ones(flat.shape[0], dtype=mdp.dtype)).reshape(horizon, S, A)
+
+
+def _check_batch(mdp: TabularMDP, batch) -> None:
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+    if not isinstance(batch, ObservedBatch):
+        raise MDPValidationError("batch", "expected an ObservedBatch (from observed_batch)",
+                                 value=type(batch).__name__)
+    if batch.num_trajectories and int(batch.pairs.max()) >= mdp.num_pairs:
+        raise MDPValidationError("batch", "pair indices beyond this MDP's valid pairs")
 
 
 def _time_indexed(log_policy: torch.Tensor) -> torch.Tensor:
@@ -110,7 +128,8 @@ class _NoiseBlindLearner(IncrementalLearner):
     """Shared parts of the baselines that take observations as ground truth."""
 
     requires_noisy: ClassVar[bool] = False
-    _options: ClassVar[dict[str, Any]] = {"horizon": None}
+    _options: ClassVar[dict[str, Any]] = {**IncrementalLearner._options, "horizon": None}
+    _option_checks: ClassVar[dict[str, opt.Check]] = {"horizon": opt.horizon_option()}
 
     def initial_state(self) -> dict[str, torch.Tensor]:
         K = self.mdp.num_reward_features
@@ -149,6 +168,8 @@ class I2RL(_NoiseBlindLearner):
     method = "i2rl"
     _options = {**_NoiseBlindLearner._options, "irl_l2": 0.05, "irl_tol": 1e-7,
                 "irl_max_iter": 200}
+    _option_checks = {"irl_l2": opt.optional(opt.real(0.0)),
+                      "irl_tol": opt.real(0.0, low_open=True), "irl_max_iter": opt.integer(1)}
 
     def initial_state(self):
         return {**super().initial_state(),
@@ -187,9 +208,13 @@ def mlirl_log_likelihood(mdp: TabularMDP, theta: torch.Tensor,
     stationary policy.  Differentiable in ``theta`` (dense MDPs for the infinite horizon).
     """
     lp = _time_indexed(soft_bellman(mdp, theta).log_policy)
-    if lp.shape[0] != counts.shape[0]:
-        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, S, A]",
+    counts = as_tensor(counts, "counts", mdp.dtype)
+    if tuple(counts.shape) != tuple(lp.shape[-3:]) or lp.dim() != 3:
+        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, {mdp.num_states}, "
+                                 f"{mdp.num_actions}] (theta [K] only)",
                                  value=tuple(counts.shape))
+    if not torch.isfinite(counts).all() or (counts < 0).any():
+        raise MDPValidationError("counts", "must be finite and non-negative")
     pos = counts > 0
     return (torch.where(pos, lp, torch.zeros_like(lp)) * counts).sum()
 
@@ -215,6 +240,8 @@ class MLIRL(_NoiseBlindLearner):
 
     method = "mlirl"
     _options = {**_NoiseBlindLearner._options, "l2": 0.05, "tol": 1e-7, "max_iter": 100}
+    _option_checks = {"l2": opt.real(0.0), "tol": opt.real(0.0, low_open=True),
+                      "max_iter": opt.integer(1)}
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         super().__init__(mdp, seed=seed, **options)
@@ -229,6 +256,15 @@ class MLIRL(_NoiseBlindLearner):
             self.mdp.horizon if h < 0 else h)  # 0 until the first session fixes H
         return {**super().initial_state(),
                 "counts": torch.zeros(rows, S, A, dtype=self.mdp.dtype)}
+
+    def expected_state_shape(self, name, state, initial):
+        """``counts`` has one row per step of the planning horizon (1 for an infinite one),
+        fixed by the first session."""
+        if name != "counts" or int(state["num_sessions"]) == 0:
+            return tuple(initial.shape)
+        mdp = self.planning_mdp(state)
+        rows = 1 if mdp.horizon is None else mdp.horizon
+        return (rows, self.mdp.num_states, self.mdp.num_actions)
 
     def objective(self, theta: torch.Tensor, counts: torch.Tensor | None = None,
                   num_trajectories: int | None = None,
@@ -292,8 +328,16 @@ def airl_discriminator_loss(mdp: TabularMDP, theta: torch.Tensor, h: torch.Tenso
         generator_weights: ``W`` ``[H', S, A, S]`` (sum 1): the generator's occupancy of
             ``(t, s, a, s')`` with the expert's distribution over ``t``.
     """
+    S, A = mdp.num_states, mdp.num_actions
     lp = _time_indexed(log_policy.detach())
     E, W = expert_weights, generator_weights
+    if E.dim() != 4 or W.dim() != 4 or tuple(E.shape[1:]) != (S, A, S) or \
+            tuple(W.shape[1:]) != (S, A, S):
+        raise MDPValidationError("expert_weights/generator_weights", f"expected "
+                                 f"[T, {S}, {A}, {S}]", value=(tuple(E.shape), tuple(W.shape)))
+    if tuple(h.shape) != (S,) or tuple(lp.shape[1:]) != (S, A):
+        raise MDPValidationError("h/log_policy", f"expected h [{S}] and log_policy "
+                                 f"[..., {S}, {A}]", value=(tuple(h.shape), tuple(lp.shape)))
     Hg = W.shape[0]
     if lp.shape[0] == 1:  # stationary generator
         lp = lp.expand(Hg, *lp.shape[1:])
@@ -343,15 +387,12 @@ class AIRL(_NoiseBlindLearner):
     _options = {**_NoiseBlindLearner._options, "rounds": 10, "disc_steps": 1, "lr": 3.0,
                 "lr_decay": 1.0, "optimizer": "sgd", "l2": 1e-2, "l2_h": None,
                 "last_step": "expected"}
-
-    def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
-        super().__init__(mdp, seed=seed, **options)
-        if self.options["optimizer"] not in ("sgd", "adam"):
-            raise MDPValidationError("optimizer", "expected 'sgd' or 'adam'",
-                                     value=self.options["optimizer"])
-        if self.options["last_step"] not in ("expected", "drop"):
-            raise MDPValidationError("last_step", "expected 'expected' or 'drop'",
-                                     value=self.options["last_step"])
+    _option_checks = {"rounds": opt.integer(1, 1_000_000),
+                      "disc_steps": opt.integer(1, 1_000_000),
+                      "lr": opt.real(0.0, low_open=True), "lr_decay": opt.real(0.0),
+                      "optimizer": opt.choice("sgd", "adam"), "l2": opt.real(0.0),
+                      "l2_h": opt.optional(opt.real(0.0)),
+                      "last_step": opt.choice("expected", "drop")}
 
     def initial_state(self):
         return {**super().initial_state(),
@@ -439,6 +480,56 @@ class AIRL(_NoiseBlindLearner):
 
 
 # ---------------------------------------------------------------- the oracle
+def _reliability_vector() -> opt.Check:
+    """The true reliabilities ``[M]`` in ``[0, 1]`` (a list of floats)."""
+    inner = opt.probability_vector(open_interval=False)
+
+    def check(value, name, mdp):
+        out = inner(value, name, mdp)
+        if not isinstance(out, list):
+            raise LearnerOptionError(name, f"expected [{mdp.num_obs_features}] numbers in "
+                                     "[0, 1]", value=value)
+        return out
+
+    check.doc = "[M] numbers in [0, 1]"
+    return check
+
+
+def _pair_matrix() -> opt.Check:
+    """A confusion matrix ``[P, P]`` over the valid pairs (rows sum to 1), as lists."""
+
+    def check(value, name, mdp):
+        P = mdp.num_pairs
+        try:
+            M = as_tensor(value, name)
+        except MDPValidationError as exc:
+            raise LearnerOptionError(name, f"expected a [{P}, {P}] matrix ({exc})",
+                                     value=type(value).__name__) from None
+        if M.is_sparse:
+            M = M.to_dense()
+        if tuple(M.shape) != (P, P):
+            raise LearnerOptionError(name, f"expected a [{P}, {P}] matrix over the valid "
+                                     "pairs", value=tuple(M.shape))
+        bad = ~torch.isfinite(M) | (M < 0)
+        if bad.any() or ((M.sum(-1) - 1).abs() > 1e-6).any():
+            raise LearnerOptionError(name, "entries must be finite, non-negative, rows "
+                                     "summing to 1", value=f"[{P}, {P}] matrix")
+        return M.tolist()
+
+    check.doc = "[P, P] row-stochastic matrix"
+    return check
+
+
+def _consumed() -> opt.Check:
+    def check(value, name, mdp):
+        if value is not None:  # pragma: no cover - popped by __init__ before the checks
+            raise LearnerOptionError(name, "internal: should have been consumed", value=value)
+        return None
+
+    check.doc = "ObservationModel (stored as obs_matrix)"
+    return check
+
+
 class RobustI2RL(RobustIncrementalLearner):
     """Robust I2RL with the *true*, known observation model (the oracle upper bound).
 
@@ -463,37 +554,36 @@ class RobustI2RL(RobustIncrementalLearner):
     requires_noisy = False
     _options = {**RobustIncrementalLearner._options, "reliability": None, "obs_model": None,
                 "obs_matrix": None}
+    _option_checks = {"reliability": opt.optional(_reliability_vector()),
+                      "obs_model": _consumed(), "obs_matrix": opt.optional(_pair_matrix())}
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         model = options.pop("obs_model", None)
         if model is not None:
             if not isinstance(model, ObservationModel):
-                raise MDPValidationError("obs_model", "expected an ObservationModel",
+                raise LearnerOptionError("obs_model", "expected an ObservationModel",
                                          value=type(model).__name__)
             if options.get("reliability") is not None or options.get("obs_matrix") is not None:
-                raise MDPValidationError("obs_model", "give one of obs_model, reliability, "
+                raise LearnerOptionError("obs_model", "give one of obs_model, reliability, "
                                          "obs_matrix")
             options["obs_matrix"] = model.log_matrix(mdp).exp().detach().tolist()
             if isinstance(model, FeatureNoise):
                 options["reliability"] = model.reliability.detach().tolist()
-        rel, mat = options.get("reliability"), options.get("obs_matrix")
-        if rel is None and mat is None:
-            raise MDPValidationError("reliability", "the oracle needs the true observation "
+        if options.get("reliability") is None and options.get("obs_matrix") is None:
+            raise LearnerOptionError("reliability", "the oracle needs the true observation "
                                      "model: pass reliability=P(psi) [M] or obs_model=...")
-        if torch.is_tensor(rel):
-            options["reliability"] = rel.detach().tolist()
         super().__init__(mdp, seed=seed, **options)
         self._known = None
-        if mat is not None:
+        if self.options["obs_matrix"] is not None:
             self._known = KnownObservation(torch.as_tensor(self.options["obs_matrix"],
                                                            dtype=mdp.dtype))
             self._known.log_prob(mdp, torch.zeros(1, dtype=torch.long))  # checks the shape
-        if rel is not None:
-            r = self._given_reliability()
-            if r.shape != (mdp.num_obs_features,) or ((r < 0) | (r > 1)).any():
-                raise MDPValidationError("reliability", f"expected [{mdp.num_obs_features}] "
-                                         "in [0, 1]", value=self.options["reliability"])
-            self.state["reliability"] = r.clone()
+
+    def initial_state(self):
+        state = super().initial_state()
+        if self.options["reliability"] is not None:
+            state["reliability"] = self._given_reliability().clone()
+        return state
 
     def _given_reliability(self) -> torch.Tensor:
         return torch.as_tensor(self.options["reliability"], dtype=self.mdp.dtype)
