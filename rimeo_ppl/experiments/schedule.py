@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import zipfile
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -35,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data import atomic_write
+from ..data import atomic_write, read_npz
+from ..errors import RimeoError
 from .executors import Executor, make_executor
 from .runner import ExperimentSpec, RunResult, config_key, run_one
 
@@ -46,6 +46,7 @@ __all__ = [
     "Interrupted",
     "OutputFolderError",
     "RunsFailedError",
+    "ShardError",
     "ShardMismatchError",
     "execute",
     "finished_shards",
@@ -61,11 +62,11 @@ SHARD_FORMAT = 1
 SHARDS = "runs"
 
 
-class OutputFolderError(OSError):
+class OutputFolderError(RimeoError, OSError):
     """The output folder cannot be created or written (names the folder)."""
 
 
-class ShardMismatchError(ValueError):
+class ShardMismatchError(RimeoError, ValueError):
     """The output folder holds shards of another configuration (names what differs)."""
 
 
@@ -80,7 +81,7 @@ class Failure:
     tries: int = 1
 
 
-class RunsFailedError(RuntimeError):
+class RunsFailedError(RimeoError, RuntimeError):
     """Some runs failed every try (``failures``); the others finished and are kept."""
 
     def __init__(self, failures: list[Failure], finished: int, total: int):
@@ -156,7 +157,7 @@ def save_shard(out: str | os.PathLike, result: RunResult) -> Path:
     return path
 
 
-class ShardError(ValueError):
+class ShardError(RimeoError, ValueError):
     """A shard that cannot be read (it is then run again)."""
 
 
@@ -164,15 +165,14 @@ def load_shard(path: str | os.PathLike) -> RunResult:
     """The :class:`RunResult` of a shard (:class:`ShardError` if unreadable)."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            members = {k: z[k] for k in z.files}
+        members = read_npz(path)  # pickle-free, every member checked
         meta = json.loads(str(members.pop("meta")))
         if meta.get("format") != SHARD_FORMAT:
             raise ValueError(f"shard format {meta.get('format')!r}, expected {SHARD_FORMAT}")
         arrays = {k[2:]: v for k, v in members.items() if k.startswith("a/")}
         return RunResult(int(meta["run"]), meta["metrics"], arrays, meta["evaluations"],
                          float(meta["seconds"]), meta["config"])
-    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ShardError(f"{path}: unreadable shard ({type(exc).__name__}: {exc})") from exc
 
 

@@ -123,3 +123,16 @@ def test_ray_retries_once_then_reports(ray_2cpus, tmp_path):
     assert sorted(p.name for p in (tmp_path / "out" / "runs").iterdir()) == [
         "run-00000.npz", "run-00002.npz", "run-00003.npz"]
     ex.close()
+
+
+def test_ray_missing_names_the_extra(tmp_path, monkeypatch, capsys):
+    from rimeo_ppl.cli import main
+    from rimeo_ppl.extras import MissingExtraError
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    with pytest.raises(MissingExtraError, match=r"rimeo_ppl\[ray\]"):
+        make_executor("ray")
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "onion-sim", "--runs", "1", "--executor", "ray", "--out",
+              str(tmp_path), "--no-progress"])
+    assert e.value.code == 2 and "rimeo_ppl[ray]" in capsys.readouterr().err
