@@ -1,13 +1,15 @@
-"""Named experiments (the paper's figures), the runner, plots and the demo."""
+"""Named experiments (the paper's figures), the runner, sweeps, plots and the demo."""
 
 from __future__ import annotations
 
 from dataclasses import replace
 
 from .runner import (
+    ExperimentResult,
     ExperimentSpec,
     RunResult,
     format_summary,
+    merge,
     plot_results,
     run_experiment,
     run_one,
@@ -17,18 +19,28 @@ from .runner import (
 
 __all__ = [
     "EXPERIMENTS",
+    "ExperimentResult",
     "ExperimentSpec",
     "RunResult",
     "experiment",
     "format_summary",
+    "merge",
     "plot_dir",
     "plot_results",
     "run_demo",
     "run_experiment",
     "run_one",
+    "run_sweep",
     "summarize",
     "write_results",
 ]
+
+
+def run_sweep(base, grid, out, **kwargs):
+    """Run a grid of experiments (:func:`.sweep.run_sweep`)."""
+    from .sweep import run_sweep as _run_sweep
+
+    return _run_sweep(base, grid, out, **kwargs)
 
 
 def plot_dir(results_dir, dest=None):

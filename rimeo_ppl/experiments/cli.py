@@ -281,6 +281,7 @@ def _executing(args, run):
     import torch
 
     from ..extras import MissingExtraError
+    from .executors import ExecutorError
     from .schedule import Interrupted, OutputFolderError, RunsFailedError, ShardMismatchError
 
     # This process is the command's own: one thread, as in the worker processes of
@@ -288,7 +289,7 @@ def _executing(args, run):
     torch.set_num_threads(1)
     try:
         return run()
-    except (OutputFolderError, ShardMismatchError, MissingExtraError) as exc:
+    except (OutputFolderError, ShardMismatchError, MissingExtraError, ExecutorError) as exc:
         args.parser.error(str(exc))
     except RunsFailedError as exc:
         args.parser.exit(1, f"rimeo {args.command}: error: {exc}\n")

@@ -38,9 +38,12 @@ from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Any
 
+from ..errors import RimeoError
+
 __all__ = [
     "EXECUTORS",
     "Executor",
+    "ExecutorError",
     "InlineExecutor",
     "Outcome",
     "ProcessExecutor",
@@ -48,6 +51,10 @@ __all__ = [
     "guarded",
     "make_executor",
 ]
+
+
+class ExecutorError(RimeoError, RuntimeError):
+    """An executor could not start (e.g. no Ray cluster at the given address)."""
 
 
 @dataclass
@@ -244,7 +251,17 @@ class RayExecutor(Executor):
             if address is None:
                 kwargs["num_cpus"] = num_cpus
                 self._owns = True  # a local instance of ours: shut it down in close()
-            ray.init(address=address, **kwargs)
+            try:
+                ray.init(address=address, **kwargs)
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                where = "a local Ray instance" if address is None else \
+                    f"the Ray cluster at {address!r}"
+                raise ExecutorError(
+                    f"--executor ray: cannot start or join {where} ({type(exc).__name__}: "
+                    f"{exc}). Is `ray start --head` running there? With Ray's token "
+                    f"authentication, set RAY_AUTH_MODE=token and give this machine the "
+                    f"cluster's token (~/.ray/auth_token or RAY_AUTH_TOKEN); "
+                    f"docs/distributed.md") from exc
         cpus = int(ray.cluster_resources().get("CPU", 1))
         self.slots = max(1, min(cpus, max_in_flight or cpus))
         self._remote = ray.remote(num_cpus=1, max_retries=0)(_ray_task)

@@ -4,8 +4,11 @@ An experiment is a :class:`ExperimentSpec`: a domain (MDP, expert, true reliabil
 a data source) plus session sizes.  Each *run* draws its own data stream (seeded by the
 run index) and feeds the *same* sessions to every method, so methods are compared on
 identical data.  :func:`run_one` is the unit of work (one run, every method: a pure
-function of the spec and the run index); :func:`run_experiment` maps it over the runs,
-in ``jobs`` worker processes, and :func:`write_results` writes what they returned.
+function of the spec and the run index); :func:`merge` merges its results, in any order,
+into an :class:`ExperimentResult`; :func:`run_experiment` maps it over the runs on an
+executor (:mod:`.executors`: this process, worker processes, Ray tasks), keeping each
+run's shard in ``out/runs/`` as it finishes and resuming from them (:mod:`.schedule`),
+and :func:`write_results` writes the merged files.
 
 Output (``out/``):
 
@@ -20,7 +23,8 @@ Output (``out/``):
 * ``results.json``: ``{"experiment", "config", "methods": {METHOD: {"kl", "lba",
   "seconds", "log_likelihood"}}}`` (lists over runs of lists over sessions; ``kl`` is
   ``null`` for methods without an observation model), the evaluations, ``wall_seconds``;
-* the figures of :mod:`.plots` (``rimeo plot out/`` redraws them from the two files above).
+* the figures of :mod:`.plots` (``rimeo plot out/`` redraws them from the two files above);
+* ``runs/run-NNNNN.npz``: one shard per run (:mod:`.schedule`).
 
 Evaluations of the final policy (``ExperimentSpec.evaluate``), after the last session of
 each run: ``"sorting"`` runs the domain's ``evaluate_sorting`` on every method's final
@@ -33,7 +37,7 @@ full results under ``"breach"``).  ``evaluate_options`` are passed on (e.g.
 ``{"collections": 1}``), plus ``seed = spec.seed + run``.
 
 Process hygiene: the caller's process is left alone (no thread count, no global random
-state); worker processes (``jobs > 1``) run single-threaded.  Progress and per-run
+state); worker processes (``jobs > 1``, Ray tasks) run single-threaded.  Progress and per-run
 diagnostics go to the ``rimeo_ppl.experiments`` logger.
 """
 
