@@ -156,7 +156,8 @@ def main(argv=None) -> int:
 
         from rimeo_ppl.experiments.executors import RayExecutor
 
-        ray.init(num_cpus=2, include_dashboard=False, configure_logging=False,
+        ray.init(address="local", num_cpus=2, include_dashboard=False,
+                 configure_logging=False,
                  log_to_driver=False, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
         try:
             ex = RayExecutor(max_in_flight=2)

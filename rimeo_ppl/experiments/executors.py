@@ -30,6 +30,7 @@ message and traceback as text, so that an exception that does not pickle still r
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import time
 import traceback
@@ -60,36 +61,51 @@ class ExecutorError(RimeoError, RuntimeError):
 @dataclass
 class Outcome:
     """A finished task: ``value`` or ``error`` (``"Type: message"``) with its traceback
-    text; ``seconds`` is the task's own time (0 if unknown)."""
+    text and, when it pickles, the ``exception`` itself; ``fatal``: an error that every
+    task would meet (an ``ImportError``, e.g. a missing extra), so retrying or going on
+    is pointless; ``seconds`` is the task's own time (0 if unknown)."""
 
     key: Hashable
     value: Any = None
     error: str | None = None
     traceback: str = ""
     seconds: float = 0.0
+    exception: BaseException | None = None
+    fatal: bool = False
 
     @property
     def ok(self) -> bool:
         return self.error is None
 
 
-def guarded(fn: Callable, args: tuple) -> tuple[str, Any, str, float]:
+def _portable(exc: BaseException) -> BaseException | None:
+    """``exc`` if it survives pickling (to come back from a worker), else ``None``."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:  # an exception holding a lock, a generator, ...
+        return None
+    return exc
+
+
+def guarded(fn: Callable, args: tuple) -> tuple:
     """Run ``fn(*args)``: ``("ok", value, "", seconds)`` or ``("error", "Type: message",
-    traceback, seconds)``.  ``KeyboardInterrupt`` and ``SystemExit`` are not caught."""
+    traceback, seconds, exception or None, fatal)``.  ``KeyboardInterrupt`` and
+    ``SystemExit`` are not caught."""
     t0 = time.perf_counter()
     try:
         value = fn(*args)
     except Exception as exc:  # reported to the caller, who retries or reports it
         return ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc(),
-                time.perf_counter() - t0)
+                time.perf_counter() - t0, _portable(exc), isinstance(exc, ImportError))
     return "ok", value, "", time.perf_counter() - t0
 
 
 def _outcome(key: Hashable, packed: tuple) -> Outcome:
-    status, value, tb, seconds = packed
+    status, value, tb, seconds = packed[:4]
     if status == "ok":
         return Outcome(key, value=value, seconds=seconds)
-    return Outcome(key, error=value, traceback=tb, seconds=seconds)
+    return Outcome(key, error=value, traceback=tb, seconds=seconds, exception=packed[4],
+                   fatal=packed[5])
 
 
 def _crash(key: Hashable, exc: BaseException) -> Outcome:
@@ -248,11 +264,11 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             kwargs: dict = {"include_dashboard": False, "log_to_driver": True,
                             "configure_logging": False}
-            if address is None:
+            if address is None:  # a new local instance, never someone's running cluster
                 kwargs["num_cpus"] = num_cpus
-                self._owns = True  # a local instance of ours: shut it down in close()
+                self._owns = True  # ours: shut it down in close()
             try:
-                ray.init(address=address, **kwargs)
+                ray.init(address="local" if address is None else address, **kwargs)
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 where = "a local Ray instance" if address is None else \
                     f"the Ray cluster at {address!r}"

@@ -11,7 +11,9 @@ one cell, a sweep has one per grid point) on an :class:`.executors.Executor`:
    finishes, the caller's process writes its shard ``OUT/runs/run-NNNNN.npz`` atomically
    (so workers need no shared file system);
 3. a failed run is tried again ``retries`` times (default once), then reported while the
-   other runs go on; :class:`RunsFailedError` lists the failures at the end;
+   other runs go on; :class:`RunsFailedError` lists the failures at the end (an
+   ``ImportError``, such as a missing extra, would fail every run alike: it stops the
+   execution at once and is raised as it is);
 4. Ctrl-C (or any exception) cancels what is running; the finished shards stay, and the
    same command resumes from them (:class:`Interrupted`).
 
@@ -321,6 +323,11 @@ def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress,
                 log.info("%s: run %d/%d done (%.2f s)", cell.label, count, total,
                          res.seconds)
                 cell_ready(ci)
+            elif out.fatal:  # every run would fail so: stop now, with the error itself
+                log.error("%s run %d failed: %s\n%s", cell.label, r, out.error,
+                          out.traceback)
+                raise out.exception if out.exception is not None else RuntimeError(
+                    f"{cell.label} run {r}: {out.error}\n{out.traceback}")
             elif tries[ci, r] <= retries:
                 log.warning("%s run %d failed (%s); trying again", cell.label, r, out.error)
                 todo.appendleft((ci, r))

@@ -32,6 +32,10 @@ def _fail(x):
     raise ValueError(f"bad {x}")
 
 
+def _import_fails(x):
+    import no_such_module_anywhere  # noqa: F401
+
+
 def _die(x):
     os._exit(3)  # a worker that disappears (killed, out of memory)
 
@@ -42,8 +46,10 @@ def _drain(ex, n):
 
 def test_guarded_reports_errors_as_text():
     assert guarded(_square, (3,))[:2] == ("ok", 9)
-    status, msg, tb, _ = guarded(_fail, (1,))
+    status, msg, tb, _, exc, fatal = guarded(_fail, (1,))
     assert status == "error" and msg == "ValueError: bad 1" and "_fail" in tb
+    assert isinstance(exc, ValueError) and not fatal
+    assert guarded(_import_fails, (1,))[5] is True  # every task would fail alike
 
 
 def test_inline_executor_runs_in_order_and_reports_errors():
@@ -88,7 +94,7 @@ def ray_2cpus(tmp_path_factory):
     markers = tmp_path_factory.mktemp("ray-markers")
     here = str(Path(__file__).resolve().parent)
     path = os.pathsep.join([here, *[p for p in sys.path if p]])
-    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, configure_logging=False,
              log_to_driver=False, runtime_env={"env_vars": {
                  "PYTHONPATH": path, "OMP_NUM_THREADS": "1",
                  "RIMEO_TEST_MARKERS": str(markers)}})

@@ -231,3 +231,17 @@ def test_merge_checks_the_runs():
     other = experiment("onion-sim", runs=2, sessions=1, methods=("rimeo",), noise=0.1)
     with pytest.raises(ValueError, match="another configuration"):
         merge(parts, other)
+
+
+def _missing_extra(spec, run):
+    from rimeo_ppl.extras import MissingExtraError
+
+    raise MissingExtraError(f"run {run} needs pip install \"rimeo_ppl[sim]\"")
+
+
+def test_a_missing_extra_stops_at_once_with_its_own_error(tmp_path):
+    from rimeo_ppl.extras import MissingExtraError
+
+    spec = experiment("onion-sim", runs=3, sessions=1, methods=("rimeo",))
+    with pytest.raises(MissingExtraError, match=r"run 0 needs .*rimeo_ppl\[sim\]"):
+        execute([Cell(spec, tmp_path)], task=_missing_extra, progress=False)
