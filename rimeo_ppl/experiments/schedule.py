@@ -289,6 +289,14 @@ def execute(cells: Sequence[Cell], executor: str | Executor = "local", *,
     return [[d[r] for r in sorted(d)] for d in done]
 
 
+def _kept(cells: Sequence[Cell], done: list[dict]) -> int:
+    """Finished runs: the shards on disk (one may have landed just before an interrupt),
+    or the results in memory for a cell without a folder."""
+    return sum(len(d) if c.out is None else
+               sum(shard_path(c.out, r).exists() for r in range(c.spec.runs))
+               for c, d in zip(cells, done))
+
+
 def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress, total,
                finished, desc, cell_ready, task) -> None:
     owned = not isinstance(executor, Executor)
@@ -340,8 +348,8 @@ def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress,
     except KeyboardInterrupt:
         executor.close(cancel=True)
         owned = False
-        raise Interrupted(count, total, [c.out for c in cells if c.out is not None]
-                          ) from None
+        raise Interrupted(_kept(cells, done), total,
+                          [c.out for c in cells if c.out is not None]) from None
     except BaseException:
         executor.close(cancel=True)
         owned = False

@@ -147,6 +147,7 @@ def test_ctrl_c_keeps_finished_shards_and_stops_the_workers(tmp_path):
     assert "interrupted" in err and "run the same command again to resume" in err
     names = sorted(p.name for p in (out / "runs").iterdir())
     assert names and all(n.startswith("run-") and n.endswith(".npz") for n in names)
+    assert f"interrupted: {len(names)} of 6 runs finished and kept" in err
     for n in names:
         load_shard(out / "runs" / n)  # complete shards only
 
