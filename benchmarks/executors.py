@@ -11,14 +11,17 @@ fresh folder, on:
 
 each executor started and its workers warmed up (they have imported torch) before the
 clock starts, so the times are the sweep's own.  One JSON line per executor: the wall
-seconds, the speed-up over ``local-1`` (target: ``local-2`` and ``ray-2`` at least 1.7x)
-and the machine's load average before and after (the machine is shared: a speed-up needs
-two idle cores).  Then:
+seconds, the speed-up over ``local-1`` (target: ``local-2`` and ``ray-2`` at least 1.7x),
+the concurrency (the runs' own seconds summed, over the wall time: how many runs were in
+progress at once) with the mean seconds of a run, and the machine's load average before
+and after (the machine is shared: a speed-up needs two idle cores; with both workers
+busy, concurrency 2 and a speed-up below 2 mean that each run got slower).  Then:
 
 * ``ray-overhead``: Ray's cost per task: the round trip of a task that does nothing
   (submit, run, result back, sequentially; target under 50 ms), the same for tasks kept
-  2 in flight, and ``(ray-1 - local-1) / tasks`` on the sweep (serialization of the spec
-  and the result included);
+  2 in flight, and on the sweep the time outside the runs themselves (wall minus the
+  runs' own seconds) of ``ray-1`` minus that of ``local-1``, per task (dispatch,
+  serialization of the spec and the result);
 * ``kill-resume``: ``rimeo sweep`` in a child process killed (SIGKILL) once a few shards
   exist, then the same command again: every cell's ``runs.npz`` and every value of the
   tables but the measured times equal those of the uninterrupted ``local-2`` sweep.
@@ -80,6 +83,13 @@ def _sweep(base, out: Path, ex) -> float:
     return time.perf_counter() - t0
 
 
+def _task_seconds(out: Path) -> float:
+    """The runs' own seconds (measured inside each task), summed over the sweep."""
+    from rimeo_ppl.experiments.schedule import load_shard
+
+    return sum(load_shard(p).seconds for p in out.glob("cells/*/runs/run-*.npz"))
+
+
 def _rows(path: Path) -> list[list[str]]:
     with open(path, newline="") as fh:
         return [r for r in csv.reader(fh) if "seconds" not in r]
@@ -137,13 +147,19 @@ def main(argv=None) -> int:
 
     run_one(experiment("onion-sim", runs=1, sessions=1), 0)  # imports, outside the clock
     times: dict[str, float] = {}
+    busy: dict[str, float] = {}
 
     def report(name: str, ex, **extra) -> None:
         before = _load()
         times[name] = _sweep(base, tmp / name, ex)
+        busy[name] = _task_seconds(tmp / name)
         row = {"bench": "executor-sweep", "executor": name, "tasks": tasks,
                "wall_seconds": round(times[name], 3),
                "speedup_vs_local_1": round(times["local-1"] / times[name], 3),
+               # runs in progress at once, on average (2: the executor kept both workers
+               # busy; a speed-up below 2 then means slower runs, i.e. busy cores)
+               "concurrency": round(busy[name] / times[name], 3),
+               "run_seconds_mean": round(busy[name] / tasks, 3),
                "load_before": before, "load_after": _load(), **extra}
         print(json.dumps(row), flush=True)
 
@@ -184,8 +200,11 @@ def main(argv=None) -> int:
             print(json.dumps({
                 "bench": "ray-overhead", "noop_round_trip_ms": round(seq_ms, 3),
                 "noop_two_in_flight_ms_per_task": round(pipe_ms, 3),
-                "sweep_ms_per_task": round((times["ray-1"] - times["local-1"]) / tasks
-                                           * 1000, 3),
+                # the sweep's time outside the runs (dispatch, transfers, shards, merge),
+                # Ray with 1 in flight minus this process alone, per task
+                "sweep_ms_per_task": round(((times["ray-1"] - busy["ray-1"])
+                                            - (times["local-1"] - busy["local-1"]))
+                                           / tasks * 1000, 3),
                 "target_ms": 50, "load": _load()}), flush=True)
         finally:
             ray.shutdown()
