@@ -63,7 +63,7 @@ def random_sparse_mdp(S, A, allowed, succ, K, M, seed):
 
 def simulate(mdp, policy, obs, N, L, seed):
     g = torch.Generator().manual_seed(seed)
-    truth = mdp.rollout(policy, N, L, generator=g)
+    truth = mdp.rollout(policy, N, L, seed=g)
     out = []
     for tr in truth:
         o = obs.sample(mdp, mdp.pair_index[tr.states, tr.actions], g)

@@ -84,7 +84,7 @@ def sessions(mdp, theta, rel, num_sessions, num_trajectories, length, seed=0):
     model = FeatureNoise(None, rel)
     out = []
     for _ in range(num_sessions):
-        truth = mdp.rollout(policy, num_trajectories, length, generator=gen)
+        truth = mdp.rollout(policy, num_trajectories, length, seed=gen)
         batch = observed_batch(mdp, truth)
         g = batch.pairs[batch.mask]
         o = model.sample(mdp, g, gen)

@@ -35,7 +35,7 @@ def planning_demo(seed: int = 0) -> dict:
     mdp = TabularMDP(T, phi, torch.full((S,), 1.0 / S, dtype=torch.float64), 0.9)
     theta = torch.randn(S, generator=g, dtype=torch.float64)
     expert = soft_policy(mdp, theta)
-    demos = mdp.rollout(expert, 200, 30, generator=g)
+    demos = mdp.rollout(expert, 200, 30, seed=g)
     t0 = time.perf_counter()
     res = maxent_irl(mdp, demos, l2=1e-3)
     secs = time.perf_counter() - t0

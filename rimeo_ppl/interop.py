@@ -172,7 +172,7 @@ class TabularProblem:
         gen = as_generator(seed)
         m = self._mdp
         pol = self.expert_policy() if policy is None else torch.as_tensor(policy, dtype=DTYPE)
-        truth = m.rollout(pol, num_trajectories, length, generator=gen)
+        truth = m.rollout(pol, num_trajectories, length, seed=gen)
         noisy = sample_observations(m, truth, self.true_reliability(noise), gen)
         return noisy, truth
 

@@ -578,9 +578,9 @@ class TabularMDP:
                 f"{', sparse' if self.is_sparse else ''})")
 
     def rollout(self, policy: torch.Tensor, num_trajectories: int, length: int,
-                generator: torch.Generator | None = None, initial=None):
+                seed=None, initial=None):
         """Sample ground-truth trajectories; see :func:`rollout`."""
-        return rollout(self, policy, num_trajectories, length, generator, initial)
+        return rollout(self, policy, num_trajectories, length, seed, initial)
 
 
 def _names(names, n: int, field: str, prefix: str) -> list[str]:
@@ -642,13 +642,14 @@ MAX_ROLLOUT_STEPS = 2**28
 
 
 def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length: int,
-            generator=None, initial=None):
+            seed=None, initial=None):
     """Sample ``num_trajectories`` trajectories of ``length`` pairs under ``policy``.
 
     ``policy`` is ``[S, A]`` (stationary) or ``[H, S, A]`` (time-indexed, ``H >= length``),
     checked by :func:`check_policy_values`; ``initial`` (default ``mdp.initial``) a
-    distribution ``[S]``.  ``generator``: a seed (``int | torch.Generator | None``, see
-    :mod:`rimeo_ppl.seeding`).  Vectorized over trajectories; deterministic for a seed.
+    distribution ``[S]``.  ``seed``: ``int | torch.Generator | None`` (see
+    :mod:`rimeo_ppl.seeding`; a generator is advanced).  Vectorized over trajectories;
+    deterministic for a seed.
     Returns a list of :class:`rimeo_ppl.data.Trajectory`.
     """
     from .data import Trajectory
@@ -661,7 +662,7 @@ def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length
     if N * length > MAX_ROLLOUT_STEPS:
         raise MDPValidationError("num_trajectories", f"num_trajectories * length must be at "
                                  f"most {MAX_ROLLOUT_STEPS:,}", value=(N, length))
-    generator = as_generator(generator)
+    generator = as_generator(seed)
     tol = _prob_tol(policy) if torch.is_tensor(policy) or isinstance(policy, np.ndarray) \
         else PROB_TOL
     pol = _dense(policy, "policy", mdp.dtype)

@@ -87,7 +87,7 @@ def test_frozenlake_names_expert_and_simulated_perception():
     assert m.state_names[0] == "0,0:S" and m.state_names[63] == "7,7:G"
     assert m.action_names == ["Left", "Down", "Right", "Up"]
     # the expert walks from S to G in 14 steps without falling into a hole
-    truth = m.rollout(prob.expert_policy(), 1, 15, generator=torch.Generator().manual_seed(0))
+    truth = m.rollout(prob.expert_policy(), 1, 15, seed=torch.Generator().manual_seed(0))
     cells = [m.state_names[s] for s in truth[0].states.tolist()]
     assert cells[14] == "7,7:G" and not any(c.endswith(":H") for c in cells)
     # the perception flips state bits only; confidences are the Eq. 6 kernel values

@@ -39,6 +39,7 @@ import torch
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import FactoredMDP, TabularMDP, factored_mdp
 from rimeo_ppl.planning import optimal_policy
+from rimeo_ppl.seeding import Seed, as_generator
 
 from ..common import check_identifiable, reliability_vector, sample_observations
 
@@ -241,17 +242,20 @@ def true_reliability(noise: float | Mapping[str, float] = 0.3) -> torch.Tensor:
 
 
 def simulate(num_trajectories: int, length: int, noise: float | Mapping[str, float] = 0.3,
-             generator: torch.Generator | None = None, policy: torch.Tensor | None = None
+             seed: Seed = None, policy: torch.Tensor | None = None
              ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
     """Simulated demonstrations: ``(noisy observations, ground truth)``.
 
     The ground truth is rolled out from ``policy`` (default: :func:`expert_policy`) from
     the uniform initial distribution; each pair is then perceived through the Eq. 6
     observation model with :func:`true_reliability` ``(noise)`` and carries the Eq. 6
-    kernel value as its confidence (see :mod:`rimeo_ppl.domains.common`).
+    kernel value as its confidence (see :mod:`rimeo_ppl.domains.common`).  ``seed``:
+    ``int | torch.Generator | None`` (:mod:`rimeo_ppl.seeding`; a generator is advanced, a
+    stream of sessions).
     """
     m = mdp()
     pol = expert_policy() if policy is None else policy
-    truth = m.rollout(pol, num_trajectories, length, generator=generator)
-    noisy = sample_observations(m, truth, true_reliability(noise), generator)
+    gen = as_generator(seed)  # one stream for the rollout and the perception
+    truth = m.rollout(pol, num_trajectories, length, seed=gen)
+    noisy = sample_observations(m, truth, true_reliability(noise), gen)
     return noisy, truth

@@ -101,7 +101,7 @@ class ConstraintTable:
 
     def merge(self, other: ConstraintTable) -> ConstraintTable:
         keys, inverse = torch.unique(torch.cat([self.keys, other.keys]), return_inverse=True)
-        z = torch.zeros(keys.shape[0], dtype=DTYPE)
+        z = self.counts.new_zeros(keys.shape[0])
         counts = z.index_add(0, inverse, torch.cat([self.counts, other.counts]))
         sums = z.index_add(0, inverse, torch.cat([self.conf_sums, other.conf_sums]))
         return ConstraintTable(keys, counts, sums, self.num_pairs)

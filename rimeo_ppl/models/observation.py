@@ -58,7 +58,8 @@ class ObservationModel(ABC):
 
     def log_matrix(self, mdp: TabularMDP) -> torch.Tensor:
         """Dense ``[P, P]`` ``log P(o | g)``, rows ``g`` (``O(P^2)``: small MDPs only)."""
-        return self.log_prob(mdp, torch.arange(mdp.num_pairs)).transpose(-1, -2)
+        pairs = torch.arange(mdp.num_pairs, device=mdp.valid_pairs.device)
+        return self.log_prob(mdp, pairs).transpose(-1, -2)
 
     def sample(self, mdp: TabularMDP, ground_truth: torch.Tensor, seed: Seed = None
                ) -> torch.Tensor:
@@ -201,9 +202,9 @@ def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor
 def _normalizer_by_axes(uniq, log_c, reliability):
     M = uniq.shape[1]
     batch = reliability.shape[:-1]
-    bits = 2 ** torch.arange(M - 1, -1, -1)
+    bits = 2 ** torch.arange(M - 1, -1, -1, device=uniq.device)
     cell = (uniq.long() * bits).sum(-1)  # row-major index of each vector in {0,1}^M
-    cube = torch.full((2**M,), _LOG_ZERO, dtype=log_c.dtype).index_put((cell,), log_c)
+    cube = log_c.new_full((2**M,), _LOG_ZERO).index_put((cell,), log_c)
     x = cube.expand(*batch, 2**M)
     log_p, log_q, one, zero = _log_factors(reliability)
     lp = torch.where(zero > 0, _LOG_ZERO, log_p.clamp_min(_LOG_ZERO))
@@ -425,7 +426,8 @@ class Perfect(ObservationModel):
 
     def log_prob(self, mdp, observed, confidence=None):
         o = _check_observed(mdp, observed)
-        out = torch.full((*o.shape, mdp.num_pairs), float("-inf"), dtype=DTYPE)
+        out = torch.full((*o.shape, mdp.num_pairs), float("-inf"), dtype=DTYPE,
+                         device=o.device)
         return out.scatter_(-1, o.unsqueeze(-1), 0.0)
 
     def sample(self, mdp, ground_truth, seed=None):

@@ -71,7 +71,7 @@ class PairTransitions:
             self._T = _csr(p, s2, v, (P, S))  # pair -> next state
             self._Tt = _csr(s2, p, v, (S, P))  # next state -> predecessor pairs
         else:
-            self._T = torch.zeros(P, S, dtype=v.dtype).index_put_((p, s2), v)
+            self._T = v.new_zeros(P, S).index_put_((p, s2), v)
             self._Tt = self._T.t().contiguous()
 
     def push(self, x: torch.Tensor) -> torch.Tensor:

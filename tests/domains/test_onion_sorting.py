@@ -171,21 +171,21 @@ def test_true_reliability():
 
 def test_simulate_shapes_determinism_and_noise_free_case():
     m = D.mdp()
-    noisy, truth = D.simulate(5, 4, generator=torch.Generator().manual_seed(7))
+    noisy, truth = D.simulate(5, 4, seed=torch.Generator().manual_seed(7))
     assert len(noisy) == len(truth) == 5
     assert all(isinstance(t, NoisyTrajectory) and len(t) == 4 for t in noisy)
     assert all(type(t) is Trajectory and len(t) == 4 for t in truth)
     assert all(m.allowed[t.states, t.actions].all() for t in noisy + truth)
-    again = D.simulate(5, 4, generator=torch.Generator().manual_seed(7))
+    again = D.simulate(5, 4, seed=torch.Generator().manual_seed(7))
     assert again == (noisy, truth)
-    clean, truth0 = D.simulate(20, 6, noise=0.0, generator=torch.Generator().manual_seed(1))
+    clean, truth0 = D.simulate(20, 6, noise=0.0, seed=torch.Generator().manual_seed(1))
     for o, g in zip(clean, truth0):
         assert torch.equal(o.states, g.states) and torch.equal(o.actions, g.actions)
         assert (o.confidence == 1).all()
     # A custom policy is used for the ground truth.
     uniform = m.allowed.double() / m.allowed.sum(-1, keepdim=True)
     _, tr = D.simulate(50, 5, noise=0.0, policy=uniform,
-                       generator=torch.Generator().manual_seed(2))
+                       seed=torch.Generator().manual_seed(2))
     assert any(D.ACTIONS[int(a)] == "ClaimNewOnion"
                and D.factored().states[int(s)][0] == "conveyor"
                for t in tr for s, a in zip(t.states, t.actions))
@@ -194,7 +194,7 @@ def test_simulate_shapes_determinism_and_noise_free_case():
 def test_simulate_flip_frequencies_and_confidences_match_the_noise_model():
     m = D.mdp()
     noise = {"BlemishedOnion": 0.3, "OnionToBin": 0.3, "OnionToTable": 0.3}
-    noisy, truth = D.simulate(400, 20, noise=noise, generator=torch.Generator().manual_seed(11))
+    noisy, truth = D.simulate(400, 20, noise=noise, seed=torch.Generator().manual_seed(11))
     p = D.true_reliability(noise)
     psi = pair_obs_features(m)
     g = torch.cat([m.pair_index[t.states, t.actions] for t in truth])

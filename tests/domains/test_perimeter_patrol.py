@@ -133,13 +133,13 @@ def test_true_reliability():
 
 
 def test_simulate_shapes_determinism_and_noise_free_case():
-    noisy, truth = D.simulate(6, 5, generator=torch.Generator().manual_seed(3))
+    noisy, truth = D.simulate(6, 5, seed=torch.Generator().manual_seed(3))
     assert len(noisy) == len(truth) == 6
     assert all(isinstance(t, NoisyTrajectory) and len(t) == 5 for t in noisy)
     assert all(type(t) is Trajectory and len(t) == 5 for t in truth)
-    assert D.simulate(6, 5, generator=torch.Generator().manual_seed(3)) == (noisy, truth)
-    assert D.simulate(6, 5, generator=torch.Generator().manual_seed(4)) != (noisy, truth)
-    clean, truth0 = D.simulate(20, 8, noise=0.0, generator=torch.Generator().manual_seed(1))
+    assert D.simulate(6, 5, seed=torch.Generator().manual_seed(3)) == (noisy, truth)
+    assert D.simulate(6, 5, seed=torch.Generator().manual_seed(4)) != (noisy, truth)
+    clean, truth0 = D.simulate(20, 8, noise=0.0, seed=torch.Generator().manual_seed(1))
     for o, g in zip(clean, truth0):
         assert torch.equal(o.states, g.states) and torch.equal(o.actions, g.actions)
         assert (o.confidence == 1).all()
@@ -147,7 +147,7 @@ def test_simulate_shapes_determinism_and_noise_free_case():
 
 def test_simulate_flip_frequencies_and_confidences_match_the_noise_model():
     m = D.mdp()
-    noisy, truth = D.simulate(200, 20, noise=0.3, generator=torch.Generator().manual_seed(5))
+    noisy, truth = D.simulate(200, 20, noise=0.3, seed=torch.Generator().manual_seed(5))
     p = D.true_reliability(0.3)
     psi = pair_obs_features(m)
     g = torch.cat([m.pair_index[t.states, t.actions] for t in truth])

@@ -105,7 +105,7 @@ def brute_force(mdp, policy, O, traj, evidence=None):
 def observe(mdp, policy, O, lengths, seed=0, scores=False):
     """Ground-truth rollouts and observations drawn from the rows of ``O``."""
     g = torch.Generator().manual_seed(seed)
-    truth = mdp.rollout(policy, len(lengths), max(lengths), generator=g)
+    truth = mdp.rollout(policy, len(lengths), max(lengths), seed=g)
     O = torch.as_tensor(O)
     out = []
     for tr, L in zip(truth, lengths):
@@ -231,7 +231,7 @@ def test_loglik_and_gradient_match_pyro_discrete_hmm():
 def test_perfect_observation_is_a_point_mass():
     mdp = random_mdp(seed=7)
     policy = random_policy(mdp, 7)
-    truth = mdp.rollout(policy, 3, 4, generator=torch.Generator().manual_seed(7))
+    truth = mdp.rollout(policy, 3, 4, seed=torch.Generator().manual_seed(7))
     trajs = [truth[0], Trajectory(truth[1].states[:2], truth[1].actions[:2]), truth[2]]
     hmm, batch, f, sm = run(mdp, policy, Perfect(), trajs)
     T = mdp.dense_transitions()
@@ -350,7 +350,7 @@ def test_impossible_observations_raise_and_never_nan():
     P = mdp.num_pairs
     p, q = next((p, q) for p in range(P) for q in range(P)
                 if T[vp[p, 0], vp[p, 1], vp[q, 0]] == 0 and mdp.initial[vp[p, 0]] > 0)
-    good = mdp.rollout(policy, 1, 3, generator=torch.Generator().manual_seed(0))[0]
+    good = mdp.rollout(policy, 1, 3, seed=torch.Generator().manual_seed(0))[0]
     imp = Trajectory([int(vp[p, 0]), int(vp[q, 0]), int(vp[q, 0])],
                      [int(vp[p, 1]), int(vp[q, 1]), int(vp[q, 1])])
     hmm = pair_hmm(mdp, policy, Perfect())

@@ -488,7 +488,7 @@ def test_draws_match_exact_posterior_on_onion_sorting():
     om = importlib.import_module("rimeo_ppl.domains.onion_sorting.mdp")
     mdp = om.mdp()
     theta, rel = om.true_theta(), om.true_reliability(0.3)
-    noisy_obs, _ = om.simulate(2, 3, generator=torch.Generator().manual_seed(0))
+    noisy_obs, _ = om.simulate(2, 3, seed=torch.Generator().manual_seed(0))
     exact = ground_truth_posterior(mdp, soft_policy(mdp, theta), FeatureNoise(None, rel),
                                    noisy_obs).pair_marginals
     n = 4000

@@ -96,7 +96,7 @@ def test_errors_name_the_trajectory_of_the_whole_batch():
     imp = Trajectory([int(vp[p, 0]), int(vp[q, 0])], [int(vp[p, 1]), int(vp[q, 1])])
     hmm = pair_hmm(mdp, policy, Perfect())
     good = [Trajectory(t.states[:1], t.actions[:1]) for t in mdp.rollout(
-        policy, 3, 1, generator=torch.Generator().manual_seed(1))]
+        policy, 3, 1, seed=torch.Generator().manual_seed(1))]
     batch = observed_batch(mdp, good + [imp])
     with pytest.raises(DataValidationError, match=r"trajectories\[3\]"):
         posterior_statistics(hmm, batch, {}, chunk_elements=1)

@@ -264,7 +264,7 @@ def test_oracle_beats_noise_blind_i2rl():
         g = torch.Generator().manual_seed(seed)
         truth, noisy = [], []
         for _ in range(6):
-            tr = m.rollout(expert, 4, 4, generator=g)
+            tr = m.rollout(expert, 4, 4, seed=g)
             truth += tr
             noisy.append(sample_observations(m, tr, rel, seed=g))
         i2rl, oracle = I2RL(m), RobustI2RL(m, reliability=rel)
