@@ -56,6 +56,8 @@ SNAP_TOL = 1e-6
 D_CAP = 30.0
 #: Objective value standing in for a non-finite one during a line search.
 NON_FINITE_VALUE = 1e100
+#: Levenberg-Marquardt iteration cap of the L' polish.
+POLISH_ITER = 20
 #: L-BFGS iteration cap of one augmented-Lagrangian round (the next round goes on).
 ALM_ROUND_ITER = 200
 #: Step (in ``p``) off a saddle point along its direction of positive curvature.
@@ -247,17 +249,49 @@ class _Problem:
             sol = torch.linalg.lstsq(K, rhs[:, None], driver="gelsd").solution[:, 0]
             return sol[:self.A.shape[0]], sol[self.A.shape[0]:]
 
-    def lprime(self, z, d):
-        """``L'^2 / 2 = ||grad L||^2 / 2`` with the multipliers at their least-squares
-        optimum at ``(z, d)`` (variable projection; by the envelope theorem holding them
-        constant gives the exact gradient).  ``L = H + sum_c v_c h_c + sum_j lambda_j (p_j
-        + pbar_j - 1)`` (Eq. 8)."""
+    def lprime_residual_jac(self, x):
+        """The residual ``r`` with ``||r||^2 / 2 = L'^2 / 2 = ||grad L||^2 / 2`` at ``x = (z,
+        d)``, ``L = H + sum_c v_c h_c + sum_j lambda_j (p_j + pbar_j - 1)`` (Eq. 8), each
+        group counted ``n`` times, with the multipliers at their least-squares optimum at
+        ``x`` (variable projection; by the envelope theorem holding them constant gives the
+        exact gradient); and its analytic Jacobian ``[R, 2G]``."""
+        G = self.num_free
+        z, d = x[:G], x[G:]
         v, lam = self.multipliers(z, d)
         p, pbar, logp, logq, h, _, s = self.parts(z, d)
-        g_p = -(logp + 1.0) + (self.A.t() @ v) / p + lam
-        g_q = -(logq + 1.0) + (self.D.t() @ v) / pbar + lam
-        return 0.5 * ((self.n * (g_p * g_p + g_q * g_q + s * s)).sum()
-                      + (self.w * h * h).sum())
+        m = (d.abs() < D_CAP).to(DTYPE)  # d is clamped beyond D_CAP
+        Av, Dv = self.A.t() @ v, self.D.t() @ v
+        g_p = -(logp + 1.0) + Av / p + lam
+        g_q = -(logq + 1.0) + Dv / pbar + lam
+        rn = self.n.sqrt()
+        r = torch.cat([rn * g_p, rn * g_q, rn * s, self.sw * h])
+        zero = torch.zeros(G, dtype=DTYPE)
+        blocks = [
+            (-(1.0 - p) - Av * (1.0 - p) / p, zero),  # d g_p / d(z, d)
+            (p + Dv * p / pbar, -m - Dv * m / pbar),  # d g_q
+            (p * (1.0 - p) - p * pbar, pbar * m),  # d s
+        ]
+        rows = [torch.cat([torch.diag(rn * a), torch.diag(rn * b)], 1) for a, b in blocks]
+        rows.append(torch.cat([self.sw[:, None] * (self.An * (1.0 - p) - self.Dn * p),
+                               self.sw[:, None] * self.Dn * m], 1))
+        return r, torch.cat(rows, 0)
+
+    def lprime_value_grad(self, x):
+        """``L'^2 / 2`` at ``x = (z, d)`` and its gradient ``J^T r`` (analytic)."""
+        r, J = self.lprime_residual_jac(x)
+        return 0.5 * float(r @ r), J.t() @ r
+
+    def alm_value_grad(self, z, mu, rho):
+        """The augmented Lagrangian ``-H + sum_c w_c (mu_c h_c + rho / 2 h_c^2)`` at
+        ``pbar = 1 - p`` and its gradient in ``z`` (analytic)."""
+        p = torch.sigmoid(z)
+        logp, logq = _logsigmoid(z), _logsigmoid(-z)
+        h = self.h(logp, logq)
+        value = float((self.n * (p * logp + (1.0 - p) * logq)).sum()
+                      + (self.w * (mu * h + 0.5 * rho * h * h)).sum())
+        dh = self.An * (1.0 - p) - self.Dn * p  # [C, G]
+        grad = self.n * (logp - logq) * p * (1.0 - p) + dh.t() @ (self.w * (mu + rho * h))
+        return value, grad
 
     def first_order_multipliers(self, z):
         """Least-squares ``v`` of ``grad_p L = 0`` at ``p = sigmoid(z)``, ``pbar = 1 - p``."""
@@ -268,26 +302,26 @@ class _Problem:
             return torch.linalg.lstsq(J.t(), -grad_h[:, None], driver="gelsd").solution[:, 0]
 
 
-def _least_squares(prob: _Problem, z0: torch.Tensor, max_iter: int, stop_tol: float):
-    """``argmin_z sum_c w_c h_c(sigmoid(z))^2`` by Levenberg-Marquardt (Marquardt's scaling,
-    so a logit running off to a boundary takes unit steps); ``(z, iterations)``."""
-    z = z0.clone()
-    if z.numel() == 0:
-        return z, 0
-    r, J, h = prob.residual_jac(z)
+def _levenberg_marquardt(residual, x0: torch.Tensor, max_iter: int, stop):
+    """Minimize ``||r(x)||^2 / 2`` by Levenberg-Marquardt with Marquardt's diagonal scaling
+    (a variable running off to a boundary takes unit steps).  ``residual(x) -> (r, J)``;
+    ``stop(x, r)`` ends it early.  Returns ``(x, iterations)``."""
+    x = x0.clone()
+    if x.numel() == 0:
+        return x, 0
+    r, J = residual(x)
     cost, mu, it = 0.5 * float(r @ r), 1e-3, 0
-    eye = torch.eye(z.numel(), dtype=DTYPE)
-    while it < max_iter and float(h.abs().max()) > stop_tol:
+    eye = torch.eye(x.numel(), dtype=DTYPE)
+    while it < max_iter and not stop(x, r):
         g, JTJ = J.t() @ r, J.t() @ J
         s = JTJ.diagonal().clamp_min(1e-300).rsqrt()
         Hs, gs = s[:, None] * JTJ * s[None, :], s * g
         if float(gs.abs().max()) <= 1e-13 * math.sqrt(2 * cost):
-            break  # stationary: the least-squares fit of inconsistent constraints
+            break  # stationary (e.g. the least-squares fit of inconsistent constraints)
         it += 1
         while mu <= 1e12:
-            z_new = (z - s * torch.linalg.solve(Hs + mu * eye, gs)).clamp(-LS_LOGIT_CAP,
-                                                                       LS_LOGIT_CAP)
-            r_new, J_new, h_new = prob.residual_jac(z_new)
+            x_new = x - s * torch.linalg.solve(Hs + mu * eye, gs)
+            r_new, J_new = residual(x_new)
             cost_new = 0.5 * float(r_new @ r_new)
             if cost_new < cost:
                 break
@@ -295,11 +329,25 @@ def _least_squares(prob: _Problem, z0: torch.Tensor, max_iter: int, stop_tol: fl
         else:
             break  # no decrease at any damping
         rel = (cost - cost_new) / cost
-        z, r, J, h, cost = z_new, r_new, J_new, h_new, cost_new
+        x, r, J, cost = x_new, r_new, J_new, cost_new
         mu = max(mu / 3.0, 1e-12)
         if rel <= 1e-13:
             break
-    return z, it
+    return x, it
+
+
+def _least_squares(prob: _Problem, z0: torch.Tensor, max_iter: int, stop_tol: float):
+    """``argmin_z sum_c w_c h_c(sigmoid(z))^2`` (logits kept in ``[-LS_LOGIT_CAP,
+    LS_LOGIT_CAP]``); ``(z, iterations)``."""
+    def residual(z):
+        r, J, _ = prob.residual_jac(z.clamp(-LS_LOGIT_CAP, LS_LOGIT_CAP))
+        return r, J
+
+    def stop(z, r):
+        return float((r / prob.sw).abs().max()) <= stop_tol
+
+    z, it = _levenberg_marquardt(residual, z0, max_iter, stop)
+    return z.clamp(-LS_LOGIT_CAP, LS_LOGIT_CAP), it
 
 
 def _forced_to_boundary(prob: _Problem, p: torch.Tensor, cand: torch.Tensor) -> bool:
@@ -340,12 +388,12 @@ def _second_order(prob: _Problem, p: torch.Tensor, tol: float = 1e-6):
 
 def _lbfgs(fun, x0: torch.Tensor, max_iter: int, tol: float, stop=None, chunk: int = 10,
            rtol: float = 1e-12):
-    """Minimize ``fun`` with L-BFGS (strong Wolfe) in chunks of ``chunk`` iterations until
-    ``stop(x)``, a gradient sup-norm ``<= tol``, a relative decrease over a chunk ``<=
-    rtol``, or ``max_iter``; returns ``(x, value, iterations, reason)``."""
+    """Minimize ``fun(x) -> (value, gradient)`` with torch's L-BFGS (strong Wolfe) in chunks
+    of ``chunk`` iterations until ``stop(x)``, a gradient sup-norm ``<= tol``, a relative
+    decrease over a chunk ``<= rtol``, or ``max_iter``; returns ``(x, value, iterations,
+    reason)``.  Gradients are analytic (tiny problems: autograd's overhead would dominate)."""
     x = torch.nn.Parameter(x0.detach().clone())
-    with torch.no_grad():
-        prev = float(fun(x))
+    prev, _ = fun(x.detach())
     if x.numel() == 0 or (stop is not None and stop(x.detach())):
         return x.detach(), prev, 0, "stop"
     opt = torch.optim.LBFGS([x], lr=1.0, max_iter=chunk, max_eval=chunk * 2,
@@ -353,13 +401,12 @@ def _lbfgs(fun, x0: torch.Tensor, max_iter: int, tol: float, stop=None, chunk: i
                             line_search_fn="strong_wolfe")
 
     def closure():
-        opt.zero_grad()
-        loss = fun(x)
-        if not torch.isfinite(loss):  # overflow far out on a line search: reject the step
-            x.grad = torch.zeros_like(x)
+        value, grad = fun(x.detach())
+        if not math.isfinite(value) or not bool(torch.isfinite(grad).all()):
+            x.grad = torch.zeros_like(x)  # overflow far out on a line search: reject it
             return torch.tensor(NON_FINITE_VALUE, dtype=DTYPE)
-        loss.backward()
-        return loss
+        x.grad = grad
+        return torch.tensor(value, dtype=DTYPE)
 
     done, reason, value = 0, "max_iter", prev
     while done < max_iter:
@@ -367,12 +414,11 @@ def _lbfgs(fun, x0: torch.Tensor, max_iter: int, tol: float, stop=None, chunk: i
         opt.step(closure)
         after = opt.state[x]["n_iter"]
         done += after - before
-        with torch.no_grad():
-            value = float(fun(x))
+        value, grad = fun(x.detach())
         if stop is not None and stop(x.detach()):
             reason = "stop"
             break
-        if x.grad is not None and float(x.grad.abs().max()) <= tol:
+        if float(grad.abs().max()) <= tol:
             reason = "gradient"
             break
         if after - before < chunk or prev - value <= rtol * abs(value):
@@ -399,14 +445,27 @@ def _solve_lprime(prob: _Problem, z: torch.Tensor, tol: float, max_iter: int) ->
     """The paper's ``L'``: minimize ``||grad L||^2 / 2`` over ``(z, d)``."""
     Mf = prob.num_free
 
-    def lprime(x):
-        return prob.lprime(x[:Mf], x[Mf:])
+    def stop(x):
+        return prob.lprime_value_grad(x)[0] <= 0.5 * tol * tol
 
-    x, value, it, why = _lbfgs(lprime, torch.cat([z, torch.zeros_like(z)]), max_iter, 0.0,
-                               stop=lambda x: float(lprime(x)) <= 0.5 * tol * tol)
+    x, value, it, why = _lbfgs(prob.lprime_value_grad, torch.cat([z, torch.zeros_like(z)]),
+                               max_iter, 0.0, stop=stop)
+    detail = f"after {it} L-BFGS iterations ({why})"
+    if 2.0 * value > tol * tol:  # ill-conditioned: finish with Gauss-Newton on grad L
+        x, lm_it = _polish_lprime(prob, x, tol, max_iter)
+        value = prob.lprime_value_grad(x)[0]
+        it += lm_it
+        detail += f" and {lm_it} Levenberg-Marquardt iterations"
     gnorm = math.sqrt(2.0 * max(value, 0.0))
     return _Solution(torch.sigmoid(x[:Mf] - x[Mf:]), value, gnorm <= tol, it,
-                     f"||grad L|| = {gnorm:.3g} after {it} L-BFGS iterations ({why})")
+                     f"||grad L|| = {gnorm:.3g} {detail}")
+
+
+def _polish_lprime(prob: _Problem, x: torch.Tensor, tol: float, max_iter: int):
+    """Levenberg-Marquardt on the residual of ``L'`` (second-order where L-BFGS crawls on
+    the squared gradient); quadratic near a critical point, so a few iterations or none."""
+    return _levenberg_marquardt(prob.lprime_residual_jac, x, min(max_iter, POLISH_ITER),
+                                lambda x, r: float(r @ r) <= tol * tol)
 
 
 def _solve_alm(prob: _Problem, z: torch.Tensor, tol: float, constraint_tol: float,
@@ -418,11 +477,9 @@ def _solve_alm(prob: _Problem, z: torch.Tensor, tol: float, constraint_tol: floa
     rho, last, best = 10.0, math.inf, math.inf
     mu = -prob.multipliers(z, torch.zeros_like(z))[0] / prob.w  # f's sign is L's opposite
     converged, value, iterations, viol, r = False, math.nan, 0, math.inf, 0
-    zero = torch.zeros_like(z)
     for r in range(1, max_rounds + 1):  # noqa: B007 - r is reported
         def f(x, mu=mu, rho=rho):
-            _, _, _, _, h, ent, _ = prob.parts(x, zero)
-            return -ent + (prob.w * (mu * h + 0.5 * rho * h * h)).sum()
+            return prob.alm_value_grad(x, mu, rho)
 
         x, value, it, _ = _lbfgs(f, x, min(max_iter, ALM_ROUND_ITER), tol, rtol=1e-15)
         iterations += it
@@ -443,11 +500,25 @@ def _solve_alm(prob: _Problem, z: torch.Tensor, tol: float, constraint_tol: floa
                      f"{iterations} L-BFGS iterations")
 
 
+def _merged(cons: ObservationConstraints) -> ObservationConstraints:
+    """Rows with the same agreement pattern as one row: weight ``W = sum w_c`` and target
+    the weighted geometric mean of theirs.  In log space ``sum_c w_c (x - log t_c)^2 = W (x -
+    mean)^2 + const``, so the least-squares fit and every later phase are unchanged, with
+    far fewer rows (most ``(o, g-hat)`` share the all-agree pattern)."""
+    patterns, inverse = torch.unique(cons.agreement, dim=0, return_inverse=True)
+    if patterns.shape[0] == cons.num_constraints:
+        return cons
+    W = cons.weight.new_zeros(patterns.shape[0]).index_add_(0, inverse, cons.weight)
+    lt = cons.weight.new_zeros(patterns.shape[0]).index_add_(
+        0, inverse, cons.weight * cons.target.log()) / W
+    return ObservationConstraints(patterns, lt.exp().clamp_max(1.0), W)
+
+
 def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
                             objective: str = "lagrangian-gradient", tol: float = 1e-7,
                             inner_tol: float = 1e-10, constraint_tol: float = 1e-6,
-                            max_iter: int = 5000, max_escapes: int = 3
-                            ) -> ObservationStepResult:
+                            max_iter: int = 5000, max_rounds: int = 50,
+                            max_escapes: int = 3) -> ObservationStepResult:
     """The MaxEnt observation step (Eq. 8; module docs for the method).
 
     Args:
@@ -460,6 +531,7 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
         inner_tol: gradient tolerance of each augmented-Lagrangian round.
         constraint_tol: consistency threshold on ``max_c |h_c|`` at the least-squares fit.
         max_iter: iteration cap of each phase (least squares, ``L'``, each ALM round).
+        max_rounds: rounds of the augmented Lagrangian (also when it rescues ``L'``).
         max_escapes: restarts from a saddle point along its direction of positive
             curvature.
     """
@@ -475,8 +547,11 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
     M = constraints.num_features
     start = (torch.full((M,), 0.5, dtype=DTYPE) if init is None
              else _probabilities(init, "init", M).clone())
+    if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
+        raise MDPValidationError("max_rounds", "must be a positive int", value=max_rounds)
     opts = dict(objective=objective, tol=tol, inner_tol=inner_tol,
-                constraint_tol=constraint_tol, max_iter=max_iter, max_escapes=max_escapes)
+                constraint_tol=constraint_tol, max_iter=max_iter, max_rounds=max_rounds,
+                max_escapes=max_escapes)
     res = _maxent(constraints, start, grouped=True, **opts)
     if not res.local_maximum and max_escapes > 0:
         # A saddle that breaks the symmetry of a feature group: escape in the full space.
@@ -486,8 +561,10 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
 
 def _maxent(constraints: ObservationConstraints, start: torch.Tensor, *, objective: str,
             tol: float, inner_tol: float, constraint_tol: float, max_iter: int,
-            max_escapes: int, grouped: bool) -> ObservationStepResult:
+            max_rounds: int, max_escapes: int, grouped: bool) -> ObservationStepResult:
     """One solve, over feature groups (``grouped``) or over every feature."""
+    original = constraints
+    constraints = _merged(constraints)
     M = constraints.num_features
     # Features with identical agreement columns form one variable (see _Problem).
     if grouped:
@@ -506,7 +583,9 @@ def _maxent(constraints: ObservationConstraints, start: torch.Tensor, *, objecti
     # 1. Least squares: consistent or not, and the best achievable kernels.
     z_ls, iterations = _least_squares(prob, z0, max_iter, 0.1 * constraint_tol)
     lp, lq = _logsigmoid(z_ls), _logsigmoid(-z_ls)
-    ls_max = float(prob.h(lp, lq).abs().max())
+    with torch.no_grad():  # consistency is judged on the original rows
+        p_full = torch.sigmoid(z_ls)[group]
+        ls_max = float((original.log_kernel(p_full) - original.target.log()).abs().max())
     consistent = ls_max <= constraint_tol
 
     # 2. Features the constraints force onto the boundary are set exactly there.
@@ -530,13 +609,13 @@ def _maxent(constraints: ObservationConstraints, start: torch.Tensor, *, objecti
         if prob.num_free == 0:
             return _Solution(z, 0.0, True, 0, "no free feature left"), False
         if objective == "augmented-lagrangian":
-            return _solve_alm(prob, z, inner_tol, constraint_tol, max_iter), False
+            return _solve_alm(prob, z, inner_tol, constraint_tol, max_iter, max_rounds), False
         sol = _solve_lprime(prob, z, tol, max_iter)
         if sol.converged:
             return sol, False
         # ||grad L||^2 can stall at a local minimum that is no critical point: descend on
         # -H with the augmented Lagrangian, then polish with L'.
-        alm = _solve_alm(prob, z, inner_tol, constraint_tol, max_iter)
+        alm = _solve_alm(prob, z, inner_tol, constraint_tol, max_iter, max_rounds)
         pol = _solve_lprime(prob, torch.logit(alm.p.clamp(START_CLIP, 1 - START_CLIP)),
                             tol, max_iter)
         pol = _Solution(pol.p, pol.value, pol.converged,
@@ -566,7 +645,7 @@ def _maxent(constraints: ObservationConstraints, start: torch.Tensor, *, objecti
         full = _Problem(constraints.agreement, constraints.weight, constraints.target,
                         torch.ones(M, dtype=DTYPE), ~snapped, rel)
         local_max = _second_order(full, rel[~snapped])[0]
-    residuals = constraints.residuals(rel)
+    residuals = original.residuals(rel)
     message = f"{'converged' if sol.converged else 'NOT converged'} ({objective}): {sol.detail}"
     if rescued:
         message += "; L' stalled away from a critical point: augmented Lagrangian, then L'"

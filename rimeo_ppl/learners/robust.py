@@ -248,14 +248,14 @@ class RIMEO(RobustIncrementalLearner):
         targets: ``"estimate"`` (default: O-hat over the steps of each ``(o, g-hat)``) or
             ``"observation"`` (Eq. 7 as written: O-hat over every step observing ``o``).
         obs_options: keyword arguments for ``maxent_observation_step`` (default
-            ``max_iter=100, max_escapes=0``: each session's solve is capped; warm-started,
-            the next session goes on from where this one stopped).
+            ``max_iter=100, max_rounds=5, max_escapes=0``: each session's solve is capped;
+            warm-started, the next session goes on from where this one stopped).
     """
 
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
                 "constraints": "cumulative", "targets": "estimate",
-                "obs_options": {"max_iter": 100, "max_escapes": 0}}
+                "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0}}
 
     _option_checks = {
         "obs_objective": opt.choice(*OBJECTIVES),

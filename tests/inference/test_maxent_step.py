@@ -206,3 +206,39 @@ def test_bad_input():
         constraints_from([[True, False]], [0.5], [0.0])
     with pytest.raises(DataValidationError, match="constraints"):
         maxent_observation_step("constraints")
+
+
+def test_analytic_gradients_equal_autograd():
+    """The solver's analytic L' residual Jacobian and ALM gradient against autograd of the
+    same quantities built from the program's parts."""
+    from rimeo_ppl.inference.maxent_step import _merged, _Problem
+
+    rng = np.random.default_rng(2)
+    A = rng.random((6, 4)) < 0.6
+    cons = _merged(constraints_from(A, targets(A, [0.7, 0.8, 0.9, 0.6]) * 0.97,
+                                    rng.integers(1, 4, 6)))
+    n = torch.tensor([1.0, 2.0, 1.0, 3.0], dtype=DTYPE)
+    prob = _Problem(cons.agreement, cons.weight, cons.target, n,
+                    torch.ones(4, dtype=torch.bool), torch.full((4,), 0.5, dtype=DTYPE))
+    x = torch.tensor([0.3, -0.2, 1.1, 0.5, 0.1, -0.3, 0.2, 0.05], dtype=DTYPE)
+    mult = prob.multipliers(x[:4], x[4:])
+
+    def residual(y):
+        p, pbar, logp, logq, h, _, s = prob.parts(y[:4], y[4:])
+        v, lam = mult
+        g_p = -(logp + 1) + (prob.A.t() @ v) / p + lam
+        g_q = -(logq + 1) + (prob.D.t() @ v) / pbar + lam
+        return torch.cat([n.sqrt() * g_p, n.sqrt() * g_q, n.sqrt() * s, prob.sw * h])
+
+    r, J = prob.lprime_residual_jac(x)
+    torch.testing.assert_close(r, residual(x), rtol=0, atol=1e-12)
+    torch.testing.assert_close(J, torch.autograd.functional.jacobian(residual, x), rtol=0,
+                               atol=1e-10)
+    mu = torch.as_tensor(rng.normal(size=cons.num_constraints))
+    z = x[:4].clone().requires_grad_(True)
+    p, _, _, _, h, ent, _ = prob.parts(z, torch.zeros(4, dtype=DTYPE))
+    f = -ent + (prob.w * (mu * h + 0.5 * 3.0 * h * h)).sum()
+    (g,) = torch.autograd.grad(f, z)
+    value, grad = prob.alm_value_grad(x[:4], mu, 3.0)
+    assert abs(value - float(f.detach())) < 1e-12
+    torch.testing.assert_close(grad, g, rtol=0, atol=1e-10)
