@@ -221,9 +221,13 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
         betas.append(lb)
     log_beta = torch.stack(betas[::-1])
     lg = filtering.log_alpha + log_beta
-    marg = torch.softmax(lg.masked_fill(torch.isneginf(lg).all(1, keepdim=True), 0.0), 1)
-    keep = batch.mask.t().unsqueeze(1) & torch.isfinite(filtering.log_likelihood)
-    marg = marg.masked_fill(~keep, 0.0)
+    possible = torch.isfinite(filtering.log_likelihood)
+    if not bool(possible.all()):  # impossible trajectories (strict=False): all -inf columns
+        lg = lg.masked_fill(~possible, 0.0)
+    marg = torch.softmax(lg, 1)
+    keep = batch.mask.t().unsqueeze(1) & possible
+    if not bool(keep.all()):  # padded steps and impossible trajectories: zero marginals
+        marg = marg.masked_fill(~keep, 0.0)
     return SmootherResult(log_beta, marg.permute(2, 0, 1))
 
 

@@ -196,5 +196,6 @@ def emission_log_probs(hmm: PairHMM, batch: ObservedBatch) -> torch.Tensor:
     if out.shape[-3:] != (*obs.shape, hmm.num_pairs):
         raise MDPValidationError("obs_model", f"log_prob must return [..., {hmm.num_pairs}]",
                                  value=tuple(out.shape))
-    out = out.masked_fill(~batch.mask.t().unsqueeze(-1), 0.0)
+    if not bool(batch.mask.all()):
+        out = out.masked_fill(~batch.mask.t().unsqueeze(-1), 0.0)
     return out.transpose(-1, -2).contiguous()  # the recursions read [P, N] slices
