@@ -113,7 +113,7 @@ class RobustIncrementalLearner(IncrementalLearner):
                                      "with observation features psi [S, A, M]")
         super().__init__(mdp, seed=seed, **options)
         self._psi = pair_obs_features(mdp)  # [P, M]
-        self._models: dict[int, tuple] = {}
+        self._models: dict[tuple, FeatureNoise] = {}
 
     # ------------------------------------------------------------ state
     def initial_state(self) -> dict[str, torch.Tensor]:
@@ -154,12 +154,13 @@ class RobustIncrementalLearner(IncrementalLearner):
         ``[CLIP, 1 - CLIP]``; with ``evidence`` and ``confidence_scale`` set, the
         confidences are evidence too."""
         rel = self.state["reliability"] if reliability is None else reliability
-        model = self._models.get(id(rel))
-        if model is None or model[0] is not rel:  # one model (and normalizer) per P*
-            model = (rel, FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
-                                       normalized=self.options["normalized"]))
-            self._models = {id(rel): model}
-        model = model[1]
+        key = None if rel.requires_grad else tuple(rel.tolist())
+        model = self._models.get(key)
+        if model is None:  # one model (and normalizer) per value of P*, the last two kept
+            model = FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
+                                 normalized=self.options["normalized"])
+            if key is not None:
+                self._models = {**dict(list(self._models.items())[-1:]), key: model}
         scale = self.options["confidence_scale"]
         return ConfidenceEvidence(model, scale) if evidence and scale is not None else model
 
