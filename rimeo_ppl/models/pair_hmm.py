@@ -71,7 +71,7 @@ class PairTransitions:
             self._T = _csr(p, s2, v, (P, S))  # pair -> next state
             self._Tt = _csr(s2, p, v, (S, P))  # next state -> predecessor pairs
         else:
-            self._T = torch.zeros(P, S, dtype=v.dtype).index_put_((p, s2), v)
+            self._T = v.new_zeros(P, S).index_put_((p, s2), v)
             self._Tt = self._T.t().contiguous()
 
     def push(self, x: torch.Tensor) -> torch.Tensor:
@@ -196,5 +196,6 @@ def emission_log_probs(hmm: PairHMM, batch: ObservedBatch) -> torch.Tensor:
     if out.shape[-3:] != (*obs.shape, hmm.num_pairs):
         raise MDPValidationError("obs_model", f"log_prob must return [..., {hmm.num_pairs}]",
                                  value=tuple(out.shape))
-    out = out.masked_fill(~batch.mask.t().unsqueeze(-1), 0.0)
+    if not bool(batch.mask.all()):
+        out = out.masked_fill(~batch.mask.t().unsqueeze(-1), 0.0)
     return out.transpose(-1, -2).contiguous()  # the recursions read [P, N] slices
