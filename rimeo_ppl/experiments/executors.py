@@ -5,8 +5,8 @@ An :class:`Executor` runs picklable tasks ``fn(*args)`` and hands back each one'
 uses (:mod:`.schedule` does the shards, the retries and the progress), so another engine
 (Dask, a Slurm array, ...) needs only these four methods:
 
-* ``slots``: how many tasks it runs at once (the runner keeps about twice as many
-  submitted);
+* ``slots``: how many tasks it runs at once (the runner keeps that many submitted, so
+  a cap such as ``--jobs 1`` on a larger Ray cluster holds);
 * ``submit(key, fn, args)``: start ``fn(*args)``; ``key`` names the task in its outcome;
 * ``next_outcome()``: block until a submitted task finishes, return its :class:`Outcome`
   (a task's exception, or a crashed worker, is an outcome with ``error`` set, never a

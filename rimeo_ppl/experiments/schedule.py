@@ -247,8 +247,8 @@ def execute(cells: Sequence[Cell], executor: str | Executor = "local", *,
 
     Args:
         executor: ``"local"``, ``"ray"`` (made here, only if a run is missing, and closed
-            at the end) or an :class:`.executors.Executor` (the caller's: closed here only
-            when interrupted).
+            at the end) or an object with the :class:`.executors.Executor` interface (the
+            caller's: closed here only when interrupted).
         jobs, address: for an executor made here (:func:`.executors.make_executor`).
         retries: further tries of a failed run before it is reported.
         on_cell_done: called with ``(cell index, results)`` as soon as a cell is complete
@@ -299,7 +299,7 @@ def _kept(cells: Sequence[Cell], done: list[dict]) -> int:
 
 def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress, total,
                finished, desc, cell_ready, task) -> None:
-    owned = not isinstance(executor, Executor)
+    owned = isinstance(executor, str)
     if owned:
         n = len(todo)
         if executor == "local":
@@ -312,7 +312,7 @@ def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress,
     count = finished
     try:
         while todo or in_flight:
-            while todo and in_flight < 2 * executor.slots:
+            while todo and in_flight < executor.slots:
                 ci, r = todo.popleft()
                 tries[ci, r] = tries.get((ci, r), 0) + 1
                 executor.submit((ci, r), task, (cells[ci].spec, r))

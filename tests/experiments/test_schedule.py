@@ -246,3 +246,34 @@ def test_a_missing_extra_stops_at_once_with_its_own_error(tmp_path):
     spec = experiment("onion-sim", runs=3, sessions=1, methods=("rimeo",))
     with pytest.raises(MissingExtraError, match=r"run 0 needs .*rimeo_ppl\[sim\]"):
         execute([Cell(spec, tmp_path)], task=_missing_extra, progress=False)
+
+
+class _Counting:
+    """An executor (the interface of .executors) running tasks in this process, counting
+    the tasks submitted and not yet returned."""
+
+    slots = 2
+
+    def __init__(self):
+        from rimeo_ppl.experiments.executors import InlineExecutor
+
+        self.inner, self.pending, self.most = InlineExecutor(), 0, 0
+
+    def submit(self, key, fn, args):
+        self.pending += 1
+        self.most = max(self.most, self.pending)
+        self.inner.submit(key, fn, args)
+
+    def next_outcome(self):
+        self.pending -= 1
+        return self.inner.next_outcome()
+
+    def close(self, cancel=False):
+        pass
+
+
+def test_an_executor_of_the_interface_gets_at_most_slots_tasks_at_once(tmp_path):
+    spec = experiment("onion-sim", runs=5, sessions=1, methods=("rimeo",))
+    ex = _Counting()  # (duck typing: not a subclass of Executor)
+    per_run = execute([Cell(spec, tmp_path)], ex, progress=False)[0]
+    assert [r.run for r in per_run] == list(range(5)) and ex.most == 2
