@@ -547,8 +547,15 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
     M = constraints.num_features
     start = (torch.full((M,), 0.5, dtype=DTYPE) if init is None
              else _probabilities(init, "init", M).clone())
-    if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
-        raise MDPValidationError("max_rounds", "must be a positive int", value=max_rounds)
+    for name, value, low in (("max_iter", max_iter, 1), ("max_rounds", max_rounds, 1),
+                             ("max_escapes", max_escapes, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise MDPValidationError(name, f"must be an int >= {low}", value=value)
+    for name, value in (("tol", tol), ("inner_tol", inner_tol),
+                        ("constraint_tol", constraint_tol)):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not (
+                math.isfinite(value) and value > 0):
+            raise MDPValidationError(name, "must be a positive finite number", value=value)
     opts = dict(objective=objective, tol=tol, inner_tol=inner_tol,
                 constraint_tol=constraint_tol, max_iter=max_iter, max_rounds=max_rounds,
                 max_escapes=max_escapes)

@@ -206,6 +206,10 @@ def test_bad_input():
         constraints_from([[True, False]], [0.5], [0.0])
     with pytest.raises(DataValidationError, match="constraints"):
         maxent_observation_step("constraints")
+    for kwargs in ({"max_iter": 0}, {"max_iter": 2.5}, {"max_rounds": True}, {"tol": 0},
+                   {"constraint_tol": float("nan")}, {"max_escapes": -1}, {"inner_tol": "1"}):
+        with pytest.raises(MDPValidationError, match=next(iter(kwargs))):
+            maxent_observation_step(cons, **kwargs)
 
 
 def test_analytic_gradients_equal_autograd():
