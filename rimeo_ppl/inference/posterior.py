@@ -185,8 +185,15 @@ def posterior_statistics(hmm: PairHMM, batch: ObservedBatch,
     ``[1, ...]`` to be summed by the caller).  ``log_likelihood`` ``[N]`` is always
     included.  Memory ``O(chunk_elements)`` besides the results.
     """
+    if not isinstance(statistics, Mapping) or not all(callable(f) for f in statistics.values()):
+        raise DataValidationError("statistics", "expected a mapping name -> callable",
+                                  value=type(statistics).__name__)
     if "log_likelihood" in statistics:
         raise DataValidationError("statistics", "'log_likelihood' is always computed")
+    if isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or \
+            chunk_elements < 1:
+        raise DataValidationError("chunk_elements", "must be a positive int",
+                                  value=chunk_elements)
     out: dict[str, list[torch.Tensor]] = {k: [] for k in ("log_likelihood", *statistics)}
     for rows in batch.chunks(chunk_elements, hmm.num_pairs):
         post = posterior_from_hmm(hmm, batch.select(rows))
