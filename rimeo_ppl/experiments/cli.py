@@ -252,11 +252,14 @@ def _check_learners(spec, parser, where: str = "") -> None:
     from ..learners import make_learner
     from .runner import _load_domain
 
+    from . import runner
+
     mdp = _load_domain(spec.domain).mdp()
+    oracles = getattr(runner, "ORACLES", ("robust-oracle",))  # given the true P(psi)
     for m in spec.methods:
         opts = {"horizon": spec.length, **spec.learner_options,
                 **spec.method_options.get(m, {})}
-        if m == "robust-oracle":
+        if m in oracles:
             opts.setdefault("reliability", _load_domain(spec.domain).true_reliability(
                 spec.noise))
         try:
