@@ -250,9 +250,8 @@ def _like(default, value):
 def _check_learners(spec, parser, where: str = "") -> None:
     """Build each learner once with its options: the learners' own checks, before any run."""
     from ..learners import make_learner
-    from .runner import _load_domain
-
     from . import runner
+    from .runner import _load_domain
 
     mdp = _load_domain(spec.domain).mdp()
     oracles = getattr(runner, "ORACLES", ("robust-oracle",))  # given the true P(psi)
