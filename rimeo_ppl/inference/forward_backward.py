@@ -16,21 +16,26 @@ functions, each returning a named result:
 ``O(T N (nnz(T) + P))`` for ``N`` trajectories of ``T`` steps, plus the emissions
 (``O(T N P M)`` for Eq. 6).  Memory: ``[T, P, N]`` per message.
 
-**Numerics: one scaled recursion.**  Messages are kept as logs normalized to a maximum of
-0 at every step, with the scale accumulated separately (``log alpha_t = log_alpha[t] +
-log_scale[t]``).  The sparse product runs on ``exp(log_alpha[t])`` (entries in [0, 1],
-maximum 1), and the pointwise factors are added in log space before the next
-normalization, so neither large rewards (tiny policy factors) nor many disagreeing
-features (tiny emissions) underflow.  The one approximation is the usual one of scaled
-recursions: a path whose probability at some step is below ``1e-308`` times that of the
-most probable pair at that step contributes 0.  Impossible paths are exact zeros (``-inf``
-logs), no NaN is produced, and an observation sequence impossible under every ground truth
-raises a :class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the step.
+**Numerics: one scaled recursion.**  The pointwise factor of each step, policy times
+emission, is taken in log space and shifted by its maximum over the pairs
+(``w_t = exp(log w_t - max)``, one vectorized ``exp`` for the whole batch).  The messages
+are then kept in probability space and renormalized at every step (the filter to sum 1,
+the backward message to a maximum of 1), with the log of each normalizer accumulated:
+each step is a sparse product, a pointwise product and a normalization, with no ``exp`` or
+``log`` of messages.  Large rewards (policy factors of e^-800) and many disagreeing
+features (emissions of 1e-200) are absorbed by the shift.  A step whose normalizer falls
+below ``TINY`` (a path probability near the underflow limit relative to the step's best)
+is recomputed for that trajectory with the factor applied in log space, on its O(P)
+vectors: the same recursion, keeping log-scale factors, not a second algorithm.  The one
+loss is that of every scaled recursion: a path below 1e-308 times the best one at a step
+contributes 0.  Impossible paths are exact zeros, no NaN is produced, and an observation
+sequence impossible under every ground truth raises a
+:class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the step.
 Everything stays on the device of the pair-HMM's tensors.
 
 Layout: messages are ``[T, P, N]`` (one column per trajectory: the layout of the sparse
 products); marginals are returned as ``[N, T, P]`` views.  Padded steps carry zero
-marginals; messages are frozen after a trajectory's last step.
+marginals; the filter is frozen after a trajectory's last step.
 """
 
 from __future__ import annotations
@@ -58,22 +63,30 @@ class FilterResult:
     """Forward filtering of a batch.
 
     Attributes:
-        log_alpha: ``[T, P, N]`` ``log alpha_t`` minus ``log_scale[t]`` (maximum 0 over the
-            pairs at each real step; frozen after the last).
-        log_scale: ``[T, N]``.
+        alpha: ``[T, P, N]`` the filter ``P(g_t = p | o_{0:t})`` (sums to 1 at each real
+            step; frozen after the last; 0 for an impossible trajectory).
+        log_scale: ``[T, N]``: ``log alpha_t = log alpha[t] + log_scale[t]``.
         log_likelihood: ``[N]`` the exact ``log P(xi_o)`` (Eq. 3 summed over ``xi_g``).
-        log_emission: ``[T, P, N]`` the emissions used (0 on padded steps).
+        log_factor: ``[T, P, N]`` the log pointwise factors ``log pi_t + log P(o_t | .)``
+            (``log p0 pi_0 + log P(o_0 | .)`` at ``t = 0``); factor: their exponential
+            shifted to a maximum of 1 per step and trajectory.
     """
 
-    log_alpha: torch.Tensor
+    alpha: torch.Tensor
     log_scale: torch.Tensor
     log_likelihood: torch.Tensor
-    log_emission: torch.Tensor
+    log_factor: torch.Tensor
+    factor: torch.Tensor
 
     @property
     def filtered(self) -> torch.Tensor:
         """``[N, T, P]`` ``P(g_t = p | o_{0:t})``."""
-        return torch.softmax(self.log_alpha, 1).permute(2, 0, 1)
+        return self.alpha.permute(2, 0, 1)
+
+    @property
+    def log_alpha(self) -> torch.Tensor:
+        """``[T, P, N]`` ``log P(g_t = p, o_{0:t})``."""
+        return _safe_log(self.alpha) + self.log_scale.unsqueeze(1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,13 +94,19 @@ class SmootherResult:
     """Backward messages and smoothing marginals.
 
     Attributes:
-        log_beta: ``[T, P, N]`` ``log beta_t`` up to a per-step constant (0 after the end).
+        beta: ``[T, P, N]`` ``beta_t`` up to a per-step constant (maximum 1; 1 at and after
+            a trajectory's last step).
         pair_marginals: ``[N, T, P]`` ``P(g_t = p | xi_o)`` (0 on padded steps and for an
             impossible trajectory).
     """
 
-    log_beta: torch.Tensor
+    beta: torch.Tensor
     pair_marginals: torch.Tensor
+
+    @property
+    def log_beta(self) -> torch.Tensor:
+        """``[T, P, N]`` ``log beta_t`` up to a per-step constant."""
+        return _safe_log(self.beta)
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,15 +152,34 @@ class GroundTruthSamples:
         return out if sample is None else out[0]
 
 
-def _log_for(hmm: PairHMM, E: torch.Tensor):
-    """``torch.log``, or the NaN-free-gradient log when autograd sees the recursion."""
-    grad = torch.is_grad_enabled() and any(
-        t.requires_grad for t in (E, hmm.log_initial, hmm.log_policy))
-    return _safe_log if grad else torch.log
-
-
 def _finite(x: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
+
+
+#: A step normalizer below this is recomputed with the factor in log space (module docs).
+TINY = 1e-280
+
+
+def _factors(hmm: PairHMM, E: torch.Tensor):
+    """``log w_t`` ``[T, P, N]`` (initial distribution at ``t = 0``, policy after) and
+    ``w_t = exp(log w_t - max_p log w_t)``, with the shifts ``[T, N]``."""
+    T = E.shape[0]
+    if hmm.time_indexed:
+        lp = torch.cat([hmm.log_initial.unsqueeze(0), hmm.log_policy[1:T]]).unsqueeze(-1)
+    else:
+        lp = torch.cat([hmm.log_initial.unsqueeze(0),
+                        hmm.log_policy.expand(max(T - 1, 0), -1)]).unsqueeze(-1)
+    log_w = E + lp
+    shift = _finite(log_w.amax(1))
+    return log_w, torch.exp(log_w - shift.unsqueeze(1)), shift
+
+
+def _in_log_space(x: torch.Tensor, log_w: torch.Tensor, cols: torch.Tensor):
+    """``x * exp(log w)`` on the columns ``cols``, shifted by its own maximum in log space:
+    ``(values, log shift)`` (the underflow path of a step, O(P) per column)."""
+    lu = _safe_log(x[:, cols]) + log_w[:, cols]
+    m = _finite(lu.amax(0))
+    return torch.exp(lu - m), m
 
 
 def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True,
@@ -158,32 +196,41 @@ def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True,
     mask = batch.mask.t()  # [T, N]
     T = mask.shape[0]
     ops = hmm.transitions
-    log = _log_for(hmm, E)
+    log_w, w, shift = _factors(hmm, E)
     full = mask.all(1).tolist()  # steps where no trajectory has ended
-    la = hmm.log_initial.unsqueeze(-1) + E[0]
-    m = la.amax(0)
-    la, scale = la - _finite(m), m
-    alphas, scales, maxima = [la], [scale], [m]
-    for t in range(1, T):
-        lu = log(ops.push(la.exp())) + hmm.log_policy_at(t).unsqueeze(-1) + E[t]
-        m = lu.amax(0)
-        if full[t]:
-            la, scale = lu - _finite(m), scale + m
-        else:  # messages are frozen after a trajectory's last step
-            la = torch.where(mask[t], lu - _finite(m), la)
-            scale = torch.where(mask[t], scale + m, scale)
-        alphas.append(la)
+    alphas, scales, dead = [], [], []
+    a, scale = None, None
+    for t in range(T):
+        u = w[t] if t == 0 else ops.push(a) * w[t]
+        c = u.sum(0)
+        step = shift[t]
+        tiny = c < TINY
+        if bool(tiny.any()):  # near the underflow limit: this step in log space
+            cols = tiny.nonzero().squeeze(1)
+            x = torch.ones_like(u) if t == 0 else ops.push(a)
+            v, m = _in_log_space(x, log_w[t], cols)
+            u = u.index_copy(1, cols, v)
+            step = step.index_copy(0, cols, m)
+            c = u.sum(0)
+        ok = c > 0
+        u = u / torch.where(ok, c, torch.ones_like(c))
+        step = step + _safe_log(c)
+        if t == 0 or full[t]:
+            a, scale = u, (step if t == 0 else scale + step)
+        else:  # the filter is frozen after a trajectory's last step
+            a = torch.where(mask[t], u, a)
+            scale = torch.where(mask[t], scale + step, scale)
+        alphas.append(a)
         scales.append(scale)
-        maxima.append(m)
-    log_alpha = torch.stack(alphas)
-    log_scale = torch.stack(scales)
-    loglik = log_scale[-1] + torch.logsumexp(log_alpha[-1], 0)
+        dead.append(~ok)
+    alpha, log_scale = torch.stack(alphas), torch.stack(scales)
+    loglik = log_scale[-1]
     if strict:
-        dead = torch.isneginf(torch.stack(maxima)) & mask
-        if dead.any():
-            t, n = (int(i) for i in dead.nonzero()[0])
-            raise _impossible_error(hmm, batch, n, int(dead[:, n].to(torch.int8).argmax()))
-    return FilterResult(log_alpha, log_scale, loglik, E)
+        gone = torch.stack(dead) & mask
+        if gone.any():
+            n = int(gone.any(0).to(torch.int8).argmax())
+            raise _impossible_error(hmm, batch, n, int(gone[:, n].to(torch.int8).argmax()))
+    return FilterResult(alpha, log_scale, loglik, log_w, w)
 
 
 def _impossible_error(hmm: PairHMM, batch: ObservedBatch, n: int, t: int):
@@ -203,32 +250,42 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
     ``beta_{L-1} = 1``, ``beta_t(p) = sum_q T(s_q | p) pi_{t+1}(q) P(o_{t+1} | q)
     beta_{t+1}(q)``, ``P(g_t = p | xi_o) = alpha_t(p) beta_t(p) / P(xi_o)``.
     """
-    E = filtering.log_emission
-    T, P, N = E.shape
-    last = (batch.lengths - 1).to(E.device)
+    w, log_w = filtering.factor, filtering.log_factor
+    T, P, N = w.shape
+    last = (batch.lengths - 1).to(w.device)
     ops = hmm.transitions
-    log = _log_for(hmm, E)
-    ended = (torch.arange(T, device=E.device)[:, None] >= last[None, :])  # [T, N]
+    ended = (torch.arange(T, device=w.device)[:, None] >= last[None, :])  # [T, N]
     reset = ended.any(1).tolist()
-    lb = torch.zeros(P, N, dtype=E.dtype, device=E.device)
-    betas = [lb]
+    b = torch.ones(P, N, dtype=w.dtype, device=w.device)
+    betas = [b]
     for t in range(T - 2, -1, -1):
-        lv = hmm.log_policy_at(t + 1).unsqueeze(-1) + E[t + 1] + lb
-        w = log(ops.pull((lv - _finite(lv.amax(0))).exp()))
-        lb = w - _finite(w.amax(0))
+        v = w[t + 1] * b
+        top = v.amax(0)
+        tiny = top < TINY
+        if bool(tiny.any()):  # near the underflow limit: this step in log space
+            cols = tiny.nonzero().squeeze(1)
+            v = v.index_copy(1, cols, _in_log_space(b, log_w[t + 1], cols)[0])
+            top = v.amax(0)
+        r = ops.pull(v)
+        mx = r.amax(0)
+        b = r / torch.where(mx > 0, mx, torch.ones_like(mx))
         if reset[t]:  # beta = 1 at (and after) a trajectory's last step
-            lb = torch.where(ended[t], torch.zeros_like(lb), lb)
-        betas.append(lb)
-    log_beta = torch.stack(betas[::-1])
-    lg = filtering.log_alpha + log_beta
-    possible = torch.isfinite(filtering.log_likelihood)
-    if not bool(possible.all()):  # impossible trajectories (strict=False): all -inf columns
-        lg = lg.masked_fill(~possible, 0.0)
-    marg = torch.softmax(lg, 1)
-    keep = batch.mask.t().unsqueeze(1) & possible
+            b = torch.where(ended[t], torch.ones_like(b), b)
+        betas.append(b)
+    beta = torch.stack(betas[::-1])
+    g = filtering.alpha * beta
+    z = g.sum(1, keepdim=True)
+    tiny = (z < TINY) & batch.mask.t().unsqueeze(1)
+    if bool(tiny.any()):  # alpha and beta peak apart: normalize in log space
+        lg = _safe_log(filtering.alpha) + _safe_log(beta)
+        g = torch.where(tiny, torch.softmax(lg.masked_fill(torch.isneginf(lg).all(
+            1, keepdim=True), 0.0), 1), g)
+        z = torch.where(tiny, torch.ones_like(z), z)
+    marg = g / torch.where(z > 0, z, torch.ones_like(z))
+    keep = batch.mask.t().unsqueeze(1) & torch.isfinite(filtering.log_likelihood)
     if not bool(keep.all()):  # padded steps and impossible trajectories: zero marginals
         marg = marg.masked_fill(~keep, 0.0)
-    return SmootherResult(log_beta, marg.permute(2, 0, 1))
+    return SmootherResult(beta, marg.permute(2, 0, 1))
 
 
 def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
@@ -248,7 +305,7 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
                                   "posterior of an impossible observation sequence "
                                   "(log-likelihood -inf)")
     gen = as_generator(seed)
-    la = filtering.log_alpha.detach()  # [T, P, N]
+    la = _safe_log(filtering.alpha.detach())  # [T, P, N] log filter
     T, P, N = la.shape
     D = num_samples
     dev = la.device
