@@ -7,14 +7,15 @@ the pair index (M = 4 + ceil(log2 P)), true reliability 0.9 (random features) an
 (code bits).  The expert is the soft-optimal policy for a fixed theta; each session is 10
 noisy trajectories x 20 steps drawn with :class:`~rimeo_ppl.models.observation.FeatureNoise`.
 
-Each (size, method) runs in a fresh process, single-threaded, and prints one JSON line:
+Each (size, method) runs in a fresh process and prints one JSON line:
 median seconds per session over ``--sessions`` sessions and the peak RSS of the process.
 ``maxent_irl`` is timed on the ground-truth trajectories of the same data, in the same
 process as RIMEO's run (the ratio is the target: RIMEO at most 5x ``maxent_irl``).
 
     python benchmarks/scaling.py                    # the size family, N = 5 .. 128
     python benchmarks/scaling.py --data             # data growth at P = 400
-    python benchmarks/scaling.py --loaded           # default threads vs 1, one busy process
+    python benchmarks/scaling.py --loaded           # the caller's threads vs the learners'
+                                                    # default (1), next to one busy process
     python benchmarks/scaling.py --sizes 5,10 --methods rimeo   # a quick look
 """
 
@@ -99,11 +100,12 @@ def sessions(mdp, theta, rel, num_sessions, num_trajectories, length, seed=0):
 
 
 def _run(args) -> dict:
-    """One (size, method) measurement, in this (fresh) process."""
+    """One (size, method) measurement, in this (fresh) process.  ``threads``: the learners'
+    option (1, their default, or None: the process's torch setting, all cores here)."""
     n, method, num_sessions, num_traj, length, threads = args
     import torch
 
-    torch.set_num_threads(threads)
+    torch.set_num_threads((os.cpu_count() or 1) if threads is None else 1)
     torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])  # one-time import cost
     from rimeo_ppl.irl import maxent_irl
     from rimeo_ppl.learners import make_learner
@@ -112,7 +114,9 @@ def _run(args) -> dict:
     data = sessions(mdp, theta, rel, num_sessions, num_traj, length)
     out = {"bench": "scaling", "N": n, "S": mdp.num_states, "pairs": mdp.num_pairs,
            "M": mdp.num_obs_features, "nnz_T": int(mdp._T_flat._nnz()), "method": method,
-           "trajectories": num_traj, "length": length, "threads": threads}
+           "trajectories": num_traj, "length": length,
+           "threads": "caller" if threads is None else threads,
+           "torch_threads": torch.get_num_threads(), "load_average": os.getloadavg()[0]}
     if method == "maxent_irl":
         pmdp = mdp.with_horizon(length)
         secs = []
@@ -122,7 +126,7 @@ def _run(args) -> dict:
             secs.append(time.perf_counter() - t0)
         out["converged"] = bool(res.converged)
     else:
-        learner = make_learner(method, mdp, seed=0, horizon=length)
+        learner = make_learner(method, mdp, seed=0, horizon=length, threads=threads)
         secs = [learner.session(noisy).seconds for noisy, _ in data]
         res = learner.history[-1]
         out["diagnostics"] = {k: v for k, v in res.diagnostics.items()
@@ -159,9 +163,8 @@ def main(argv=None) -> int:
         cases = [(10, m, args.sessions, nt, L, 1) for nt, L in
                  ((2, 20), (20, 20), (200, 20), (2000, 20), (10, 400)) for m in ("rimeo",)]
     elif args.loaded:
-        default = os.cpu_count() or 1
         cases = [(n, "rimeo", args.sessions, 10, 20, t) for n in (16, 64) for t in
-                 (default, 1)]
+                 (None, 1)]
     else:
         cases = [(int(n), m, args.sessions, 10, 20, 1) for n in args.sizes.split(",")
                  for m in args.methods.split(",")]

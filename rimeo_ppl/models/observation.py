@@ -365,9 +365,12 @@ class ConfidenceEvidence(ObservationModel):
         (0 where ``c`` is NaN)."""
         logc = torch.as_tensor(confidence, dtype=logk.dtype).log()
         have = ~torch.isnan(logc)
-        z = (logc.where(have, 0.0).unsqueeze(-1) - logk) / self.scale
-        log_n = -0.5 * z * z - math.log(self.scale * math.sqrt(2 * math.pi))
-        return log_n.where(have.unsqueeze(-1), 0.0)
+        d = logk - logc.where(have, 0.0).unsqueeze(-1)
+        grad = torch.is_grad_enabled() and logk.requires_grad
+        d = d * d if grad else d.square_()  # in place when autograd does not need d
+        log_n = (d * (-0.5 / self.scale**2) if grad else d.mul_(-0.5 / self.scale**2)
+                 ) - math.log(self.scale * math.sqrt(2 * math.pi))
+        return log_n if bool(have.all()) else log_n.where(have.unsqueeze(-1), 0.0)
 
     def sample(self, mdp, ground_truth, seed=None):
         return self.base.sample(mdp, ground_truth, seed)
