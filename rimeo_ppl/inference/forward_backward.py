@@ -169,9 +169,11 @@ def _factors(hmm: PairHMM, E: torch.Tensor):
     else:
         lp = torch.cat([hmm.log_initial.unsqueeze(0),
                         hmm.log_policy.expand(max(T - 1, 0), -1)]).unsqueeze(-1)
+    grad = torch.is_grad_enabled() and (E.requires_grad or lp.requires_grad)
     log_w = E + lp
     shift = _finite(log_w.amax(1))
-    return log_w, torch.exp(log_w - shift.unsqueeze(1)), shift
+    w = log_w - shift.unsqueeze(1)
+    return log_w, (w.exp() if grad else w.exp_()), shift
 
 
 def _in_log_space(x: torch.Tensor, log_w: torch.Tensor, cols: torch.Tensor):

@@ -94,6 +94,11 @@ def _draw(log_rows: torch.Tensor, seed: Seed) -> torch.Tensor:
     return torch.minimum(idx, last)
 
 
+def _needs_graph(*tensors: torch.Tensor) -> bool:
+    """Whether autograd records operations on ``tensors`` (else in-place ops are fine)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def pair_obs_features(mdp: TabularMDP, obs_features=None) -> torch.Tensor:
     """Observation features over the valid pairs, ``[P, M]`` (``obs_features`` ``[S, A, M]``
     or ``[P, M]``; default ``mdp.obs_features``)."""
@@ -313,7 +318,8 @@ class FeatureNoise(ObservationModel):
             return logk
         logz = self.log_normalizer(mdp)
         lead = logk.dim() - logz.dim()
-        return logk - logz.reshape(tuple(logz.shape[:-1]) + (1,) * lead + (logz.shape[-1],))
+        logz = logz.reshape(tuple(logz.shape[:-1]) + (1,) * lead + (logz.shape[-1],))
+        return logk - logz
 
     def sample(self, mdp, ground_truth, seed=None):
         # k is symmetric, so the row P(. | g) over o is log k(g, .) - log Z(g).
@@ -358,7 +364,10 @@ class ConfidenceEvidence(ObservationModel):
     def log_prob(self, mdp, observed, confidence=None):
         logk = self.base.log_kernel(mdp, observed)
         out = self.base.normalize(mdp, logk)
-        return out if confidence is None else out + self.evidence(logk, confidence)
+        if confidence is None:
+            return out
+        ev = self.evidence(logk, confidence)
+        return out + ev if _needs_graph(out, ev) else out.add_(ev)
 
     def evidence(self, logk: torch.Tensor, confidence) -> torch.Tensor:
         """``log N(log c; log k(o, g), scale^2)`` ``[..., P]`` from the kernel rows ``logk``
@@ -366,7 +375,7 @@ class ConfidenceEvidence(ObservationModel):
         logc = torch.as_tensor(confidence, dtype=logk.dtype).log()
         have = ~torch.isnan(logc)
         d = logk - logc.where(have, 0.0).unsqueeze(-1)
-        grad = torch.is_grad_enabled() and logk.requires_grad
+        grad = _needs_graph(logk)
         d = d * d if grad else d.square_()  # in place when autograd does not need d
         log_n = (d * (-0.5 / self.scale**2) if grad else d.mul_(-0.5 / self.scale**2)
                  ) - math.log(self.scale * math.sqrt(2 * math.pi))
