@@ -254,11 +254,10 @@ def _check_learners(spec, parser, where: str = "") -> None:
     from .runner import _load_domain
 
     mdp = _load_domain(spec.domain).mdp()
-    oracles = getattr(runner, "ORACLES", ("robust-oracle",))  # given the true P(psi)
     for m in spec.methods:
         opts = {"horizon": spec.length, **spec.learner_options,
                 **spec.method_options.get(m, {})}
-        if m in oracles:
+        if m in runner.ORACLES:  # given the true P(psi)
             opts.setdefault("reliability", _load_domain(spec.domain).true_reliability(
                 spec.noise))
         try:

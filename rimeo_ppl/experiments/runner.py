@@ -85,6 +85,8 @@ log = logging.getLogger("rimeo_ppl.experiments")
 
 #: Per-session metrics of every method (``kl`` only for methods with an observation model).
 SESSION_METRICS = ("kl", "lba", "seconds", "log_likelihood")
+#: Methods given the true ``P(psi)`` (option ``reliability``) in every run.
+ORACLES = ("robust-oracle", "rimeo-ml-oracle")
 CSV_COLUMNS = ("experiment", "method", "run", "session", "metric", "value")
 
 
@@ -260,7 +262,7 @@ def run_one(spec: ExperimentSpec, run: int) -> RunResult:
         # horizon is not left to the first session to fix.
         options = {"horizon": spec.length, **spec.learner_options,
                    **spec.method_options.get(method, {})}
-        if method == "robust-oracle":  # the oracle baseline is given the true P(psi)
+        if method in ORACLES:  # the oracle learners are given the true P(psi)
             options["reliability"] = p_true
         learner = make_learner(method, mdp, seed=spec.seed + run, **options)
         rec: dict[str, list] = {k: [] for k in SESSION_METRICS}

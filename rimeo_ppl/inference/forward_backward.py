@@ -20,15 +20,26 @@ functions, each returning a named result:
 emission, is taken in log space and shifted by its maximum over the pairs
 (``w_t = exp(log w_t - max)``, one vectorized ``exp`` for the whole batch).  The messages
 are then kept in probability space and renormalized at every step (the filter to sum 1,
-the backward message to a maximum of 1), with the log of each normalizer accumulated:
-each step is a sparse product, a pointwise product and a normalization, with no ``exp`` or
-``log`` of messages.  Large rewards (policy factors of e^-800) and many disagreeing
-features (emissions of 1e-200) are absorbed by the shift.  A step whose normalizer falls
-below ``TINY`` (a path probability near the underflow limit relative to the step's best)
-is recomputed for that trajectory with the factor applied in log space, on its O(P)
-vectors: the same recursion, keeping log-scale factors, not a second algorithm.  The one
-loss is that of every scaled recursion: a path below 1e-308 times the best one at a step
-contributes 0.  Impossible paths are exact zeros, no NaN is produced, and an observation
+the backward message to a maximum of 1 over the pairs the filter allows), with the log of
+each normalizer accumulated: each step is a sparse product, a pointwise product and a
+normalization, with no ``exp`` or ``log`` of messages.  Large rewards (policy factors of
+e^-800) and many disagreeing features (emissions of 1e-200) are absorbed by the shift.
+
+The shift is the maximum over *all* pairs, and the pair that attains it may be one the
+recursion gives (nearly) no mass, such as an unreachable state the observations point
+at: a step's product is then far below 1, and its smaller entries fall into the
+subnormal range, where they lose their digits before the normalization.  So a step whose
+normalizer (the filter's sum, the backward product's maximum) falls below ``TINY`` is
+recomputed for that trajectory with the factor applied in log space and shifted by the
+product's own maximum, on its O(P) vectors: the same recursion, keeping log-scale
+factors, not a second algorithm.  Every entry down to ``2.2e-308 / TINY`` (about 1e-288)
+of a step's largest thus keeps full precision.  Likewise a pair the filter rules out
+(zero mass from the past) never sets the backward message's scale: its beta would
+otherwise flush that of every possible pair to 0.  The one loss is that of every scaled
+recursion: a path below about 1e-290 times the best one at a step (in the filter, or in
+the backward message) contributes 0 -- which is wrong if later (or earlier) factors
+favour it by more than that, e.g. confidence evidence with a tiny ``scale`` far from the
+kernel.  Impossible paths are exact zeros, no NaN is produced, and an observation
 sequence impossible under every ground truth raises a
 :class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the step.
 Everything stays on the device of the pair-HMM's tensors.
@@ -94,8 +105,10 @@ class SmootherResult:
     """Backward messages and smoothing marginals.
 
     Attributes:
-        beta: ``[T, P, N]`` ``beta_t`` up to a per-step constant (maximum 1; 1 at and after
-            a trajectory's last step).
+        beta: ``[T, P, N]`` ``beta_t`` up to a per-step constant on the pairs where the
+            filter is positive (maximum 1 over them; 1 at and after a trajectory's last
+            step), 0 where the filter is 0 (such a pair carries no posterior mass, and its
+            ``beta`` must not set the scale).
         pair_marginals: ``[N, T, P]`` ``P(g_t = p | xi_o)`` (0 on padded steps and for an
             impossible trajectory).
     """
@@ -156,8 +169,12 @@ def _finite(x: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
 
 
-#: A step normalizer below this is recomputed with the factor in log space (module docs).
-TINY = 1e-280
+#: A step normalizer below this is recomputed with the factor in log space (module docs):
+#: then every entry down to ``2.2e-308 / TINY`` of the step's largest is a normal float.
+TINY = 1e-20
+#: A sum of the marginals ``alpha * beta`` below this is renormalized in log space (a
+#: subnormal product then errs by at most ``5e-324 / TINY_MARGINAL`` after normalization).
+TINY_MARGINAL = 1e-280
 
 
 def _factors(hmm: PairHMM, E: torch.Tensor):
@@ -207,7 +224,7 @@ def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True,
         c = u.sum(0)
         step = shift[t]
         tiny = c < TINY
-        if bool(tiny.any()):  # near the underflow limit: this step in log space
+        if bool(tiny.any()):  # entries would turn subnormal: this step in log space
             cols = tiny.nonzero().squeeze(1)
             x = torch.ones_like(u) if t == 0 else ops.push(a)
             v, m = _in_log_space(x, log_w[t], cols)
@@ -258,26 +275,31 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
     ops = hmm.transitions
     ended = (torch.arange(T, device=w.device)[:, None] >= last[None, :])  # [T, N]
     reset = ended.any(1).tolist()
-    b = torch.ones(P, N, dtype=w.dtype, device=w.device)
+    # Only pairs with a positive filter carry posterior mass, and the successors of such a
+    # pair that the next factor allows have a positive filter too: beta is kept, and
+    # scaled, on those pairs alone (a ruled-out pair's beta would flush the others' to 0).
+    live = filtering.alpha > 0
+    zero = torch.zeros((), dtype=w.dtype, device=w.device)
+    b = torch.ones(P, N, dtype=w.dtype, device=w.device).where(live[T - 1], zero)
     betas = [b]
     for t in range(T - 2, -1, -1):
         v = w[t + 1] * b
         top = v.amax(0)
         tiny = top < TINY
-        if bool(tiny.any()):  # near the underflow limit: this step in log space
+        if bool(tiny.any()):  # entries would turn subnormal: this step in log space
             cols = tiny.nonzero().squeeze(1)
             v = v.index_copy(1, cols, _in_log_space(b, log_w[t + 1], cols)[0])
             top = v.amax(0)
-        r = ops.pull(v)
+        r = ops.pull(v).where(live[t], zero)
         mx = r.amax(0)
         b = r / torch.where(mx > 0, mx, torch.ones_like(mx))
         if reset[t]:  # beta = 1 at (and after) a trajectory's last step
-            b = torch.where(ended[t], torch.ones_like(b), b)
+            b = torch.where(ended[t], live[t].to(b.dtype), b)
         betas.append(b)
     beta = torch.stack(betas[::-1])
     g = filtering.alpha * beta
     z = g.sum(1, keepdim=True)
-    tiny = (z < TINY) & batch.mask.t().unsqueeze(1)
+    tiny = (z < TINY_MARGINAL) & batch.mask.t().unsqueeze(1)
     if bool(tiny.any()):  # alpha and beta peak apart: normalize in log space
         lg = _safe_log(filtering.alpha) + _safe_log(beta)
         g = torch.where(tiny, torch.softmax(lg.masked_fill(torch.isneginf(lg).all(

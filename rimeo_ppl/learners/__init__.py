@@ -1,10 +1,12 @@
-"""Incremental IRL learners with one session API (Defn 3.1): RIMEO, RIFOM, RIMEO-Bayes."""
+"""Incremental IRL learners with one session API (Defn 3.1): RIMEO, RIFOM, RIMEO-Bayes,
+robust MLIRL and the baselines."""
 
 from __future__ import annotations
 
 from ..errors import UnknownMethodError
 from .base import IncrementalLearner, LearnerStateError, SessionResult
 from .baselines import AIRL, I2RL, MLIRL, RobustI2RL
+from .likelihood import OracleMLIRL, RobustMLIRL
 from .robust import RIFOM, RIMEO, BayesianRIMEO, RobustIncrementalLearner
 
 __all__ = [
@@ -13,6 +15,7 @@ __all__ = [
     "LEARNER_CLASSES",
     "METHODS",
     "MLIRL",
+    "OracleMLIRL",
     "RIFOM",
     "RIMEO",
     "RobustI2RL",
@@ -20,6 +23,7 @@ __all__ = [
     "IncrementalLearner",
     "LearnerStateError",
     "RobustIncrementalLearner",
+    "RobustMLIRL",
     "SessionResult",
     "make_learner",
 ]
@@ -33,6 +37,8 @@ METHODS: dict[str, type[IncrementalLearner]] = {
     "airl": AIRL,
     "i2rl": I2RL,
     "robust-oracle": RobustI2RL,
+    "rimeo-ml": RobustMLIRL,
+    "rimeo-ml-oracle": OracleMLIRL,
 }
 
 #: Class name -> class, for ``IncrementalLearner.load``.

@@ -110,6 +110,11 @@ STATE_RULES: dict[str, str] = {
     "beta_alpha": "positive",
     "beta_beta": "positive",
     "counts": "nonneg",
+    "em_agree": "nonneg",
+    "em_disagree": "nonneg",
+    "conf_square": "nonneg",
+    "conf_steps": "nonneg",
+    "scale": "nonneg",
 }
 
 

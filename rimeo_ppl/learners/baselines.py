@@ -41,7 +41,7 @@ oracle reports Lemma 1's ``log P(xi_o | theta^i, O)`` like RIMEO.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import torch
 
@@ -59,8 +59,11 @@ __all__ = [
     "AIRL",
     "I2RL",
     "MLIRL",
+    "KnownObservationMixin",
+    "MLIRLFit",
     "RobustI2RL",
     "airl_discriminator_loss",
+    "mlirl_fit",
     "mlirl_log_likelihood",
     "observed_step_counts",
 ]
@@ -286,28 +289,52 @@ class MLIRL(_NoiseBlindLearner):
         counts = counts + observed_step_counts(mdp, batch, rows)
         n = int(state["num_trajectories"]) + batch.num_trajectories
         state.update(counts=counts, num_trajectories=torch.tensor(n))
-        param = state["theta"].detach().clone().requires_grad_(True)
-        opt = torch.optim.LBFGS([param], lr=1.0, max_iter=opts["max_iter"],
-                                max_eval=2 * opts["max_iter"], tolerance_grad=opts["tol"],
-                                tolerance_change=0.0, history_size=20,
-                                line_search_fn="strong_wolfe")
+        fit = mlirl_fit(mdp, counts / n, init=state["theta"], l2=opts["l2"], tol=opts["tol"],
+                        max_iter=opts["max_iter"])
+        state["theta"] = fit.theta
+        diag = {"objective": fit.objective, "grad_norm": fit.grad_norm,
+                "iterations": fit.iterations, "converged": fit.converged}
+        return state, self._result(mdp, fit.theta, batch, diag)
 
-        def closure():
-            opt.zero_grad()
-            loss = -self.objective(param, counts, n, state)
-            loss.backward()
-            return loss
 
-        opt.step(closure)
-        theta = param.detach().clone()
-        th = theta.clone().requires_grad_(True)
-        obj = self.objective(th, counts, n, state)
-        (grad,) = torch.autograd.grad(obj, th)
-        state["theta"] = theta
-        diag = {"objective": float(obj.detach()), "grad_norm": float(grad.abs().max()),
-                "iterations": int(opt.state[opt._params[0]].get("n_iter", 0)),
-                "converged": float(grad.abs().max()) <= 10 * opts["tol"]}
-        return state, self._result(mdp, theta, batch, diag)
+class MLIRLFit(NamedTuple):
+    """Result of :func:`mlirl_fit`: ``theta``, the objective there, its gradient's sup
+    norm, the L-BFGS iterations and whether that norm is within ``10 tol``."""
+
+    theta: torch.Tensor
+    objective: float
+    grad_norm: float
+    iterations: int
+    converged: bool
+
+
+def mlirl_fit(mdp: TabularMDP, counts: torch.Tensor, *, init: torch.Tensor, l2: float,
+              tol: float, max_iter: int) -> MLIRLFit:
+    """``argmax_theta sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta) - (l2 / 2) |theta|^2``
+    (:func:`mlirl_log_likelihood`; ``counts`` per trajectory, observed or expected) by
+    L-BFGS with a strong Wolfe line search, warm-started from ``init``."""
+    param = init.detach().clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([param], lr=1.0, max_iter=max_iter, max_eval=2 * max_iter,
+                            tolerance_grad=tol, tolerance_change=0.0, history_size=20,
+                            line_search_fn="strong_wolfe")
+
+    def objective(theta):
+        return mlirl_log_likelihood(mdp, theta, counts) - 0.5 * l2 * (theta @ theta)
+
+    def closure():
+        opt.zero_grad()
+        loss = -objective(param)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    theta = param.detach().clone()
+    th = theta.clone().requires_grad_(True)
+    obj = objective(th)
+    (grad,) = torch.autograd.grad(obj, th)
+    g = float(grad.abs().max())
+    return MLIRLFit(theta, float(obj.detach()), g,
+                    int(opt.state[opt._params[0]].get("n_iter", 0)), g <= 10 * tol)
 
 
 # ---------------------------------------------------------------- AIRL
@@ -530,30 +557,14 @@ def _consumed() -> opt.Check:
     return check
 
 
-class RobustI2RL(RobustIncrementalLearner):
-    """Robust I2RL with the *true*, known observation model (the oracle upper bound).
+class KnownObservationMixin:
+    """The true, fixed observation model of an oracle learner (options ``reliability``,
+    ``obs_model``, ``obs_matrix``; see :class:`RobustI2RL`).  Mixed in before a robust
+    learner class, whose observation step it replaces."""
 
-    The RIMEO pipeline (posterior feature expectations under ``theta^{i-1}``, Eq. 9; the
-    Eq. 10 blend; MaxEnt IRL, Eq. 5) with the observation step replaced by a fixed model:
-
-    * ``reliability``: the true ``P(psi)`` ``[M]``, used in the Eq. 6 model
-      :class:`~rimeo_ppl.models.observation.FeatureNoise` (clipped to
-      ``[CLIP, 1 - CLIP]`` for inference like RIMEO's estimate; the reported reliability
-      is the given one, so its KL to the truth is 0); or
-    * ``obs_model``: any generative :class:`~rimeo_ppl.models.observation.ObservationModel`;
-      it is stored as its ``[P, P]`` matrix (option ``obs_matrix``, so that save/load
-      restore it exactly) and used as a
-      :class:`~rimeo_ppl.models.observation.KnownObservation`.  The reported reliability
-      is ``None`` unless the model is a ``FeatureNoise``.
-
-    Confidence scores are not needed (``requires_noisy = False``).  Other options as
-    :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`.
-    """
-
-    method = "robust-oracle"
     requires_noisy = False
-    _options = {**RobustIncrementalLearner._options, "reliability": None, "obs_model": None,
-                "obs_matrix": None}
+    _known_options: ClassVar[dict[str, Any]] = {"reliability": None, "obs_model": None,
+                                                "obs_matrix": None}
     _option_checks = {"reliability": opt.optional(_reliability_vector()),
                       "obs_model": _consumed(), "obs_matrix": opt.optional(_pair_matrix())}
 
@@ -582,11 +593,9 @@ class RobustI2RL(RobustIncrementalLearner):
     def initial_state(self):
         state = super().initial_state()
         if self.options["reliability"] is not None:
-            state["reliability"] = self._given_reliability().clone()
+            state["reliability"] = torch.as_tensor(self.options["reliability"],
+                                                   dtype=self.mdp.dtype).clone()
         return state
-
-    def _given_reliability(self) -> torch.Tensor:
-        return torch.as_tensor(self.options["reliability"], dtype=self.mdp.dtype)
 
     def observation_model(self, reliability: torch.Tensor | None = None, *,
                           evidence: bool = True) -> ObservationModel:
@@ -594,12 +603,36 @@ class RobustI2RL(RobustIncrementalLearner):
             return self._known
         return super().observation_model(reliability, evidence=evidence)
 
-    def _observation_step(self, batch, state, policy, conf):
-        return state["reliability"], {}, {}
-
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
                  state: dict, generator: torch.Generator):
         new_state, out = super()._session(batch, trajectories, state, generator)
         if self.options["reliability"] is None:
             out["reliability"] = None
         return new_state, out
+
+
+class RobustI2RL(KnownObservationMixin, RobustIncrementalLearner):
+    """Robust I2RL with the *true*, known observation model (the oracle upper bound).
+
+    The RIMEO pipeline (posterior feature expectations under ``theta^{i-1}``, Eq. 9; the
+    Eq. 10 blend; MaxEnt IRL, Eq. 5) with the observation step replaced by a fixed model:
+
+    * ``reliability``: the true ``P(psi)`` ``[M]``, used in the Eq. 6 model
+      :class:`~rimeo_ppl.models.observation.FeatureNoise` (clipped to
+      ``[CLIP, 1 - CLIP]`` for inference like RIMEO's estimate; the reported reliability
+      is the given one, so its KL to the truth is 0); or
+    * ``obs_model``: any generative :class:`~rimeo_ppl.models.observation.ObservationModel`;
+      it is stored as its ``[P, P]`` matrix (option ``obs_matrix``, so that save/load
+      restore it exactly) and used as a
+      :class:`~rimeo_ppl.models.observation.KnownObservation`.  The reported reliability
+      is ``None`` unless the model is a ``FeatureNoise``.
+
+    Confidence scores are not needed (``requires_noisy = False``).  Other options as
+    :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`.
+    """
+
+    method = "robust-oracle"
+    _options = {**RobustIncrementalLearner._options, **KnownObservationMixin._known_options}
+
+    def _observation_step(self, batch, state, policy, conf):
+        return state["reliability"], {}, {}

@@ -190,14 +190,15 @@ def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor
     exact methods costs less:
 
     * axis by axis: ``c`` as a tensor on ``{0, 1}^M`` and the 2x2 kernel of each feature
-      applied along its axis, in log space: ``O(M 2^M)`` (small ``M``);
+      applied along its axis: ``O(M 2^M)`` (small ``M``);
     * directly over the distinct vectors, in blocks: ``O(U^2 M)`` time, ``O(U M + block)``
       memory (features with many distinct vectors, e.g. an identity code).
     """
     uniq, inverse, counts = _distinct_vectors(psi)
     U, M = uniq.shape
     log_c = torch.log(counts.to(psi.dtype))
-    if M * 2**M <= min(_MAX_CUBE, U * U * M):
+    # (per unit of work the direct sum, a matrix product, runs ~8x faster: measured)
+    if M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= U * U * M:
         logz = _normalizer_by_axes(uniq, log_c, reliability)
     else:
         logz = _normalizer_direct(uniq, log_c, reliability)
@@ -205,16 +206,35 @@ def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor
 
 
 def _normalizer_by_axes(uniq, log_c, reliability):
+    """Axis by axis in probability space (2x2 products: cheap, and cheap to differentiate);
+    in log space if a value nears the underflow limit (reliabilities within ~1e-12 of 0
+    or 1 on many features)."""
     M = uniq.shape[1]
     batch = reliability.shape[:-1]
     bits = 2 ** torch.arange(M - 1, -1, -1, device=uniq.device)
     cell = (uniq.long() * bits).sum(-1)  # row-major index of each vector in {0,1}^M
+    p = reliability
+    x = log_c.new_zeros(2**M).index_put((cell,), log_c.exp()).expand(*batch, 2**M)
+    for j in range(M):  # apply [[p, 1-p], [1-p, p]] along axis j
+        x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
+        a, b = p[..., j, None, None], 1.0 - p[..., j, None, None]
+        x0, x1 = x[..., 0, :], x[..., 1, :]
+        x = torch.stack([a * x0 + b * x1, b * x0 + a * x1], -2)
+    z = x.reshape(*batch, 2**M)[..., cell]
+    if bool((z.detach() < 1e-250).any()):
+        return _log_normalizer_by_axes(cell, log_c, reliability)
+    return z.log()
+
+
+def _log_normalizer_by_axes(cell, log_c, reliability):
+    M = reliability.shape[-1]
+    batch = reliability.shape[:-1]
     cube = log_c.new_full((2**M,), _LOG_ZERO).index_put((cell,), log_c)
     x = cube.expand(*batch, 2**M)
     log_p, log_q, one, zero = _log_factors(reliability)
     lp = torch.where(zero > 0, _LOG_ZERO, log_p.clamp_min(_LOG_ZERO))
     lq = torch.where(one > 0, _LOG_ZERO, log_q.clamp_min(_LOG_ZERO))
-    for j in range(M):  # apply [[p, 1-p], [1-p, p]] along axis j
+    for j in range(M):
         x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
         a, b = lp[..., j, None, None], lq[..., j, None, None]
         x0, x1 = x[..., 0, :], x[..., 1, :]

@@ -1,0 +1,249 @@
+"""Robust MLIRL: theta and P* by EM on the marginal likelihood of the noisy observations.
+
+``theta`` and ``P*`` maximize ``log P(xi_o | theta, P*) = log sum_{xi_g} P(xi_g | theta)
+prod_t O(o_t | g_t)`` -- the likelihood the Pyro program states
+(:func:`~rimeo_ppl.models.program.rimeo_marginal_model`), with the confidences as
+evidence like the other robust learners -- plus a ridge on ``theta`` and the program's
+Beta prior on ``P*``.  Each session runs ``em_iterations`` passes of
+(:mod:`rimeo_ppl.inference.em`):
+
+1. **E-step**: the exact forward-backward under ``(theta, P*)`` on this session's data
+   gives its :class:`~rimeo_ppl.inference.em.EMStatistics` (expected time-indexed counts
+   ``E[n_t(s, a)]``, expected agreements, confidence moments).
+2. **Blend** with the statistics of the past sessions (online EM):
+   ``s_{1:i} = (1 - rho_i) s_{1:i-1} + rho_i s_i``, ``rho_i = (N_i / N_{1:i})^kappa``;
+   ``kappa = 1`` (default) is the exact average of every session's stored statistics,
+   ``kappa < 1`` forgets the statistics of early sessions (computed under a poorer model)
+   faster.
+3. **M-step theta**: MLIRL on the blended expected counts
+   (:func:`~rimeo_ppl.learners.baselines.mlirl_fit`), warm-started.
+4. **M-step P***: the exact maximizer of the expected complete-data log-likelihood
+   (:func:`~rimeo_ppl.inference.em.reliability_m_step`), or RIMEO's MaxEnt step (Eq. 8)
+   on the ``(o, g-hat)`` combinations with ``g-hat`` the E-step's per-step MAP
+   (``obs_step="maxent"``).
+
+The state is fixed-size (the blended statistics, ``theta``, ``P*``), plus RIMEO's
+``(o, g-hat)`` table with ``obs_step="maxent"``; ``docs/DESIGN.md`` (issue 10) has the
+reasoning and the measured effect of the choices.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import ClassVar
+
+import torch
+
+from ..data import ObservedBatch, Trajectory
+from ..inference.em import (
+    EMStatistics,
+    confidence_scale_m_step,
+    e_step,
+    reliability_m_step,
+)
+from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
+from ..inference.ohat import ConstraintTable
+from ..inference.posterior import log_likelihood, posterior_statistics
+from ..models.observation import ConfidenceEvidence, FeatureNoise
+from ..models.pair_hmm import PairHMM, pair_hmm
+from ..planning import soft_policy
+from . import options as opt
+from .baselines import KnownObservationMixin, mlirl_fit
+from .robust import RobustIncrementalLearner
+
+__all__ = ["OracleMLIRL", "RobustMLIRL"]
+
+#: Options of the feature-matching robust learners that rimeo-ml does not have.
+_NOT_USED = ("sampler", "num_samples", "nuts_concentration", "irl_l2", "irl_tol",
+             "irl_max_iter")
+
+
+class RobustMLIRL(RobustIncrementalLearner):
+    """``rimeo-ml``: robust MLIRL with a learned Eq. 6 observation model (module docs).
+
+    Options (besides ``init_reliability``, ``normalized``, ``horizon``,
+    ``confidence_scale`` and ``threads`` as in
+    :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`):
+        em_iterations: E/M passes per session (default 3).
+        step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
+        obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
+        prior: ``(alpha, beta)`` of the Beta prior on each ``p_j`` (default (2, 1), the
+            program's); ``None``: maximum likelihood.
+        l2, tol, max_iter: the ridge, gradient tolerance and L-BFGS iterations of the
+            theta M-step (as :class:`~rimeo_ppl.learners.baselines.MLIRL`).
+        obs_options: keyword arguments of ``maxent_observation_step``
+            (``obs_step="maxent"``).
+    """
+
+    method = "rimeo-ml"
+    _options = {**{k: v for k, v in RobustIncrementalLearner._options.items()
+                   if k not in _NOT_USED},
+                "em_iterations": 1, "step_exponent": 1.0, "obs_step": "likelihood",
+                "prior_strength": 10.0, "learn_scale": True, "min_scale": 0.05, "l2": 0.05,
+                "tol": 1e-7, "max_iter": 100,
+                "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0}}
+    _option_checks: ClassVar[dict[str, opt.Check]] = {
+        "em_iterations": opt.integer(1, 10_000),
+        "step_exponent": opt.real(0.5, 1.0),
+        "obs_step": opt.choice("likelihood", "maxent"),
+        "prior_strength": opt.real(0.0),
+        "learn_scale": opt.boolean(),
+        "min_scale": opt.real(0.0, low_open=True),
+        "l2": opt.real(0.0), "tol": opt.real(0.0, low_open=True),
+        "max_iter": opt.integer(1),
+        "obs_options": opt.keyword_options(maxent_observation_step,
+                                           exclude=("constraints", "init", "objective")),
+    }
+
+    #: Whether the M-step updates ``P*`` (the oracle keeps the true one).
+    learns_reliability: ClassVar[bool] = True
+
+    # ------------------------------------------------------------ state
+    def initial_state(self):
+        state = super().initial_state()
+        for name in ("feature_expectations", "conf_sums", "conf_counts"):
+            del state[name]
+        M, (S, A) = self.mdp.num_obs_features, (self.mdp.num_states, self.mdp.num_actions)
+        dtype = self.mdp.dtype
+        table = ConstraintTable.empty(self.mdp.num_pairs)
+        return {**state,
+                "counts": torch.zeros(self._count_rows(state), S, A, dtype=dtype),
+                "em_agree": torch.zeros(M, dtype=dtype),
+                "em_disagree": torch.zeros(M, dtype=dtype),
+                "conf_quadratic": torch.zeros(2 * M, 2 * M, dtype=dtype),
+                "conf_linear": torch.zeros(2 * M, dtype=dtype),
+                "conf_square": torch.zeros((), dtype=dtype),
+                "conf_steps": torch.zeros((), dtype=dtype),
+                "scale": torch.tensor(float(self.options["confidence_scale"] or 0.0),
+                                      dtype=dtype),
+                "constraint_keys": table.keys, "constraint_counts": table.counts,
+                "constraint_conf_sums": table.conf_sums}
+
+    def _count_rows(self, state: dict) -> int:
+        """Rows of ``counts``: the planning horizon (1 if infinite; 0 before the first
+        session fixes the demonstration horizon)."""
+        h = int(state["horizon"])
+        if h == 0 and self.mdp.horizon is None:
+            return 0
+        mdp = self.planning_mdp(state)
+        return 1 if mdp.horizon is None else mdp.horizon
+
+    def expected_state_shape(self, name, state, initial):
+        if name == "counts" and int(state["num_sessions"]) > 0:
+            return (self._count_rows(state), self.mdp.num_states, self.mdp.num_actions)
+        return super().expected_state_shape(name, state, initial)
+
+    def _statistics(self, state: dict) -> EMStatistics:
+        return EMStatistics(state["counts"], state["em_agree"], state["em_disagree"],
+                            state["conf_quadratic"], state["conf_linear"],
+                            state["conf_square"], state["conf_steps"],
+                            torch.zeros((), dtype=self.mdp.dtype))
+
+    def _prior(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``P*_0`` as ``c`` pseudo-steps: ``Beta(1 + c p0_j, 1 + c (1 - p0_j))``."""
+        c = float(self.options["prior_strength"])
+        p0 = torch.as_tensor(self.options["init_reliability"], dtype=self.mdp.dtype)
+        p0 = p0.expand(self.mdp.num_obs_features)
+        return 1.0 + c * p0, 1.0 + c * (1.0 - p0)
+
+    def _scale(self, state: dict) -> float | None:
+        """The confidence evidence's current scale (``None``: no evidence)."""
+        return None if self.options["confidence_scale"] is None else float(state["scale"])
+
+    def pair_hmm(self, policy: torch.Tensor, reliability: torch.Tensor, state: dict,
+                 evidence: bool = True) -> PairHMM:
+        """As the other robust learners, with the state's (learned) confidence scale."""
+        model = self.observation_model(reliability, evidence=False)
+        scale = self._scale(state)
+        if evidence and scale is not None and isinstance(model, FeatureNoise):
+            model = ConfidenceEvidence(model, scale)
+        return pair_hmm(self.planning_mdp(state), policy, model)
+
+    # ------------------------------------------------------------ session
+    def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
+                 state: dict, generator: torch.Generator):
+        opts = self.options
+        mdp = self.fix_horizon(batch, state)
+        rows = self._count_rows(state)
+        past = self._statistics(state)
+        if past.counts.shape[0] != rows:  # first session: the horizon is now known
+            past = replace(past, counts=torch.zeros(rows, *past.counts.shape[1:],
+                                                    dtype=mdp.dtype))
+        N, n_old = batch.num_trajectories, int(state["num_trajectories"])
+        n = n_old + N
+        weight = (N / n) ** opts["step_exponent"]
+        theta, rel, state = state["theta"], state["reliability"], dict(state)
+        trace, table, fit = [], None, None
+        for _ in range(opts["em_iterations"]):
+            # 1. E-step under (theta, P*).
+            hmm = self.pair_hmm(soft_policy(mdp, theta), rel, state)
+            session = e_step(hmm, batch, self._psi, rows,
+                             confidences=self._scale(state) is not None)
+            trace.append(float(session.log_likelihood))
+            # 2. Blend with the past sessions' statistics (online EM).
+            stats = past.blend(session, weight)
+            # 3. M-step theta: MLIRL on the expected counts.
+            fit = mlirl_fit(mdp, stats.counts, init=theta, l2=opts["l2"] / n, tol=opts["tol"],
+                            max_iter=opts["max_iter"])
+            theta = fit.theta
+            # 4. M-step P*.
+            if self.learns_reliability:
+                rel, table = self._reliability_step(stats, n, hmm, batch, state, rel)
+            # 5. M-step of the confidence scale.
+            if opts["learn_scale"] and self._scale(state) is not None:
+                scale = confidence_scale_m_step(stats, rel.clamp(self.CLIP, 1 - self.CLIP),
+                                                floor=opts["min_scale"])
+                if scale is not None:
+                    state["scale"] = torch.tensor(scale, dtype=mdp.dtype)
+        ll = log_likelihood(self.pair_hmm(soft_policy(mdp, theta), rel, state, evidence=False),
+                            batch)
+        new_state = {**state, "num_trajectories": torch.tensor(n), "theta": theta,
+                     "reliability": rel, "counts": stats.counts, "em_agree": stats.agree,
+                     "em_disagree": stats.disagree, "conf_quadratic": stats.conf_quadratic,
+                     "conf_linear": stats.conf_linear, "conf_square": stats.conf_square,
+                     "conf_steps": stats.conf_steps}
+        if table is not None:
+            new_state.update(constraint_keys=table.keys, constraint_counts=table.counts,
+                             constraint_conf_sums=table.conf_sums)
+        diagnostics = {"em_log_likelihood": trace, "confidence_scale": self._scale(state),
+                       "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
+                       "mlirl_converged": fit.converged}
+        policy = self.policy({**state, "theta": theta})
+        return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+                           "reliability": rel, "log_likelihood": float(ll.mean()),
+                           "diagnostics": diagnostics}
+
+    def _reliability_step(self, stats: EMStatistics, n: int, hmm, batch: ObservedBatch,
+                          state: dict, rel: torch.Tensor):
+        """The M-step of ``P*``: the new reliability and RIMEO's updated table (or None)."""
+        opts = self.options
+        if opts["obs_step"] == "likelihood":
+            new = reliability_m_step(stats, self._psi, self.mdp.valid_pairs, rel,
+                                     num_trajectories=n, normalized=opts["normalized"],
+                                     confidence_scale=self._scale(state),
+                                     prior=self._prior(), clip=self.CLIP)
+            return new, None
+        # Eq. 8 on the (o, g-hat) combinations, g-hat the E-step's per-step MAP.
+        g_hat = posterior_statistics(hmm, batch, {"g": lambda post: post.map_pairs()})["g"]
+        P = self.mdp.num_pairs
+        table = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
+                                state["constraint_conf_sums"], P).add(batch, g_hat)
+        if table.keys.numel() == 0:  # no confidence score yet: keep P*
+            return rel, table
+        cons = ObservationConstraints.from_pairs(self._psi, table.observed, table.ground_truth,
+                                                 table.mean_confidence(), table.counts)
+        res = maxent_observation_step(cons, init=rel, **opts["obs_options"])
+        return res.reliability, table
+
+
+class OracleMLIRL(KnownObservationMixin, RobustMLIRL):
+    """``rimeo-ml-oracle``: :class:`RobustMLIRL` with the true, fixed observation model
+    (option ``reliability``, the true ``P(psi)`` ``[M]``, or ``obs_model``, as
+    :class:`~rimeo_ppl.learners.baselines.RobustI2RL`): the ceiling of the learner."""
+
+    method = "rimeo-ml-oracle"
+    learns_reliability = False
+    _options = {**{k: v for k, v in RobustMLIRL._options.items()
+                   if k not in ("obs_step", "prior_strength", "obs_options")},
+                **KnownObservationMixin._known_options}
