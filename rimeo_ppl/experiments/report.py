@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 from ..data import atomic_write
@@ -163,6 +164,17 @@ def write_report(runs_dir: str | Path = "runs", out: str | Path = "docs/results.
             sorting = [p for p in sorting if p != src / "sorting.json"]
     for path in sorting:  # a sorting table without its results.json
         lines += _sorting_section(path)
-    text = "\n".join(lines)
+    text = "\n".join(lines + _kept_blocks(out))
     atomic_write(out, lambda fh: fh.write(text.encode()))
     return out
+
+
+def _kept_blocks(path: Path) -> list[str]:
+    """Blocks of ``path`` written by other tools (``<!-- NAME -->`` ... ``<!-- /NAME -->``,
+    e.g. ``benchmarks/noise_sweep.py``), kept at the end of a regenerated report."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError):
+        return []
+    found = re.finditer(r"<!-- ([\w:.-]+) -->.*?<!-- /\1 -->", text, flags=re.S)
+    return [line for m in found for line in ("", m.group(0))]

@@ -222,14 +222,17 @@ class RunResult:
     config: dict | None = None
 
 
-def _data_stream(spec: ExperimentSpec, dom, run: int) -> tuple[list, torch.Tensor]:
-    """The run's sessions and its reference ``P(psi)``."""
+def _data_stream(spec: ExperimentSpec, dom, run: int, ground_truth: bool = False
+                 ) -> tuple[list, torch.Tensor]:
+    """The run's sessions and its reference ``P(psi)``; with ``ground_truth``, the
+    simulated sessions' true pairs instead of their observations (the noise-free
+    ceiling of ``benchmarks/noise_sweep.py``)."""
     p_true = dom.true_reliability(spec.noise)
     if spec.data == "sim":
         gen = torch.Generator().manual_seed(10_007 * (spec.seed + run) + 17)
-        stream = [dom.simulate(spec.trajectories, spec.length, spec.noise, gen)[0]
+        stream = [dom.simulate(spec.trajectories, spec.length, spec.noise, gen)[int(ground_truth)]
                   for _ in range(spec.sessions)]
-    elif spec.data == "recorded":
+    elif spec.data == "recorded" and not ground_truth:
         stream = dom.recorded_sessions(spec.sessions, spec.trajectories, spec.length,
                                        seed=spec.seed + run)
         if hasattr(dom, "recorded_reliability"):  # the recording's own reference P(psi)

@@ -55,7 +55,7 @@ def stream():
 
 
 def _kwargs(method, mdp):
-    if method == "robust-oracle":
+    if method in ("robust-oracle", "rimeo-ml-oracle"):
         return {"reliability": onion.true_reliability(0.3)}
     return {}
 
@@ -88,6 +88,11 @@ def _bad_values(M: int, P: int) -> dict[str, list]:
                         {"max_iter": 2.5}],
         "prior": [(0, 1), (1,), (1, 2, 3), "ab", (NAN, 1), (-1, 2), None, 3.0],
         "em_iterations": [0, 2.5, -1, True],
+        "step_exponent": [0.4, 1.5, NAN, "1", None],
+        "obs_step": ["eq8", None, 1],
+        "prior_strength": [-1, NAN, INF, "10", None],
+        "learn_scale": [1, "yes", None],
+        "min_scale": [0, -1, NAN, "0.1", None],
         "l2": [-1, NAN, INF, "1"],
         "tol": [0, -1, NAN],
         "max_iter": [0, 2.5, True],
@@ -122,7 +127,8 @@ def test_bad_option_values_are_rejected_at_construction(mdp, method):
     for name in cls._options:
         for value in bad[name]:
             kwargs = {**base, name: value}
-            if method == "robust-oracle" and name in ("obs_matrix", "obs_model"):
+            if method in ("robust-oracle", "rimeo-ml-oracle") and name in ("obs_matrix",
+                                                                          "obs_model"):
                 kwargs.pop("reliability")
             with pytest.raises(LearnerOptionError) as e:
                 cls(mdp, **kwargs)

@@ -1,0 +1,178 @@
+"""The noise sweep of issue 10: final LBA and KL against the perception noise, per method.
+
+Runs (or resumes) ``rimeo sweep EXPERIMENT --grid noise=...`` with the eight methods, then
+adds the noise-free ceiling -- MLIRL on the same runs' *ground truth* -- and writes:
+
+* one JSON line per (noise, method) to stdout: mean final LBA and KL with 95% Student-t
+  bands over runs, and ``separated`` (rimeo-ml's LBA band above the method's);
+* ``docs/figures/noise_sweep_<experiment>_{lba,kl}.png`` (the sweep's own figures);
+* the table in ``docs/results.md`` between ``<!-- noise-sweep:<experiment> -->`` markers.
+
+    python benchmarks/noise_sweep.py onion-sim --out runs/noise-onion [--runs 50]
+    python benchmarks/noise_sweep.py patrol-sim --out runs/noise-patrol --runs 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+METHODS = ("rimeo-ml", "rimeo", "rimeo-bayes", "mlirl", "i2rl", "airl", "robust-oracle",
+           "rimeo-ml-oracle")
+NOISE_BLIND = ("mlirl", "i2rl", "airl")
+NOISES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.45)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ground_truth_ceiling(experiment: str, noise: float, runs: int) -> np.ndarray:
+    """Final LBA of MLIRL fed each run's ground-truth sessions, per run."""
+    from rimeo_ppl.experiments import experiment as named
+    from rimeo_ppl.experiments.runner import _data_stream, _first_step, _load_domain
+    from rimeo_ppl.learners import make_learner
+    from rimeo_ppl.metrics import learned_behavior_accuracy
+
+    spec = named(experiment, noise=noise)
+    dom = _load_domain(spec.domain)
+    mdp, expert = dom.mdp(), _first_step(dom.expert_policy())
+    out = []
+    for run in range(runs):
+        stream, _ = _data_stream(spec, dom, run, ground_truth=True)
+        learner = make_learner("mlirl", mdp, seed=spec.seed + run, horizon=spec.length)
+        for data in stream:
+            res = learner.session(data)
+        out.append(learned_behavior_accuracy(_first_step(res.policy), expert, mdp))
+    return np.asarray(out)
+
+
+def band(values: np.ndarray) -> tuple[float, float]:
+    """Mean and 95% Student-t half-width."""
+    from rimeo_ppl.experiments.runner import mean_ci
+
+    mean, half = mean_ci(np.asarray(values, dtype=np.float64)[:, None])
+    return float(mean[0]), float(half[0])
+
+
+def summarize(sweep: Path, ceilings: dict[float, np.ndarray]) -> list[dict]:
+    from rimeo_ppl.experiments.sweep import final_values, read_sweep_csv
+
+    _, cols = read_sweep_csv(sweep / "results.csv")
+    rows = []
+    for noise in sorted({float(x) for x in cols["noise"]}):
+        at = np.array([float(x) == noise for x in cols["noise"]])
+        lba = {m: final_values(cols, at & (cols["method"] == m), "lba") for m in METHODS}
+        kl = {m: final_values(cols, at & (cols["method"] == m), "kl") for m in METHODS}
+        ml_mean, ml_half = band(lba["rimeo-ml"]) if lba["rimeo-ml"].size > 1 else (np.nan, 0)
+        for m in METHODS:
+            if lba[m].size < 2:
+                continue
+            mean, half = band(lba[m])
+            row = {"noise": noise, "method": m, "runs": int(lba[m].size),
+                   "lba": round(mean, 4), "lba_ci": round(half, 4)}
+            if kl[m].size > 1:
+                row["kl"], row["kl_ci"] = (round(v, 4) for v in band(kl[m]))
+            if m in NOISE_BLIND:
+                row["separated"] = bool(ml_mean - ml_half > mean + half)
+            rows.append(row)
+        if noise in ceilings:
+            mean, half = band(ceilings[noise])
+            rows.append({"noise": noise, "method": "mlirl on ground truth",
+                         "runs": int(ceilings[noise].size), "lba": round(mean, 4),
+                         "lba_ci": round(half, 4)})
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    noises = sorted({r["noise"] for r in rows})
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    at = {(r["method"], r["noise"]): r for r in rows}
+    head = "| method | " + " | ".join(f"noise {n:g}" for n in noises) + " |"
+    lines = [head, "|---" * (len(noises) + 1) + "|"]
+    for m in methods:
+        cells = []
+        for n in noises:
+            r = at.get((m, n))
+            if r is None:
+                cells.append("-")
+                continue
+            cell = f"{r['lba']:.3f} ± {r['lba_ci']:.3f}"
+            if "kl" in r:
+                cell += f" (KL {r['kl']:.2f})"
+            if r.get("separated"):
+                cell += " †"
+            cells.append(cell)
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    runs = sorted({r["runs"] for r in rows})
+    lines.append("")
+    lines.append(f"Final LBA, mean ± 95% Student-t half-width over {'/'.join(map(str, runs))} "
+                 "runs (final KL(P || P*) in brackets); † marks a noise-blind method whose "
+                 "band lies entirely below rimeo-ml's.")
+    return "\n".join(lines)
+
+
+def update_results(experiment: str, table: str, command: str) -> None:
+    path = ROOT / "docs" / "results.md"
+    text = path.read_text()
+    begin, end = f"<!-- noise-sweep:{experiment} -->", f"<!-- /noise-sweep:{experiment} -->"
+    block = (f"{begin}\n## Noise sweep: {experiment}\n\n{table}\n\n"
+             f"![LBA vs noise](figures/noise_sweep_{experiment}_lba.png)\n"
+             f"![KL vs noise](figures/noise_sweep_{experiment}_kl.png)\n\n"
+             f"Reproduce: `{command}`.\n{end}")
+    if begin in text:
+        text = re.sub(re.escape(begin) + r".*?" + re.escape(end), lambda _: block, text,
+                      flags=re.S)
+    else:
+        text = text.rstrip() + f"\n\n{block}\n"
+    path.write_text(text)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("experiment", choices=("onion-sim", "patrol-sim"))
+    ap.add_argument("--out", required=True, help="the sweep folder (resumed if present)")
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--no-docs", action="store_true", help="do not touch docs/")
+    args = ap.parse_args(argv)
+
+    from rimeo_ppl.experiments.cli import main as rimeo
+
+    sweep_args = ["sweep", args.experiment, "--grid",
+                  "noise=" + ",".join(f"{n:g}" for n in NOISES), "--methods", ",".join(METHODS),
+                  "--runs", str(args.runs), "--jobs", str(args.jobs), "--out", args.out]
+    code = rimeo(sweep_args)
+    if code:
+        return code
+    out = Path(args.out)
+    cache = out / "ground_truth_ceiling.json"
+    known = json.loads(cache.read_text()) if cache.exists() else {}
+    ceilings = {}
+    for noise in NOISES:
+        key = f"{noise:g}"
+        if len(known.get(key, [])) != args.runs:
+            known[key] = ground_truth_ceiling(args.experiment, noise, args.runs).tolist()
+            cache.write_text(json.dumps(known))
+        ceilings[noise] = np.asarray(known[key])
+    rows = summarize(out, ceilings)
+    for row in rows:
+        print(json.dumps({"experiment": args.experiment, **row}))
+    if not args.no_docs:
+        figures = ROOT / "docs" / "figures"
+        for metric in ("lba", "kl"):
+            src = out / f"final_{metric}_vs_noise.png"
+            if src.exists():
+                shutil.copyfile(src, figures / f"noise_sweep_{args.experiment}_{metric}.png")
+        command = (f"python benchmarks/noise_sweep.py {args.experiment} --out DIR "
+                   f"--runs {args.runs}")
+        update_results(args.experiment, markdown(rows), command)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
