@@ -201,7 +201,8 @@ def reliability_m_step(stats: EMStatistics, psi: torch.Tensor, pairs: torch.Tens
     ``[clip, 1 - clip]^M`` (L-BFGS over ``z``, ``p = clip + (1 - 2 clip) sigmoid(z)``),
     warm-started from ``init``."""
     width = 1.0 - 2.0 * clip
-    start = ((init.detach() - clip) / width).clamp(1e-12, 1 - 1e-12)
+    # a start at the bound would have no gradient (dp/dz ~ 0): start inside by 1e-3
+    start = ((init.detach() - clip) / width).clamp(1e-3, 1 - 1e-3)
     z = torch.logit(start).clone().requires_grad_(True)
     opt = torch.optim.LBFGS([z], max_iter=max_iter, tolerance_grad=tol,
                             tolerance_change=0.0, history_size=20,

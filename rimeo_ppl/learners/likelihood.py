@@ -3,9 +3,9 @@
 ``theta`` and ``P*`` maximize ``log P(xi_o | theta, P*) = log sum_{xi_g} P(xi_g | theta)
 prod_t O(o_t | g_t)`` -- the likelihood the Pyro program states
 (:func:`~rimeo_ppl.models.program.rimeo_marginal_model`), with the confidences as
-evidence like the other robust learners -- plus a ridge on ``theta`` and the program's
-Beta prior on ``P*``.  Each session runs ``em_iterations`` passes of
-(:mod:`rimeo_ppl.inference.em`):
+evidence like the other robust learners -- plus a Gaussian prior (ridge) on ``theta`` and
+a Beta prior on ``P*`` (the initial ``P*`` as pseudo-steps).  Each session runs
+``em_iterations`` passes of (:mod:`rimeo_ppl.inference.em`):
 
 1. **E-step**: the exact forward-backward under ``(theta, P*)`` on this session's data
    gives its :class:`~rimeo_ppl.inference.em.EMStatistics` (expected time-indexed counts
@@ -21,6 +21,8 @@ Beta prior on ``P*``.  Each session runs ``em_iterations`` passes of
    (:func:`~rimeo_ppl.inference.em.reliability_m_step`), or RIMEO's MaxEnt step (Eq. 8)
    on the ``(o, g-hat)`` combinations with ``g-hat`` the E-step's per-step MAP
    (``obs_step="maxent"``).
+5. **M-step of the confidence scale** ``s`` (``learn_scale``): its maximum-likelihood
+   value, at least ``min_scale``.
 
 The state is fixed-size (the blended statistics, ``theta``, ``P*``), plus RIMEO's
 ``(o, g-hat)`` table with ``obs_step="maxent"``; ``docs/DESIGN.md`` (issue 10) has the
@@ -65,13 +67,16 @@ class RobustMLIRL(RobustIncrementalLearner):
     Options (besides ``init_reliability``, ``normalized``, ``horizon``,
     ``confidence_scale`` and ``threads`` as in
     :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`):
-        em_iterations: E/M passes per session (default 3).
+        em_iterations: E/M passes per session (default 1: online EM).
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
-        prior: ``(alpha, beta)`` of the Beta prior on each ``p_j`` (default (2, 1), the
-            program's); ``None``: maximum likelihood.
-        l2, tol, max_iter: the ridge, gradient tolerance and L-BFGS iterations of the
-            theta M-step (as :class:`~rimeo_ppl.learners.baselines.MLIRL`).
+        prior_strength: ``c``: the prior ``Beta(1 + c p0_j, 1 + c (1 - p0_j))`` on each
+            ``p_j``, ``p0 = init_reliability`` (default 10; 0: uniform, maximum likelihood).
+        learn_scale, min_scale: learn the confidence scale (default True), at least
+            ``min_scale`` (default 0.05); ``confidence_scale`` is its initial value.
+        l2: the ridge ``(l2 / 2) |theta|^2`` on the whole data (a Gaussian prior; MLIRL's
+            ``l2`` is per trajectory, ``N`` times stronger after ``N`` trajectories).
+        tol, max_iter: gradient tolerance and L-BFGS iterations of the theta M-step.
         obs_options: keyword arguments of ``maxent_observation_step``
             (``obs_step="maxent"``).
     """
@@ -149,7 +154,9 @@ class RobustMLIRL(RobustIncrementalLearner):
 
     def _scale(self, state: dict) -> float | None:
         """The confidence evidence's current scale (``None``: no evidence)."""
-        return None if self.options["confidence_scale"] is None else float(state["scale"])
+        if self.options["confidence_scale"] is None or getattr(self, "_known", None) is not None:
+            return None  # no evidence, or a confusion matrix (no kernel to read)
+        return float(state["scale"])
 
     def pair_hmm(self, policy: torch.Tensor, reliability: torch.Tensor, state: dict,
                  evidence: bool = True) -> PairHMM:
