@@ -141,11 +141,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-docs", action="store_true", help="do not touch docs/")
     args = ap.parse_args(argv)
 
-    from rimeo_ppl.experiments.cli import main as rimeo
+    from rimeo_ppl.cli import main as rimeo
 
     sweep_args = ["sweep", args.experiment, "--grid",
                   "noise=" + ",".join(f"{n:g}" for n in NOISES), "--methods", ",".join(METHODS),
-                  "--runs", str(args.runs), "--jobs", str(args.jobs), "--out", args.out]
+                  "--runs", str(args.runs), "--jobs", str(args.jobs), "--no-progress",
+                  "--out", args.out]
     code = rimeo(sweep_args)
     if code:
         return code
