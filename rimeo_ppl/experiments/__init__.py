@@ -55,11 +55,11 @@ def plot_dir(results_dir, dest=None):
 EXPERIMENTS: dict[str, ExperimentSpec] = {
     "onion-sim": ExperimentSpec(
         name="onion-sim", domain="rimeo_ppl.domains.onion_sorting",
-        methods=("rimeo", "rifom", "rimeo-bayes"),
+        methods=("rimeo", "rifom", "rimeo-bayes", "rimeo-ml", "mlirl"),
         runs=50, sessions=20, trajectories=2, length=3, noise=0.3),
     "patrol-sim": ExperimentSpec(
         name="patrol-sim", domain="rimeo_ppl.domains.perimeter_patrol",
-        methods=("rimeo", "rifom", "rimeo-bayes"),
+        methods=("rimeo", "rifom", "rimeo-bayes", "rimeo-ml", "mlirl"),
         runs=50, sessions=20, trajectories=2, length=5, noise=0.3),
     # Recorded PyBullet demonstrations (rimeo_ppl.domains.*.recorded; cached on disk; each run
     # records its own data under seed + run, hence fewer default runs).  ``noise`` only sets the
@@ -67,20 +67,20 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
     # onion-pybullet is Fig. 3 (middle): LBA per session on recorded demonstrations.
     "onion-pybullet": ExperimentSpec(
         name="onion-pybullet", domain="rimeo_ppl.domains.onion_sorting",
-        methods=("rimeo", "rifom", "mlirl", "airl", "i2rl"),
+        methods=("rimeo", "rifom", "rimeo-ml", "mlirl", "airl", "i2rl"),
         runs=10, sessions=20, trajectories=2, length=3, data="recorded"),
     # patrol-pybullet is Fig. 4 (right): LBA per session on recorded in-view segments
     # (sessions of 2 segments of at most 5 steps), plus the breach success rate of each
     # method's final policy (evaluate_breach, 20 trials).
     "patrol-pybullet": ExperimentSpec(
         name="patrol-pybullet", domain="rimeo_ppl.domains.perimeter_patrol",
-        methods=("rimeo", "rifom", "mlirl", "airl", "i2rl"),
+        methods=("rimeo", "rifom", "rimeo-ml", "mlirl", "airl", "i2rl"),
         runs=10, sessions=20, trajectories=2, length=5, data="recorded", evaluate="breach"),
     # onion-sorting is Fig. 3 (right): sort 6 collections of 4 onions (2 blemished) with
     # the final policy of each method and the expert's; sorting.json / sorting.csv.
     "onion-sorting": ExperimentSpec(
         name="onion-sorting", domain="rimeo_ppl.domains.onion_sorting",
-        methods=("rimeo", "rifom", "mlirl", "airl"),
+        methods=("rimeo", "rifom", "rimeo-ml", "mlirl", "airl"),
         runs=5, sessions=20, trajectories=2, length=3, data="recorded", evaluate="sorting"),
 }
 

@@ -384,8 +384,8 @@ def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = No
                                        fontsize=7)
                 ax.set_xlabel(key)
                 ax.set_ylabel(label)
-                if metric in ("lba", "breach_success_rate"):
-                    ax.set_ylim(-0.02, 1.02)
+                if metric in ("lba", "breach_success_rate"):  # zoomed on the data
+                    ax.set_ylim(max(-0.02, min(p["lo"] for p in mine) - 0.05), 1.02)
                 elif metric == "kl":  # as kl.png: the oracle's ~0 stays visible
                     ax.set_yscale("symlog", linthresh=kl_linthresh(means), linscale=0.5)
                     ax.set_ylim(bottom=0.0)
