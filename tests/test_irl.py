@@ -107,9 +107,11 @@ def test_warm_start(make_mdp, make_theta, horizon):
     assert warm.iterations <= 1 < cold.iterations
     assert warm.function_evals < cold.function_evals
     torch.testing.assert_close(warm.theta, cold.theta, rtol=0, atol=1e-7)
-    # an init as a list and from a nearby point
+    # an init as a list, from a nearby point: the same solution (fewer iterations is not
+    # guaranteed from a perturbed start: on some machines' rounding L-BFGS takes as many)
     near = maxent_irl(mdp, target, init=(cold.theta + 0.05).tolist(), l2=0)
-    assert near.converged and near.iterations < cold.iterations
+    assert near.converged
+    torch.testing.assert_close(near.theta, cold.theta, rtol=0, atol=1e-6)
 
 
 def test_l2_regularized_stationarity(make_mdp, make_theta):

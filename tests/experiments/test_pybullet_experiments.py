@@ -27,7 +27,7 @@ def _check_schema(on_disk, spec, runs=1, sessions=2):
         for key in ("lba", "seconds", "log_likelihood"):
             assert len(rec[key]) == runs and all(len(r) == sessions for r in rec[key]), (m, key)
         assert all(0.0 <= v <= 1.0 for r in rec["lba"] for v in r)
-        if m in ("rimeo", "rifom"):
+        if m in ("rimeo", "rifom", "rimeo-ml"):
             assert len(rec["kl"]) == runs
         else:
             assert rec["kl"] is None
@@ -39,8 +39,8 @@ def test_paper_settings():
         assert (spec.sessions, spec.trajectories, spec.length, spec.data) == (20, 2, 3,
                                                                             "recorded")
     assert EXPERIMENTS["onion-pybullet"].runs == 10
-    assert set(EXPERIMENTS["onion-pybullet"].methods) == {"rimeo", "rifom", "mlirl", "airl",
-                                                          "i2rl"}
+    assert set(EXPERIMENTS["onion-pybullet"].methods) == {"rimeo", "rifom", "rimeo-ml", "mlirl",
+                                                          "airl", "i2rl"}
     assert EXPERIMENTS["onion-sorting"].evaluate == "sorting"
     assert EXPERIMENTS["patrol-pybullet"].evaluate == "breach"
     assert EXPERIMENTS["onion-pybullet"].evaluate is None

@@ -26,10 +26,15 @@ def test_run_experiment_writes_results_and_figures(tmp_path):
     assert on_disk["config"]["runs"] == 2 and on_disk["config"]["sessions"] == 3
     assert set(on_disk["methods"]) == set(spec.methods)
     for m, rec in on_disk["methods"].items():
-        for key in ("kl", "lba", "seconds", "log_likelihood"):
+        with_model = m != "mlirl"  # the noise-blind baseline has no P*, hence no KL
+        for key in ("kl", "lba", "seconds", "log_likelihood") if with_model else (
+                "lba", "seconds", "log_likelihood"):
             assert len(rec[key]) == 2 and all(len(run) == 3 for run in rec[key]), (m, key)
         assert all(0.0 <= v <= 1.0 for run in rec["lba"] for v in run)
-        assert all(v >= 0.0 for run in rec["kl"] for v in run)
+        if with_model:
+            assert all(v >= 0.0 for run in rec["kl"] for v in run)
+        else:
+            assert rec["kl"] is None
     # every method saw the same data: identical first-session LBA is not required, but the
     # runs differ from each other (different seeds)
     assert res["methods"]["rimeo"]["kl"][0] != res["methods"]["rimeo"]["kl"][1]
@@ -201,7 +206,7 @@ def test_cli_version_and_help_show_every_default(capsys):
     (["--option", "nope=1"], "not an option of"),
     (["--option", "irl_l2"], "KEY=VALUE"),
     (["--option", "confidence_scale=\"abc\""], "expects a float"),
-    (["--option", "mlirl:l2=0.1"], "not among the selected methods"),
+    (["--option", "airl:lr=0.1"], "not among the selected methods"),
 ])
 def test_cli_rejects_bad_values_before_running(args, message, capsys):
     with pytest.raises(SystemExit) as e:

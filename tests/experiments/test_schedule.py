@@ -141,7 +141,10 @@ def test_a_killed_experiment_resumes_to_the_uninterrupted_result(tmp_path):
 
 def test_ctrl_c_keeps_finished_shards_and_stops_the_workers(tmp_path):
     out = tmp_path / "out"
-    proc, _ = _start_and_signal(_command(out, "--jobs", "2"), out, signal.SIGINT)
+    # 20 sessions a run (the last --sessions wins): the remaining runs cannot all finish
+    # between the first shard and the signal, even on a starved machine
+    proc, _ = _start_and_signal(_command(out, "--jobs", "2", "--sessions", "20"), out,
+                                signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "run the same command again to resume" in err
