@@ -110,8 +110,12 @@ def _start_and_signal(cmd, out, sig, *, at_least=1):
     """Start ``cmd`` in its own process group and send ``sig`` to the group once
     ``at_least`` shards exist; returns (process, shard names seen then)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # SIGINT back to its default in the child: a test run started in the background by a
+    # non-interactive shell inherits SIGINT ignored, and Python then never raises
+    # KeyboardInterrupt
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         shards = sorted(p.name for p in (out / "runs").glob("run-*.npz")) \
