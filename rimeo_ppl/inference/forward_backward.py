@@ -32,14 +32,15 @@ subnormal range, where they lose their digits before the normalization.  So a st
 normalizer (the filter's sum, the backward product's maximum) falls below ``TINY`` is
 recomputed for that trajectory with the factor applied in log space and shifted by the
 product's own maximum, on its O(P) vectors: the same recursion, keeping log-scale
-factors, not a second algorithm.  Every entry down to ``2.2e-308 / TINY`` (about 1e-288)
+factors, not a second algorithm.  Every entry down to ``2.2e-308 / TINY`` (about 1e-108)
 of a step's largest thus keeps full precision.  Likewise a pair the filter rules out
 (zero mass from the past) never sets the backward message's scale: its beta would
 otherwise flush that of every possible pair to 0.  The one loss is that of every scaled
-recursion: a path below about 1e-290 times the best one at a step (in the filter, or in
-the backward message) contributes 0 -- which is wrong if later (or earlier) factors
-favour it by more than that, e.g. confidence evidence with a tiny ``scale`` far from the
-kernel.  Impossible paths are exact zeros, no NaN is produced, and an observation
+recursion: a path below about 1e-124 times the best one at a step (``5e-324 / TINY``, the
+worst case; typically 1e-300) in the filter or the backward message contributes 0 --
+which is wrong if later (or earlier) factors favour it by more than that, e.g.
+confidence evidence with a tiny ``scale`` far from the kernel.  Impossible paths are
+exact zeros, no NaN is produced, and an observation
 sequence impossible under every ground truth raises a
 :class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the step.
 Everything stays on the device of the pair-HMM's tensors.
@@ -170,8 +171,10 @@ def _finite(x: torch.Tensor) -> torch.Tensor:
 
 
 #: A step normalizer below this is recomputed with the factor in log space (module docs):
-#: then every entry down to ``2.2e-308 / TINY`` of the step's largest is a normal float.
-TINY = 1e-20
+#: then every entry down to ``2.2e-308 / TINY`` (1e-108) of the step's largest is a normal
+#: float.  (1e-20 would keep 1e-288, but costs 35% on 400-step trajectories at P = 400,
+#: where many steps fall below it: ``benchmarks/scaling.py --data``.)
+TINY = 1e-200
 #: A sum of the marginals ``alpha * beta`` below this is renormalized in log space (a
 #: subnormal product then errs by at most ``5e-324 / TINY_MARGINAL`` after normalization).
 TINY_MARGINAL = 1e-280

@@ -378,7 +378,8 @@ def test_long_ragged_batches_take_the_log_space_path_and_stay_exact(seed, long, 
 
 
 @pytest.mark.parametrize("obs,timed", [("feature", False), ("confidence", True)])
-def test_a_long_batch_takes_the_log_space_path_and_stays_exact(obs, timed):
+def test_a_long_batch_takes_the_log_space_path_and_stays_exact(obs, timed, monkeypatch):
+    monkeypatch.setattr(fb, "TINY", 1e-20)  # the path itself, on more steps than by default
     calls = []
     real = fb._in_log_space
     fb._in_log_space = lambda *a: calls.append(1) or real(*a)
