@@ -203,8 +203,8 @@ class RobustMLIRL(RobustIncrementalLearner):
                                                 floor=opts["min_scale"])
                 if scale is not None:
                     state["scale"] = torch.tensor(scale, dtype=mdp.dtype)
-        ll = log_likelihood(self.pair_hmm(soft_policy(mdp, theta), rel, state, evidence=False),
-                            batch)
+        policy = soft_policy(mdp, theta)  # of theta^i: reported, and Lemma 1's likelihood
+        ll = log_likelihood(self.pair_hmm(policy, rel, state, evidence=False), batch)
         new_state = {**state, "num_trajectories": torch.tensor(n), "theta": theta,
                      "reliability": rel, "counts": stats.counts, "em_agree": stats.agree,
                      "em_disagree": stats.disagree, "conf_quadratic": stats.conf_quadratic,
@@ -216,7 +216,6 @@ class RobustMLIRL(RobustIncrementalLearner):
         diagnostics = {"em_log_likelihood": trace, "confidence_scale": self._scale(state),
                        "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
                        "mlirl_converged": fit.converged}
-        policy = self.policy({**state, "theta": theta})
         return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
                            "reliability": rel, "log_likelihood": float(ll.mean()),
                            "diagnostics": diagnostics}
