@@ -24,7 +24,12 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..data import ObservedBatch
-from ..models.observation import _distinct_vectors, kernel_log_rows, log_normalizer
+from ..models.observation import (
+    _MAX_CUBE,
+    _distinct_vectors,
+    kernel_log_rows,
+    log_normalizer,
+)
 from ..models.pair_hmm import PairHMM
 from .counts import confidence_moments, expected_agreement_counts
 from .posterior import posterior_statistics
@@ -156,13 +161,20 @@ def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
     """``sum_g visits(g) log Z(g; p)``, differentiable in ``p`` ``[M]``.
 
     Directly over the distinct feature vectors ``u`` that are visited, against all ``U``:
-    ``O(U_visited U M)``, with the gradient in closed form, ``d/dp_j = Abar_j / p_j -
+    ``O(U_visited U M)``, when that costs less than the axis-by-axis normalizer (else
+    autograd through :func:`~rimeo_ppl.models.observation.log_normalizer`), with the
+    gradient in closed form, ``d/dp_j = Abar_j / p_j -
     (W - Abar_j) / (1 - p_j)``, ``Abar_j = sum_u w(u) E_{o ~ P(. | u)}[a_j(o, u)]`` the
     expected agreements the model itself implies and ``W = sum_u w(u)``."""
     uniq, inverse, counts = _distinct_vectors(psi)
     w = visits.new_zeros(uniq.shape[0]).index_add_(0, inverse, visits.detach())
     rows = (w > 0).nonzero().squeeze(-1)
-    if rows.numel() * uniq.shape[0] > DIRECT_CELLS or visits.requires_grad:
+    U, M = uniq.shape
+    cells = rows.numel() * U
+    # the direct sum only where it is cheaper than the axis-by-axis normalizer (the same
+    # measured cost rule as log_normalizer): never O(P^2) on identity-coded features
+    if visits.requires_grad or cells > DIRECT_CELLS or (
+            M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= cells * M):
         return visits @ log_normalizer(psi, reliability)
     return _NormalizerTerm.apply(reliability, uniq, torch.log(counts.to(psi.dtype)),
                                  rows, w[rows])

@@ -27,7 +27,12 @@ from rimeo_ppl.inference.em import (
     expected_reliability_log_likelihood,
     reliability_m_step,
 )
-from rimeo_ppl.models.observation import ConfidenceEvidence, FeatureNoise, pair_obs_features
+from rimeo_ppl.models.observation import (
+    ConfidenceEvidence,
+    FeatureNoise,
+    _distinct_vectors,
+    pair_obs_features,
+)
 from rimeo_ppl.models.pair_hmm import pair_hmm
 from rimeo_ppl.planning import soft_policy
 
@@ -605,3 +610,12 @@ def test_normalizer_term_value_and_gradient_match_loops(P, M, seed, zeros):
         em_module.DIRECT_CELLS = old
     assert abs(float(other) - float(ref)) < 1e-11 * max(1.0, abs(float(ref)))
     torch.testing.assert_close(g_other, g_ref, rtol=1e-10, atol=1e-11)
+    # and the closed-form direct sum itself (the automatic choice may take the axes)
+    uniq, inverse, counts = _distinct_vectors(psi)
+    w = visits.new_zeros(uniq.shape[0]).index_add_(0, inverse, visits)
+    rows = (w > 0).nonzero().squeeze(-1)
+    q = p.clone().requires_grad_(True)
+    direct = em_module._NormalizerTerm.apply(q, uniq, counts.to(D).log(), rows, w[rows])
+    (g_direct,) = torch.autograd.grad(direct, q)
+    assert abs(float(direct.detach()) - float(ref)) < 1e-11 * max(1.0, abs(float(ref)))
+    torch.testing.assert_close(g_direct, g_ref, rtol=1e-10, atol=1e-11)
