@@ -1,66 +1,44 @@
-"""Exact inference on the pair-HMM: one scaled forward-backward, and FFBS sampling.
+"""Exact inference on the pair-HMM: forward filter, backward smoother, FFBS sampling.
 
 Observed trajectories ``xi_o`` and the pair-HMM of ``(mdp, policy, obs_model)``
 (:mod:`rimeo_ppl.models.pair_hmm`) define the posterior over the ground truth
 ``P(xi_g | xi_o; theta) = eta P(xi_o | xi_g) P(xi_g; theta)`` (Eqs. 3, 4).  Small pure
 functions, each returning a named result:
 
-* :func:`forward_filter` -- ``alpha_t(p) = P(g_t = p, o_{0:t})`` and the exact marginal
-  log-likelihood ``log P(xi_o)``;
-* :func:`backward_smoother` -- ``beta_t(p) = P(o_{t+1:} | g_t = p)`` and the smoothing
-  marginals ``P(g_t = p | xi_o)``;
+* :func:`forward_filter` -- ``P(g_t = p | o_{0:t})`` and the exact ``log P(xi_o)``;
+* :func:`backward_smoother` -- the smoothing marginals ``P(g_t = p | xi_o)``;
 * :func:`ffbs_sample` -- exact joint draws ``xi_g ~ P(xi_g | xi_o)``.
 
-**Cost.**  A step is one sparse product with ``T`` restricted to the valid pairs
-(``nnz(T)`` per trajectory) and pointwise factors over the ``P`` pairs (policy, emission):
-``O(T N (nnz(T) + P))`` for ``N`` trajectories of ``T`` steps, plus the emissions
-(``O(T N P M)`` for Eq. 6).  Memory: ``[T, P, N]`` per message.
-
-**Numerics: one scaled recursion.**  The pointwise factor of each step, policy times
-emission, is taken in log space and shifted by its maximum over the pairs
-(``w_t = exp(log w_t - max)``, one vectorized ``exp`` for the whole batch).  The messages
-are then kept in probability space and renormalized at every step (the filter to sum 1,
-the backward message to a maximum of 1 over the pairs the filter allows), with the log of
-each normalizer accumulated: each step is a sparse product, a pointwise product and a
-normalization, with no ``exp`` or ``log`` of messages.  Large rewards (policy factors of
-e^-800) and many disagreeing features (emissions of 1e-200) are absorbed by the shift.
-
-The shift is the maximum over *all* pairs, and the pair that attains it may be one the
-recursion gives (nearly) no mass, such as an unreachable state the observations point
-at: a step's product is then far below 1, and its smaller entries fall into the
-subnormal range, where they lose their digits before the normalization.  So a step whose
-normalizer (the filter's sum, the backward product's maximum) falls below ``TINY`` is
-recomputed for that trajectory with the factor applied in log space and shifted by the
-product's own maximum, on its O(P) vectors: the same recursion, keeping log-scale
-factors, not a second algorithm.  Every entry down to ``2.2e-308 / TINY`` (about 1e-108)
-of a step's largest thus keeps full precision.  Likewise a pair the filter rules out
-(zero mass from the past) never sets the backward message's scale: its beta would
-otherwise flush that of every possible pair to 0.  The one loss is that of every scaled
-recursion: a path below about 1e-124 times the best one at a step (``5e-324 / TINY``, the
-worst case; typically 1e-300) in the filter or the backward message contributes 0 --
-which is wrong if later (or earlier) factors favour it by more than that, e.g.
-confidence evidence with a tiny ``scale`` far from the kernel.  Impossible paths are
-exact zeros, no NaN is produced, and an observation
-sequence impossible under every ground truth raises a
+One recursion, with a parameter: its arithmetic.  Messages are first kept in probability
+space, renormalized at every step (a sparse product, a pointwise factor and a sum per
+step).  A bound computed from that pass's own step normalizers says, per trajectory, how
+much likelihood the rounding of tiny entries can have dropped; a trajectory whose bound
+exceeds :data:`EXACT_TOL` is run again with log-space messages (a logsumexp per
+destination over ``T``'s entries: ``O(nnz(T))`` per step).  Every answer is therefore
+exact to rounding, whatever the evidence.  ``docs/DESIGN.md`` ("Exact under any
+evidence") derives the bound.  Cost: ``O(T N (nnz(T) + P))`` per pass plus the emissions.
+An observation sequence impossible under every ground truth raises a
 :class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the step.
-Everything stays on the device of the pair-HMM's tensors.
 
-Layout: messages are ``[T, P, N]`` (one column per trajectory: the layout of the sparse
-products); marginals are returned as ``[N, T, P]`` views.  Padded steps carry zero
-marginals; the filter is frozen after a trajectory's last step.
+Layout: messages are ``[T, P, N]`` (one column per trajectory); marginals are returned as
+``[N, T, P]``.  Padded steps carry zero marginals; the filter is frozen after a
+trajectory's last step.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 
 from ..data import DataValidationError, ObservedBatch, Trajectory
-from ..models.pair_hmm import PairHMM, _safe_log, emission_log_probs
+from ..models.pair_hmm import PairHMM, PairTransitions, _safe_log, emission_log_probs
 from ..seeding import Seed, as_generator
 
 __all__ = [
+    "EXACT_TOL",
     "FilterResult",
     "GroundTruthSamples",
     "SmootherResult",
@@ -69,19 +47,28 @@ __all__ = [
     "forward_filter",
 ]
 
+#: A trajectory whose bound on the likelihood a probability-space pass may have dropped
+#: (relative) exceeds this is recomputed in log space.
+EXACT_TOL = 1e-15
+#: The smallest positive float64 (the absolute rounding of a subnormal result).
+_DENORM = 2.0**-1074
+
 
 @dataclass(frozen=True, eq=False)
 class FilterResult:
     """Forward filtering of a batch.
 
     Attributes:
-        alpha: ``[T, P, N]`` the filter ``P(g_t = p | o_{0:t})`` (sums to 1 at each real
-            step; frozen after the last; 0 for an impossible trajectory).
-        log_scale: ``[T, N]``: ``log alpha_t = log alpha[t] + log_scale[t]``.
+        alpha: ``[T, P, N]`` the filter ``P(g_t = p | o_{0:t})`` in probability space
+            (sums to 1 at each real step; frozen after the last; 0 for an impossible
+            trajectory).
+        log_scale: ``[T, N]``: ``log P(g_t = p, o_{0:t}) = log alpha[t] + log_scale[t]``.
         log_likelihood: ``[N]`` the exact ``log P(xi_o)`` (Eq. 3 summed over ``xi_g``).
         log_factor: ``[T, P, N]`` the log pointwise factors ``log pi_t + log P(o_t | .)``
             (``log p0 pi_0 + log P(o_0 | .)`` at ``t = 0``); factor: their exponential
             shifted to a maximum of 1 per step and trajectory.
+        log_columns: ``[n]`` the trajectories computed in log space.
+        log_alpha_columns: ``[T, P, n]`` their log filter (exact however small).
     """
 
     alpha: torch.Tensor
@@ -89,38 +76,42 @@ class FilterResult:
     log_likelihood: torch.Tensor
     log_factor: torch.Tensor
     factor: torch.Tensor
+    log_columns: torch.Tensor
+    log_alpha_columns: torch.Tensor
 
     @property
     def filtered(self) -> torch.Tensor:
         """``[N, T, P]`` ``P(g_t = p | o_{0:t})``."""
         return self.alpha.permute(2, 0, 1)
 
+    @cached_property
+    def log_filter(self) -> torch.Tensor:
+        """``[T, P, N]`` ``log P(g_t = p | o_{0:t})``, exact in every column."""
+        out = _safe_log(self.alpha)
+        if self.log_columns.numel():
+            out = out.index_copy(2, self.log_columns, self.log_alpha_columns)
+        return out
+
     @property
     def log_alpha(self) -> torch.Tensor:
         """``[T, P, N]`` ``log P(g_t = p, o_{0:t})``."""
-        return _safe_log(self.alpha) + self.log_scale.unsqueeze(1)
+        return self.log_filter + self.log_scale.unsqueeze(1)
 
 
 @dataclass(frozen=True, eq=False)
 class SmootherResult:
-    """Backward messages and smoothing marginals.
+    """Smoothing marginals.
 
     Attributes:
-        beta: ``[T, P, N]`` ``beta_t`` up to a per-step constant on the pairs where the
-            filter is positive (maximum 1 over them; 1 at and after a trajectory's last
-            step), 0 where the filter is 0 (such a pair carries no posterior mass, and its
-            ``beta`` must not set the scale).
+        log_beta: ``[T, P, N]`` ``log beta_t = log P(o_{t+1:} | g_t = p)`` up to a constant
+            per step and trajectory, on the pairs where the filter is positive (``-inf``
+            elsewhere: such a pair carries no posterior mass).
         pair_marginals: ``[N, T, P]`` ``P(g_t = p | xi_o)`` (0 on padded steps and for an
             impossible trajectory).
     """
 
-    beta: torch.Tensor
+    log_beta: torch.Tensor
     pair_marginals: torch.Tensor
-
-    @property
-    def log_beta(self) -> torch.Tensor:
-        """``[T, P, N]`` ``log beta_t`` up to a per-step constant."""
-        return _safe_log(self.beta)
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,73 +161,86 @@ def _finite(x: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x))
 
 
-#: A step normalizer below this is recomputed with the factor in log space (module docs):
-#: then every entry down to ``2.2e-308 / TINY`` (1e-108) of the step's largest is a normal
-#: float.  (1e-20 would keep 1e-288, but costs 35% on 400-step trajectories at P = 400,
-#: where many steps fall below it: ``benchmarks/scaling.py --data``.)
-TINY = 1e-200
-#: A sum of the marginals ``alpha * beta`` below this is renormalized in log space (a
-#: subnormal product then errs by at most ``5e-324 / TINY_MARGINAL`` after normalization).
-TINY_MARGINAL = 1e-280
+@dataclass(frozen=True)
+class _Arithmetic:
+    """How the recursion stores messages: probability space (renormalized per step) or
+    log space.  The recursion is written once against these operations."""
+
+    log_space: bool
+
+    def mul(self, x, y):
+        return x + y if self.log_space else x * y
+
+    def total(self, x, dim):
+        return torch.logsumexp(x, dim) if self.log_space else x.sum(dim)
+
+    def peak(self, x, dim):
+        return x.amax(dim)
+
+    def divide(self, x, c):
+        """``x / c`` with ``c`` broadcast over ``dim 0``; a zero ``c`` leaves ``x`` as is."""
+        if self.log_space:
+            return x - _finite(c)
+        return x / torch.where(c > 0, c, torch.ones_like(c))
+
+    def log(self, c):
+        return c if self.log_space else _safe_log(c)
+
+    def positive(self, x):
+        return x > float("-inf") if self.log_space else x > 0
+
+    def one(self, like):
+        return torch.zeros_like(like) if self.log_space else torch.ones_like(like)
+
+    def zero(self, like):
+        return torch.full_like(like, float("-inf")) if self.log_space else torch.zeros_like(like)
+
+    def push(self, ops: PairTransitions, x):
+        return ops.push_log(x) if self.log_space else ops.push(x)
+
+    def pull(self, ops: PairTransitions, x):
+        return ops.pull_log(x) if self.log_space else ops.pull(x)
+
+    def to_prob(self, x):
+        return x.exp() if self.log_space else x
 
 
-def _factors(hmm: PairHMM, E: torch.Tensor):
-    """``log w_t`` ``[T, P, N]`` (initial distribution at ``t = 0``, policy after) and
-    ``w_t = exp(log w_t - max_p log w_t)``, with the shifts ``[T, N]``."""
+_SCALED, _LOG = _Arithmetic(False), _Arithmetic(True)
+
+
+def _log_factors(hmm: PairHMM, E: torch.Tensor) -> torch.Tensor:
+    """``log w_t`` ``[T, P, N]``: initial distribution at ``t = 0``, policy after, plus
+    the emissions."""
     T = E.shape[0]
     if hmm.time_indexed:
         lp = torch.cat([hmm.log_initial.unsqueeze(0), hmm.log_policy[1:T]]).unsqueeze(-1)
     else:
         lp = torch.cat([hmm.log_initial.unsqueeze(0),
                         hmm.log_policy.expand(max(T - 1, 0), -1)]).unsqueeze(-1)
-    grad = torch.is_grad_enabled() and (E.requires_grad or lp.requires_grad)
-    log_w = E + lp
+    return E + lp
+
+
+def _shifted(log_w: torch.Tensor):
+    """``(exp(log w - shift), shift)`` with ``shift [T, N]`` the maximum over the pairs."""
     shift = _finite(log_w.amax(1))
     w = log_w - shift.unsqueeze(1)
-    return log_w, (w.exp() if grad else w.exp_()), shift
+    grad = torch.is_grad_enabled() and w.requires_grad
+    return (w.exp() if grad else w.exp_()), shift
 
 
-def _in_log_space(x: torch.Tensor, log_w: torch.Tensor, cols: torch.Tensor):
-    """``x * exp(log w)`` on the columns ``cols``, shifted by its own maximum in log space:
-    ``(values, log shift)`` (the underflow path of a step, O(P) per column)."""
-    lu = _safe_log(x[:, cols]) + log_w[:, cols]
-    m = _finite(lu.amax(0))
-    return torch.exp(lu - m), m
-
-
-def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True,
-                   log_emission: torch.Tensor | None = None) -> FilterResult:
-    """Forward filtering and the exact marginal likelihood (Eq. 3).
-
-    ``alpha_0(p) = P(g_0 = p) P(o_0 | p)``, ``alpha_{t+1}(q) = P(o_{t+1} | q)
-    pi_{t+1}(q) sum_p alpha_t(p) T(s_q | p)``, ``log P(xi_o) = log sum_p alpha_{L-1}(p)``.
-    ``strict``: raise for an observation sequence impossible under every ground truth
-    (else its log-likelihood is ``-inf``).  ``log_emission`` ``[T, P, N]``: precomputed
-    emissions (default :func:`~rimeo_ppl.models.pair_hmm.emission_log_probs`).
-    """
-    E = emission_log_probs(hmm, batch) if log_emission is None else log_emission
-    mask = batch.mask.t()  # [T, N]
-    T = mask.shape[0]
-    ops = hmm.transitions
-    log_w, w, shift = _factors(hmm, E)
+def _forward(ops: PairTransitions, factor, shift, mask, ar: _Arithmetic):
+    """The forward recursion: ``(filter [T, P, N], log_scale [T, N], log c [T, N])`` with
+    ``c_t`` the step normalizers (relative to the factors' shift)."""
+    T = factor.shape[0]
     full = mask.all(1).tolist()  # steps where no trajectory has ended
-    alphas, scales, dead = [], [], []
-    a, scale = None, None
+    alphas, scales, log_c = [], [], []
+    a = scale = None
     for t in range(T):
-        u = w[t] if t == 0 else ops.push(a) * w[t]
-        c = u.sum(0)
-        step = shift[t]
-        tiny = c < TINY
-        if bool(tiny.any()):  # entries would turn subnormal: this step in log space
-            cols = tiny.nonzero().squeeze(1)
-            x = torch.ones_like(u) if t == 0 else ops.push(a)
-            v, m = _in_log_space(x, log_w[t], cols)
-            u = u.index_copy(1, cols, v)
-            step = step.index_copy(0, cols, m)
-            c = u.sum(0)
-        ok = c > 0
-        u = u / torch.where(ok, c, torch.ones_like(c))
-        step = step + _safe_log(c)
+        u = factor[0] if t == 0 else ar.mul(ar.push(ops, a), factor[t])
+        c = ar.total(u, 0)
+        lc = ar.log(c)
+        u = ar.divide(u, c)
+        step = shift[t] + lc
         if t == 0 or full[t]:
             a, scale = u, (step if t == 0 else scale + step)
         else:  # the filter is frozen after a trajectory's last step
@@ -244,15 +248,95 @@ def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True,
             scale = torch.where(mask[t], scale + step, scale)
         alphas.append(a)
         scales.append(scale)
-        dead.append(~ok)
-    alpha, log_scale = torch.stack(alphas), torch.stack(scales)
+        log_c.append(lc)
+    return torch.stack(alphas), torch.stack(scales), torch.stack(log_c)
+
+
+def _backward(ops: PairTransitions, factor, alpha, last, ar: _Arithmetic):
+    """The backward recursion on the pairs the filter allows: ``(beta [T, P, N], log mx
+    [T, N])`` with ``beta`` scaled to a maximum of 1 per step by ``mx``."""
+    T = factor.shape[0]
+    ended = torch.arange(T, device=factor.device)[:, None] >= last[None, :]  # [T, N]
+    reset = ended.any(1).tolist()
+    # A ruled-out pair (zero filter) carries no posterior mass, and its beta must not set
+    # the scale: beta is kept, and scaled, on the pairs with a positive filter alone.
+    live = ar.positive(alpha)
+    one, zero = ar.one(alpha[0]), ar.zero(alpha[0])
+    b = one.where(live[T - 1], zero)
+    betas, log_mx = [b], [torch.zeros_like(alpha[0, 0])]
+    for t in range(T - 2, -1, -1):
+        r = ar.pull(ops, ar.mul(factor[t + 1], b)).where(live[t], zero)
+        mx = ar.peak(r, 0)
+        b = ar.divide(r, mx)
+        log_mx.append(torch.where(ended[t], 0.0, ar.log(mx)))
+        if reset[t]:  # beta = 1 at (and after) a trajectory's last step
+            b = torch.where(ended[t], one.where(live[t], zero), b)
+        betas.append(b)
+    return torch.stack(betas[::-1]), torch.stack(log_mx[::-1])
+
+
+def _rounding(hmm: PairHMM) -> float:
+    """A bound on the absolute rounding of a pass's subnormal entries at one step: every
+    product of the sparse step and the pointwise factor errs by at most ``_DENORM``."""
+    return (hmm.transitions.nnz * (hmm.mdp.num_actions + 1) + 3 * hmm.num_pairs + 3) * _DENORM
+
+
+def _forward_bound(hmm: PairHMM, w, log_c, mask):
+    """``[N]`` log of a bound on the relative likelihood the probability-space forward
+    pass dropped (``docs/DESIGN.md``).  Mass dropped at step ``t`` is at most
+    ``err / c_t`` of the kept mass, and grows relative to it by at most ``h_t' / c_t'`` at
+    each later step, ``h_t'`` the largest total factor of one state's pairs."""
+    T, P, N = w.shape
+    S = hmm.mdp.num_states
+    per_state = w.new_zeros(T, S, N).index_add_(1, hmm.transitions.pair_state, w)
+    log_h = _safe_log(per_state.amax(1))
+    log_h[0] = 0.0
+    real = mask.t()
+    rho = torch.where(real, log_h - log_c, 0.0)  # growth of dropped mass, per step
+    later = rho.flip(0).cumsum(0).flip(0) - rho  # sum over t' > t
+    term = torch.where(real, later - log_c, float("-inf"))
+    return math.log(_rounding(hmm)) + torch.logsumexp(term, 0)
+
+
+def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True) -> FilterResult:
+    """Forward filtering and the exact marginal likelihood (Eq. 3).
+
+    ``alpha_0(p) = P(g_0 = p) P(o_0 | p)``, ``alpha_{t+1}(q) = P(o_{t+1} | q)
+    pi_{t+1}(q) sum_p alpha_t(p) T(s_q | p)``, ``log P(xi_o) = log sum_p alpha_{L-1}(p)``.
+    ``strict``: raise for an observation sequence impossible under every ground truth
+    (else its log-likelihood is ``-inf``).
+    """
+    mask = batch.mask.t()  # [T, N]
+    ops = hmm.transitions
+    log_w = _log_factors(hmm, emission_log_probs(hmm, batch))
+    w, shift = _shifted(log_w)
+    alpha, log_scale, log_c = _forward(ops, w, shift, mask, _SCALED)
+    with torch.no_grad():
+        redo = ~(_forward_bound(hmm, w, log_c, batch.mask) <= math.log(EXACT_TOL)) | \
+            torch.isneginf(log_scale[-1])
+    cols = redo.nonzero().squeeze(1)
+    log_alpha_cols = alpha.new_zeros(alpha.shape[0], alpha.shape[1], 0)
+    if cols.numel():  # some trajectory needs log-space messages
+        lw = log_w[:, :, cols]
+        log_alpha_cols, ls, _ = _forward(ops, lw, torch.zeros_like(shift[:, cols]),
+                                         mask[:, cols], _LOG)
+        alpha = alpha.index_copy(2, cols, log_alpha_cols.exp())
+        log_scale = log_scale.index_copy(1, cols, ls)
     loglik = log_scale[-1]
-    if strict:
-        gone = torch.stack(dead) & mask
-        if gone.any():
-            n = int(gone.any(0).to(torch.int8).argmax())
-            raise _impossible_error(hmm, batch, n, int(gone[:, n].to(torch.int8).argmax()))
-    return FilterResult(alpha, log_scale, loglik, log_w, w)
+    if strict and bool(torch.isneginf(loglik).any()):
+        n = int(torch.isneginf(loglik).nonzero()[0, 0])
+        raise _impossible_error(hmm, batch, n, _first_impossible_step(
+            alpha, log_alpha_cols, cols, n, int(batch.lengths[n])))
+    return FilterResult(alpha, log_scale, loglik, log_w, w, cols, log_alpha_cols)
+
+
+def _first_impossible_step(alpha, log_alpha_cols, cols, n: int, length: int) -> int:
+    where = (cols == n).nonzero()
+    if where.numel():
+        dead = torch.isneginf(log_alpha_cols[:length, :, int(where[0, 0])]).all(1)
+    else:
+        dead = (alpha[:length, :, n] <= 0).all(1)
+    return int(dead.to(torch.int8).argmax())
 
 
 def _impossible_error(hmm: PairHMM, batch: ObservedBatch, n: int, t: int):
@@ -265,54 +349,56 @@ def _impossible_error(hmm: PairHMM, batch: ObservedBatch, n: int, t: int):
         {"observed_pair": o, "state": s, "action": a})
 
 
+def _marginals(alpha, beta, ar: _Arithmetic):
+    """``(P(g_t = p | xi_o) [T, P, N], log z [T, N])`` from the filter and the backward
+    message, ``z`` the normalizer of each step."""
+    g = ar.mul(alpha, beta)
+    top = _finite(g.amax(1, keepdim=True)) if ar.log_space else 0.0
+    g = (g - top).exp() if ar.log_space else g  # normalized in probability space: sums to 1
+    z = g.sum(1, keepdim=True)
+    return g / torch.where(z > 0, z, torch.ones_like(z)), (_safe_log(z) + top).squeeze(1)
+
+
 def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult
                       ) -> SmootherResult:
     """Backward messages and smoothing marginals ``P(g_t = p | xi_o)`` (Eq. 4).
 
     ``beta_{L-1} = 1``, ``beta_t(p) = sum_q T(s_q | p) pi_{t+1}(q) P(o_{t+1} | q)
-    beta_{t+1}(q)``, ``P(g_t = p | xi_o) = alpha_t(p) beta_t(p) / P(xi_o)``.
+    beta_{t+1}(q)``, ``P(g_t = p | xi_o) = alpha_t(p) beta_t(p) / P(xi_o)``.  Exact to
+    rounding: a trajectory whose probability-space pass may have dropped more than
+    :data:`EXACT_TOL` of the likelihood is recomputed in log space.
     """
-    w, log_w = filtering.factor, filtering.log_factor
-    T, P, N = w.shape
-    last = (batch.lengths - 1).to(w.device)
     ops = hmm.transitions
-    ended = (torch.arange(T, device=w.device)[:, None] >= last[None, :])  # [T, N]
-    reset = ended.any(1).tolist()
-    # Only pairs with a positive filter carry posterior mass, and the successors of such a
-    # pair that the next factor allows have a positive filter too: beta is kept, and
-    # scaled, on those pairs alone (a ruled-out pair's beta would flush the others' to 0).
-    live = filtering.alpha > 0
-    zero = torch.zeros((), dtype=w.dtype, device=w.device)
-    b = torch.ones(P, N, dtype=w.dtype, device=w.device).where(live[T - 1], zero)
-    betas = [b]
-    for t in range(T - 2, -1, -1):
-        v = w[t + 1] * b
-        top = v.amax(0)
-        tiny = top < TINY
-        if bool(tiny.any()):  # entries would turn subnormal: this step in log space
-            cols = tiny.nonzero().squeeze(1)
-            v = v.index_copy(1, cols, _in_log_space(b, log_w[t + 1], cols)[0])
-            top = v.amax(0)
-        r = ops.pull(v).where(live[t], zero)
-        mx = r.amax(0)
-        b = r / torch.where(mx > 0, mx, torch.ones_like(mx))
-        if reset[t]:  # beta = 1 at (and after) a trajectory's last step
-            b = torch.where(ended[t], live[t].to(b.dtype), b)
-        betas.append(b)
-    beta = torch.stack(betas[::-1])
-    g = filtering.alpha * beta
-    z = g.sum(1, keepdim=True)
-    tiny = (z < TINY_MARGINAL) & batch.mask.t().unsqueeze(1)
-    if bool(tiny.any()):  # alpha and beta peak apart: normalize in log space
-        lg = _safe_log(filtering.alpha) + _safe_log(beta)
-        g = torch.where(tiny, torch.softmax(lg.masked_fill(torch.isneginf(lg).all(
-            1, keepdim=True), 0.0), 1), g)
-        z = torch.where(tiny, torch.ones_like(z), z)
-    marg = g / torch.where(z > 0, z, torch.ones_like(z))
+    last = (batch.lengths - 1).to(filtering.alpha.device)
+    N = filtering.alpha.shape[2]
+    in_log = torch.zeros(N, dtype=torch.bool, device=last.device)
+    in_log[filtering.log_columns] = True
+    scaled = (~in_log).nonzero().squeeze(1)
+    marg = torch.zeros_like(filtering.alpha)
+    log_beta = torch.full_like(filtering.alpha, float("-inf"))
+    if scaled.numel():
+        sub = (lambda x: x) if scaled.numel() == N else (lambda x: x.index_select(-1, scaled))
+        alpha = sub(filtering.alpha)
+        beta, log_mx = _backward(ops, sub(filtering.factor), alpha, sub(last), _SCALED)
+        m, log_z = _marginals(alpha, beta, _SCALED)
+        with torch.no_grad():  # dropped backward mass at t, relative to the likelihood
+            real = sub(batch.mask.t())
+            term = torch.where(real, -log_mx - log_z, float("-inf"))
+            bad = ~(math.log(_rounding(hmm)) + torch.logsumexp(term, 0) <= math.log(EXACT_TOL))
+        marg = marg.index_copy(2, scaled, m)
+        log_beta = log_beta.index_copy(2, scaled, _safe_log(beta))
+        in_log[scaled[bad]] = True
+    cols = in_log.nonzero().squeeze(1)
+    if cols.numel():  # log-space messages for these trajectories
+        la = filtering.log_filter[:, :, cols]
+        lb, _ = _backward(ops, filtering.log_factor[:, :, cols], la, last[cols], _LOG)
+        m, _ = _marginals(la, lb, _LOG)
+        marg = marg.index_copy(2, cols, m)
+        log_beta = log_beta.index_copy(2, cols, lb)
     keep = batch.mask.t().unsqueeze(1) & torch.isfinite(filtering.log_likelihood)
     if not bool(keep.all()):  # padded steps and impossible trajectories: zero marginals
         marg = marg.masked_fill(~keep, 0.0)
-    return SmootherResult(beta, marg.permute(2, 0, 1))
+    return SmootherResult(log_beta, marg.permute(2, 0, 1))
 
 
 def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
@@ -332,7 +418,7 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
                                   "posterior of an impossible observation sequence "
                                   "(log-likelihood -inf)")
     gen = as_generator(seed)
-    la = _safe_log(filtering.alpha.detach())  # [T, P, N] log filter
+    la = filtering.log_filter.detach()  # [T, P, N]
     T, P, N = la.shape
     D = num_samples
     dev = la.device

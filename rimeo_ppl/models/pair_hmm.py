@@ -67,6 +67,7 @@ class PairTransitions:
             v = dense[p, s2]
         self.nnz = int(v.numel())
         self.sparse = self.nnz <= SPARSE_MAX_DENSITY * P * S
+        self._log_entries: dict[str, tuple] = {}
         if self.sparse:
             self._T = _csr(p, s2, v, (P, S))  # pair -> next state
             self._Tt = _csr(s2, p, v, (S, P))  # next state -> predecessor pairs
@@ -80,6 +81,31 @@ class PairTransitions:
     def pull(self, y: torch.Tensor) -> torch.Tensor:
         z = y.new_zeros(self.num_states, y.shape[1]).index_add_(0, self.pair_state, y)
         return self._T @ z
+
+    def push_log(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`push` in log space, exact however far apart the entries: a logsumexp
+        per destination over ``T``'s entries, ``O(nnz(T) n)``."""
+        dest, pred, log_v = self._entries("push")
+        return _segment_logsumexp(x[pred] + log_v, dest, self.num_states)[self.pair_state]
+
+    def pull_log(self, y: torch.Tensor) -> torch.Tensor:
+        """:meth:`pull` in log space, ``O(nnz(T) n + P n)``."""
+        z = _segment_logsumexp(y, self.pair_state, self.num_states)
+        src, nxt, log_v = self._entries("pull")
+        return _segment_logsumexp(z[nxt] + log_v, src, int(self.pair_state.numel()))
+
+    def _entries(self, way: str):
+        """``(segment, gathered index, log T [nnz, 1])`` of ``T``'s entries, grouped by
+        destination state (``push``) or by source pair (``pull``); built once."""
+        hit = self._log_entries.get(way)
+        if hit is None:
+            T = self._T.to_sparse_coo() if self.sparse else self._T.to_sparse()
+            (p, s2), v = T.coalesce().indices(), T.coalesce().values()
+            seg, idx = (s2, p) if way == "push" else (p, s2)
+            order = torch.argsort(seg, stable=True)
+            hit = (seg[order], idx[order], torch.log(v[order]).unsqueeze(1))
+            self._log_entries[way] = hit
+        return hit
 
     def predecessors(self):
         """CSR arrays of ``T^T`` (``crow [S + 1]``, pair ``col``, ``values``), for sampling."""
@@ -178,6 +204,16 @@ def _transitions(mdp: TabularMDP) -> PairTransitions:
         ops = PairTransitions(mdp)
         mdp._pair_transitions = ops
     return ops
+
+
+def _segment_logsumexp(x: torch.Tensor, seg: torch.Tensor, num: int) -> torch.Tensor:
+    """``out[k] = log sum_{i: seg_i = k} exp(x_i)`` over rows ``x [E, n]`` (``-inf`` for an
+    empty segment): each segment shifted by its own maximum."""
+    idx = seg.unsqueeze(1).expand_as(x)
+    top = x.new_full((num, x.shape[1]), float("-inf")).scatter_reduce(0, idx, x, "amax")
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    total = x.new_zeros(num, x.shape[1]).index_add(0, seg, torch.exp(x - top[seg]))
+    return _safe_log(total) + top
 
 
 def _safe_log(x: torch.Tensor) -> torch.Tensor:

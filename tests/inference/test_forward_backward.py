@@ -380,15 +380,10 @@ def test_impossible_observations_raise_and_never_nan():
                         observed_batch(mdp, [good])), 0)
 
 
-def test_near_underflow_steps_are_recomputed_in_log_space(monkeypatch):
-    """Emissions of 1e-290 that flip at every step: the step normalizers fall below TINY,
-    so the forward, backward and marginal steps take the log-space path; the answer is
-    the exact one (brute force) and no NaN appears."""
-    import rimeo_ppl.inference.forward_backward as fb
-
-    calls = []
-    real = fb._in_log_space
-    monkeypatch.setattr(fb, "_in_log_space", lambda *a: calls.append(1) or real(*a))
+def test_near_underflow_steps_are_recomputed_in_log_space():
+    """Emissions of 1e-290 that flip at every step: the step normalizers fall near the
+    underflow limit, so both trajectories are recomputed with log-space messages; the
+    answer is the exact one (brute force) and no NaN appears."""
     T = np.zeros((2, 1, 2))
     T[:, 0, :] = np.eye(2)
     mdp = TabularMDP(T, np.zeros((2, 1, 1)), [0.5, 0.5], 0.9, 5)
@@ -397,7 +392,7 @@ def test_near_underflow_steps_are_recomputed_in_log_space(monkeypatch):
     policy = torch.ones(5, 2, 1, dtype=torch.float64)
     trajs = [Trajectory([0, 1, 0, 1, 0], [0] * 5), Trajectory([1, 1, 0], [0] * 3)]
     _, _, f, sm = run(mdp, policy, KnownObservation(O), trajs)
-    assert calls, "the log-space path was not exercised"
+    assert 0 in f.log_columns.tolist(), "the log-space path was not exercised"
     for n, tr in enumerate(trajs):
         ll, marg = brute_force(mdp, policy, O, tr)
         assert abs(float(f.log_likelihood[n] - ll)) < 1e-10 * abs(float(ll))

@@ -1,4 +1,4 @@
-"""Stress tests of the scaled forward-backward against an independent log-space reference.
+"""Stress tests of the forward-backward against an independent log-space reference.
 
 The reference shares no code with the library's recursions, pair-HMM or observation
 models: the dense ``[P, P]`` transition is built by hand from the MDP's ``[S, A, S]``
@@ -10,17 +10,11 @@ plain ``logsumexp`` recursions.  The batches are adversarial: near-deterministic
 keeps reporting, long trajectories, ragged batches mixing possible and nearly impossible
 observation sequences, stationary and time-indexed policies.
 
-**Where exactness is owed.**  A scaled recursion in probability space keeps, at each
-step, the paths within about 1e-290 of that step's best (in the filter, and in the
-backward message over the pairs the filter allows); a path further below contributes 0
-(module docs of :mod:`rimeo_ppl.inference.forward_backward`).  :func:`reference` measures,
-from the exact log-space messages, how much posterior mass lies on such entries.  Where it
-is negligible (``<= 1e-12`` at every step) the core must match the reference to 1e-9 on
-the marginals (plus ``8 eps sum_t max |log E_t|``: the rounding of log factors of 1e6,
-which no algorithm can beat) and 1e-9 (+ 2e-14 relative, for log-likelihoods of -1e7) on
-the log-likelihood.  Elsewhere (documented loss) only the invariants are checked: no NaN, a
-finite log-likelihood, marginals that sum to 1 and vanish wherever the exact marginal is
-0 (never mass on an impossible pair).
+The core owes exactness everywhere: the marginals to 1e-9 (plus ``8 eps sum_t max |log
+E_t|``: the rounding of log factors of 1e6, which no algorithm can beat) and the
+log-likelihood to 1e-9 (+ 2e-14 relative, for log-likelihoods of -1e7).  (Before the
+exactness bound and the log-space re-run, a scaled recursion dropped paths more than about
+1e-290 below a step's best, and was off by up to 1e5 nats here.)
 
 Regression cases (kept below as plain tests): a pair ruled out by the past (an
 unreachable state) set the backward message's scale and flushed that of every possible
@@ -41,7 +35,6 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from scipy.special import logsumexp
 
-import rimeo_ppl.inference.forward_backward as fb
 from rimeo_ppl.data import NoisyTrajectory, Trajectory, observed_batch
 from rimeo_ppl.inference.forward_backward import backward_smoother, ffbs_sample, forward_filter
 from rimeo_ppl.inference.posterior import posterior_from_hmm, posterior_statistics
@@ -50,10 +43,6 @@ from rimeo_ppl.models.observation import ConfidenceEvidence, FeatureNoise, Known
 from rimeo_ppl.models.pair_hmm import pair_hmm
 from rimeo_ppl.planning import soft_policy
 
-#: Posterior mass allowed on entries below the documented loss threshold.
-NEGLIGIBLE = 1e-12
-#: An exact message entry below this, relative to its step's best, may be lost by the core.
-LOST = 1e-280
 MARG_TOL = 1e-9
 
 
@@ -73,10 +62,8 @@ def dense_model(mdp: TabularMDP, allowed: np.ndarray, policy: torch.Tensor):
 
 def reference(model, logE: np.ndarray):
     """Log-space forward-backward of one trajectory (``logE`` ``[L, P]``): ``(log-lik,
-    marginals [L, P], risky, possible)``: ``risky`` the largest posterior mass at a step on
-    entries a scaled recursion may lose (filter or backward message below ``LOST`` of the
-    step's best), ``possible`` ``[L, P]`` where the exact marginal is positive (not
-    rounded to 0)."""
+    marginals [L, P], possible)``, ``possible`` ``[L, P]`` where the exact marginal is
+    positive (not rounded to 0)."""
     _, log_T, log_pi, log_p0 = model
     L, P = logE.shape
 
@@ -93,16 +80,7 @@ def reference(model, logE: np.ndarray):
     ll = logsumexp(la[-1])
     with np.errstate(invalid="ignore"):
         marg = np.exp(la + lb - ll) if np.isfinite(ll) else np.zeros((L, P))
-    marg = np.nan_to_num(marg)
-    live = np.isfinite(la)
-    lbl = np.where(live, lb, -np.inf)
-    with np.errstate(invalid="ignore"):
-        rel_a = la - la.max(1, keepdims=True)
-        rel_b = lbl - lbl.max(1, keepdims=True)
-    lost = (np.nan_to_num(rel_a, nan=-np.inf) < math.log(LOST)) | \
-        (np.nan_to_num(rel_b, nan=-np.inf) < math.log(LOST))
-    risky = float((marg * lost).sum(1).max())
-    return ll, marg, risky, np.isfinite(la + lb)
+    return ll, np.nan_to_num(marg), np.isfinite(la + lb)
 
 
 def log_kernel(psi: np.ndarray, rel: np.ndarray) -> np.ndarray:
@@ -223,33 +201,25 @@ def core(mdp, policy, obs_model, trajs):
 
 
 def check_against_reference(f, sm, model, logEs):
-    """Exact where owed, else only the documented loss; returns the number of
-    trajectories checked exactly."""
-    exact = 0
+    """Every trajectory exact; returns how many were recomputed in log space."""
     for x in (f.log_alpha, f.log_scale, sm.log_beta, sm.pair_marginals, f.log_likelihood):
         assert not torch.isnan(x).any()
-    N, Tmax, _ = sm.pair_marginals.shape
     for n, lE in enumerate(logEs):
         L = len(lE)
-        ll, marg, risky, possible = reference(model, lE)
+        ll, marg, possible = reference(model, lE)
         got = sm.pair_marginals[n, :L].numpy()
         got_ll = float(f.log_likelihood[n])
         assert np.isfinite(ll) and np.isfinite(got_ll)
         assert torch.all(sm.pair_marginals[n, L:] == 0)
         np.testing.assert_allclose(got.sum(1), 1.0, rtol=0, atol=1e-12)
         assert np.all(got[~possible] == 0), "posterior mass on an impossible pair"
-        tol = 1e-9 + 2e-14 * abs(ll)
+        assert abs(got_ll - ll) <= 1e-9 + 2e-14 * abs(ll), (n, got_ll, ll)
         # The log factors are only known to their rounding (|log E| reaches 1e6 with a small
         # confidence scale), and the marginals move by at most their summed perturbation.
         size = np.where(np.isfinite(lE), np.abs(lE), 0.0).max(1).sum()
         atol = MARG_TOL + 8 * np.finfo(float).eps * size
-        if risky <= NEGLIGIBLE:
-            exact += 1
-            assert abs(got_ll - ll) <= tol, (got_ll, ll)
-            np.testing.assert_allclose(got, marg, rtol=MARG_TOL, atol=atol)
-        # else the documented loss: paths the core dropped (or kept as subnormals, with
-        # few digits: so its log-likelihood may even come out a little high) mattered
-    return exact
+        np.testing.assert_allclose(got, marg, rtol=MARG_TOL, atol=atol)
+    return int(f.log_columns.numel())
 
 
 # ----------------------------------------------------------------------------- regressions
@@ -302,7 +272,7 @@ def test_unreachable_state_with_feature_noise_matches_the_reference():
                       unreachable=True, stuck=True, reliability="near1", noise=0.1)
     mdp, policy, obs_model, trajs, model, logEs = case
     _, _, f, sm = core(mdp, policy, obs_model, trajs)
-    assert check_against_reference(f, sm, model, logEs) == 3
+    check_against_reference(f, sm, model, logEs)
 
 
 @pytest.mark.parametrize("order", ["forward", "backward"])
@@ -350,48 +320,32 @@ CASE = dict(
 def test_random_adversarial_batches_match_the_log_space_reference(lengths, **kw):
     mdp, policy, obs_model, trajs, model, logEs = build_case(lengths=tuple(lengths), **kw)
     _, _, f, sm = core(mdp, policy, obs_model, trajs)
-    exact = check_against_reference(f, sm, model, logEs)
-    event("all exact" if exact == len(lengths) else "some in the documented-loss regime")
+    redone = check_against_reference(f, sm, model, logEs)
+    event("some trajectory in log space" if redone else "all in probability space")
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), long=st.integers(200, 1000),
        timed=st.booleans(), obs=st.sampled_from(["feature", "confidence"]))
-def test_long_ragged_batches_take_the_log_space_path_and_stay_exact(seed, long, timed, obs):
+def test_long_ragged_batches_stay_exact(seed, long, timed, obs):
     """T = 200..1000 with rewards x200, reliabilities 1 - 1e-12, 10% wrong observations
-    and a stuck sensor: products mostly fall below TINY (the log-space path runs; the
-    seeded cases below assert it)."""
-    calls = []
-    real = fb._in_log_space
-    fb._in_log_space = lambda *a: calls.append(1) or real(*a)
-    try:
-        kw = dict(S=4, A=3, M=5, unreachable=True, timed=timed, sharpness=200.0, obs=obs,
-                  reliability="sharp", scale=0.3, noise=0.1, stuck=True)
-        mdp, policy, obs_model, trajs, model, logEs = build_case(
-            seed, lengths=(long, long // 3, 1, 17), **kw)
-        _, _, f, sm = core(mdp, policy, obs_model, trajs)
-    finally:
-        fb._in_log_space = real
-    event("log-space steps" if calls else "no log-space step")  # (asserted when seeded)
-    exact = check_against_reference(f, sm, model, logEs)
-    event(f"{exact} of 4 trajectories in the exact regime")
+    and a stuck sensor."""
+    kw = dict(S=4, A=3, M=5, unreachable=True, timed=timed, sharpness=200.0, obs=obs,
+              reliability="sharp", scale=0.3, noise=0.1, stuck=True)
+    mdp, policy, obs_model, trajs, model, logEs = build_case(
+        seed, lengths=(long, long // 3, 1, 17), **kw)
+    _, _, f, sm = core(mdp, policy, obs_model, trajs)
+    redone = check_against_reference(f, sm, model, logEs)
+    event(f"{redone} of 4 trajectories in log space")
 
 
 @pytest.mark.parametrize("obs,timed", [("feature", False), ("confidence", True)])
-def test_a_long_batch_takes_the_log_space_path_and_stays_exact(obs, timed, monkeypatch):
-    monkeypatch.setattr(fb, "TINY", 1e-20)  # the path itself, on more steps than by default
-    calls = []
-    real = fb._in_log_space
-    fb._in_log_space = lambda *a: calls.append(1) or real(*a)
-    try:
-        mdp, policy, obs_model, trajs, model, logEs = build_case(
-            2, lengths=(1000, 333, 1, 17), S=4, A=3, M=5, unreachable=True, sharpness=200.0,
-            obs=obs, timed=timed, reliability="sharp", noise=0.1, stuck=True)
-        _, _, f, sm = core(mdp, policy, obs_model, trajs)
-    finally:
-        fb._in_log_space = real
-    assert len(calls) > 10
-    assert check_against_reference(f, sm, model, logEs) == 4
+def test_a_long_batch_takes_the_log_space_path_and_stays_exact(obs, timed):
+    mdp, policy, obs_model, trajs, model, logEs = build_case(
+        2, lengths=(1000, 333, 1, 17), S=4, A=3, M=5, unreachable=True, sharpness=200.0,
+        obs=obs, timed=timed, reliability="sharp", noise=0.1, stuck=True)
+    _, _, f, sm = core(mdp, policy, obs_model, trajs)
+    assert check_against_reference(f, sm, model, logEs) >= 1
 
 
 def hard_case(seed=7, lengths=(40, 25, 3, 40)):
@@ -406,7 +360,7 @@ def hard_case(seed=7, lengths=(40, 25, 3, 40)):
 def test_the_hard_case_is_exact():
     mdp, policy, obs_model, trajs, model, logEs = hard_case()
     _, _, f, sm = core(mdp, policy, obs_model, trajs)
-    assert check_against_reference(f, sm, model, logEs) == len(trajs)
+    check_against_reference(f, sm, model, logEs)
 
 
 def test_chunked_statistics_equal_the_whole_batch_on_the_hard_case():
@@ -423,8 +377,7 @@ def test_chunked_statistics_equal_the_whole_batch_on_the_hard_case():
         torch.testing.assert_close(out["counts"].sum(0), whole.expected_counts(), rtol=0,
                                    atol=1e-12)
     for n, lE in enumerate(logEs):
-        ll, marg, risky, _ = reference(model, lE)
-        assert risky <= NEGLIGIBLE
+        ll, marg, _ = reference(model, lE)
         np.testing.assert_allclose(whole.pair_marginals[n, :len(lE)].numpy(), marg,
                                    rtol=MARG_TOL, atol=MARG_TOL)
 
@@ -434,7 +387,7 @@ def test_map_pairs_are_the_reference_argmax():
     hmm, batch, _, _ = core(mdp, policy, obs_model, trajs)
     g = posterior_from_hmm(hmm, batch).map_pairs()
     for n, lE in enumerate(logEs):
-        _, marg, _, _ = reference(model, lE)
+        _, marg, _ = reference(model, lE)
         top2 = np.sort(marg, 1)[:, -2:]
         clear = top2[:, 1] - top2[:, 0] > 1e-6  # ties are broken by index: skip near-ties
         assert clear.mean() > 0.9
@@ -457,8 +410,7 @@ def test_ffbs_frequencies_match_the_reference_marginals_on_the_hard_case():
     worst = 1.0
     for n, lE in enumerate(logEs):
         L = len(lE)
-        _, marg, risky, possible = reference(model, lE)
-        assert risky <= NEGLIGIBLE
+        _, marg, possible = reference(model, lE)
         d = draws.pairs[:, n, :L].numpy()
         assert np.all(draws.pairs[:, n, L:].numpy() == -1)
         assert np.all(possible[np.arange(L)[None, :], d])  # never an impossible pair
