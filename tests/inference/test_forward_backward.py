@@ -15,7 +15,7 @@ import pyro.distributions as pdist
 import pytest
 import torch
 from eq6_reference import brute_obs_matrix
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from rimeo_ppl.data import DataValidationError, NoisyTrajectory, Trajectory, observed_batch
@@ -398,3 +398,128 @@ def test_near_underflow_steps_are_recomputed_in_log_space():
         assert abs(float(f.log_likelihood[n] - ll)) < 1e-10 * abs(float(ll))
         torch.testing.assert_close(sm.pair_marginals[n, :len(tr)], marg, rtol=0, atol=1e-12)
     assert not torch.isnan(sm.pair_marginals).any()
+
+
+# ------------------------------------------------------- exact under any evidence (issue 17)
+def _enumerate(hmm, log_w_n):
+    """Brute force over every ground-truth path of one trajectory, in log space, from the
+    library's own per-step factors ``log_w [L, P]`` (only the recursion is under test):
+    ``(log-lik, marginals [L, P], paths [P^L, L], path log-weights)``."""
+    L, P = log_w_n.shape
+    paths = torch.tensor(list(itertools.product(range(P), repeat=L)), dtype=torch.long)
+    log_T = hmm.transitions.dense_log()
+    lp = log_w_n[0][paths[:, 0]]
+    for t in range(1, L):
+        lp = lp + log_T[paths[:, t - 1], paths[:, t]] + log_w_n[t][paths[:, t]]
+    ll = torch.logsumexp(lp, 0)
+    w = torch.exp(lp - ll)
+    marg = torch.zeros(L, P, dtype=torch.float64)
+    for t in range(L):
+        marg[t].index_add_(0, paths[:, t], w)
+    return ll, marg
+
+
+def _span(x):
+    """Per row: max - min over the finite entries (NaN or -inf elsewhere)."""
+    x = torch.where(torch.isfinite(x), x, float("nan"))
+    return torch.nan_to_num(x.nan_to_num(float("-inf")).amax(-1) -
+                            x.nan_to_num(float("inf")).amin(-1), nan=0.0, neginf=0.0)
+
+
+@st.composite
+def extreme_cases(draw):
+    """3 states, 2 actions, 3-5 features, 1-5 steps; reliabilities up to 1 - 1e-9 (and down
+    to 1e-9), confidence scales 0.01-0.05 (and 0.5), confidences anywhere in (0, 1] (some
+    missing), policies with exact zeros, stationary and time-indexed."""
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    M = draw(st.integers(3, 5))
+    lengths = draw(st.lists(st.integers(1, 5), min_size=1, max_size=3))
+    timed = draw(st.booleans())
+    mdp = random_mdp(S=3, A=2, K=2, M=M, seed=seed, horizon=max(lengths) if timed else None)
+    kind = draw(st.sampled_from(["near1", "near0", "mixed"]))
+    ex = 10.0 ** -rng.uniform(3, 9, size=M)
+    rel = {"near1": 1 - ex, "near0": ex,
+           "mixed": np.where(rng.random(M) < 0.5, 1 - ex, rng.uniform(0.5, 0.99, M))}[kind]
+    scale = draw(st.sampled_from([0.01, 0.02, 0.05, 0.5]))
+    pol = random_policy(mdp, seed, scale=draw(st.sampled_from([1.0, 30.0])))
+    zero = torch.as_tensor(rng.random(tuple(pol.shape)) < 0.3) & mdp.allowed.expand_as(pol)
+    keep = pol.masked_fill(zero, 0.0)
+    ok = keep.sum(-1, keepdim=True) > 0  # each state keeps an action with mass
+    pol = torch.where(ok, keep, pol)
+    pol = pol / pol.sum(-1, keepdim=True).clamp_min(1e-300)
+    P = mdp.num_pairs
+    trajs = []
+    for L in lengths:
+        o = rng.integers(P, size=L)  # any valid pairs: evidence far from every kernel
+        c = np.where(rng.random(L) < 0.5, rng.uniform(1e-9, 1.0, L),
+                     10.0 ** -rng.uniform(0, 300, L))
+        c[rng.random(L) < 0.15] = np.nan
+        vp = mdp.valid_pairs[torch.as_tensor(o)]
+        trajs.append(NoisyTrajectory(vp[:, 0], vp[:, 1], c))
+    return mdp, pol, ConfidenceEvidence(FeatureNoise(reliability=rel), scale), trajs
+
+
+@settings(max_examples=120, deadline=None)
+@given(case=extreme_cases())
+def test_extreme_evidence_is_exact_against_enumeration_pyro_and_ffbs(case):
+    from rimeo_ppl.models.pair_hmm import emission_log_probs
+
+    mdp, policy, model, trajs = case
+    hmm, batch, f, sm = run(mdp, policy, model, trajs)
+    log_w = f.log_factor  # [T, P, N]
+    draws = ffbs_sample(hmm, batch, f, 4000, seed=0)
+    log_init, log_trans = hmm.dense(batch.max_length)
+    E = emission_log_probs(hmm, batch)
+    for n, tr in enumerate(trajs):
+        L = len(tr)
+        lw = log_w[:L, :, n]
+        ll, marg = _enumerate(hmm, lw)
+        size = float(torch.where(torch.isfinite(lw), lw.abs(), 0.0).amax(1).sum())
+        tol = 1e-9 + 64 * np.finfo(float).eps * size
+        assert abs(float(f.log_likelihood[n]) - float(ll)) <= tol
+        torch.testing.assert_close(sm.pair_marginals[n, :L], marg, rtol=0,
+                                   atol=1e-9 + 8 * np.finfo(float).eps * size)
+        assert not torch.isnan(sm.pair_marginals).any()
+        # Pyro's DiscreteHMM (a first transition whose rows are p0 pi_0).  Its log-matmul
+        # shifts each operand by its own row / column maximum, so it too drops terms once
+        # the factors of a trajectory span more than ~700 nats (found here: -4.108e9
+        # against the exact -4.091e9): compared within that range.
+        steps = torch.cat([log_init.expand(1, hmm.num_pairs, -1), log_trans[:L - 1]])
+        fin = torch.where(torch.isfinite(steps), steps, float("nan"))
+        span = float(_span(fin.flatten(1)).sum() + _span(E[:L, :, n]).sum())
+        if span < 700:
+            pyro_ll = pdist.DiscreteHMM(torch.zeros(hmm.num_pairs, dtype=torch.float64),
+                                        steps, pdist.Unit(E[:L, :, n])).log_prob(
+                torch.empty(L, 0, dtype=torch.float64))
+            assert abs(float(pyro_ll) - float(ll)) <= tol
+        event("Pyro compared" if span < 700 else "beyond Pyro's range")
+        # FFBS: every draw possible, per-step counts within 6 standard deviations (+5).
+        d = draws.pairs[:, n, :L]
+        assert bool((marg.gather(1, d.t()) > 0).all()), "FFBS drew an impossible pair"
+        count = torch.stack([torch.bincount(d[:, t], minlength=hmm.num_pairs)
+                             for t in range(L)]).double()
+        sd = (4000 * marg * (1 - marg)).clamp_min(0).sqrt()
+        assert bool(((count - 4000 * marg).abs() <= 6 * sd + 5).all())
+
+
+def test_extreme_evidence_takes_the_log_path_only_where_needed():
+    """Ordinary evidence stays in probability space; confidence scale 0.01 with scores far
+    from the kernel sends trajectories to the log-space re-run, exactly."""
+    mdp = random_mdp(seed=3)
+    policy = random_policy(mdp, 3)
+    rel = [0.9, 0.7, 0.85]
+    trajs = observe(mdp, policy, brute_obs_matrix(mdp, rel), [5, 4, 3], seed=3, scores=True)
+    _, _, f, _ = run(mdp, policy, ConfidenceEvidence(FeatureNoise(reliability=rel), 0.5), trajs)
+    assert f.log_columns.numel() == 0
+    far = [NoisyTrajectory(t.states, t.actions, np.full(len(t), 1e-200)) for t in trajs]
+    hmm, _, f, sm = run(mdp, policy,
+                        ConfidenceEvidence(FeatureNoise(reliability=[1 - 1e-9] * 3), 0.01), far)
+    assert f.log_columns.numel() > 0
+    for n, tr in enumerate(far):
+        lw = f.log_factor[:len(tr), :, n]
+        ll, marg = _enumerate(hmm, lw)
+        size = float(torch.where(torch.isfinite(lw), lw.abs(), 0.0).amax(1).sum())  # ~1e9
+        assert abs(float(f.log_likelihood[n] - ll)) <= 64 * np.finfo(float).eps * size
+        torch.testing.assert_close(sm.pair_marginals[n, :len(tr)], marg, rtol=0,
+                                   atol=1e-9 + 8 * np.finfo(float).eps * size)

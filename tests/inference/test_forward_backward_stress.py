@@ -431,3 +431,34 @@ def test_ffbs_frequencies_match_the_reference_marginals_on_the_hard_case():
             steps += 1
     assert steps >= 5
     assert worst > 1e-4 / steps, worst
+
+
+def test_a_recorded_onion_trajectory_at_confidence_scale_0_05():
+    """Trajectory 37 of the PyBullet onion recording (100 x 3 steps, seed 0), with the
+    recording's per-feature reliabilities clipped to [1e-4, 1 - 1e-4] and confidence
+    scale 0.05, under the expert policy.  The scaled recursion before issue 17 returned
+    -116,882 nats against the exact -10,722: all 57^3 ground truths enumerated here."""
+    from rimeo_ppl.domains.onion_sorting import expert_policy
+    from rimeo_ppl.domains.onion_sorting.mdp import mdp as onion_mdp
+    from rimeo_ppl.models.pair_hmm import emission_log_probs
+
+    mdp = onion_mdp()
+    rel = [0.9933333333333333, 0.9966666666666667, 0.9966666666666667, 0.9999,
+           0.9966666666666667, 0.9966666666666667, 0.9933333333333333, 0.96,
+           0.9166666666666666, 0.9999, 0.9999]
+    traj = NoisyTrajectory([2, 17, 12], [1, 2, 3],
+                           [0.78722505409555, 0.9799343750829373, 0.9965880029816416])
+    model = ConfidenceEvidence(FeatureNoise(reliability=rel), 0.05)
+    hmm, batch, f, sm = core(mdp, expert_policy(), model, [traj])
+    E = emission_log_probs(hmm, batch)[:, :, 0]  # the library's factors: the recursion alone
+    P = hmm.num_pairs
+    log_T = hmm.transitions.dense_log()
+    lp = (hmm.log_initial + E[0]).reshape(P, 1, 1) + \
+        (log_T + hmm.log_policy + E[1]).reshape(P, P, 1) + \
+        (log_T + hmm.log_policy + E[2]).reshape(1, P, P)
+    ll = torch.logsumexp(lp.flatten(), 0)
+    assert abs(float(ll) - -10722.3) < 0.1
+    assert abs(float(f.log_likelihood[0] - ll)) < 1e-9 * abs(float(ll))
+    w = torch.exp(lp - ll)
+    marg = torch.stack([w.sum((1, 2)), w.sum((0, 2)), w.sum((0, 1))])
+    torch.testing.assert_close(sm.pair_marginals[0], marg, rtol=0, atol=1e-9)
