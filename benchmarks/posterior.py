@@ -14,7 +14,16 @@ then timed (minimum over ``--repeats``; medians printed too):
   :func:`rimeo_ppl.inference.mcmc.draw_ground_truth` (Pyro's ``infer_discrete`` on the
   enumerated program, dense ``[T, P, P]`` chain).
 
-Run: ``.venv/bin/python benchmarks/posterior.py [--threads 1]`` (JSON lines).
+``--extreme`` adds the extreme-evidence section (``"benchmark": "posterior-extreme"``):
+confidence evidence (``ConfidenceEvidence``) with scale 0.05 and 0.01, reliabilities
+clipped to [1e-4, 1 - 1e-4] and confidences uniform in [0.02, 1] (far from the kernel):
+``exact_ms``, the fraction of trajectories the exactness bound sends to log-space
+messages, and ``log_path_ratio``: the cost of a batch forced entirely through the log
+path over the same batch in probability space (``common_ms``, scale 0.5, scores drawn as
+noisy kernel readings).
+
+Run: ``.venv/bin/python benchmarks/posterior.py [--threads 1] [--length 100] [--extreme]``
+(JSON lines).
 """
 
 from __future__ import annotations
@@ -30,12 +39,13 @@ import numpy as np
 import pyro
 import torch
 
-from rimeo_ppl.data import Trajectory, observed_batch
+import rimeo_ppl.inference.forward_backward as fb
+from rimeo_ppl.data import NoisyTrajectory, Trajectory, observed_batch
 from rimeo_ppl.inference.forward_backward import forward_filter
 from rimeo_ppl.inference.mcmc import draw_ground_truth
 from rimeo_ppl.inference.posterior import ground_truth_posterior, posterior_from_hmm
 from rimeo_ppl.mdp import TabularMDP
-from rimeo_ppl.models.observation import FeatureNoise
+from rimeo_ppl.models.observation import ConfidenceEvidence, FeatureNoise
 from rimeo_ppl.models.pair_hmm import pair_hmm
 from rimeo_ppl.planning import soft_policy
 
@@ -143,6 +153,64 @@ def run_case(name, cfg, N, L, repeats, id_repeats, seed):
     return rec
 
 
+def with_scores(mdp, trajs, rel, mode, seed):
+    """Confidence scores: noisy readings of the observed pair's own kernel (``common``) or
+    uniform in [0.02, 1] (``far``)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for tr in trajs:
+        L = len(tr)
+        if mode == "far":
+            c = rng.uniform(0.02, 1.0, L)
+        else:
+            c = np.exp(np.minimum(np.log(np.prod(rel)) + 0.5 * rng.normal(size=L), 0.0))
+        out.append(NoisyTrajectory(tr.states, tr.actions, c))
+    return out
+
+
+def run_extreme(name, cfg, N, L, repeats, seed):
+    mdp = random_sparse_mdp(cfg["S"], cfg["A"], cfg["allowed"], cfg["succ"], cfg["K"],
+                            len(cfg["rel"]), seed)
+    theta = torch.randn(cfg["K"], generator=torch.Generator().manual_seed(seed),
+                        dtype=torch.float64)
+    policy = soft_policy(mdp, theta)
+    rel = np.clip(cfg["rel"], 1e-4, 1 - 1e-4)
+    base = FeatureNoise(reliability=rel)
+    trajs = simulate(mdp, policy, base, N, L, seed)
+
+    def posterior(obs, data):
+        hmm = pair_hmm(mdp, policy, obs)
+        batch = observed_batch(mdp, data)
+        fn = lambda: posterior_from_hmm(hmm, batch)  # noqa: E731
+        fn()
+        post, ms, _ = timed(fn, repeats)
+        return post, ms
+
+    common = with_scores(mdp, trajs, rel, "common", seed)
+    post, common_ms = posterior(ConfidenceEvidence(base, 0.5), common)
+    tol = fb.EXACT_TOL
+    try:  # the same batch with every trajectory through the log-space path
+        fb.EXACT_TOL = 0.0
+        _, forced_ms = posterior(ConfidenceEvidence(base, 0.5), common)
+    finally:
+        fb.EXACT_TOL = tol
+    base_rec = {"benchmark": "posterior-extreme", "case": name, "pairs": mdp.num_pairs,
+                "trajectories": N, "length": L, "common_ms": round(common_ms, 3),
+                "common_log_fraction": post.filtering.log_columns.numel() / N,
+                "all_log_path_ms": round(forced_ms, 3),
+                "log_path_ratio": round(forced_ms / common_ms, 2), "target_log_path_ratio": 5,
+                "load_average_1min": round(os.getloadavg()[0], 2)}
+    far = with_scores(mdp, trajs, rel, "far", seed)
+    for scale in (0.05, 0.01):
+        post, ms = posterior(ConfidenceEvidence(base, scale), far)
+        in_log = torch.zeros(N, dtype=torch.bool)
+        in_log[post.filtering.log_columns] = True
+        yield {**base_rec, "scale": scale, "exact_ms": round(ms, 3),
+               "log_fraction": round(float(in_log.double().mean()), 3),
+               "finite": bool(torch.isfinite(post.log_likelihood).all()
+                              and not torch.isnan(post.pair_marginals).any())}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1)
@@ -152,8 +220,15 @@ def main(argv=None):
     ap.add_argument("--infer-discrete-repeats", type=int, default=3)
     ap.add_argument("--cases", nargs="*", default=list(CASES))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--extreme", action="store_true", help="the extreme-evidence section")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    if args.extreme:
+        for name in args.cases:
+            for rec in run_extreme(name, CASES[name], args.trajectories, args.length,
+                                   args.repeats, args.seed):
+                print(json.dumps(rec), flush=True)
+        return
     for name in args.cases:
         rec = run_case(name, CASES[name], args.trajectories, args.length, args.repeats,
                        args.infer_discrete_repeats, args.seed)

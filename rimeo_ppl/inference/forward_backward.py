@@ -275,6 +275,10 @@ def _backward(ops: PairTransitions, factor, alpha, last, ar: _Arithmetic):
     return torch.stack(betas[::-1]), torch.stack(log_mx[::-1])
 
 
+def _log_tol() -> float:
+    return math.log(EXACT_TOL) if EXACT_TOL > 0 else float("-inf")
+
+
 def _rounding(hmm: PairHMM) -> float:
     """A bound on the absolute rounding of a pass's subnormal entries at one step: every
     product of the sparse step and the pointwise factor errs by at most ``_DENORM``."""
@@ -312,7 +316,7 @@ def forward_filter(hmm: PairHMM, batch: ObservedBatch, *, strict: bool = True) -
     w, shift = _shifted(log_w)
     alpha, log_scale, log_c = _forward(ops, w, shift, mask, _SCALED)
     with torch.no_grad():
-        redo = ~(_forward_bound(hmm, w, log_c, batch.mask) <= math.log(EXACT_TOL)) | \
+        redo = ~(_forward_bound(hmm, w, log_c, batch.mask) <= _log_tol()) | \
             torch.isneginf(log_scale[-1])
     cols = redo.nonzero().squeeze(1)
     log_alpha_cols = alpha.new_zeros(alpha.shape[0], alpha.shape[1], 0)
@@ -384,7 +388,7 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
         with torch.no_grad():  # dropped backward mass at t, relative to the likelihood
             real = sub(batch.mask.t())
             term = torch.where(real, -log_mx - log_z, float("-inf"))
-            bad = ~(math.log(_rounding(hmm)) + torch.logsumexp(term, 0) <= math.log(EXACT_TOL))
+            bad = ~(math.log(_rounding(hmm)) + torch.logsumexp(term, 0) <= _log_tol())
         marg = marg.index_copy(2, scaled, m)
         log_beta = log_beta.index_copy(2, scaled, _safe_log(beta))
         in_log[scaled[bad]] = True
