@@ -103,15 +103,27 @@ class SmootherResult:
     """Smoothing marginals.
 
     Attributes:
-        log_beta: ``[T, P, N]`` ``log beta_t = log P(o_{t+1:} | g_t = p)`` up to a constant
-            per step and trajectory, on the pairs where the filter is positive (``-inf``
-            elsewhere: such a pair carries no posterior mass).
+        beta: ``[T, P, N]`` ``beta_t = P(o_{t+1:} | g_t = p)`` in probability space, up to
+            a constant per step and trajectory (maximum 1), on the pairs where the filter
+            is positive (0 elsewhere: such a pair carries no posterior mass).
         pair_marginals: ``[N, T, P]`` ``P(g_t = p | xi_o)`` (0 on padded steps and for an
             impossible trajectory).
+        log_columns: ``[n]`` the trajectories computed in log space;
+            log_beta_columns: ``[T, P, n]`` their ``log beta`` (exact however small).
     """
 
-    log_beta: torch.Tensor
+    beta: torch.Tensor
     pair_marginals: torch.Tensor
+    log_columns: torch.Tensor
+    log_beta_columns: torch.Tensor
+
+    @cached_property
+    def log_beta(self) -> torch.Tensor:
+        """``[T, P, N]`` ``log beta_t``, exact in every column."""
+        out = _safe_log(self.beta)
+        if self.log_columns.numel():
+            out = out.index_copy(2, self.log_columns, self.log_beta_columns)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -378,31 +390,36 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
     in_log = torch.zeros(N, dtype=torch.bool, device=last.device)
     in_log[filtering.log_columns] = True
     scaled = (~in_log).nonzero().squeeze(1)
-    marg = torch.zeros_like(filtering.alpha)
-    log_beta = torch.full_like(filtering.alpha, float("-inf"))
+    everything = scaled.numel() == N
+    marg = beta = None
     if scaled.numel():
-        sub = (lambda x: x) if scaled.numel() == N else (lambda x: x.index_select(-1, scaled))
+        sub = (lambda x: x) if everything else (lambda x: x.index_select(-1, scaled))
         alpha = sub(filtering.alpha)
-        beta, log_mx = _backward(ops, sub(filtering.factor), alpha, sub(last), _SCALED)
-        m, log_z = _marginals(alpha, beta, _SCALED)
+        b, log_mx = _backward(ops, sub(filtering.factor), alpha, sub(last), _SCALED)
+        m, log_z = _marginals(alpha, b, _SCALED)
         with torch.no_grad():  # dropped backward mass at t, relative to the likelihood
-            real = sub(batch.mask.t())
-            term = torch.where(real, -log_mx - log_z, float("-inf"))
+            term = torch.where(sub(batch.mask.t()), -log_mx - log_z, float("-inf"))
             bad = ~(math.log(_rounding(hmm)) + torch.logsumexp(term, 0) <= _log_tol())
-        marg = marg.index_copy(2, scaled, m)
-        log_beta = log_beta.index_copy(2, scaled, _safe_log(beta))
+        if everything:
+            marg, beta = m, b
+        else:
+            marg = torch.zeros_like(filtering.alpha).index_copy(2, scaled, m)
+            beta = torch.zeros_like(filtering.alpha).index_copy(2, scaled, b)
         in_log[scaled[bad]] = True
+    if marg is None:
+        marg, beta = torch.zeros_like(filtering.alpha), torch.zeros_like(filtering.alpha)
     cols = in_log.nonzero().squeeze(1)
+    lb = filtering.alpha.new_zeros(*filtering.alpha.shape[:2], 0)
     if cols.numel():  # log-space messages for these trajectories
         la = filtering.log_filter[:, :, cols]
         lb, _ = _backward(ops, filtering.log_factor[:, :, cols], la, last[cols], _LOG)
         m, _ = _marginals(la, lb, _LOG)
         marg = marg.index_copy(2, cols, m)
-        log_beta = log_beta.index_copy(2, cols, lb)
+        beta = beta.index_copy(2, cols, (lb - _finite(lb.amax(1, keepdim=True))).exp())
     keep = batch.mask.t().unsqueeze(1) & torch.isfinite(filtering.log_likelihood)
     if not bool(keep.all()):  # padded steps and impossible trajectories: zero marginals
         marg = marg.masked_fill(~keep, 0.0)
-    return SmootherResult(log_beta, marg.permute(2, 0, 1))
+    return SmootherResult(beta, marg.permute(2, 0, 1), cols, lb)
 
 
 def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
