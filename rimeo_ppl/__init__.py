@@ -13,12 +13,16 @@ from .data import (
 )
 from .errors import (
     ConvergenceWarning,
+    CorruptFileError,
     DemonstrationHorizonWarning,
     LearnerOptionError,
     LearnerStateError,
+    RegularizedFitWarning,
     RimeoError,
     RimeoWarning,
     UnattainableTargetError,
+    UnknownMethodError,
+    UnknownOptionError,
 )
 from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
 from .learners import (  # noqa: E402
@@ -53,13 +57,17 @@ __all__ = [
     "metrics",
     "ConvergenceError",
     "ConvergenceWarning",
+    "CorruptFileError",
     "DataValidationError",
     "DemonstrationHorizonWarning",
     "LearnerOptionError",
     "LearnerStateError",
+    "RegularizedFitWarning",
     "RimeoError",
     "RimeoWarning",
     "UnattainableTargetError",
+    "UnknownMethodError",
+    "UnknownOptionError",
     "FactoredMDP",
     "MDPValidationError",
     "MaxEntIRLResult",

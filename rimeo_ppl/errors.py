@@ -21,9 +21,10 @@ not converge), so existing ``except ValueError`` code keeps working.
   documented tolerance within its cap.
 
 Warnings derive from :class:`RimeoWarning` (``UserWarning``):
-:class:`ConvergenceWarning` (a result is returned with ``converged=False``) and
+:class:`ConvergenceWarning` (a result is returned with ``converged=False``),
 :class:`DemonstrationHorizonWarning` (short demonstrations are compared with
-infinite-horizon occupancies).
+infinite-horizon occupancies) and :class:`RegularizedFitWarning` (``maxent_irl``'s
+default fell back from exact matching to a ridge).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ __all__ = [
     "LearnerOptionError",
     "LearnerStateError",
     "MDPValidationError",
+    "RegularizedFitWarning",
     "RimeoError",
     "RimeoWarning",
     "UnattainableTargetError",
@@ -168,6 +170,11 @@ class RimeoWarning(UserWarning):
 
 class ConvergenceWarning(RimeoWarning):
     """A solver returned a result that did not meet its tolerance (``converged=False``)."""
+
+
+class RegularizedFitWarning(RimeoWarning):
+    """``maxent_irl`` with the default ``l2=None`` could not match the target exactly and
+    used a ridge; the message names the ridge and the remaining error."""
 
 
 class DemonstrationHorizonWarning(RimeoWarning):

@@ -19,9 +19,11 @@ dual has a finite maximizer only for targets in the relative interior of the set
 attainable feature expectations.  Noise-free demonstrations of a deterministic expert, a
 feature never visited, or finitely many demonstrations whose start states do not follow
 ``p0`` put the target on (or just outside) its boundary, where ``theta`` runs off to
-infinity.  The default (``l2=None``) therefore uses a small ridge, which always has a
-unique finite maximizer (it solves the MaxEnt problem with the constraint relaxed to a
-quadratic penalty on the mismatch), and refuses targets far from anything attainable
+infinity (often it still converges, to a near-deterministic policy).  The default
+(``l2=None``) therefore matches exactly and, only where that fails, uses the smallest
+ridge that converges (a ridge always has a unique finite maximizer: it solves the MaxEnt
+problem with the constraint relaxed to a quadratic penalty on the mismatch), and refuses
+targets far from anything attainable
 (:class:`~rimeo_ppl.errors.UnattainableTargetError`), measured exactly by a linear
 program over occupancy measures (:func:`attainable_distance`).
 """
@@ -41,6 +43,7 @@ from .errors import (
     ConvergenceError,
     ConvergenceWarning,
     DemonstrationHorizonWarning,
+    RegularizedFitWarning,
     UnattainableTargetError,
 )
 from .mdp import MDPValidationError, TabularMDP, _positive_int, _real_scalar, as_tensor
@@ -48,6 +51,7 @@ from .planning import _feature_expectations, discounted_feature_counts, soft_bel
 
 __all__ = [
     "DEFAULT_L2",
+    "RIDGE_LADDER",
     "AttainableDistance",
     "MaxEntIRLResult",
     "attainable_distance",
@@ -55,10 +59,12 @@ __all__ = [
     "maxent_irl",
 ]
 
-#: The default ridge (``l2=None``) is ``DEFAULT_L2 * (max |phi|)^2``: scaled with the
-#: features' units so that the fit does not depend on them.  Small enough to bias an
-#: interior target by about ``1e-3 |theta|``; large enough that a target on the boundary
-#: converges in tens of iterations (``|theta|`` stays near ``log(1 / l2)``).
+#: The default (``l2=None``) matches exactly (``l2 = 0``) and, only if that does not
+#: converge, tries these ridges, smallest first, each times ``(max |phi|)^2`` (the
+#: features' units), keeping the first that converges (a RegularizedFitWarning names it).
+RIDGE_LADDER = tuple(10.0 ** k for k in range(-8, 1))
+#: A ridge of about this size (relative, as above) always converges, also on the
+#: boundary of the attainable set (``|theta|`` stays near ``log(1 / l2)``).
 DEFAULT_L2 = 1e-3
 #: With ``l2=None`` a target farther than ``UNATTAINABLE_RTOL * scale`` (sup norm) from
 #: every attainable feature expectation is refused; ``scale = max(max |phi_hat|,
@@ -259,19 +265,24 @@ def maxent_irl(
             :class:`~rimeo_ppl.Trajectory` (converted by
             :func:`empirical_feature_expectations`).
         init: warm start for ``theta`` (default zeros).
-        l2: the ridge.  ``None`` (default): ``DEFAULT_L2 * (max |phi|)^2``, and targets
-            farther than ``UNATTAINABLE_RTOL`` from the attainable set are refused
-            (module docs).  ``0``: exact matching; a target off the attainable set is
-            refused, one on its boundary ends with ``converged=False`` and a warning.
+        l2: the ridge.  ``None`` (default): exact matching; only if that does not
+            converge (a target on or just outside the boundary of the attainable set),
+            the smallest ridge of ``RIDGE_LADDER * (max |phi|)^2`` that converges, with a
+            RegularizedFitWarning naming it; targets farther than ``UNATTAINABLE_RTOL``
+            from the attainable set are refused (module docs).  ``0``: exact matching
+            only; a target off the attainable set is refused, one on its boundary may end
+            with ``converged=False`` and a warning.
             A positive number: that ridge, for any target (the relaxed problem; the
             learners' ``irl_l2``).
         tol: convergence threshold on the sup norm of the dual's gradient.
-        max_iter: cap on the whole solve: L-BFGS iterations plus Newton steps, with at
+        max_iter: cap on each solve (the default's ridges are solves of their own):
+            L-BFGS iterations plus Newton steps, with at
             most ``2 * max_iter`` soft-Bellman solves in the line searches and ``2K + 1``
             per Newton step.
 
     Warns:
         ConvergenceWarning: whenever the result has ``converged=False``.
+        RegularizedFitWarning: the default fell back from exact matching to a ridge.
         DemonstrationHorizonWarning: trajectories given on an infinite-horizon MDP cover
             less than ``DEMONSTRATION_COVERAGE`` of its discounted mass (fit in
             ``mdp.with_horizon(L)`` to match them as finite-horizon demonstrations).
@@ -307,12 +318,12 @@ def maxent_irl(
     strict = l2 is None
     feature_scale = float(mdp.reward_features.abs().max())
     if l2 is None:
-        l2v = DEFAULT_L2 * max(feature_scale, 1e-300) ** 2
+        l2v = 0.0  # exact first; the ridge ladder only if that fails
     else:
         l2v = _real_scalar(l2, "l2")
         if not (l2v >= 0 and math.isfinite(l2v)):
             raise MDPValidationError("l2", "must be a non-negative finite number", value=l2)
-    exact = l2v == 0.0
+    exact = l2v == 0.0 and not strict
     scale = max(float(target.abs().max()), _occupancy_mass(mdp) * feature_scale, 1e-300)
     attain_tol = (UNATTAINABLE_RTOL if strict else EXACT_ATTAINABLE_RTOL) * scale
     hint = _horizon_hint(mdp, trajectories)
@@ -331,39 +342,44 @@ def maxent_irl(
                 + _advice(hint, strict), k, float(target[k]),
                 distance=float(out.max()))
 
-    run = _Solve(mdp, target, l2v, tol, max_iter, history_size)
-    failure = None
-    try:
-        run.lbfgs(theta0)
-        run.polish()
-    except _SolveFailed as exc:
-        failure = exc
-    theta, sol, mu, grad = run.best() if failure is not None else run.result()
-    error = float((mu - target).abs().max())
-    gnorm = float(grad.abs().max())
-    converged = failure is None and gnorm <= 10 * tol
-
+    stage = _fit(mdp, target, theta0, l2v, tol, max_iter, history_size)
     distance = None
-    if failure is not None or (strict and error > attain_tol) or (exact and not converged):
-        lp = attainable_distance(mdp, target)
-        distance = None if lp is None else lp.distance
-        if lp is not None and (strict or exact) and lp.distance > attain_tol:
-            k = int((lp.nearest - target).abs().argmax())
-            raise UnattainableTargetError(
-                "target_features", f"no policy attains it: the nearest attainable feature "
-                f"expectations are at sup-distance {lp.distance:.6g} (feature {k} "
-                f"({mdp.reward_feature_names[k]}): target {float(target[k]):.6g}, "
-                f"nearest {float(lp.nearest[k]):.6g})" + _advice(hint, strict),
-                distance=lp.distance, nearest=lp.nearest) from (
-                    failure.cause if failure is not None else None)
-        if failure is not None:
-            raise ConvergenceError(
-                f"maxent_irl: a soft-Bellman solve failed at |theta| = "
-                f"{float(failure.theta.abs().max()):.3g} ({failure.cause}); "
-                + ("the target is attainable (distance "
-                   f"{distance:.3g}): " if distance is not None else "")
-                + "try a larger l2") from failure.cause
+    ridge_note = ""
+    if strict and not stage.converged:  # exact matching failed: the continuation
+        distance = _check_attainable(mdp, target, attain_tol, hint, strict, stage.failure)
+        exact_stage = stage
+        for r in _ridge_ladder(feature_scale):
+            stage = _fit(mdp, target, theta0, r, tol, max_iter, history_size)
+            if stage.converged:
+                break
+        if stage.failure is not None and exact_stage.failure is None:
+            stage = exact_stage  # every ridge failed: the exact fit's best point
+        l2v = stage.l2
+        if stage.converged:
+            where = ("on the boundary of the attainable set" if distance is None
+                     or distance <= EXACT_ATTAINABLE_RTOL * scale else
+                     f"outside the attainable set, at sup-distance {distance:.3g}")
+            ridge_note = (
+                f"maxent_irl: exact matching (l2=0) did not converge (the target is "
+                f"{where}); fitted with the smallest ridge that converged, "
+                f"l2 = {l2v:.3g} (feature-matching error {stage.error:.3g}); pass l2= to "
+                "choose the ridge yourself")
+    failure = stage.failure
+    theta, sol, mu = stage.theta, stage.sol, stage.mu
+    error, gnorm, converged, run = stage.error, stage.gnorm, stage.converged, stage.run
 
+    if distance is None and (failure is not None or (exact and not converged)):
+        distance = _check_attainable(mdp, target, attain_tol, hint, strict, failure)
+    if failure is not None:
+        raise ConvergenceError(
+            f"maxent_irl: a soft-Bellman solve failed at |theta| = "
+            f"{float(failure.theta.abs().max()):.3g} ({failure.cause}); "
+            + ("the target is attainable (distance "
+               f"{distance:.3g}): " if distance is not None else "")
+            + "try a larger l2") from failure.cause
+
+    if ridge_note:
+        warnings.warn(RegularizedFitWarning(ridge_note), stacklevel=2)
     if not converged:
         if run.iterations >= max_iter or run.evals >= 2 * max_iter:
             why = f"the budget is spent: raise max_iter (now {max_iter})"
@@ -392,6 +408,59 @@ def maxent_irl(
         l2=l2v,
         attainable_distance=distance,
     )
+
+
+def _ridge_ladder(feature_scale: float) -> list[float]:
+    """The ridges the default tries after exact matching failed, smallest first:
+    ``RIDGE_LADDER * (max |phi|)^2``."""
+    unit = max(feature_scale, 1e-300) ** 2
+    return [r * unit for r in RIDGE_LADDER]
+
+
+@dataclass
+class _Stage:
+    """One solve of the ridge dual at ``l2``."""
+
+    run: _Solve
+    failure: _SolveFailed | None
+    l2: float
+    theta: torch.Tensor
+    sol: object
+    mu: torch.Tensor
+    grad: torch.Tensor
+    error: float
+    gnorm: float
+    converged: bool
+
+
+def _fit(mdp, target, theta0, l2v, tol, max_iter, history_size) -> _Stage:
+    run = _Solve(mdp, target, l2v, tol, max_iter, history_size)
+    failure = None
+    try:
+        run.lbfgs(theta0)
+        run.polish()
+    except _SolveFailed as exc:
+        failure = exc
+    theta, sol, mu, grad = run.best() if failure is not None else run.result()
+    gnorm = float(grad.abs().max())
+    return _Stage(run, failure, l2v, theta, sol, mu, grad, float((mu - target).abs().max()),
+                  gnorm, failure is None and gnorm <= 10 * tol)
+
+
+def _check_attainable(mdp, target, attain_tol, hint, strict, failure) -> float | None:
+    """The LP distance of ``target`` to the attainable set (``None`` if not computed);
+    :class:`UnattainableTargetError` above ``attain_tol``."""
+    lp = attainable_distance(mdp, target)
+    if lp is not None and lp.distance > attain_tol:
+        k = int((lp.nearest - target).abs().argmax())
+        raise UnattainableTargetError(
+            "target_features", f"no policy attains it: the nearest attainable feature "
+            f"expectations are at sup-distance {lp.distance:.6g} (feature {k} "
+            f"({mdp.reward_feature_names[k]}): target {float(target[k]):.6g}, "
+            f"nearest {float(lp.nearest[k]):.6g})" + _advice(hint, strict),
+            distance=lp.distance, nearest=lp.nearest) from (
+                failure.cause if failure is not None else None)
+    return None if lp is None else lp.distance
 
 
 def _horizon_hint(mdp: TabularMDP, trajectories) -> str:

@@ -15,10 +15,16 @@ from rimeo_ppl.errors import (
     ConvergenceError,
     ConvergenceWarning,
     DemonstrationHorizonWarning,
+    RegularizedFitWarning,
     RimeoWarning,
     UnattainableTargetError,
 )
-from rimeo_ppl.irl import attainable_distance, empirical_feature_expectations, maxent_irl
+from rimeo_ppl.irl import (
+    _ridge_ladder,
+    attainable_distance,
+    empirical_feature_expectations,
+    maxent_irl,
+)
 from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP, rollout
 from rimeo_ppl.planning import (
     feature_expectations,
@@ -188,11 +194,8 @@ def test_default_converges_on_noise_free_deterministic_demonstrations(N):
         warnings.simplefilter("always")
         res = maxent_irl(mdp, trajs)
     assert res.converged and _no_library_warnings(record)
-    assert res.l2 == pytest.approx(1e-3 * float(mdp.reward_features.abs().max()) ** 2)
-    assert res.iterations < 100 and res.error < 0.2
-    # the ridge's stationarity: mu - phi_hat = -l2 theta
-    torch.testing.assert_close(res.feature_expectations - res.target, -res.l2 * res.theta,
-                               rtol=0, atol=1e-6)
+    # exact matching converges here (the default tries it first): no ridge, no bias
+    assert res.l2 == 0.0 and res.error < 1e-6 and res.iterations < 100
     # the fit explains the expert's actions far better than the uniform policy
     pi, uniform = res.policy, 1.0 / mdp.allowed.sum(-1)
     ll = sum(float(pi[t, s, a].log()) for tr in trajs for t, (s, a) in enumerate(tr.pairs()))
@@ -252,10 +255,12 @@ def test_demonstrations_off_p0_exact_matching_vs_the_default():
     with pytest.raises(UnattainableTargetError, match="l2 > 0") as e:
         maxent_irl(mdp, trajs, l2=0)  # exact matching is impossible: mu_0 is 1/2, not 1
     assert e.value.distance == pytest.approx(0.5, abs=1e-7)
-    res = maxent_irl(mdp, trajs)  # the default: the closest compromise
+    with pytest.warns(RegularizedFitWarning, match=r"outside .* 0\.5.*l2 = 1e-0"):
+        res = maxent_irl(mdp, trajs)  # the default: exact fails, the smallest ridge that works
     assert res.converged and res.error >= 0.5 - 1e-9  # no policy does better
     assert float(res.feature_expectations[0]) == pytest.approx(0.5)
-    assert res.attainable_distance is None  # within UNATTAINABLE_RTOL: LP not needed
+    assert res.attainable_distance == pytest.approx(0.5, abs=1e-7)
+    assert 0 < res.l2 <= 1e-3 and res.l2 in _ridge_ladder(1.0)
 
 
 def test_extreme_targets_never_crash_inside_the_line_search():
@@ -368,3 +373,62 @@ def test_maxent_irl_argument_checks(make_mdp):
         maxent_irl(mdp, [Trajectory([0], [0]), 3])
     with pytest.raises(MDPValidationError, match="mdp"):
         maxent_irl(None, t)
+
+
+# ---------------------------------------------------------------------- exact by default
+def _random15(seed, horizon):
+    """A random 15-state, 4-action MDP (sparse random dynamics, 5 Gaussian features)."""
+    rng = np.random.default_rng(seed)
+    T = rng.dirichlet(np.full(15, 0.3), size=(15, 4))
+    return TabularMDP(T, rng.normal(size=(15, 4, 5)), rng.dirichlet(np.ones(15)), 0.9,
+                      horizon)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("horizon", [None, 8])
+def test_default_matches_an_attainable_target_exactly(seed, horizon):
+    mdp = _random15(seed, horizon)
+    theta = torch.as_tensor(np.random.default_rng(100 + seed).normal(size=5))
+    target = feature_expectations(mdp, soft_policy(mdp, theta))  # a random soft policy
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        res = maxent_irl(mdp, target)
+    assert _no_library_warnings(record) and res.converged and res.l2 == 0.0
+    assert res.error <= 1e-6
+    # the MaxEnt solution is the soft policy itself (identifiable: 5 generic features)
+    torch.testing.assert_close(res.policy, soft_policy(mdp, theta), rtol=0, atol=1e-5)
+
+
+def _reasonable_mdp(discount):
+    """imitation 1.0.1's ``ReasonableMDP`` (tests/algorithms/test_mce_irl.py): 5 states,
+    3 actions, horizon 20, a linear reward of the 8-dimensional state observations."""
+    obs = np.array([[3, -5, -1, -1, -4, 5, 3, 0], [4, -4, 2, 2, -4, -1, -2, -2],
+                    [3, -1, 5, -1, 0, 2, -5, 2], [-5, -1, 4, 1, 4, 1, 5, 3],
+                    [2, -5, 1, -5, 1, 4, 4, -3]], dtype=float)
+    T = np.zeros((5, 3, 5))
+    T[0] = [[0, 0.9, 0.1, 0, 0], [0, 0, 0, 1, 0], [0, 0.1, 0.9, 0, 0]]
+    T[1] = T[2] = [[0, 0, 0, 0.05, 0.95], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]]
+    T[3, :, 4] = 1.0
+    T[4, :, 0] = 1.0
+    reward = np.array([1.0, 2.0, 2.0, -20.0, 3.0])
+    p0 = [0.5, 0, 0, 0, 0.5]
+    phi = np.repeat(obs[:, None, :], 3, axis=1)
+    expert_mdp = TabularMDP(T, np.repeat(reward[:, None, None], 3, axis=1), p0, discount, 20)
+    return TabularMDP(T, phi, p0, discount, 20), expert_mdp
+
+
+@pytest.mark.parametrize("discount", [0.0, 0.5, 0.9, 0.99, 1.0])
+def test_imitation_mce_irl_reasonable_mdp_occupancies_match(discount):
+    """imitation's check: the learned policy's state occupancy matches the demonstrator's
+    (the soft-optimal policy of the true reward) to 1e-3; here with the defaults."""
+    from rimeo_ppl.planning import occupancy
+
+    mdp, expert_mdp = _reasonable_mdp(discount)
+    expert = soft_policy(expert_mdp, torch.ones(1, dtype=DTYPE))
+    D = occupancy(mdp, expert).sum(-1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RimeoWarning)
+        res = maxent_irl(mdp, feature_expectations(mdp, expert))
+    np.testing.assert_allclose(occupancy(mdp, res.policy).sum(-1), D, atol=1e-3, rtol=1e-3)
+    assert res.error <= 1e-6 and torch.isfinite(res.theta).all()
+    assert float(res.theta.abs().max()) < 1000  # imitation's "non-insane norm"
