@@ -55,3 +55,13 @@ def test_pickle_round_trip(exc):
     back = pickle.loads(pickle.dumps(exc))
     assert type(back) is type(exc) and str(back) == str(exc)
     assert back.__dict__ == exc.__dict__
+
+
+def test_every_error_and_warning_is_exported_at_the_top_level():
+    classes = [v for v in vars(errors).values() if isinstance(v, type)
+               and issubclass(v, (errors.RimeoError, errors.RimeoWarning))
+               and v.__module__ == errors.__name__]
+    assert len(classes) >= 14
+    for cls in classes:
+        assert getattr(rimeo_ppl, cls.__name__, None) is cls, cls.__name__
+        assert cls.__name__ in rimeo_ppl.__all__ and cls.__name__ in errors.__all__
