@@ -42,9 +42,24 @@ from typing import Any
 import numpy as np
 import torch
 
-from .data import DataValidationError, NoisyTrajectory, Trajectory, validate_trajectories
+from .data import (
+    DataValidationError,
+    NoisyTrajectory,
+    Trajectory,
+    _long_vector,
+    _numeric_tensor,
+    trajectory_list,
+    validate_trajectories,
+)
 from .extras import require
-from .mdp import DTYPE, MDPValidationError, TabularMDP
+from .mdp import (
+    DTYPE,
+    PROB_TOL,
+    MDPValidationError,
+    TabularMDP,
+    _check_finite,
+    _dense,
+)
 from .seeding import Seed, as_generator
 
 __all__ = [
@@ -200,10 +215,11 @@ def _reward_features(kind, reward: torch.Tensor, state_features: torch.Tensor | 
                                  "'reward'" + (", 'features'" if state_features is not None
                                                else "") + " or an [S, A, K] array",
                                  value=kind)
-    phi = torch.as_tensor(np.asarray(kind), dtype=DTYPE)
-    if phi.dim() != 3 or tuple(phi.shape[:2]) != (S, A):
+    phi = _dense(kind, "reward_features")
+    if phi.dim() != 3 or tuple(phi.shape[:2]) != (S, A) or phi.shape[2] == 0:
         raise MDPValidationError("reward_features", f"expected [{S}, {A}, K]",
                                  value=tuple(phi.shape))
+    _check_finite(phi, "reward_features")
     return phi, None, None
 
 
@@ -213,7 +229,7 @@ def _obs_features(kind, S: int, A: int, action_names: Sequence[str],
     """``(psi [S, A, M], names)``: a state part (binary code, one-hot, or a binary state
     observation matrix) followed by a one-hot of the action."""
     if not isinstance(kind, str):
-        psi = torch.as_tensor(np.asarray(kind), dtype=DTYPE)
+        psi = _dense(kind, "obs_features")
         if psi.dim() != 3 or tuple(psi.shape[:2]) != (S, A):
             raise MDPValidationError("obs_features", f"expected [{S}, {A}, M]",
                                      value=tuple(psi.shape))
@@ -251,14 +267,14 @@ def _initial(initial, default, S: int, absorbing: torch.Tensor | None = None) ->
         if default is None:
             raise MDPValidationError("initial", "the environment has no initial state "
                                      "distribution; pass initial= ('uniform' or [S])")
-        return torch.as_tensor(np.asarray(default, dtype=np.float64), dtype=DTYPE)
+        return _dense(default, "initial_state_dist")
     if isinstance(initial, str):
         if initial != "uniform":
             raise MDPValidationError("initial", "expected 'uniform' or an [S] array",
                                      value=initial)
         keep = torch.ones(S, dtype=torch.bool) if absorbing is None else ~absorbing
         return keep.to(DTYPE) / keep.sum()
-    return torch.as_tensor(np.asarray(initial, dtype=np.float64), dtype=DTYPE)
+    return _dense(initial, "initial")
 
 
 # ---------------------------------------------------------------------- gymnasium
@@ -288,15 +304,11 @@ def from_gymnasium(env, *, discount: float = 0.95, horizon: int | None = None,
         raise MDPValidationError("env", "expected a discrete environment with a transition "
                                  "table unwrapped.P[s][a] (FrozenLake, CliffWalking, Taxi)",
                                  value=type(base).__name__)
-    S = int(base.observation_space.n)
-    A = int(base.action_space.n)
+    S = _discrete_n(getattr(base, "observation_space", None), "env.observation_space")
+    A = _discrete_n(getattr(base, "action_space", None), "env.action_space")
     if terminal not in ("absorb", "ignore"):
         raise MDPValidationError("terminal", "expected 'absorb' or 'ignore'", value=terminal)
-    rows = [(s, a, float(p), int(s2), float(r), bool(done))
-            for s in range(S) for a in range(A) for p, s2, r, done, *_ in table[s][a]]
-    if not rows:
-        raise MDPValidationError("env", "empty transition table")
-    arr = np.array([(s, a, p, s2, r, d) for s, a, p, s2, r, d in rows], dtype=np.float64)
+    arr = _transition_rows(table, S, A)
     s_i, a_i, s2_i = (torch.as_tensor(arr[:, k], dtype=torch.long) for k in (0, 1, 3))
     prob = torch.as_tensor(arr[:, 2], dtype=DTYPE)
     T = torch.zeros(S, A, S, dtype=DTYPE)
@@ -324,6 +336,78 @@ def from_gymnasium(env, *, discount: float = 0.95, horizon: int | None = None,
     spec = getattr(env, "spec", None)
     label = name or (spec.id if spec is not None and getattr(spec, "id", None) else cls)
     return TabularProblem(label, mdp, reward, theta, noisy_features)
+
+
+def _discrete_n(space, field: str) -> int:
+    """The size of a gymnasium ``Discrete`` space (starting at 0)."""
+    n = getattr(space, "n", None)
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)):
+        raise MDPValidationError(field, "expected a Discrete space (a transition table needs "
+                                 "finitely many states and actions)",
+                                 value=type(space).__name__)
+    start = getattr(space, "start", 0)
+    if not isinstance(start, (int, np.integer)) or int(start) != 0 or int(n) <= 0:
+        raise MDPValidationError(field, "expected a non-empty Discrete space starting at 0",
+                                 value=(int(n), start))
+    return int(n)
+
+
+def _transition_rows(table, S: int, A: int) -> np.ndarray:
+    """``P[s][a] = [(prob, next_state, reward, terminated, ...), ...]`` as rows ``(s, a,
+    prob, next_state, reward, terminated)``, every field checked (MDPValidationError
+    ``env.P[s, a, k]``)."""
+    rows = []
+    for s in range(S):
+        try:
+            per_state = table[s]
+        except (KeyError, IndexError, TypeError):
+            raise MDPValidationError("env.P", "missing state", s) from None
+        for a in range(A):
+            try:
+                entries = list(per_state[a])
+            except (KeyError, IndexError, TypeError):
+                raise MDPValidationError("env.P", "missing action", (s, a)) from None
+            if not entries:
+                raise MDPValidationError("env.P", "no transitions (the probabilities must "
+                                         "sum to 1)", (s, a))
+            total = 0.0
+            for k, entry in enumerate(entries):
+                rows.append((s, a, *_transition_entry(entry, S, (s, a, k))))
+                total += rows[-1][2]
+            if not abs(total - 1.0) <= PROB_TOL:
+                raise MDPValidationError("env.P", "transition probabilities must sum to 1",
+                                         (s, a), total)
+    return np.array(rows, dtype=np.float64)
+
+
+def _transition_entry(entry, S: int, where: tuple) -> tuple:
+    """``(prob, next_state, reward, terminated)`` of one ``P`` entry, checked."""
+    def bad(msg, value):
+        raise MDPValidationError("env.P", f"(prob, next_state, reward, terminated): {msg}",
+                                 where, value)
+
+    if isinstance(entry, (str, bytes, Mapping)) or not isinstance(entry, (Sequence,
+                                                                           np.ndarray)):
+        bad("expected a tuple", entry)
+    if len(entry) < 4:
+        bad(f"expected at least 4 fields, got {len(entry)}", tuple(entry))
+    p, s2, r, done = entry[0], entry[1], entry[2], entry[3]
+    numbers = (int, float, np.integer, np.floating)
+    if isinstance(p, (bool, np.bool_)) or not isinstance(p, numbers) or not (
+            0.0 <= float(p) <= 1.0):
+        bad("prob must be a number in [0, 1]", p)
+    if isinstance(s2, (bool, np.bool_)) or not isinstance(s2, numbers) or not (
+            math.isfinite(float(s2)) and float(s2) == int(s2)):
+        bad("next_state must be an integer index", s2)
+    if not 0 <= int(s2) < S:
+        bad(f"next_state out of range [0, {S})", s2)
+    if isinstance(r, (bool, np.bool_)) or not isinstance(r, numbers) or not math.isfinite(
+            float(r)):
+        bad("reward must be a finite number", r)
+    if not isinstance(done, (bool, np.bool_)) and not (
+            isinstance(done, (int, np.integer)) and int(done) in (0, 1)):
+        bad("terminated must be a bool", done)
+    return float(p), int(s2), float(r), float(bool(done))
 
 
 def _state_names(base, S: int) -> list[str]:
@@ -366,18 +450,21 @@ def from_seals(env_or_pomdp, *, discount: float | None = None, reward_features="
     if missing:
         raise MDPValidationError("env_or_pomdp", f"not a seals tabular model (no "
                                  f"{', '.join(missing)})", value=type(base).__name__)
-    T = torch.as_tensor(np.asarray(base.transition_matrix, dtype=np.float64))
+    T = _seals_array(base.transition_matrix, "transition_matrix")
+    if T.dim() != 3 or T.shape[0] != T.shape[2] or 0 in T.shape:
+        raise MDPValidationError("transition_matrix", "expected [S, A, S]",
+                                 value=tuple(T.shape))
     S, A, _ = T.shape
-    R = torch.as_tensor(np.asarray(base.reward_matrix, dtype=np.float64))
+    R = _seals_array(base.reward_matrix, "reward_matrix")
+    if tuple(R.shape) not in ((S,), (S, A), (S, A, S)):
+        raise MDPValidationError("reward_matrix", f"expected [{S}], [{S}, {A}] or "
+                                 f"[{S}, {A}, {S}]", value=tuple(R.shape))
     if R.dim() == 1:
         reward = R[:, None].expand(S, A).clone()
     elif R.dim() == 2:
         reward = R.clone()
-    elif R.dim() == 3:
-        reward = (T * R).sum(-1)
     else:
-        raise MDPValidationError("reward_matrix", "expected 1 to 3 dimensions",
-                                 value=tuple(R.shape))
+        reward = (T * R).sum(-1)
     horizon = getattr(base, "horizon", None)
     spec = getattr(env_or_pomdp, "spec", None)
     if horizon is None and spec is not None:  # gym.make's TimeLimit
@@ -388,10 +475,10 @@ def from_seals(env_or_pomdp, *, discount: float | None = None, reward_features="
                                      "discount below 1")
         discount = 1.0
     feats = getattr(base, "feature_matrix", None)
-    feats = None if feats is None else torch.as_tensor(np.asarray(feats, dtype=np.float64))
+    feats = None if feats is None else _seals_array(feats, "feature_matrix", (S,))
     phi, phi_names, theta = _reward_features(reward_features, reward, feats)
     obs = getattr(base, "observation_matrix", None)
-    obs = None if obs is None else torch.as_tensor(np.asarray(obs, dtype=np.float64))
+    obs = None if obs is None else _seals_array(obs, "observation_matrix", (S,))
     actions = [f"a{a}" for a in range(A)]
     psi, psi_names = _obs_features(obs_features, S, A, actions, obs,
                                    f"{type(base).__name__}.observation_matrix")
@@ -403,55 +490,131 @@ def from_seals(env_or_pomdp, *, discount: float | None = None, reward_features="
     return TabularProblem(label, mdp, reward, theta, noisy_features)
 
 
+def _seals_array(x, field: str, rows: tuple | None = None) -> torch.Tensor:
+    """A finite float64 array of a seals model (``rows``: a 2-D ``[S, F]`` matrix)."""
+    t = _dense(x, field)
+    if rows is not None and (t.dim() != 2 or t.shape[0] != rows[0] or t.shape[1] == 0):
+        raise MDPValidationError(field, f"expected [{rows[0]}, F]", value=tuple(t.shape))
+    _check_finite(t, field)
+    return t
+
+
 # ---------------------------------------------------------------------- imitation
 def _imitation_types():
     return require("imitation.data.types", "peers", "Converting trajectories for imitation")
 
 
 def to_imitation(trajectories: Sequence[Trajectory], *,
-                 final_states: Sequence[int] | None = None, terminal: bool = True,
+                 final_states: Sequence[int] | None = None, mdp: TabularMDP | None = None,
+                 drop_last: bool = False, terminal: bool = True,
                  reward: torch.Tensor | None = None) -> list[Any]:
     """``imitation.data.types.Trajectory`` objects (``TrajectoryWithRew`` with ``reward``).
 
-    imitation stores ``T + 1`` observations for ``T`` actions.  With ``final_states`` (the
-    state after each trajectory's last action) every pair is kept; without it the last
-    state becomes the final observation and its action is dropped (a trajectory then needs
-    two steps).  Observations are state indices; a NoisyTrajectory's scores go to
-    ``infos[t]["confidence"]`` (missing scores are left out).  ``reward`` ``[S, A]`` gives
-    ``rews[t] = reward[s_t, a_t]``.
+    imitation stores ``T + 1`` observations for ``T`` actions, so every pair is kept and the
+    state after the last action comes from ``final_states`` (one per trajectory), else from
+    ``mdp`` where that action's successor is deterministic; otherwise the call is refused
+    (``drop_last=True`` drops each last action instead, making its state the final
+    observation).  Then ``from_imitation(to_imitation(x, ...))`` equals ``x``
+    (``observed=False`` for plain trajectories).  Observations are state indices; a
+    NoisyTrajectory's scores go to ``infos[t]["confidence"]`` (missing scores are left
+    out).  ``reward`` ``[S, A]`` gives ``rews[t] = reward[s_t, a_t]``.
     """
     types = _imitation_types()
-    if isinstance(trajectories, Trajectory):
-        raise DataValidationError("trajectories", "expected a list of trajectories, got one "
-                                  "trajectory")
-    if final_states is not None and len(final_states) != len(trajectories):
-        raise DataValidationError("final_states", f"expected {len(trajectories)} states",
-                                  value=len(final_states))
-    out = []
-    for n, tr in enumerate(trajectories):
+    trajs = trajectory_list(trajectories)
+    for n, tr in enumerate(trajs):
         if not isinstance(tr, Trajectory):
-            raise DataValidationError("trajectories", "expected a Trajectory", n,
-                                      f"{type(tr).__module__}.{type(tr).__name__}")
+            raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
+                                      value=f"{type(tr).__module__}.{type(tr).__name__}")
+        bad = (tr.states < 0) | (tr.actions < 0)
+        if bad.any():
+            t = int(bad.nonzero()[0, 0])
+            raise DataValidationError(f"trajectories[{n}]", "indices must be non-negative",
+                                      t, tr.pairs()[t])
+    if mdp is not None:
+        validate_trajectories(mdp, trajs, allow_disallowed=True)
+    for name, flag in (("drop_last", drop_last), ("terminal", terminal)):
+        if not isinstance(flag, bool):
+            raise DataValidationError(name, "must be a bool", value=flag)
+    R = None if reward is None else _reward_table(reward, mdp)
+    finals = _final_states(trajs, final_states, mdp, drop_last)
+    out = []
+    for n, tr in enumerate(trajs):
         s, a = tr.states.numpy(), tr.actions.numpy()
-        if final_states is not None:
-            obs, acts, steps = np.append(s, int(final_states[n])), a, len(a)
+        if finals is not None:
+            obs, acts, steps = np.append(s, finals[n]), a, len(a)
         elif len(tr) >= 2:
             obs, acts, steps = s, a[:-1], len(a) - 1
         else:
-            raise DataValidationError(f"trajectories[{n}]", "a one-step trajectory needs "
-                                      "final_states (imitation stores T + 1 observations)")
+            raise DataValidationError(f"trajectories[{n}]", "drop_last: a one-step "
+                                      "trajectory would keep no action")
         infos = None
         if isinstance(tr, NoisyTrajectory) and tr.has_confidence:
             c = tr.confidence[:steps].tolist()
             infos = np.array([{} if v != v else {"confidence": v} for v in c], dtype=object)
         kwargs = dict(obs=obs.astype(np.int64), acts=acts.astype(np.int64), infos=infos,
-                      terminal=bool(terminal))
-        if reward is not None:
-            r = torch.as_tensor(reward, dtype=DTYPE)[tr.states[:steps], tr.actions[:steps]]
-            out.append(types.TrajectoryWithRew(rews=r.numpy().astype(np.float32), **kwargs))
+                      terminal=terminal)
+        if R is not None:
+            st, ac = tr.states[:steps], tr.actions[:steps]
+            bad = (st >= R.shape[0]) | (ac >= R.shape[1])
+            if bad.any():
+                t = int(bad.nonzero()[0, 0])
+                raise DataValidationError(f"trajectories[{n}]", f"pair outside reward's "
+                                          f"shape {tuple(R.shape)}", t, tr.pairs()[t])
+            out.append(types.TrajectoryWithRew(rews=R[st, ac].numpy().astype(np.float32),
+                                               **kwargs))
         else:
             out.append(types.Trajectory(**kwargs))
     return out
+
+
+def _reward_table(reward, mdp: TabularMDP | None) -> torch.Tensor:
+    R = _dense(reward, "reward")
+    if R.dim() != 2 or (mdp is not None and tuple(R.shape) != (mdp.num_states,
+                                                               mdp.num_actions)):
+        want = "[S, A]" if mdp is None else f"[{mdp.num_states}, {mdp.num_actions}]"
+        raise DataValidationError("reward", f"expected {want}", value=tuple(R.shape))
+    _check_finite(R, "reward")
+    return R
+
+
+def _final_states(trajs: list, final_states, mdp: TabularMDP | None,
+                  drop_last: bool) -> list[int] | None:
+    """The state after each trajectory's last action (``None``: ``drop_last``)."""
+    if final_states is not None:
+        if drop_last:
+            raise DataValidationError("drop_last", "give final_states or drop_last, not both")
+        if isinstance(final_states, (str, bytes)) or not hasattr(final_states, "__len__"):
+            raise DataValidationError("final_states", "expected one state index per "
+                                      "trajectory", value=type(final_states).__name__)
+        if len(final_states) != len(trajs):
+            raise DataValidationError("final_states", f"expected {len(trajs)} states",
+                                      value=len(final_states))
+        f = _long_vector(list(final_states) if not torch.is_tensor(final_states)
+                         else final_states, "final_states")
+        S = None if mdp is None else mdp.num_states
+        bad = (f < 0) | (f >= S) if S is not None else f < 0
+        if bad.any():
+            n = int(bad.nonzero()[0, 0])
+            raise DataValidationError("final_states", "state index out of range"
+                                      + ("" if S is None else f" [0, {S})"), n, int(f[n]))
+        return f.tolist()
+    if drop_last:
+        return None
+    if mdp is None:
+        raise DataValidationError("final_states", "imitation stores the state after the "
+                                  "last action: pass final_states= (one per trajectory), "
+                                  "mdp= (deterministic last transitions), or drop_last=True")
+    T = mdp.dense_transitions()
+    last = torch.stack([torch.stack([t.states[-1], t.actions[-1]]) for t in trajs])
+    rows = T[last[:, 0], last[:, 1]]  # [N, S]
+    nxt = rows.argmax(-1)
+    det = rows.gather(1, nxt[:, None]).squeeze(1) == 1
+    if not det.all():
+        n = int((~det).nonzero()[0, 0])
+        raise DataValidationError(f"trajectories[{n}]", "the last action's successor is "
+                                  "random under mdp: pass final_states= or drop_last=True",
+                                  len(trajs[n]) - 1, trajs[n].pairs()[-1])
+    return nxt.tolist()
 
 
 def from_imitation(trajectories: Sequence[Any], *, observed: bool = True,
@@ -467,41 +630,76 @@ def from_imitation(trajectories: Sequence[Any], *, observed: bool = True,
     :class:`~rimeo_ppl.data.NoisyTrajectory`); ``observed=False`` gives ground-truth
     Trajectory objects.  With ``mdp`` the result is validated against it.
     """
+    trajs = trajectory_list(trajectories)
     out: list[Trajectory] = []
-    for n, tr in enumerate(trajectories):
-        try:
-            obs, acts = np.asarray(tr.obs), np.asarray(tr.acts)
-        except AttributeError:
-            raise DataValidationError("trajectories", "expected an imitation Trajectory "
-                                      "(with obs and acts)", n, type(tr).__name__) from None
-        if len(obs) != len(acts) + 1:
-            raise DataValidationError(f"trajectories[{n}]", "expected len(obs) == "
-                                      "len(acts) + 1", value=(len(obs), len(acts)))
+    for n, tr in enumerate(trajs):
+        field = f"trajectories[{n}]"
+        if not (hasattr(tr, "obs") and hasattr(tr, "acts")):
+            raise DataValidationError(field, "expected an imitation Trajectory (with obs "
+                                      "and acts)", value=type(tr).__name__)
+        acts = _long_vector(tr.acts, f"{field}.acts")
+        if len(acts) == 0:
+            raise DataValidationError(field, "no actions (a trajectory needs at least one "
+                                      "step)")
+        if state_of is None:
+            obs = _numeric_tensor(tr.obs, f"{field}.obs").numpy()
+        else:  # any observations: state_of reads them
+            try:
+                obs = list(tr.obs)
+            except TypeError:
+                raise DataValidationError(f"{field}.obs", "expected a sequence of "
+                                          "observations", value=type(tr.obs).__name__
+                                          ) from None
+        nobs = len(obs) if isinstance(obs, list) or obs.ndim else 0
+        if nobs != len(acts) + 1:
+            raise DataValidationError(field, "expected len(obs) == len(acts) + 1",
+                                      value=(nobs, len(acts)))
         states = _states_from_obs(obs[:-1], state_of, n)
-        if acts.ndim != 1:
-            raise DataValidationError(f"trajectories[{n}].acts", "expected discrete actions "
-                                      "(a 1-D array of indices)", value=acts.shape)
+        for name, v in (("states", states), ("acts", acts)):
+            bad = v < 0
+            if bad.any():
+                t = int(bad.nonzero()[0, 0])
+                raise DataValidationError(f"{field}.{name}", "indices must be "
+                                          "non-negative", t, int(v[t]))
         if not observed:
             out.append(Trajectory(states, acts))
             continue
-        infos = getattr(tr, "infos", None)
-        conf = None
-        if infos is not None:
-            vals = [d.get("confidence") if isinstance(d, Mapping) else None for d in infos]
-            if any(v is not None for v in vals):
-                conf = vals
-        out.append(NoisyTrajectory(states, acts, conf))
+        out.append(NoisyTrajectory(states, acts, _confidences(tr, len(acts), field)))
     if mdp is not None:
         validate_trajectories(mdp, out, allow_disallowed=observed)
     return out
 
 
-def _states_from_obs(obs: np.ndarray, state_of, n: int) -> np.ndarray:
+def _confidences(tr, T: int, field: str) -> list | None:
+    """``infos[t]["confidence"]`` per step (``None`` where missing), checked."""
+    infos = getattr(tr, "infos", None)
+    if infos is None:
+        return None
+    if isinstance(infos, (str, bytes, Mapping)) or not hasattr(infos, "__len__"):
+        raise DataValidationError(f"{field}.infos", "expected one dict per step",
+                                  value=type(infos).__name__)
+    if len(infos) != T:
+        raise DataValidationError(f"{field}.infos", f"expected {T} entries (one per "
+                                  "action)", value=len(infos))
+    vals = []
+    for t, d in enumerate(infos):
+        v = d.get("confidence") if isinstance(d, Mapping) else None
+        if v is not None and (isinstance(v, (bool, np.bool_)) or not isinstance(
+                v, (int, float, np.integer, np.floating)) or not (
+                v != v or 0.0 < float(v) <= 1.0)):
+            raise DataValidationError(f"{field}.infos", "confidence must be a number in "
+                                      "(0, 1] (or absent)", t, v)
+        vals.append(None if v is None else float(v))
+    return vals if any(v is not None for v in vals) else None
+
+
+def _states_from_obs(obs: np.ndarray, state_of, n: int) -> torch.Tensor:
+    field = f"trajectories[{n}].obs"
     if state_of is not None:
-        return np.array([int(state_of(o)) for o in obs], dtype=np.int64)
+        return _long_vector([state_of(o) for o in obs], field)
     if obs.ndim == 1:
-        return obs
+        return _long_vector(obs, field)
     if obs.ndim == 2 and np.isin(obs, (0, 1)).all() and (obs.sum(1) == 1).all():
-        return obs.argmax(1)
-    raise DataValidationError(f"trajectories[{n}].obs", "observations are neither state "
-                              "indices nor one-hot rows; pass state_of=", value=obs.shape)
+        return torch.as_tensor(obs.argmax(1), dtype=torch.long)
+    raise DataValidationError(field, "observations are neither state indices nor one-hot "
+                              "rows; pass state_of=", value=obs.shape)

@@ -207,7 +207,7 @@ def test_imitation_round_trip_and_confidence_in_infos():
     assert back == trajs  # missing scores stay missing
     truth = from_imitation(out, observed=False)
     assert all(type(t) is Trajectory for t in truth)
-    short = to_imitation([Trajectory([0, 1, 2], [1, 0, 1])])  # no final state: drop a step
+    short = to_imitation([Trajectory([0, 1, 2], [1, 0, 1])], drop_last=True)
     assert short[0].obs.tolist() == [0, 1, 2] and short[0].acts.tolist() == [1, 0]
     onehot = types.Trajectory(obs=np.eye(4)[[0, 2, 1]], acts=np.array([1, 0]), infos=None,
                               terminal=True)
