@@ -589,8 +589,12 @@ def _final_states(trajs: list, final_states, mdp: TabularMDP | None,
         if len(final_states) != len(trajs):
             raise DataValidationError("final_states", f"expected {len(trajs)} states",
                                       value=len(final_states))
-        f = _long_vector(list(final_states) if not torch.is_tensor(final_states)
-                         else final_states, "final_states")
+        items = final_states if torch.is_tensor(final_states) else list(final_states)
+        for n, v in enumerate(items if isinstance(items, list) else []):
+            if isinstance(v, (bool, np.bool_)):
+                raise DataValidationError("final_states", "expected integer state indices",
+                                          n, v)
+        f = _long_vector(items, "final_states")
         S = None if mdp is None else mdp.num_states
         bad = (f < 0) | (f >= S) if S is not None else f < 0
         if bad.any():
