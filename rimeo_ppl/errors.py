@@ -23,8 +23,9 @@ not converge), so existing ``except ValueError`` code keeps working.
 Warnings derive from :class:`RimeoWarning` (``UserWarning``):
 :class:`ConvergenceWarning` (a result is returned with ``converged=False``),
 :class:`DemonstrationHorizonWarning` (short demonstrations are compared with
-infinite-horizon occupancies) and :class:`RegularizedFitWarning` (``maxent_irl``'s
-default fell back from exact matching to a ridge).
+infinite-horizon occupancies), :class:`RegularizedFitWarning` (``maxent_irl``'s
+default fell back from exact matching to a ridge) and :class:`MCMCDiagnosticsWarning`
+(``run_mcmc`` with fewer samples than its diagnostics need).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ __all__ = [
     "DemonstrationHorizonWarning",
     "LearnerOptionError",
     "LearnerStateError",
+    "MCMCDiagnosticsWarning",
     "MDPValidationError",
     "RegularizedFitWarning",
     "RimeoError",
@@ -175,6 +177,11 @@ class ConvergenceWarning(RimeoWarning):
 class RegularizedFitWarning(RimeoWarning):
     """``maxent_irl`` with the default ``l2=None`` could not match the target exactly and
     used a ridge; the message names the ridge and the remaining error."""
+
+
+class MCMCDiagnosticsWarning(RimeoWarning):
+    """``run_mcmc`` drew too few samples per chain for its diagnostics (NaN ``n_eff`` and
+    ``r_hat``)."""
 
 
 class DemonstrationHorizonWarning(RimeoWarning):

@@ -20,6 +20,7 @@ threads run one after the other.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -32,6 +33,7 @@ from pyro.infer.mcmc.util import diagnostics as pyro_diagnostics
 from torch.distributions import Distribution
 
 from ..data import ObservedBatch
+from ..errors import MCMCDiagnosticsWarning
 from ..mdp import MDPValidationError, TabularMDP
 from ..models.pair_hmm import PairHMM, pair_hmm
 from ..models.program import (
@@ -59,6 +61,9 @@ __all__ = [
 
 #: Quantiles reported by :attr:`MCMCResult.summary`.
 QUANTILES = (0.05, 0.5, 0.95)
+#: Split R-hat (Pyro's ``split_gelman_rubin``) needs at least this many samples per
+#: chain; with fewer, ``run_mcmc`` reports NaN diagnostics and warns.
+MIN_DIAGNOSTIC_SAMPLES = 4
 #: Upper bound on ``draws * N * T * P`` (and ``draws * T * P^2``) per infer_discrete call.
 _DRAW_CHUNK_ELEMENTS = 2**24
 
@@ -341,7 +346,8 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
                         num_chains=1, disable_progbar=not progress_bar)
             mcmc.run(mdp, obs, **model_kwargs)
             chains.append({k: v.detach() for k, v in mcmc.get_samples().items()})
-            d = mcmc.diagnostics()
+            d = mcmc.diagnostics() if num_samples >= MIN_DIAGNOSTIC_SAMPLES else {
+                k: {"chain 0": v} for k, v in mcmc._diagnostics[0].items()}
             divergences.append(len(d["divergences"]["chain 0"]))
             flags = torch.zeros(num_samples, dtype=torch.bool)
             flags[torch.as_tensor(d["divergences"]["chain 0"], dtype=torch.long)] = True
@@ -352,7 +358,15 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
 
     chain_samples = {k: torch.stack([c[k] for c in chains]) for k in chains[0]}
     samples = {k: v.reshape(-1, *v.shape[2:]) for k, v in chain_samples.items()}
-    diag = {k: dict(v) for k, v in pyro_diagnostics(chain_samples).items()}
+    if num_samples >= MIN_DIAGNOSTIC_SAMPLES:
+        diag = {k: dict(v) for k, v in pyro_diagnostics(chain_samples).items()}
+    else:
+        warnings.warn(MCMCDiagnosticsWarning(
+            f"run_mcmc: num_samples={num_samples} is below {MIN_DIAGNOSTIC_SAMPLES}, the "
+            "fewest split R-hat needs; n_eff and r_hat are NaN"), stacklevel=2)
+        diag = {k: {"n_eff": torch.full(v.shape[2:], float("nan"), dtype=v.dtype),
+                    "r_hat": torch.full(v.shape[2:], float("nan"), dtype=v.dtype)}
+                for k, v in chain_samples.items()}
     total = num_chains * num_samples
     rel = samples["reliability"].to(mdp.dtype) if rel_latent else \
         spec.reliability.expand(total, -1)

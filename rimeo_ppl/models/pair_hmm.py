@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from ..data import ObservedBatch
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, _prob_tol, as_tensor, check_policy_values
 from .observation import ObservationModel
 
 __all__ = ["PairHMM", "PairTransitions", "emission_log_probs", "pair_hmm"]
@@ -151,21 +151,29 @@ class PairHMM:
 def pair_hmm(mdp: TabularMDP, policy: torch.Tensor, obs_model: ObservationModel) -> PairHMM:
     """The pair-HMM of ``(mdp, policy, obs_model)``; ``policy`` ``[S, A]`` or ``[H, S, A]``.
 
+    The policy is checked (MDPValidationError naming the entry): finite, non-negative,
+    exactly 0 on disallowed actions, rows summing to 1 within ``PROB_TOL``.
     ``O(nnz(T) + H P)``; differentiable in the policy and the observation model."""
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
     S, A = mdp.num_states, mdp.num_actions
-    pol = policy if torch.is_tensor(policy) else torch.as_tensor(policy, dtype=mdp.dtype)
+    pol = policy if torch.is_tensor(policy) else as_tensor(policy, "policy", mdp.dtype)
+    if pol.is_sparse:
+        pol = pol.to_dense()
+    if pol.is_complex():
+        raise MDPValidationError("policy", "complex values are not supported",
+                                 value=str(pol.dtype))
+    if not pol.is_floating_point():
+        pol = pol.to(mdp.dtype)
     if pol.shape[-2:] != (S, A) or pol.dim() not in (2, 3):
         raise MDPValidationError("policy", f"expected [{S}, {A}] or [H, {S}, {A}]",
                                  value=tuple(pol.shape))
     if not isinstance(obs_model, ObservationModel):
         raise MDPValidationError("obs_model", "expected an ObservationModel",
                                  value=type(obs_model).__name__)
+    check_policy_values(mdp, pol, "policy", _prob_tol(pol))
     ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]
     pi_pairs = pol[..., ps, pa]  # [P] or [H, P]
-    with torch.no_grad():
-        bad = ~torch.isfinite(pi_pairs) | (pi_pairs < 0)
-    if bad.any():
-        raise MDPValidationError("policy", "must be finite and non-negative")
     log_pi = _safe_log(pi_pairs)
     log_initial = _safe_log(mdp.initial[ps]) + (log_pi[0] if pol.dim() == 3 else log_pi)
     return PairHMM(log_initial, log_pi, _transitions(mdp), obs_model, mdp)

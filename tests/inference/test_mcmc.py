@@ -637,3 +637,18 @@ def test_run_mcmc_from_two_threads():
     # Pyro still works normally afterwards.
     assert torch.equal(jobs["enumerated"](), expected["enumerated"])
     assert len(_PYRO_STACK) == 0
+
+
+def test_run_mcmc_with_fewer_samples_than_diagnostics_need():
+    """num_samples < 4: split R-hat is undefined, so NaN diagnostics and a warning (Pyro's
+    own split_gelman_rubin would fail an assertion)."""
+    from rimeo_ppl.errors import MCMCDiagnosticsWarning
+
+    mdp = tiny_mdp()
+    with pytest.warns(MCMCDiagnosticsWarning, match="num_samples=3"):
+        res = run_mcmc(mdp, noisy(mdp, OBS_PAIRS), theta=THETA, num_samples=3,
+                       warmup_steps=3, max_tree_depth=3, seed=0)
+    assert res.samples["reliability"].shape == (3, 2)
+    assert res.diagnostics["reliability"]["r_hat"].isnan().all()
+    assert res.summary["reliability"]["n_eff"].isnan().all()
+    assert len(res.divergences) == 1 and 0 <= res.acceptance_rate[0] <= 1

@@ -112,3 +112,36 @@ def test_errors_name_the_trajectory_of_the_whole_batch():
                                [Trajectory([0] * 5, [0] * 5)])
     assert np.isfinite(float(ground_truth_posterior(mdp, policy, FeatureNoise(
         reliability=REL), trajs).log_likelihood.sum()))
+
+
+def test_the_policy_is_validated():
+    """Rows summing to 2, mass on a disallowed action, other shapes: refused, naming the
+    entry (ground_truth_posterior and everything built on pair_hmm)."""
+    from rimeo_ppl.mdp import MDPValidationError
+
+    mdp, policy, O, obs = case(None)
+    model = FeatureNoise(reliability=REL)
+    assert not mdp.allowed.all()
+    s, a = (int(i) for i in (~mdp.allowed).nonzero()[0])
+    off = policy.clone()
+    off[s, a] = 0.25
+    off[s] /= off[s].sum()  # still sums to 1, but with mass on a disallowed action
+    bad = {"rows summing to 2": (2 * policy, "sum to 1"),
+           "disallowed mass": (off, "disallowed"),
+           "nan": (torch.where(torch.ones_like(policy, dtype=torch.bool).triu(),
+                               torch.nan, policy), "finite"),
+           "negative": (policy - 2 * policy * (policy > 0.3), "non-negative"),
+           "1-D": (policy[0], "expected"), "4-D": (policy[None, None], "expected"),
+           "[S, A + 1]": (torch.cat([policy, policy[:, :1]], 1), "expected"),
+           "strings": ([["a"]], "non-numeric")}
+    for name, (pol, match) in bad.items():
+        with pytest.raises(MDPValidationError, match=match) as e:
+            ground_truth_posterior(mdp, pol, model, obs)
+        assert e.value.field == "policy", name
+    timed = policy.expand(3, -1, -1).clone()
+    timed[1] *= 1.5
+    with pytest.raises(MDPValidationError, match="sum to 1") as e:
+        ground_truth_posterior(mdp, timed, model, obs)
+    assert e.value.index[0] == 1  # names the step
+    # within PROB_TOL: accepted
+    ground_truth_posterior(mdp, policy * (1 + 1e-9), model, obs)
