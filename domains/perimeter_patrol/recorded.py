@@ -36,6 +36,7 @@ from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
 from ..onion_sorting.recorded import (
+    EntryShape,
     _check_sizes,
     cached_recording,
     chunk_sessions,
@@ -83,7 +84,8 @@ def recorded_demonstrations(num_segments: int, length: int, seed: int = 0, *,
         raise MDPValidationError("num_segments", f"fewer in-view segments than requested "
                                  f"after {MAX_BATCHES} batches of {batch}", value=len(noisy))
 
-    return cached_recording(key, record, cache=cache)
+    return cached_recording(key, record, cache=cache,
+                            shape=EntryShape(count=num_segments, max_length=length))
 
 
 def recorded_sessions(sessions: int, trajectories: int, length: int, seed: int = 0, *,
