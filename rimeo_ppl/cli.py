@@ -56,7 +56,18 @@ def _cmd_demo(args) -> int:
     except ImportError:
         run_demo = None
     if run_demo is not None:
-        return run_demo(out=args.out, jobs=args.jobs)
+        from .experiments.cli import check_out, output_error
+        from .experiments.schedule import Interrupted, OutputFolderError, RunsFailedError
+
+        check_out(args, args.out)
+        try:
+            return run_demo(out=args.out, jobs=args.jobs)
+        except OutputFolderError as exc:
+            output_error(args, exc)
+        except RunsFailedError as exc:
+            args.parser.exit(1, f"rimeo demo: error: {exc}\n")
+        except Interrupted as exc:
+            args.parser.exit(130, f"\nrimeo demo: {exc}\n")
     report = planning_demo()
     print("rimeo_ppl demo: plan and recover a reward on a 4x4 gridworld")
     for k, v in report.items():
@@ -65,8 +76,10 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_report(args) -> int:
+    from .experiments.cli import check_out
     from .experiments.report import ReportError, write_report
 
+    check_out(args, args.out, file=True)
     try:
         path = write_report(args.runs_dir, args.out)
     except ReportError as exc:

@@ -14,13 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from pathlib import Path
 
 from . import EXPERIMENTS, experiment, format_summary, run_experiment
 from .executors import EXECUTORS
 
-__all__ = ["add_experiment_parser", "add_plot_parser", "add_sweep_parser", "grid_arg",
-           "learner_options", "parse_option"]
+__all__ = ["add_experiment_parser", "add_plot_parser", "add_sweep_parser", "check_out",
+           "grid_arg", "learner_options", "output_error", "parse_option"]
 
 #: Largest synthetic flip probability: above 0.5 a feature is more often wrong than right,
 #: and "reliability" would be read as its complement.
@@ -277,6 +278,36 @@ def _base_spec(args):
     return spec
 
 
+def output_error(args, exc) -> None:
+    """Exit 2 with one line on stderr: the output folder (``--out``) cannot be used."""
+    text = " ".join(str(exc).split())
+    args.parser.exit(2, f"rimeo {args.command}: error: {text}\n")
+
+
+def check_out(args, path, *, file: bool = False) -> None:
+    """``--out`` checked before any work: a folder that can be created and written
+    (:func:`.schedule.prepare_output`), or for ``file`` a path that is not a folder, under
+    no file and in a writable folder; else exit 2 with one line."""
+    from .schedule import OutputFolderError, prepare_output
+
+    path = Path(path)
+    try:
+        if file:  # nothing is created: the command may still find nothing to write
+            if path.is_dir():
+                raise OutputFolderError(f"--out {path}: a folder, expected a file path")
+            for folder in (path.parent / "figures", *path.parents):
+                if folder.exists():
+                    if not folder.is_dir():
+                        raise OutputFolderError(f"--out {path}: {folder} is a file")
+                    if not os.access(folder, os.W_OK | os.X_OK):
+                        raise OutputFolderError(f"--out {path}: {folder} is not writable")
+                    break
+        else:
+            prepare_output(path, shards=False)
+    except OutputFolderError as exc:
+        output_error(args, exc)
+
+
 def _executing(args, run):
     """Run ``run()`` with the command's exit codes (module docstring)."""
     import torch
@@ -290,7 +321,9 @@ def _executing(args, run):
     torch.set_num_threads(1)
     try:
         return run()
-    except (OutputFolderError, ShardMismatchError, MissingExtraError, ExecutorError) as exc:
+    except OutputFolderError as exc:
+        output_error(args, exc)
+    except (ShardMismatchError, MissingExtraError, ExecutorError) as exc:
         args.parser.error(str(exc))
     except RunsFailedError as exc:
         args.parser.exit(1, f"rimeo {args.command}: error: {exc}\n")
@@ -300,9 +333,10 @@ def _executing(args, run):
 
 def _cmd_experiment(args) -> int:
     spec = _base_spec(args)
+    out = args.out or f"runs/{spec.name}"
+    check_out(args, out)
     if args.option:
         _check_learners(spec, args.parser)
-    out = args.out or f"runs/{spec.name}"
     results = _executing(args, lambda: run_experiment(
         spec, out, jobs=args.jobs, progress=not args.no_progress, executor=args.executor,
         address=args.address, retries=args.retries, fresh=args.fresh))
@@ -320,9 +354,10 @@ def _cmd_sweep(args) -> int:
         cells = grid_cells(spec, args.grid, None, args.option)
     except ValueError as exc:
         args.parser.error(f"--grid: {exc}")
+    out = args.out or f"runs/sweep-{spec.name}"
+    check_out(args, out)
     for cell in cells:  # every cell's learners, before any run
         _check_learners(cell.spec, args.parser, f" ({cell.label})")
-    out = args.out or f"runs/sweep-{spec.name}"
     res = _executing(args, lambda: run_sweep(
         spec, args.grid, out, options=args.option, executor=args.executor, jobs=args.jobs,
         address=args.address, retries=args.retries, progress=not args.no_progress,
@@ -359,6 +394,8 @@ def _cmd_plot(args) -> int:
 
     if not Path(args.results_dir).is_dir():
         args.parser.error(f"{args.results_dir}: not a folder")
+    if args.out is not None:
+        check_out(args, args.out)
     try:
         if (Path(args.results_dir) / "sweep.json").exists():
             from .sweep import plot_sweep

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data import atomic_write
+from ..errors import RimeoError
 from .runner import CSV_COLUMNS, mean_ci
 
 __all__ = [
@@ -49,7 +50,7 @@ __all__ = [
 LEVEL = "95% CI"
 
 
-class ResultsFileError(ValueError):
+class ResultsFileError(RimeoError, ValueError):
     """A results file is missing, corrupt or not of this format (names the file)."""
 
 
@@ -99,9 +100,15 @@ def load_results(results_dir: str | os.PathLike) -> tuple[dict, dict, dict]:
     arrays of ``runs.npz`` (empty if absent) and the experiment's config."""
     d = Path(results_dir)
     table = read_results_csv(d / "results.csv")
+    if not len(table["experiment"]):
+        raise ResultsFileError(f"{d / 'results.csv'}: no rows (only the header): nothing "
+                               "to plot")
     arrays: dict[str, np.ndarray] = {}
     config: dict = {}
     npz = d / "runs.npz"
+    if not npz.is_file():
+        raise ResultsFileError(f"{npz}: missing (an incomplete results folder: rerun the "
+                               "experiment's command to finish it)")
     if npz.exists():
         import zipfile
 

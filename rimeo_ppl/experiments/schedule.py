@@ -188,8 +188,9 @@ def _differences(a: dict, b: dict) -> str:
 
 def finished_shards(out: str | os.PathLike, spec: ExperimentSpec, *,
                     fresh: bool = False) -> dict[int, RunResult]:
-    """The finished runs ``0 .. spec.runs - 1`` of ``out/runs`` (an unreadable shard is
-    left out, to be run again; ``fresh``: remove the shards instead).  Raises
+    """The finished runs ``0 .. spec.runs - 1`` of ``out/runs`` (an unreadable shard, or
+    one whose own run index is not the one in its name, is left out, to be run again and
+    overwritten; ``fresh``: remove the shards instead).  Raises
     :class:`ShardMismatchError` if a shard comes from another configuration."""
     config = spec.config()
     key = config_key(config)
@@ -206,6 +207,9 @@ def finished_shards(out: str | os.PathLike, spec: ExperimentSpec, *,
             res = load_shard(path)
         except ShardError as exc:
             log.warning("%s; running it again", exc)
+            continue
+        if res.run != run:  # keyed by content: a shard copied under another run's name
+            log.warning("%s holds run %d, not run %d; running it again", path, res.run, run)
             continue
         if config_key(res.config or {}) != key:
             raise ShardMismatchError(

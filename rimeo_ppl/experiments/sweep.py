@@ -139,7 +139,13 @@ def grid_cells(base: ExperimentSpec, grid: Sequence[tuple[str, Sequence]],
     against each method (:func:`.cli.learner_options`; ``ValueError``)."""
     from .cli import learner_options
 
+    grid = list(grid)
     keys = [k for k, _ in grid]
+    if not grid:
+        raise ValueError("an empty grid: give at least one KEY=V1,V2,...")
+    for k, vals in grid:
+        if isinstance(vals, (str, bytes)) or len(vals) == 0:
+            raise ValueError(f"{k}: an empty value list (the sweep would have no cells)")
     if len(set(keys)) != len(keys):
         raise ValueError(f"a grid key appears twice: {keys}")
     cells, folders = [], {}
@@ -207,6 +213,8 @@ def run_sweep(base: ExperimentSpec, grid: Sequence[tuple[str, Sequence]],
     "grid", "cells": [{"params", "folder", "summary"}], "wall_seconds"}`` (``summary``:
     :func:`.runner.summarize` of the cell)."""
     t0 = time.perf_counter()
+    grid = list(grid)
+    grid_cells(base, grid, None, options)  # the grid's own errors before the folder's
     out = prepare_output(out, shards=False)
     cells = grid_cells(base, grid, out, options)
     keys = [k for k, _ in grid]
@@ -262,6 +270,9 @@ def read_sweep_csv(path: str | os.PathLike) -> tuple[list[str], dict[str, np.nda
                 raise ResultsFileError(f"{path}: not a sweep table (header {header})")
             keys = header[1:-5]
             rows = list(reader)
+            if not rows:
+                raise ResultsFileError(f"{path}: no rows (only the header): the sweep has "
+                                       "no finished cell yet")
     except FileNotFoundError:
         raise ResultsFileError(f"{path}: not found") from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
