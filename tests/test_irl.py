@@ -432,3 +432,40 @@ def test_imitation_mce_irl_reasonable_mdp_occupancies_match(discount):
     np.testing.assert_allclose(occupancy(mdp, res.policy).sum(-1), D, atol=1e-3, rtol=1e-3)
     assert res.error <= 1e-6 and torch.isfinite(res.theta).all()
     assert float(res.theta.abs().max()) < 1000  # imitation's "non-insane norm"
+
+
+def _random_transition_mdp(i, discount):
+    """seals' ``RandomTransitionEnv`` as imitation's tests size it (case ``i``): 4 (i + 3)
+    states, i + 2 actions (at least 4 when deterministic), i + 1 successors per pair and
+    as many start states, horizon 5 (i + 1); random observations (i even) or one-hot."""
+    rng = np.random.default_rng(i)
+    S, A, branch, H = 4 * (i + 3), i + 2, i + 1, 5 * (i + 1)
+    if branch == 1:
+        A = min(S, max(A, 4))
+    T = np.zeros((S, A, S))
+    for s in range(S):
+        for a in range(A):
+            nxt = rng.choice(S, size=branch, replace=False)
+            T[s, a, nxt] = rng.dirichlet(np.ones(branch))
+    obs = rng.normal(size=(S, (i * 3 + 4) ** 2 + i)) if i % 2 == 0 else np.eye(S)
+    p0 = np.zeros(S)
+    p0[rng.choice(S, size=branch, replace=False)] = rng.dirichlet(np.ones(branch))
+    reward = rng.normal(size=S)
+    phi = np.repeat(obs[:, None, :], A, axis=1)
+    return (TabularMDP(T, phi, p0, discount, H),
+            TabularMDP(T, np.repeat(reward[:, None, None], A, axis=1), p0, discount, H))
+
+
+@pytest.mark.parametrize("i", range(3))
+@pytest.mark.parametrize("discount", [0.0, 0.5, 0.9, 0.99, 1.0])
+def test_imitation_random_mdps_occupancies_match(i, discount):
+    from rimeo_ppl.planning import occupancy
+
+    mdp, expert_mdp = _random_transition_mdp(i, discount)
+    expert = soft_policy(expert_mdp, torch.ones(1, dtype=DTYPE))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RimeoWarning)
+        res = maxent_irl(mdp, feature_expectations(mdp, expert))
+    np.testing.assert_allclose(occupancy(mdp, res.policy).sum(-1),
+                               occupancy(mdp, expert).sum(-1), atol=1e-3, rtol=1e-3)
+    assert res.error <= 1e-6
