@@ -333,10 +333,10 @@ def _executing(args, run):
 
 def _cmd_experiment(args) -> int:
     spec = _base_spec(args)
-    out = args.out or f"runs/{spec.name}"
-    check_out(args, out)
     if args.option:
         _check_learners(spec, args.parser)
+    out = args.out or f"runs/{spec.name}"
+    check_out(args, out)  # after the arguments' checks (which create nothing), before work
     results = _executing(args, lambda: run_experiment(
         spec, out, jobs=args.jobs, progress=not args.no_progress, executor=args.executor,
         address=args.address, retries=args.retries, fresh=args.fresh))
@@ -354,10 +354,10 @@ def _cmd_sweep(args) -> int:
         cells = grid_cells(spec, args.grid, None, args.option)
     except ValueError as exc:
         args.parser.error(f"--grid: {exc}")
-    out = args.out or f"runs/sweep-{spec.name}"
-    check_out(args, out)
     for cell in cells:  # every cell's learners, before any run
         _check_learners(cell.spec, args.parser, f" ({cell.label})")
+    out = args.out or f"runs/sweep-{spec.name}"
+    check_out(args, out)
     res = _executing(args, lambda: run_sweep(
         spec, args.grid, out, options=args.option, executor=args.executor, jobs=args.jobs,
         address=args.address, retries=args.retries, progress=not args.no_progress,
