@@ -34,7 +34,7 @@ from ..models.pair_hmm import PairHMM
 from .counts import confidence_moments, expected_agreement_counts
 from .posterior import posterior_statistics
 
-__all__ = ["EMStatistics", "confidence_scale_m_step", "e_step",
+__all__ = ["EMStatistics", "confidence_scale_m_step", "e_step", "e_step_and_map_pairs",
            "expected_reliability_log_likelihood", "reliability_m_step"]
 
 
@@ -78,6 +78,18 @@ def e_step(hmm: PairHMM, batch: ObservedBatch, psi: torch.Tensor, num_steps: int
     of trajectories; ``num_steps`` rows of counts (1: pooled over time).  Cost: one
     forward-backward, ``O(N T (nnz(T) + P M))``, plus ``O(steps P M^2)`` for the
     confidence moments."""
+    return _e_step(hmm, batch, psi, num_steps, confidences, map_pairs=False)[0]
+
+
+def e_step_and_map_pairs(hmm: PairHMM, batch: ObservedBatch, psi: torch.Tensor,
+                         num_steps: int, *, confidences: bool
+                         ) -> tuple[EMStatistics, torch.Tensor]:
+    """:func:`e_step` and the per-step MAP pairs ``g-hat`` ``[N, T]`` of the same
+    forward-backward (what Eq. 8's constraints need)."""
+    return _e_step(hmm, batch, psi, num_steps, confidences, map_pairs=True)
+
+
+def _e_step(hmm, batch, psi, num_steps, confidences, *, map_pairs):
     mdp = hmm.mdp
     S, A, M = mdp.num_states, mdp.num_actions, psi.shape[1]
     dtype = psi.dtype
@@ -94,17 +106,21 @@ def e_step(hmm: PairHMM, batch: ObservedBatch, psi: torch.Tensor, num_steps: int
         return torch.cat([counts.reshape(-1), agreement.agree, agreement.disagree,
                           Q.reshape(-1), b])[None]
 
-    out = posterior_statistics(hmm, batch, {"em": statistics})
+    wanted = {"em": statistics}
+    if map_pairs:
+        wanted["g"] = lambda post: post.map_pairs()
+    out = posterior_statistics(hmm, batch, wanted)
     flat = out["em"].sum(0) / batch.num_trajectories
     sizes = [num_steps * S * A, M, M, 4 * M * M, 2 * M]
     counts, agree, disagree, Q, b = flat.split(sizes)
     scored = batch.has_confidence
     logc = batch.confidence[scored].log()
     n = batch.num_trajectories
-    return EMStatistics(counts.reshape(num_steps, S, A), agree, disagree,
-                        Q.reshape(2 * M, 2 * M), b, (logc @ logc) / n,
-                        torch.tensor(float(logc.numel()) / n, dtype=dtype),
-                        out["log_likelihood"].mean())
+    stats = EMStatistics(counts.reshape(num_steps, S, A), agree, disagree,
+                         Q.reshape(2 * M, 2 * M), b, (logc @ logc) / n,
+                         torch.tensor(float(logc.numel()) / n, dtype=dtype),
+                         out["log_likelihood"].mean())
+    return stats, out.get("g")
 
 
 def confidence_scale_m_step(stats: EMStatistics, reliability: torch.Tensor, *,

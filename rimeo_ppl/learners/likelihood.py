@@ -42,11 +42,12 @@ from ..inference.em import (
     EMStatistics,
     confidence_scale_m_step,
     e_step,
+    e_step_and_map_pairs,
     reliability_m_step,
 )
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
-from ..inference.posterior import log_likelihood, posterior_statistics
+from ..inference.posterior import log_likelihood
 from ..models.observation import ConfidenceEvidence, FeatureNoise
 from ..models.pair_hmm import PairHMM, pair_hmm
 from ..planning import soft_policy
@@ -185,8 +186,12 @@ class RobustMLIRL(RobustIncrementalLearner):
         for _ in range(opts["em_iterations"]):
             # 1. E-step under (theta, P*).
             hmm = self.pair_hmm(soft_policy(mdp, theta), rel, state)
-            session = e_step(hmm, batch, self._psi, rows,
-                             confidences=self._scale(state) is not None)
+            scored = self._scale(state) is not None
+            if self.learns_reliability and opts["obs_step"] == "maxent":  # g-hat too
+                session, g_hat = e_step_and_map_pairs(hmm, batch, self._psi, rows,
+                                                      confidences=scored)
+            else:
+                session, g_hat = e_step(hmm, batch, self._psi, rows, confidences=scored), None
             trace.append(float(session.log_likelihood))
             # 2. Blend with the past sessions' statistics (online EM).
             stats = past.blend(session, weight)
@@ -196,7 +201,7 @@ class RobustMLIRL(RobustIncrementalLearner):
             theta = fit.theta
             # 4. M-step P*.
             if self.learns_reliability:
-                rel, table = self._reliability_step(stats, n, hmm, batch, state, rel)
+                rel, table = self._reliability_step(stats, n, g_hat, batch, state, rel)
             # 5. M-step of the confidence scale.
             if opts["learn_scale"] and self._scale(state) is not None:
                 scale = confidence_scale_m_step(stats, rel.clamp(self.CLIP, 1 - self.CLIP),
@@ -220,8 +225,8 @@ class RobustMLIRL(RobustIncrementalLearner):
                            "reliability": rel, "log_likelihood": float(ll.mean()),
                            "diagnostics": diagnostics}
 
-    def _reliability_step(self, stats: EMStatistics, n: int, hmm, batch: ObservedBatch,
-                          state: dict, rel: torch.Tensor):
+    def _reliability_step(self, stats: EMStatistics, n: int, g_hat: torch.Tensor,
+                          batch: ObservedBatch, state: dict, rel: torch.Tensor):
         """The M-step of ``P*``: the new reliability and RIMEO's updated table (or None)."""
         opts = self.options
         if opts["obs_step"] == "likelihood":
@@ -230,8 +235,8 @@ class RobustMLIRL(RobustIncrementalLearner):
                                      confidence_scale=self._scale(state),
                                      prior=self._prior(), clip=self.CLIP)
             return new, None
-        # Eq. 8 on the (o, g-hat) combinations, g-hat the E-step's per-step MAP.
-        g_hat = posterior_statistics(hmm, batch, {"g": lambda post: post.map_pairs()})["g"]
+        # Eq. 8 on the (o, g-hat) combinations, g-hat the E-step's per-step MAP (the same
+        # forward-backward).
         P = self.mdp.num_pairs
         table = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
                                 state["constraint_conf_sums"], P).add(batch, g_hat)

@@ -602,3 +602,21 @@ def test_m_step_ascends_from_init_reliability_at_the_bound(mdp, data):
     assert torch.all(g < -100.0), g  # far from optimal at the start
     gain = float(q(st["reliability"])) - float(q(start))
     assert gain > 1.0, (gain, st["reliability"])
+
+
+def test_maxent_obs_step_runs_one_forward_backward_per_em_iteration(monkeypatch):
+    """With ``obs_step="maxent"`` the E-step's forward-backward also gives g-hat: one
+    posterior pass per EM iteration, plus the session likelihood's forward filter."""
+    import rimeo_ppl.inference.posterior as posterior_module
+
+    calls = []
+    real = posterior_module.posterior_from_hmm
+    monkeypatch.setattr(posterior_module, "posterior_from_hmm",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    import rimeo_ppl.domains.onion_sorting as onion
+
+    noisy, _ = onion.simulate(2, 3, noise=0.2, seed=0)
+    learner = make_learner("rimeo-ml", onion.mdp(), obs_step="maxent", em_iterations=2,
+                           seed=0)
+    learner.session(noisy)
+    assert len(calls) == 2
