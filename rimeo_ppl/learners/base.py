@@ -115,6 +115,7 @@ STATE_RULES: dict[str, str] = {
     "conf_square": "nonneg",
     "conf_steps": "nonneg",
     "scale": "nonneg",
+    "labelled_steps": "nonneg",
 }
 
 
@@ -450,8 +451,12 @@ class IncrementalLearner:
         atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
     @classmethod
-    def load(cls, path: str | os.PathLike, mdp: TabularMDP) -> IncrementalLearner:
+    def load(cls, path: str | os.PathLike, mdp: TabularMDP, **objects
+             ) -> IncrementalLearner:
         """Restore a learner saved by :meth:`save` for the same MDP.
+
+        ``objects``: option values a file cannot hold (e.g. ``obs_model=`` a model
+        instance); each must be the one saved (the learner's saved description of it).
 
         Checks the file (a readable ``.npz`` without pickle, with a well-formed header),
         the format version, the learner class, that ``mdp`` matches the saved one (shapes
@@ -495,11 +500,18 @@ class IncrementalLearner:
         if saved["fingerprint"] != mdp.fingerprint():
             raise fail("the MDP's fingerprint differs from the saved one (same shapes, "
                        "different transitions/features)", "header.mdp.fingerprint")
+        for key in objects:
+            if key not in header["options"]:
+                raise MDPValidationError(key, f"not an option of the saved {target.__name__}")
         try:
-            learner = target(mdp, seed=header["seed"], **header["options"])
+            learner = target(mdp, seed=header["seed"], **{**header["options"], **objects})
         except (MDPValidationError, TypeError, ValueError) as exc:
             raise fail(f"the saved options or seed are not valid for {target.__name__} "
                        f"({exc})", "header.options") from exc
+        given = _jsonable(learner.options)
+        for key in objects:
+            if given[key] != header["options"][key]:
+                raise fail(f"the given {key} differs from the saved one", f"header.options.{key}")
         others = sorted(k for k in raw if k != "header" and not k.startswith("state/"))
         if others:
             raise fail(f"unexpected arrays {others}", "state")

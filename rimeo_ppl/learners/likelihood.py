@@ -37,7 +37,14 @@ from typing import ClassVar
 
 import torch
 
-from ..data import ObservedBatch, Trajectory
+from ..data import (
+    DataValidationError,
+    ObservedBatch,
+    Trajectory,
+    observed_batch,
+    trajectory_list,
+)
+from ..errors import LearnerOptionError
 from ..inference.em import (
     EMStatistics,
     confidence_scale_m_step,
@@ -47,10 +54,18 @@ from ..inference.em import (
 )
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
-from ..inference.posterior import log_likelihood
-from ..models.observation import ConfidenceEvidence, FeatureNoise
+from ..inference.posterior import log_likelihood, posterior_statistics
+from ..models.families import (
+    FAMILIES,
+    CalibratedConfidence,
+    Eq6,
+    LearnableObservation,
+    family_from_name,
+)
+from ..models.observation import ConfidenceEvidence, FeatureNoise, ObservationModel
 from ..models.pair_hmm import PairHMM, pair_hmm
 from ..planning import soft_policy
+from ..threads import run_with_threads
 from . import options as opt
 from .baselines import KnownObservationMixin, mlirl_fit
 from .robust import RobustIncrementalLearner
@@ -60,6 +75,43 @@ __all__ = ["OracleMLIRL", "RobustMLIRL"]
 #: Options of the feature-matching robust learners that rimeo-ml does not have.
 _NOT_USED = ("sampler", "num_samples", "nuts_concentration", "irl_l2", "irl_tol",
              "irl_max_iter")
+
+#: ``confidence_model`` choices of rimeo-ml.
+CONFIDENCE_MODELS = ("kernel", "calibrated", "none")
+#: State arrays of the legacy Eq. 6 path that the family path does not use.
+_LEGACY_ONLY = ("em_agree", "em_disagree", "conf_quadratic", "conf_linear", "conf_square",
+                "conf_steps", "scale", "constraint_keys", "constraint_counts",
+                "constraint_conf_sums")
+
+
+def _obs_model_option() -> opt.Check:
+    """``obs_model`` of rimeo-ml: a family name, or the saved description of an instance
+    (the instance itself is turned into it by ``__init__``)."""
+
+    def check(value, name, mdp):
+        if value is None or (isinstance(value, str) and value in FAMILIES):
+            return value
+        if isinstance(value, dict) and isinstance(value.get("class"), str):
+            return value
+        raise LearnerOptionError(name, f"expected one of {sorted(FAMILIES)} or a "
+                                 "LearnableObservation / FeatureNoise instance",
+                                 value=type(value).__name__ if not isinstance(
+                                     value, str) else value)
+
+    check.doc = " | ".join(repr(f) for f in FAMILIES) + " | LearnableObservation"
+    return check
+
+
+def as_learnable(model) -> LearnableObservation:
+    """A learnable family for an ``obs_model=`` instance (a :class:`FeatureNoise` becomes
+    :class:`~rimeo_ppl.models.families.Eq6`)."""
+    if isinstance(model, LearnableObservation):
+        return model
+    if isinstance(model, FeatureNoise):
+        return Eq6.from_feature_noise(model)
+    raise LearnerOptionError("obs_model", "rimeo-ml learns a LearnableObservation (or a "
+                             "FeatureNoise); this model has no statistics or M-step",
+                             value=type(model).__name__)
 
 
 class RobustMLIRL(RobustIncrementalLearner):
@@ -80,6 +132,15 @@ class RobustMLIRL(RobustIncrementalLearner):
         tol, max_iter: gradient tolerance and L-BFGS iterations of the theta M-step.
         obs_options: keyword arguments of ``maxent_observation_step``
             (``obs_step="maxent"``).
+        obs_model: the observation family learned by EM: ``"eq6"`` (default), ``"asymmetric"``
+            (:mod:`rimeo_ppl.models.families`), or an instance of a
+            :class:`~rimeo_ppl.models.families.LearnableObservation` (its parameters are the
+            initial ones; pass the same instance to ``load``).
+        confidence_model: how a confidence score is evidence: ``"kernel"`` (a noisy reading of
+            the Eq. 6 kernel, ``confidence_scale``; Eq. 6 only), ``"calibrated"`` (the score's
+            distribution given a right or wrong observation, learned:
+            :class:`~rimeo_ppl.models.families.CalibratedConfidence`) or ``"none"``; default
+            ``None``: ``"kernel"`` for ``"eq6"``, else ``"none"``.
     """
 
     method = "rimeo-ml"
@@ -88,8 +149,11 @@ class RobustMLIRL(RobustIncrementalLearner):
                 "em_iterations": 1, "step_exponent": 1.0, "obs_step": "likelihood",
                 "prior_strength": 10.0, "learn_scale": True, "min_scale": 0.05, "l2": 0.05,
                 "tol": 1e-7, "max_iter": 100,
-                "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0}}
+                "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0},
+                "obs_model": "eq6", "confidence_model": None}
     _option_checks: ClassVar[dict[str, opt.Check]] = {
+        "obs_model": _obs_model_option(),
+        "confidence_model": opt.optional(opt.choice(*CONFIDENCE_MODELS)),
         "em_iterations": opt.integer(1, 10_000),
         "step_exponent": opt.real(0.5, 1.0),
         "obs_step": opt.choice("likelihood", "maxent"),
@@ -105,8 +169,114 @@ class RobustMLIRL(RobustIncrementalLearner):
     #: Whether the M-step updates ``P*`` (the oracle keeps the true one).
     learns_reliability: ClassVar[bool] = True
 
+    def __init__(self, mdp, *, seed: int = 0, **options):
+        model = options.get("obs_model")
+        self._given: LearnableObservation | None = None
+        if isinstance(model, ObservationModel):
+            self._given = as_learnable(model)
+            options["obs_model"] = self._given.describe()
+        elif isinstance(model, dict):
+            raise LearnerOptionError("obs_model", "a model instance cannot be rebuilt from its "
+                                     "saved description: pass the same obs_model=... (to "
+                                     "load: IncrementalLearner.load(path, mdp, obs_model=...))",
+                                     value=model.get("class"))
+        super().__init__(mdp, seed=seed, **options)
+        name, conf = self.options.get("obs_model"), self.confidence_model
+        if conf == "kernel" and (self._given is not None or name not in (None, "eq6")):
+            raise LearnerOptionError("confidence_model", "the kernel reading of a score is "
+                                     "defined for the Eq. 6 family only; use 'calibrated' or "
+                                     "'none'", value=conf)
+        if self.family_path and self.options.get("obs_step", "likelihood") != "likelihood":
+            raise LearnerOptionError("obs_step", "the MaxEnt step (Eq. 8) learns Eq. 6 with "
+                                     "kernel scores only", value=self.options["obs_step"])
+        if self.family_path and not self.learns_reliability:
+            raise LearnerOptionError("confidence_model", "the oracle reads scores as the "
+                                     "kernel or not at all", value=conf)
+
+    @property
+    def confidence_model(self) -> str:
+        """The confidence reading in use: ``"kernel"``, ``"calibrated"`` or ``"none"``."""
+        conf = self.options.get("confidence_model")
+        if conf is None:
+            eq6 = self.__dict__.get("_given") is None and self.options.get(
+                "obs_model") in (None, "eq6")
+            conf = "kernel" if eq6 else "none"
+        return conf
+
+    @property
+    def family_path(self) -> bool:
+        """Whether sessions learn a :class:`LearnableObservation` (any family, or
+        calibrated scores) rather than the Eq. 6 reliabilities with kernel scores."""
+        legacy = (self.__dict__.get("_given") is None
+                  and self.options.get("obs_model") in (None, "eq6")
+                  and self.confidence_model in ("kernel", "none"))
+        return not legacy
+
+    def family(self) -> LearnableObservation:
+        """The observation family at its initial parameters (the template of the state's
+        ``obs_parameters``)."""
+        fam = self.__dict__.get("_family_template")
+        if fam is None:
+            if self.__dict__.get("_given") is not None:
+                fam = self._given
+            else:
+                init = torch.as_tensor(self.options["init_reliability"], dtype=self.mdp.dtype)
+                init = init.expand(self.mdp.num_obs_features).clone()
+                fam = family_from_name(self.options.get("obs_model") or "eq6", self.mdp, init,
+                                       self.options["normalized"])
+            if self.confidence_model == "calibrated":
+                fam = CalibratedConfidence(fam)
+            self._family_template = fam
+        return fam
+
+    def current_model(self, state: dict | None = None) -> LearnableObservation:
+        """The learned observation model of ``state`` (default: the learner's)."""
+        state = self.state if state is None else state
+        if self.family_path:
+            return self.family().with_parameter_vector(state["obs_parameters"])
+        return self.family().with_parameter_vector(state["reliability"])
+
+    def _obs_prior(self):
+        return self.family().default_prior(self.mdp, float(self.options["prior_strength"]))
+
     # ------------------------------------------------------------ state
     def initial_state(self):
+        state = self._legacy_initial_state()
+        fam = self.family()
+        size = fam.statistics_size(self.mdp)
+        state["labelled_statistics"] = torch.zeros(size, dtype=self.mdp.dtype)
+        state["labelled_steps"] = torch.zeros((), dtype=self.mdp.dtype)
+        if not self.family_path:
+            return state
+        for name in _LEGACY_ONLY:
+            del state[name]
+        params = fam.parameter_vector().detach().to(self.mdp.dtype).clone()
+        summary = fam.reliability_summary()
+        if summary is not None:
+            state["reliability"] = summary.detach().clamp(0.0, 1.0).clone()
+        return {**state, "obs_parameters": params,
+                "obs_statistics": torch.zeros(size, dtype=self.mdp.dtype)}
+
+    #: State arrays that ``calibrate`` may change before the first session.
+    _CALIBRATED = ("labelled_statistics", "labelled_steps", "reliability", "obs_parameters")
+
+    def check_state(self, state):
+        if "labelled_steps" not in state and not self.family_path:  # saved before issue 19
+            ref = self.initial_state()
+            state["labelled_statistics"] = ref["labelled_statistics"]
+            state["labelled_steps"] = ref["labelled_steps"]
+        if "num_sessions" in state and int(state["num_sessions"]) == 0 and \
+                "labelled_steps" in state and float(state["labelled_steps"]) > 0:
+            ref = self.initial_state()
+            for name in self._CALIBRATED:  # calibrated before any session
+                if name in state and name in ref:
+                    self._check_array(name, state[name], ref[name], tuple(ref[name].shape))
+            super().check_state({**state, **{k: ref[k] for k in self._CALIBRATED
+                                             if k in ref}})
+            return
+        super().check_state(state)
+
+    def _legacy_initial_state(self):
         state = super().initial_state()
         for name in ("feature_expectations", "conf_sums", "conf_counts"):
             del state[name]
@@ -155,7 +325,8 @@ class RobustMLIRL(RobustIncrementalLearner):
 
     def _scale(self, state: dict) -> float | None:
         """The confidence evidence's current scale (``None``: no evidence)."""
-        if self.options["confidence_scale"] is None or getattr(self, "_known", None) is not None:
+        if self.options["confidence_scale"] is None or getattr(self, "_known", None) is not None \
+                or self.confidence_model == "none":
             return None  # no evidence, or a confusion matrix (no kernel to read)
         return float(state["scale"])
 
@@ -171,6 +342,8 @@ class RobustMLIRL(RobustIncrementalLearner):
     # ------------------------------------------------------------ session
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
                  state: dict, generator: torch.Generator):
+        if self.family_path:
+            return self._family_session(batch, state)
         opts = self.options
         mdp = self.fix_horizon(batch, state)
         rows = self._count_rows(state)
@@ -230,6 +403,8 @@ class RobustMLIRL(RobustIncrementalLearner):
         """The M-step of ``P*``: the new reliability and RIMEO's updated table (or None)."""
         opts = self.options
         if opts["obs_step"] == "likelihood":
+            if float(state["labelled_steps"]) > 0:
+                return self._labelled_reliability_step(stats, n, state, rel), None
             new = reliability_m_step(stats, self._psi, self.mdp.valid_pairs, rel,
                                      num_trajectories=n, normalized=opts["normalized"],
                                      confidence_scale=self._scale(state),
@@ -246,6 +421,131 @@ class RobustMLIRL(RobustIncrementalLearner):
                                                  table.mean_confidence(), table.counts)
         res = maxent_observation_step(cons, init=rel, **opts["obs_options"])
         return res.reliability, table
+
+    def _labelled_reliability_step(self, stats: EMStatistics, n: int, state: dict,
+                                   rel: torch.Tensor) -> torch.Tensor:
+        """The Eq. 6 M-step on ``n`` trajectories' statistics plus the labelled steps'
+        complete-data agreements and visits (their scores are not used by the kernel
+        reading)."""
+        M, P = self.mdp.num_obs_features, self.mdp.num_pairs
+        agree, disagree, visits = state["labelled_statistics"].split([M, M, P])
+        pairs = self.mdp.valid_pairs
+        counts = stats.counts * n if stats.counts.shape[0] else stats.counts.new_zeros(
+            1, self.mdp.num_states, self.mdp.num_actions)
+        counts = counts.clone()
+        counts[0, pairs[:, 0], pairs[:, 1]] += visits
+        total = EMStatistics(counts, n * stats.agree + agree, n * stats.disagree + disagree,
+                             n * stats.conf_quadratic, n * stats.conf_linear,
+                             n * stats.conf_square, n * stats.conf_steps,
+                             stats.log_likelihood)
+        return reliability_m_step(total, self._psi, pairs, rel, num_trajectories=1.0,
+                                  normalized=self.options["normalized"],
+                                  confidence_scale=self._scale(state), prior=self._prior(),
+                                  clip=self.CLIP)
+
+    def _family_session(self, batch: ObservedBatch, state: dict):
+        """A session of EM on any :class:`LearnableObservation`: one forward-backward per
+        iteration gives the expected counts (theta's M-step) and the family's statistics
+        (its M-step), blended with the past sessions' like :class:`EMStatistics`."""
+        opts = self.options
+        mdp = self.fix_horizon(batch, state)
+        rows = self._count_rows(state)
+        past_counts = state["counts"]
+        if past_counts.shape[0] != rows:
+            past_counts = torch.zeros(rows, *past_counts.shape[1:], dtype=mdp.dtype)
+        N, n_old = batch.num_trajectories, int(state["num_trajectories"])
+        n = n_old + N
+        weight = (N / n) ** opts["step_exponent"]
+        theta, model, prior = state["theta"], self.current_model(state), self._obs_prior()
+        S, A = mdp.num_states, mdp.num_actions
+        trace, fit = [], None
+        for _ in range(opts["em_iterations"]):
+            hmm = pair_hmm(mdp, soft_policy(mdp, theta), model)
+
+            def statistics(post, model=model):
+                counts = post.expected_counts(None if rows == 1 else rows)
+                if rows == 1:
+                    counts = counts.sum(0, keepdim=True)
+                return torch.cat([counts.reshape(-1), model.statistics(
+                    self.mdp, post.pair_marginals, post.batch)])[None]
+
+            out = posterior_statistics(hmm, batch, {"em": statistics})
+            flat = out["em"].sum(0) / N
+            trace.append(float(out["log_likelihood"].mean()))
+            counts = (1.0 - weight) * past_counts + weight * flat[:rows * S * A].reshape(
+                rows, S, A)
+            obs_stats = (1.0 - weight) * state["obs_statistics"] + weight * flat[rows * S * A:]
+            fit = mlirl_fit(mdp, counts, init=theta, l2=opts["l2"] / n, tol=opts["tol"],
+                            max_iter=opts["max_iter"])
+            theta = fit.theta
+            model = model.m_step(self.mdp, n * obs_stats + state["labelled_statistics"],
+                                 prior, clip=self.CLIP)
+        policy = soft_policy(mdp, theta)
+        ll = log_likelihood(pair_hmm(mdp, policy, model), batch)
+        summary = model.reliability_summary()
+        rel = state["reliability"] if summary is None else summary.detach().clamp(0.0, 1.0)
+        new_state = {**state, "num_trajectories": torch.tensor(n), "theta": theta,
+                     "reliability": rel, "counts": counts,
+                     "obs_parameters": model.parameter_vector().detach().to(mdp.dtype),
+                     "obs_statistics": obs_stats}
+        diagnostics = {"em_log_likelihood": trace, "obs_model": repr(model),
+                       "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
+                       "mlirl_converged": fit.converged}
+        return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+                           "reliability": None if summary is None else rel,
+                           "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
+
+    # ------------------------------------------------------------ labelled steps
+    def calibrate(self, noisy: Sequence[Trajectory], truth: Sequence[Trajectory]
+                  ) -> LearnableObservation:
+        """Labelled steps as complete data for the observation M-step: ``noisy``
+        (observed, with or without scores) and ``truth`` (the true pairs) match step by
+        step.  Their statistics (one-hot marginals) are added to fixed-size state totals
+        used by every later M-step, and one M-step runs now.  Callable before or between
+        sessions; returns the updated observation model."""
+        noisy = trajectory_list(noisy, "noisy")
+        truth = trajectory_list(truth, "truth")
+        if not noisy:
+            raise DataValidationError("noisy", "no labelled trajectory")
+        if len(noisy) != len(truth):
+            raise DataValidationError("truth", f"expected {len(noisy)} trajectories like "
+                                      "noisy", value=len(truth))
+        nb = observed_batch(self.mdp, noisy, "noisy")
+        tb = observed_batch(self.mdp, truth, "truth")
+        bad = (nb.lengths != tb.lengths).nonzero()
+        if bad.numel():
+            k = int(bad[0, 0])
+            raise DataValidationError(f"truth[{k}]", f"length differs from noisy[{k}] "
+                                      f"({int(nb.lengths[k])} steps)",
+                                      value=int(tb.lengths[k]))
+        new_state, model = run_with_threads(self.options["threads"], self._calibrate, nb,
+                                            tb, dict(self.state))
+        self.state = {k: v.detach().clone() for k, v in new_state.items()}
+        return model
+
+    def _calibrate(self, nb: ObservedBatch, tb: ObservedBatch, state: dict):
+        model = self.current_model(state)
+        labelled = state["labelled_statistics"] + model.complete_statistics(
+            self.mdp, nb, tb.pairs)
+        state = {**state, "labelled_statistics": labelled,
+                 "labelled_steps": state["labelled_steps"] + float(nb.mask.sum())}
+        n = int(state["num_trajectories"])
+        if self.family_path:
+            model = model.m_step(self.mdp, n * state["obs_statistics"] + labelled,
+                                 self._obs_prior(), clip=self.CLIP)
+            state["obs_parameters"] = model.parameter_vector().detach().to(self.mdp.dtype)
+            summary = model.reliability_summary()
+            if summary is not None:
+                state["reliability"] = summary.detach().clamp(0.0, 1.0)
+            return state, model
+        if not self.learns_reliability:
+            return state, model
+        stats = self._statistics(state)
+        if n == 0:
+            stats = replace(stats, counts=stats.counts.new_zeros(0, *stats.counts.shape[1:]))
+        rel = self._labelled_reliability_step(stats, n, state, state["reliability"])
+        state["reliability"] = rel
+        return state, self.family().with_parameter_vector(rel)
 
 
 class OracleMLIRL(KnownObservationMixin, RobustMLIRL):

@@ -106,6 +106,7 @@ def _bad_values(M: int, P: int) -> dict[str, list]:
         "reliability": [[0.5] * (M - 1), [1.5] * M, 0.5, "x", [NAN] * M],
         "obs_matrix": [[[1.0]], (-np.eye(P)).tolist(), (2 * np.eye(P)).tolist(), "x"],
         "obs_model": ["not a model", 3],
+        "confidence_model": ["calibrate", 1, True],
     }
 
 
