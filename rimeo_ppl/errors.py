@@ -44,6 +44,7 @@ __all__ = [
     "LearnerOptionError",
     "LearnerStateError",
     "MCMCDiagnosticsWarning",
+    "NoConfidenceWarning",
     "MDPValidationError",
     "RegularizedFitWarning",
     "RimeoError",
@@ -182,6 +183,12 @@ class RegularizedFitWarning(RimeoWarning):
 class MCMCDiagnosticsWarning(RimeoWarning):
     """``run_mcmc`` drew too few samples per chain for its diagnostics (NaN ``n_eff`` and
     ``r_hat``)."""
+
+
+class NoConfidenceWarning(RimeoWarning):
+    """A RIMEO session had no confidence score: its observation step (Eqs. 7-8) has
+    nothing to match, so ``P*`` stays where it is; ``rimeo-ml`` learns the observation
+    model from the observations alone."""
 
 
 class DemonstrationHorizonWarning(RimeoWarning):

@@ -29,12 +29,14 @@ cumulative constraints, confidences as evidence, clipping) are options, describe
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
 
 from ..data import ObservedBatch, Trajectory
+from ..errors import LearnerOptionError, NoConfidenceWarning
 from ..inference.counts import (
     AgreementCounts,
     BetaReliability,
@@ -256,9 +258,11 @@ class RIMEO(RobustIncrementalLearner):
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
                 "constraints": "cumulative", "targets": "estimate",
-                "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0}}
+                "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0},
+                "obs_model": "eq6"}
 
     _option_checks = {
+        "obs_model": lambda value, name, mdp: _eq6_only(value, name, "RIMEO's Eq. 7-8 step"),
         "obs_objective": opt.choice(*OBJECTIVES),
         "constraints": opt.choice("cumulative", "session"),
         "targets": opt.choice("estimate", "observation"),
@@ -283,6 +287,12 @@ class RIMEO(RobustIncrementalLearner):
             ConstraintTable.empty(P).add(batch, g_hat)
         obs_state = {"constraint_keys": table.keys, "constraint_counts": table.counts,
                      "constraint_conf_sums": table.conf_sums}
+        if not bool(batch.has_confidence.any()) and not self.__dict__.get("_warned_scores"):
+            self._warned_scores = True
+            warnings.warn("RIMEO: this session has no confidence scores, so P* cannot move "
+                          "(Eqs. 7-8 match scores); make_learner('rimeo-ml', ...) learns the "
+                          "observation model from the observations alone",
+                          NoConfidenceWarning, stacklevel=4)
         if used.keys.numel() == 0:  # no confidence score yet: nothing to match, keep P*
             return state["reliability"], obs_state, {"obs_constraints": 0}
         target = (used.mean_confidence() if self.options["targets"] == "estimate"
@@ -342,8 +352,11 @@ class BayesianRIMEO(RobustIncrementalLearner):
     """
 
     method = "rimeo-bayes"
-    _options = {**RobustIncrementalLearner._options, "prior": (8.0, 2.0), "em_iterations": 3}
-    _option_checks = {"prior": opt.positive_pair(), "em_iterations": opt.integer(1, 10_000)}
+    _options = {**RobustIncrementalLearner._options, "prior": (8.0, 2.0), "em_iterations": 3,
+                "obs_model": "eq6"}
+    _option_checks = {"prior": opt.positive_pair(), "em_iterations": opt.integer(1, 10_000),
+                      "obs_model": lambda value, name, mdp: _eq6_only(
+                          value, name, "RIMEO-Bayes's Beta M-step")}
 
     def _initial_obs_state(self):
         a, b = self.options["prior"]
@@ -408,3 +421,14 @@ class BayesianRIMEO(RobustIncrementalLearner):
                 rel = updated.mean()
         return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta,
                      "conf_quadratic": Q, "conf_linear": b}, {}
+
+
+def _eq6_only(value, name: str, step: str) -> str:
+    """``obs_model`` of RIMEO and RIMEO-Bayes: only ``"eq6"``."""
+    if isinstance(value, str) and value == "eq6":
+        return value
+    shown = value if isinstance(value, str) else type(value).__name__
+    raise LearnerOptionError(name, f"{step} learns only the Eq. 6 family ('eq6'); other "
+                             "families are learned by EM: make_learner('rimeo-ml', mdp, "
+                             "obs_model=...)", value=shown)
+

@@ -161,11 +161,10 @@ def table_log_normalizer(psi: torch.Tensor, table: torch.Tensor) -> torch.Tensor
     uniq, inverse, counts = _distinct_vectors(psi)
     U, M = uniq.shape
     log_c = torch.log(counts.to(psi.dtype))
-    t = table.clamp_min(_LOG_ZERO)
     if M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= U * U * M:
-        logz = _table_by_axes(uniq, log_c, t)
-    else:
-        logz = _table_direct(uniq, log_c, t)
+        logz = _table_by_axes(uniq, log_c, table.clamp_min(_LOG_ZERO))
+    else:  # (-inf stays exact in table_log_rows; a finite stand-in would cancel there)
+        logz = _table_direct(uniq, log_c, table)
     return logz[..., inverse]
 
 
