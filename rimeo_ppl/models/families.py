@@ -498,7 +498,7 @@ class CalibratedConfidence(LearnableObservation):
 
     family = "calibrated"
 
-    def __init__(self, base: LearnableObservation, right=(2.0, 1.0), wrong=(1.0, 1.0)):
+    def __init__(self, base: LearnableObservation, right=(1.0, 1.0), wrong=(1.0, 1.0)):
         if not isinstance(base, LearnableObservation):
             raise MDPValidationError("base", "expected a LearnableObservation",
                                      value=type(base).__name__)
