@@ -259,3 +259,24 @@ def test_uninformative_scores_do_not_mislead(mdp, data):
     assert torch.allclose(a.theta, b.theta, atol=0.15), (a.theta, b.theta)
     eq6 = Eq6(pair_obs_features(mdp), TRUTH)
     assert eq6.family == "eq6"
+
+
+def test_no_confidence_model_is_no_scale(mdp, data):
+    a = make_learner("rimeo-ml", mdp, confidence_model="none").session(data[0])
+    b = make_learner("rimeo-ml", mdp, confidence_scale=None).session(data[0])
+    assert torch.equal(a.theta, b.theta) and torch.equal(a.reliability, b.reliability)
+
+
+def test_calibrate_checks_its_data(mdp, data):
+    from rimeo_ppl.data import DataValidationError
+
+    learner = make_learner("rimeo-ml", mdp, obs_model="asymmetric")
+    before = {k: v.clone() for k, v in learner.state.items()}
+    with pytest.raises(DataValidationError) as e:
+        learner.calibrate(data[0][:3], data[1][:2])
+    assert e.value.field == "truth"
+    short = [data[1][0], type(data[1][1])(data[1][1].states[:2], data[1][1].actions[:2])]
+    with pytest.raises(DataValidationError) as e:
+        learner.calibrate(data[0][:2], short)
+    assert e.value.field == "truth[1]"
+    assert all(torch.equal(before[k], learner.state[k]) for k in before)
