@@ -42,11 +42,17 @@ def main(argv=None) -> int:
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--labelled", type=int, default=10, help="labelled trajectories (0: none)")
     ap.add_argument("--variants", nargs="*", default=None)
+    ap.add_argument("--experiment", default="onion-sorting",
+                    choices=["onion-sorting", "patrol-pybullet"])
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    spec = experiment("onion-sorting", runs=args.runs)
-    from rimeo_ppl.domains import onion_sorting as dom
-    from rimeo_ppl.domains.onion_sorting.recorded import recorded_demonstrations
+    spec = experiment(args.experiment, runs=args.runs)
+    import importlib
+
+    dom = importlib.import_module(spec.domain_name)
+    recorded_demonstrations = importlib.import_module(
+        f"{spec.domain_name}.recorded").recorded_demonstrations
+    breach = spec.evaluate == "breach"
 
     mdp = dom.mdp()
     expert = _first_step(dom.expert_policy())
@@ -57,8 +63,8 @@ def main(argv=None) -> int:
         labelled = recorded_demonstrations(args.labelled, spec.length, seed=9999)
         variants[f"rimeo-ml asymmetric + {args.labelled * spec.length} labelled"] = (
             "rimeo-ml", {"obs_model": "asymmetric", "_labelled": True})
-    rows: dict[str, dict] = {k: {"lba": [], "TP": 0, "FP": 0, "TN": 0, "FN": 0, "seconds": 0.0}
-                             for k in [*variants, "expert"]}
+    rows: dict[str, dict] = {k: {"lba": [], "TP": 0, "FP": 0, "TN": 0, "FN": 0, "seconds": 0.0,
+                                 "breach": []} for k in [*variants, "expert"]}
     for run in range(args.first, args.first + args.runs):
         stream, _ = _data_stream(spec, dom, run)
         out = {"run": run}
@@ -75,20 +81,37 @@ def main(argv=None) -> int:
             final = _first_step(res.policy).detach()
             rows[name]["seconds"] += time.perf_counter() - t0
             lba = learned_behavior_accuracy(final, expert, mdp)
-            sort = _evaluate(spec, final, run)["sorting"]
             rows[name]["lba"].append(lba)
-            for k in ("TP", "FP", "TN", "FN"):
-                rows[name][k] += int(sort[k])
-            out[name] = {"lba": round(lba, 4), **{k: int(sort[k]) for k in ("TP", "FP", "TN",
-                                                                               "FN")}}
+            ev = _evaluate(spec, final, run)
+            if breach:
+                rows[name]["breach"].append(ev["breach_success_rate"])
+                out[name] = {"lba": round(lba, 4), "breach": ev["breach_success_rate"]}
+            else:
+                sort = ev["sorting"]
+                for k in ("TP", "FP", "TN", "FN"):
+                    rows[name][k] += int(sort[k])
+                out[name] = {"lba": round(lba, 4), **{k: int(sort[k]) for k in ("TP", "FP",
+                                                                                   "TN", "FN")}}
             if method == "rimeo-ml" and hasattr(learner, "current_model"):
                 out[name]["model"] = repr(learner.current_model())
-        sort = _evaluate(spec, expert, run)["sorting"]
-        for k in ("TP", "FP", "TN", "FN"):
-            rows["expert"][k] += int(sort[k])
+        ev = _evaluate(spec, expert, run)
+        if breach:
+            rows["expert"]["breach"].append(ev["breach_success_rate"])
+        else:
+            for k in ("TP", "FP", "TN", "FN"):
+                rows["expert"][k] += int(ev["sorting"][k])
         rows["expert"]["lba"].append(1.0)
         print(json.dumps(out), flush=True)
-    print(f"\nonion-sorting recordings, runs {args.first}..{args.first + args.runs - 1} "
+    if breach:
+        print(f"\n{spec.name}, runs {args.first}..{args.first + args.runs - 1}")
+        print("| learner | LBA | breach success | s/run |\n|---|---|---|---|")
+        for name, r in rows.items():
+            lba, b = np.asarray(r["lba"]), np.asarray(r["breach"])
+            print(f"| {name} | {lba.mean():.3f} | {b.mean():.3f} ± "
+                  f"{b.std(ddof=1) if b.size > 1 else math.nan:.3f} "
+                  f"| {r['seconds'] / max(1, lba.size):.1f} |")
+        return 0
+    print(f"\n{spec.name} recordings, runs {args.first}..{args.first + args.runs - 1} "
           f"({spec.sessions} sessions x {spec.trajectories} x {spec.length} steps)")
     print("| learner | LBA | runs with LBA 1 | TP | FP | TN | FN | precision | recall | s/run |")
     print("|---|---|---|---|---|---|---|---|---|---|")
