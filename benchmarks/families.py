@@ -42,6 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--first", type=int, default=0)
     ap.add_argument("--labelled", type=int, default=10, help="labelled trajectories (0: none)")
     ap.add_argument("--variants", nargs="*", default=None)
+    ap.add_argument("--em", type=int, default=1, help="em_iterations of rimeo-ml")
     ap.add_argument("--experiment", default="onion-sorting",
                     choices=["onion-sorting", "patrol-pybullet"])
     args = ap.parse_args(argv)
@@ -71,6 +72,8 @@ def main(argv=None) -> int:
         for name, (method, opts) in variants.items():
             opts = dict(opts)
             use_labels = opts.pop("_labelled", False)
+            if method == "rimeo-ml" and args.em != 1:
+                opts["em_iterations"] = args.em
             learner = make_learner(method, mdp, seed=spec.seed + run, horizon=spec.length,
                                    **opts)
             t0 = time.perf_counter()

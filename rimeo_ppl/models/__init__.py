@@ -1,5 +1,11 @@
 """Generative pieces: observation models, the pair-HMM and the Pyro program."""
 
+from .families import (
+    AsymmetricFeatureNoise,
+    CalibratedConfidence,
+    Eq6,
+    LearnableObservation,
+)
 from .observation import (
     ConfidenceEvidence,
     FeatureNoise,
@@ -11,9 +17,13 @@ from .observation import (
 from .pair_hmm import PairHMM, pair_hmm
 
 __all__ = [
+    "AsymmetricFeatureNoise",
+    "CalibratedConfidence",
     "ConfidenceEvidence",
+    "Eq6",
     "FeatureNoise",
     "KnownObservation",
+    "LearnableObservation",
     "ObservationModel",
     "PairHMM",
     "Perfect",
