@@ -265,6 +265,18 @@ def _check_reliability(reliability, M: int) -> torch.Tensor:
     return p
 
 
+def _distinct_observed(mdp: TabularMDP, observed):
+    """``(distinct observed pair indices [U], inverse [...])``: a model's rows are
+    computed once per distinct observed pair."""
+    return torch.unique(_check_observed(mdp, observed), return_inverse=True)
+
+
+def _gather_rows(rows: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+    """``rows [B.., U, P]`` read at ``inverse [...]``: ``[B.., ..., P]``."""
+    out = rows.index_select(-2, inverse.reshape(-1))
+    return out.reshape(*rows.shape[:-2], *inverse.shape, rows.shape[-1])
+
+
 def _check_observed(mdp: TabularMDP, observed) -> torch.Tensor:
     o = torch.as_tensor(observed)
     if o.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8):
@@ -330,16 +342,20 @@ class FeatureNoise(ObservationModel):
         return make() if self.reliability.requires_grad else self._memo("logz", mdp, make)
 
     def log_prob(self, mdp, observed, confidence=None):
-        return self.normalize(mdp, self.log_kernel(mdp, observed))
+        uniq, inverse = _distinct_observed(mdp, observed)
+        return _gather_rows(self.normalize(mdp, self.log_kernel(mdp, uniq)), inverse)
 
-    def normalize(self, mdp: TabularMDP, logk: torch.Tensor) -> torch.Tensor:
-        """``log P(o | g)`` from ``log k(o, g)`` ``[B.., ..., P]`` (the raw kernel as is)."""
+    def normalize(self, mdp: TabularMDP, logk: torch.Tensor, *, inplace: bool = False
+                  ) -> torch.Tensor:
+        """``log P(o | g)`` from ``log k(o, g)`` ``[B.., ..., P]`` (the raw kernel as is;
+        ``inplace``: into ``logk``)."""
         if not self.normalized:
             return logk
         logz = self.log_normalizer(mdp)
         lead = logk.dim() - logz.dim()
         logz = logz.reshape(tuple(logz.shape[:-1]) + (1,) * lead + (logz.shape[-1],))
-        return logk - logz
+        return logk.sub_(logz) if inplace and logk.shape == torch.broadcast_shapes(
+            logk.shape, logz.shape) else logk - logz
 
     def sample(self, mdp, ground_truth, seed=None):
         # k is symmetric, so the row P(. | g) over o is log k(g, .) - log Z(g).
@@ -382,24 +398,25 @@ class ConfidenceEvidence(ObservationModel):
         self.base, self.scale = base, float(scale)
 
     def log_prob(self, mdp, observed, confidence=None):
-        logk = self.base.log_kernel(mdp, observed)
-        out = self.base.normalize(mdp, logk)
+        # The kernel and normalizer rows once per distinct observed pair, then per step
+        # log P(o | g) + log N(log c; log k, s^2) = log k + k2 (log k - log c)^2 - log Z - k0.
+        uniq, inverse = _distinct_observed(mdp, observed)
+        logk_u = self.base.log_kernel(mdp, uniq)
         if confidence is None:
-            return out
-        ev = self.evidence(logk, confidence)
-        return out + ev if _needs_graph(out, ev) else out.add_(ev)
-
-    def evidence(self, logk: torch.Tensor, confidence) -> torch.Tensor:
-        """``log N(log c; log k(o, g), scale^2)`` ``[..., P]`` from the kernel rows ``logk``
-        (0 where ``c`` is NaN)."""
+            return _gather_rows(self.base.normalize(mdp, logk_u), inverse)
+        logk = _gather_rows(logk_u, inverse)
         logc = torch.as_tensor(confidence, dtype=logk.dtype).log()
         have = ~torch.isnan(logc)
         d = logk - logc.where(have, 0.0).unsqueeze(-1)
-        grad = _needs_graph(logk)
-        d = d * d if grad else d.square_()  # in place when autograd does not need d
-        log_n = (d * (-0.5 / self.scale**2) if grad else d.mul_(-0.5 / self.scale**2)
-                 ) - math.log(self.scale * math.sqrt(2 * math.pi))
-        return log_n if bool(have.all()) else log_n.where(have.unsqueeze(-1), 0.0)
+        out = torch.addcmul(logk, d, d, value=-0.5 / self.scale**2)
+        const = math.log(self.scale * math.sqrt(2 * math.pi))
+        if not bool(have.all()):  # a missing score contributes nothing
+            out = torch.where(have.unsqueeze(-1), out - const, logk)
+        elif _needs_graph(out):
+            out = out - const
+        else:
+            out.sub_(const)
+        return self.base.normalize(mdp, out, inplace=not _needs_graph(out))
 
     def sample(self, mdp, ground_truth, seed=None):
         return self.base.sample(mdp, ground_truth, seed)
