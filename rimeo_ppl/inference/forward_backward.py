@@ -50,8 +50,10 @@ __all__ = [
 #: A trajectory whose bound on the likelihood a probability-space pass may have dropped
 #: (relative) exceeds this is recomputed in log space.
 EXACT_TOL = 1e-15
-#: The smallest positive float64 (the absolute rounding of a subnormal result).
-_DENORM = 2.0**-1074
+#: The smallest normal float64: factors below it are flushed to 0 (``exp`` with a subnormal
+#: result is ~15x slower), so each entry of a step errs by at most this much, absolute.
+_TINY_NORMAL = 2.0**-1022
+_LOG_TINY_NORMAL = math.log(_TINY_NORMAL)
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,8 +182,8 @@ class _Arithmetic:
 
     log_space: bool
 
-    def mul(self, x, y):
-        return x + y if self.log_space else x * y
+    def mul(self, x, y, out=None):
+        return torch.add(x, y, out=out) if self.log_space else torch.mul(x, y, out=out)
 
     def total(self, x, dim):
         return torch.logsumexp(x, dim) if self.log_space else x.sum(dim)
@@ -189,11 +191,11 @@ class _Arithmetic:
     def peak(self, x, dim):
         return x.amax(dim)
 
-    def divide(self, x, c):
+    def divide(self, x, c, out=None):
         """``x / c`` with ``c`` broadcast over ``dim 0``; a zero ``c`` leaves ``x`` as is."""
         if self.log_space:
-            return x - _finite(c)
-        return x / torch.where(c > 0, c, torch.ones_like(c))
+            return torch.sub(x, _finite(c), out=out)
+        return torch.div(x, torch.where(c > 0, c, torch.ones_like(c)), out=out)
 
     def log(self, c):
         return c if self.log_space else _safe_log(c)
@@ -229,15 +231,18 @@ def _log_factors(hmm: PairHMM, E: torch.Tensor) -> torch.Tensor:
     else:
         lp = torch.cat([hmm.log_initial.unsqueeze(0),
                         hmm.log_policy.expand(max(T - 1, 0), -1)]).unsqueeze(-1)
-    return E + lp
+    grad = torch.is_grad_enabled() and (E.requires_grad or lp.requires_grad)
+    return E + lp if grad else E.add_(lp)
 
 
 def _shifted(log_w: torch.Tensor):
-    """``(exp(log w - shift), shift)`` with ``shift [T, N]`` the maximum over the pairs."""
+    """``(exp(log w - shift), shift)`` with ``shift [T, N]`` the maximum over the pairs
+    (results below the normal range flushed to 0)."""
     shift = _finite(log_w.amax(1))
     w = log_w - shift.unsqueeze(1)
-    grad = torch.is_grad_enabled() and w.requires_grad
-    return (w.exp() if grad else w.exp_()), shift
+    if torch.is_grad_enabled() and w.requires_grad:
+        return w.masked_fill(w < _LOG_TINY_NORMAL, float("-inf")).exp(), shift
+    return w.masked_fill_(w < _LOG_TINY_NORMAL, float("-inf")).exp_(), shift
 
 
 def _forward(ops: PairTransitions, factor, shift, mask, ar: _Arithmetic):
@@ -245,23 +250,27 @@ def _forward(ops: PairTransitions, factor, shift, mask, ar: _Arithmetic):
     ``c_t`` the step normalizers (relative to the factors' shift)."""
     T = factor.shape[0]
     full = mask.all(1).tolist()  # steps where no trajectory has ended
+    # Without autograd every step is written in place into one preallocated tensor.
+    buf = None if torch.is_grad_enabled() and factor.requires_grad else torch.empty_like(factor)
     alphas, scales, log_c = [], [], []
     a = scale = None
     for t in range(T):
-        u = factor[0] if t == 0 else ar.mul(ar.push(ops, a), factor[t])
+        dst = None if buf is None else buf[t]
+        u = factor[0] if t == 0 else ar.mul(ar.push(ops, a), factor[t], out=dst)
         c = ar.total(u, 0)
         lc = ar.log(c)
-        u = ar.divide(u, c)
+        u = ar.divide(u, c, out=dst)
         step = shift[t] + lc
         if t == 0 or full[t]:
             a, scale = u, (step if t == 0 else scale + step)
         else:  # the filter is frozen after a trajectory's last step
-            a = torch.where(mask[t], u, a)
+            a = torch.where(mask[t], u, a, out=dst)
             scale = torch.where(mask[t], scale + step, scale)
         alphas.append(a)
         scales.append(scale)
         log_c.append(lc)
-    return torch.stack(alphas), torch.stack(scales), torch.stack(log_c)
+    return (torch.stack(alphas) if buf is None else buf), torch.stack(scales), \
+        torch.stack(log_c)
 
 
 def _backward(ops: PairTransitions, factor, alpha, last, ar: _Arithmetic):
@@ -274,17 +283,20 @@ def _backward(ops: PairTransitions, factor, alpha, last, ar: _Arithmetic):
     # the scale: beta is kept, and scaled, on the pairs with a positive filter alone.
     live = ar.positive(alpha)
     one, zero = ar.one(alpha[0]), ar.zero(alpha[0])
-    b = one.where(live[T - 1], zero)
+    grad = torch.is_grad_enabled() and (factor.requires_grad or alpha.requires_grad)
+    buf = None if grad else torch.empty_like(alpha)
+    b = torch.where(live[T - 1], one, zero, out=None if buf is None else buf[T - 1])
     betas, log_mx = [b], [torch.zeros_like(alpha[0, 0])]
     for t in range(T - 2, -1, -1):
-        r = ar.pull(ops, ar.mul(factor[t + 1], b)).where(live[t], zero)
+        dst = None if buf is None else buf[t]
+        r = torch.where(live[t], ar.pull(ops, ar.mul(factor[t + 1], b)), zero, out=dst)
         mx = ar.peak(r, 0)
-        b = ar.divide(r, mx)
+        b = ar.divide(r, mx, out=dst)
         log_mx.append(torch.where(ended[t], 0.0, ar.log(mx)))
         if reset[t]:  # beta = 1 at (and after) a trajectory's last step
-            b = torch.where(ended[t], one.where(live[t], zero), b)
+            b = torch.where(ended[t], one.where(live[t], zero), b, out=dst)
         betas.append(b)
-    return torch.stack(betas[::-1]), torch.stack(log_mx[::-1])
+    return (torch.stack(betas[::-1]) if buf is None else buf), torch.stack(log_mx[::-1])
 
 
 def _log_tol() -> float:
@@ -292,9 +304,10 @@ def _log_tol() -> float:
 
 
 def _rounding(hmm: PairHMM) -> float:
-    """A bound on the absolute rounding of a pass's subnormal entries at one step: every
-    product of the sparse step and the pointwise factor errs by at most ``_DENORM``."""
-    return (hmm.transitions.nnz * (hmm.mdp.num_actions + 1) + 3 * hmm.num_pairs + 3) * _DENORM
+    """A bound on the absolute rounding of a pass's tiny entries at one step: every factor
+    and every product of the sparse step errs by at most ``_TINY_NORMAL``."""
+    return (hmm.transitions.nnz * (hmm.mdp.num_actions + 1) + 3 * hmm.num_pairs + 3) * \
+        _TINY_NORMAL
 
 
 def _forward_bound(hmm: PairHMM, w, log_c, mask):
