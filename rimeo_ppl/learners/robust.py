@@ -272,9 +272,16 @@ class RIMEO(RobustIncrementalLearner):
                 "constraint_conf_sums": table.conf_sums}
 
     def _observation_step(self, batch, state, policy, conf):
-        # g-hat: per-step MAP of the posterior under the previous model.
+        # g-hat: per-step MAP of the posterior under the previous model.  With the exact
+        # sampler the same pass gives Eq. 9 under that model, reused by the Eq. 9 step
+        # when P* comes out unchanged (e.g. a session without scores).
         hmm = self.pair_hmm(policy, state["reliability"], state)
-        g_hat = posterior_statistics(hmm, batch, {"g": lambda post: post.map_pairs()})["g"]
+        wanted = {"g": lambda post: post.map_pairs()}
+        if self.options["sampler"] == "exact":
+            wanted["phi"] = lambda post: post.feature_expectations().per_trajectory
+        out = posterior_statistics(hmm, batch, wanted)
+        g_hat = out["g"]
+        self._unchanged_model_phi = (state["reliability"], out.get("phi"))
         P = self.mdp.num_pairs
         past = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
                                state["constraint_conf_sums"], P)
@@ -298,6 +305,14 @@ class RIMEO(RobustIncrementalLearner):
                 "obs_constraints": cons.num_constraints,
                 "g_hat_differs": float((g_hat != batch.pairs)[real].to(torch.float64).mean())}
         return res.reliability, obs_state, diag
+
+
+    def _feature_expectations(self, policy, rel, batch, state, generator):
+        prev, phi = getattr(self, "_unchanged_model_phi", (None, None))
+        self._unchanged_model_phi = (None, None)
+        if phi is not None and torch.equal(prev, rel):  # the g-hat pass's posterior
+            return phi.mean(0)
+        return super()._feature_expectations(policy, rel, batch, state, generator)
 
 
 class RIFOM(RobustIncrementalLearner):

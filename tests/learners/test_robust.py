@@ -227,3 +227,27 @@ def test_sessions_without_scores(mdp, stream, method):
     res = learner.session(unscored(stream[1], 1))  # one score per trajectory
     assert float(learner.state["conf_counts"].sum()) == len(stream[1])
     assert torch.isfinite(res.reliability).all()
+
+
+def test_rimeo_reuses_the_g_hat_posterior_when_p_star_is_unchanged(monkeypatch):
+    """A session without confidence scores keeps P*: its Eq. 9 posterior is the g-hat
+    pass's (one forward-backward, plus the session likelihood's filter), and the result
+    equals a fresh computation."""
+    import rimeo_ppl.inference.posterior as posterior_module
+    from rimeo_ppl.learners.robust import RobustIncrementalLearner
+
+    noisy, _ = onion.simulate(3, 3, noise=0.2, seed=1)
+    bare = [NoisyTrajectory(t.states, t.actions) for t in noisy]
+    calls = []
+    real = posterior_module.posterior_from_hmm
+    monkeypatch.setattr(posterior_module, "posterior_from_hmm",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    learner = RIMEO(onion.mdp(), seed=0)
+    r = learner.session(bare)
+    assert len(calls) == 1
+    fresh = RobustIncrementalLearner._feature_expectations
+    expected = RIMEO(onion.mdp(), seed=0)
+    monkeypatch.setattr(RIMEO, "_feature_expectations", fresh)
+    r2 = expected.session(bare)
+    assert len(calls) == 3
+    torch.testing.assert_close(r.theta, r2.theta, rtol=0, atol=0)
