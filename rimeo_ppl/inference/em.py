@@ -24,11 +24,12 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..data import ObservedBatch
+from ..models import observation as _obs
 from ..models.observation import (
-    _MAX_CUBE,
     _distinct_vectors,
     kernel_log_rows,
     log_normalizer,
+    normalizer_plan,
 )
 from ..models.pair_hmm import PairHMM
 from .counts import confidence_moments, expected_agreement_counts
@@ -161,8 +162,10 @@ def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
     """``sum_g visits(g) log Z(g; p)``, differentiable in ``p`` ``[M]``.
 
     Directly over the distinct feature vectors ``u`` that are visited, against all ``U``:
-    ``O(U_visited U M)``, when that costs less than the axis-by-axis normalizer (else
-    autograd through :func:`~rimeo_ppl.models.observation.log_normalizer`), with the
+    ``O(U_visited U M)``, when that costs less than the normalizer's own plan with
+    autograd (:func:`~rimeo_ppl.models.observation.normalizer_plan`: the same cost and
+    memory model), or when that plan does not fit; else autograd through
+    :func:`~rimeo_ppl.models.observation.log_normalizer`.  With the
     gradient in closed form, ``d/dp_j = Abar_j / p_j -
     (W - Abar_j) / (1 - p_j)``, ``Abar_j = sum_u w(u) E_{o ~ P(. | u)}[a_j(o, u)]`` the
     expected agreements the model itself implies and ``W = sum_u w(u)``."""
@@ -171,10 +174,13 @@ def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
     rows = (w > 0).nonzero().squeeze(-1)
     U, M = uniq.shape
     cells = rows.numel() * U
-    # the direct sum only where it is cheaper than the axis-by-axis normalizer (the same
-    # measured cost rule as log_normalizer): never O(P^2) on identity-coded features
-    if visits.requires_grad or cells > DIRECT_CELLS or (
-            M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= cells * M):
+    # the direct sum only where it is cheaper than the normalizer's plan (the same cost
+    # and memory model): never O(P^2) on identity-coded features
+    unit = _obs._UNIT
+    closed = cells * (M * unit["direct_mm"] + unit["direct_exp"])
+    plan = normalizer_plan(psi, reliability, grad=True)
+    if visits.requires_grad or closed > _obs.NORMALIZER_SECONDS or (
+            plan.fits and (cells > DIRECT_CELLS or plan.seconds < closed)):
         return visits @ log_normalizer(psi, reliability)
     return _NormalizerTerm.apply(reliability, uniq, torch.log(counts.to(psi.dtype)),
                                  rows, w[rows])

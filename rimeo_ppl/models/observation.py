@@ -19,8 +19,10 @@ adds the confidence score as a noisy reading of the kernel (``docs/DESIGN.md``, 
 from __future__ import annotations
 
 import math
+import time
 import weakref
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 import torch
 
@@ -35,7 +37,9 @@ __all__ = [
     "Perfect",
     "feature_agreement",
     "kernel_log_rows",
+    "NormalizerPlan",
     "log_normalizer",
+    "normalizer_plan",
     "pair_obs_features",
 ]
 
@@ -44,8 +48,6 @@ __all__ = [
 _LOG_ZERO = -1e30
 #: Work budget (multiply-adds) of one block of the direct normalizer sum.
 _BLOCK = 2**24
-#: The axis-by-axis normalizer is used when ``M 2^M`` is below this and below the direct cost.
-_MAX_CUBE = 2**27
 
 
 class ObservationModel(ABC):
@@ -171,83 +173,477 @@ _GROUPS: dict[int, tuple] = {}
 def _distinct_vectors(psi: torch.Tensor):
     """``(unique rows [U, M], inverse [P], counts [U])`` of ``psi``, cached per tensor (the
     same ``psi`` serves every session of a learner)."""
+    return _cached(psi, "rows", lambda: torch.unique(psi, dim=0, return_inverse=True,
+                                                     return_counts=True))
+
+
+def _cached(psi: torch.Tensor, key: str, make):
     hit = _GROUPS.get(id(psi))
-    if hit is not None and hit[0]() is psi and hit[1] == psi._version:
-        return hit[2]
-    out = torch.unique(psi, dim=0, return_inverse=True, return_counts=True)
-    if len(_GROUPS) > 64:
-        _GROUPS.clear()
-    _GROUPS[id(psi)] = (weakref.ref(psi), psi._version, out)
-    return out
+    if hit is None or hit[0]() is not psi or hit[1] != psi._version:
+        if len(_GROUPS) > 64:
+            _GROUPS.clear()
+        hit = (weakref.ref(psi), psi._version, {})
+        _GROUPS[id(psi)] = hit
+    if key not in hit[2]:
+        hit[2][key] = make()
+    return hit[2][key]
 
 
-def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor:
+#: What one exact normalizer may cost, estimated before it starts: seconds on one core and
+#: bytes of working memory.  Beyond both limits :func:`log_normalizer` raises, unless the
+#: approximation is allowed.
+NORMALIZER_SECONDS = 60.0
+NORMALIZER_BYTES = 2**31
+#: Measured seconds (one core) per unit of work: a cell of one axis step of the cube, a
+#: state of one step of the sparse transform, a (pair, feature) of the direct sum's product
+#: and a pair of its logsumexp.
+_UNIT = {"axes": 2.5e-9, "sparse": 1.2e-8, "direct_mm": 2e-10, "direct_exp": 1.2e-8}
+#: Below this estimate (seconds) the cube or the direct sum is taken without planning the
+#: sparse transform (whose feature order costs O(U M^2) to choose).
+_PLAN_SPARSE_ABOVE = 0.5
+
+
+@dataclass(frozen=True)
+class NormalizerPlan:
+    """How :func:`log_normalizer` computes ``Z`` for a problem, decided before it starts.
+
+    Attributes:
+        method: ``"axes"``, ``"sparse"`` or ``"direct"`` (exact), on the reduced features.
+        seconds, bytes: its estimated time (one core) and peak working memory.
+        fits: whether both are within ``NORMALIZER_SECONDS`` and ``NORMALIZER_BYTES``.
+        dropped: features treated as uninformative (the approximation only).
+        error_bound: a bound on ``|log Z_approx(g) - log Z(g)|`` for every ``g`` (0: exact).
+        order: the sparse transform's axis order.
+    """
+
+    method: str
+    seconds: float
+    bytes: int
+    fits: bool
+    dropped: tuple[int, ...] = ()
+    error_bound: float = 0.0
+    order: tuple[int, ...] | None = None
+
+
+def _reduce(uniq: torch.Tensor):
+    """Constant features (one value over every valid pair: a constant factor ``p_j``) and
+    duplicated or complementary ones (the same agreement: one axis with the product
+    kernel) of the distinct vectors: ``(axes, const)``, the features behind each axis."""
+    U, M = uniq.shape
+    if M == 0:
+        return (), ()
+    const = (uniq == uniq[:1]).all(0)
+    canon = torch.where(uniq[:1] > 0.5, 1.0 - uniq, uniq).t()  # [M, U], first entry 0
+    _, group = torch.unique(canon, dim=0, return_inverse=True)
+    axes: dict[int, list[int]] = {}
+    for j in range(M):
+        if not bool(const[j]):
+            axes.setdefault(int(group[j]), []).append(j)
+    return (tuple(tuple(v) for v in sorted(axes.values())),
+            tuple(int(j) for j in const.nonzero().flatten()))
+
+
+def _structure(psi: torch.Tensor):
+    """``(uniq, inverse, counts, reduced [U, M'], axes, const)``, cached per tensor."""
+    def make():
+        uniq, inverse, counts = _distinct_vectors(psi)
+        axes, const = _reduce(uniq)
+        reduced = uniq[:, [g[0] for g in axes]] if axes else uniq[:, :0]
+        return uniq, inverse, counts, reduced, axes, const
+    return _cached(psi, "structure", make)
+
+
+def _axis_kernels(p: torch.Tensor, axes, const):
+    """Per reduced axis: the kernel in probability space ``(a, b)`` (agree, disagree) and in
+    log space ``(la, lb)`` with masks ``(za, zb)`` of exact zeros, ``[B.., M']``; and the
+    constant features' ``log prod p_j`` ``[B..]`` (``_LOG_ZERO`` at 0)."""
+    log_p, log_q, one, zero = _log_factors(p)
+    batch = p.shape[:-1]
+
+    def per_axis(x, op):
+        if not axes:
+            return p.new_zeros(*batch, 0)
+        return torch.stack([op(x[..., list(g)], -1) for g in axes], -1)
+
+    a, b = per_axis(p, torch.prod), per_axis(1.0 - p, torch.prod)
+    la, lb = per_axis(log_p, torch.sum), per_axis(log_q, torch.sum)
+    za, zb = per_axis(zero, torch.amax) > 0, per_axis(one, torch.amax) > 0
+    if const:
+        c = list(const)
+        log_const = torch.where(zero[..., c].amax(-1) > 0, _LOG_ZERO, log_p[..., c].sum(-1))
+    else:
+        log_const = p.new_zeros(batch)
+    return (a, b), (la, lb, za, zb), log_const
+
+
+def _prefix_counts(x: torch.Tensor) -> torch.Tensor:
+    """``n[t]`` = the number of distinct prefixes of length ``t`` of the rows of ``x``
+    ``[U, M]`` (0/1, distinct rows), ``t = 0..M``: a lexicographic sort and the first
+    column where neighbours differ."""
+    U, M = x.shape
+    xs = torch.unique(x, dim=0)
+    first = torch.full((U - 1,), M, dtype=torch.long)
+    if U > 1:
+        diff = xs[1:] != xs[:-1]
+        first = diff.to(torch.uint8).argmax(-1)
+    hist = torch.bincount(first, minlength=M + 1)
+    return 1 + torch.cat([hist.new_zeros(1), hist.cumsum(0)[:M]])
+
+
+def _sparse_states(x: torch.Tensor, order) -> list[int]:
+    """States of each step of the sparse transform in ``order``: ``n_pre(t) n_suf(t)``."""
+    y = x[:, list(order)]
+    pre = _prefix_counts(y)
+    suf = _prefix_counts(y.flip(1)).flip(0)
+    return [int(pre[t + 1]) * int(suf[t + 1]) for t in range(y.shape[1])]
+
+
+def _greedy_order(x: torch.Tensor) -> tuple[int, ...]:
+    """An axis order that keeps the distinct prefixes few: each step takes the feature
+    that splits the fewest current prefix groups (a function of the features already
+    taken splits none)."""
+    U, M = x.shape
+    xl = x.to(torch.uint8)
+    group = torch.zeros(U, dtype=torch.long)
+    left, order = list(range(M)), []
+    for _ in range(M):
+        n = int(group.max()) + 1
+        cols = xl[:, left]
+        idx = group[:, None].expand_as(cols)
+        hi = cols.new_zeros(n, len(left)).scatter_reduce(0, idx, cols, "amax",
+                                                         include_self=False)
+        lo = cols.new_ones(n, len(left)).scatter_reduce(0, idx, cols, "amin",
+                                                        include_self=False)
+        j = left[int((hi != lo).sum(0).argmin())]
+        order.append(j)
+        left.remove(j)
+        _, group = torch.unique(group * 2 + xl[:, j].long(), return_inverse=True)
+    return tuple(order)
+
+
+def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan:
+    U, M = reduced.shape
+    f8 = 8 * batch
+    keep = 3 * M if grad else 3  # tensors alive: autograd keeps every step's
+    plans = []
+    if M < 63:
+        cells = 2**M
+        plans.append(NormalizerPlan("axes", M * cells * batch * _UNIT["axes"],
+                                    keep * cells * f8 + 16 * U, True))
+    direct_s = U * U * batch * (M * _UNIT["direct_mm"] + _UNIT["direct_exp"])
+    plans.append(NormalizerPlan("direct", direct_s, (U * U if grad else 3 * min(
+        U * U, _BLOCK)) * f8 + 8 * U * M, True))
+    cheap = [q for q in plans if q.bytes <= NORMALIZER_BYTES
+             and q.seconds <= _PLAN_SPARSE_ABOVE]
+    if not cheap and M > 1:
+        xb = reduced > 0.5
+        t0 = time.perf_counter()
+        best = None
+        for order in _orders(xb):
+            states = _sparse_states(xb, order)
+            total, peak = sum(states), max(states)
+            cand = NormalizerPlan("sparse", total * batch * _UNIT["sparse"],
+                                  ((3 * total) if grad else 4 * peak) * f8 + 16 * U * M,
+                                  True, order=order)
+            if best is None or cand.seconds < best.seconds:
+                best = cand
+        spent = time.perf_counter() - t0
+        plans.append(NormalizerPlan(best.method, best.seconds + spent, best.bytes, True,
+                                    order=best.order))
+    fitting = [q for q in plans if q.bytes <= NORMALIZER_BYTES]
+    pick = min(fitting or plans, key=lambda q: q.seconds)
+    ok = pick.bytes <= NORMALIZER_BYTES and pick.seconds <= NORMALIZER_SECONDS
+    return NormalizerPlan(pick.method, pick.seconds, pick.bytes, ok, order=pick.order)
+
+
+def _orders(xb: torch.Tensor):
+    M = xb.shape[1]
+    yield tuple(range(M))
+    greedy = _greedy_order(xb)
+    yield greedy
+    yield greedy[::-1]
+
+
+def normalizer_plan(psi: torch.Tensor, reliability: torch.Tensor, *, grad: bool = False,
+                    approx: bool = False) -> NormalizerPlan:
+    """The method :func:`log_normalizer` takes for ``psi [P, M]`` and ``reliability
+    [B.., M]``, with its estimated cost: the cheapest exact method within the memory limit
+    (``grad``: with autograd's saved tensors); with ``approx`` and no exact method within
+    the limits, the approximation (:func:`log_normalizer`) that fits."""
+    uniq, _, counts, reduced, axes, const = _structure(psi)
+    batch = max(1, math.prod(reliability.shape[:-1]))
+    key = ("plan", batch, grad, NORMALIZER_SECONDS, NORMALIZER_BYTES)
+    plan = _cached(psi, key, lambda: _plan_exact(reduced, batch, grad))
+    if plan.fits or not approx:
+        return plan
+    return _plan_approx(psi, reliability, grad)[0]
+
+
+def _plan_approx(psi, reliability, grad):
+    """Drop the features nearest reliability 1/2 until an exact method on the rest fits:
+    ``(plan, structure of the kept features)`` (cached per tensor and reliabilities)."""
+    p = reliability.detach().reshape(-1, reliability.shape[-1])
+    key = ("approx", grad, tuple(p.reshape(-1).tolist()), NORMALIZER_SECONDS,
+           NORMALIZER_BYTES)
+    return _cached(psi, key, lambda: _make_plan_approx(psi, p, grad))
+
+
+def _make_plan_approx(psi, p, grad):
+    uniq, _, counts, _, _, _ = _structure(psi)
+    batch = p.shape[0]
+    logit = (torch.log(p) - torch.log1p(-p)).abs().amax(0)  # inf at p in {0, 1}
+    rank = [int(j) for j in torch.argsort(logit, stable=True)]
+    kept = list(range(uniq.shape[1]))
+    for j in rank:
+        if not math.isfinite(float(logit[j])):
+            break
+        kept.remove(j)
+        sub, inv = torch.unique(uniq[:, kept], dim=0, return_inverse=True)
+        axes, const = _reduce(sub)
+        red = sub[:, [g[0] for g in axes]] if axes else sub[:, :0]
+        plan = _plan_exact(red, batch, grad)
+        if plan.fits:
+            dropped = tuple(sorted(set(range(uniq.shape[1])) - set(kept)))
+            bound = float(0.5 * logit[list(dropped)].sum())
+            full = NormalizerPlan("approx-" + plan.method, plan.seconds, plan.bytes, True,
+                                  dropped, bound, plan.order)
+            c = counts.new_zeros(sub.shape[0]).index_add_(0, inv, counts)
+            return full, (sub, inv, c, red, axes, const)
+    raise MDPValidationError("normalizer", "no approximation fits the limits either")
+
+
+def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor, *,
+                   approx: bool = False) -> torch.Tensor:
     """``log Z(g) = log sum_{o valid} k(o, g)`` of the normalized Eq. 6 model, ``[B..., P]``.
 
     Exact, without enumerating pairs x pairs.  ``Z`` depends on ``g`` only through its
-    feature vector, so the valid pairs are grouped into their ``U`` distinct vectors with
-    counts ``c(u)``, and ``Z(u) = sum_{u'} c(u') k(u', u)`` is computed by whichever of two
-    exact methods costs less:
+    feature vector: over the ``U`` distinct vectors with counts ``c(u)``, constant features
+    factor out and duplicated (or complementary) ones merge into one axis, and ``Z(u) =
+    sum_{u'} c(u') k(u', u)`` on the ``M'`` axes left is computed by the method of least
+    estimated cost within the memory limit (:func:`normalizer_plan`, ``docs/DESIGN.md``):
 
-    * axis by axis: ``c`` as a tensor on ``{0, 1}^M`` and the 2x2 kernel of each feature
-      applied along its axis: ``O(M 2^M)`` (small ``M``);
-    * directly over the distinct vectors, in blocks: ``O(U^2 M)`` time, ``O(U M + block)``
-      memory (features with many distinct vectors, e.g. an identity code).
+    * ``axes``: ``c`` on the cube ``{0, 1}^M'``, each axis's 2x2 kernel in turn,
+      ``O(M' 2^M')``;
+    * ``sparse``: the same steps over occupied (target prefix, source suffix) pairs only,
+      ``O(sum_t n_pre(t) n_suf(t))``, near-linear in ``U`` for features that are functions
+      of a few others (one-hot blocks, flags of a code);
+    * ``direct``: over pairs of distinct vectors, in blocks, ``O(U^2 M')``.
+
+    If none fits ``NORMALIZER_SECONDS`` and ``NORMALIZER_BYTES``, raises
+    :class:`MDPValidationError` naming the approximation, unless ``approx``: the features
+    nearest reliability 1/2 are then dropped, each a factor ``sqrt(p_j (1 - p_j))``, until
+    an exact method fits; ``|log Z_approx - log Z| <= sum_dropped |logit p_j| / 2``.
     """
-    uniq, inverse, counts = _distinct_vectors(psi)
-    U, M = uniq.shape
-    log_c = torch.log(counts.to(psi.dtype))
-    # (per unit of work the direct sum, a matrix product, runs ~8x faster: measured)
-    if M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= U * U * M:
-        logz = _normalizer_by_axes(uniq, log_c, reliability)
+    uniq, inverse, counts, reduced, axes, const = _structure(psi)
+    grad = _needs_graph(reliability)
+    plan = normalizer_plan(psi, reliability, grad=grad, approx=approx)
+    if not plan.fits and not plan.dropped:
+        alt = None
+        try:
+            alt = _plan_approx(psi, reliability, grad)[0]
+        except MDPValidationError:
+            pass
+        hint = ("" if alt is None else
+                f"; FeatureNoise(..., normalizer='approx') would treat features "
+                f"{list(alt.dropped)} as uninformative, with |log Z error| <= "
+                f"{alt.error_bound:.3g} nats for every pair (~{alt.seconds:.1f} s)")
+        raise MDPValidationError(
+            "normalizer", f"the exact normalizer of {psi.shape[-1]} observation features "
+            f"over {uniq.shape[0]} distinct vectors would take about {plan.seconds:.3g} s "
+            f"and {plan.bytes / 2**30:.3g} GiB by its cheapest method ({plan.method}), over "
+            f"the limits NORMALIZER_SECONDS = {NORMALIZER_SECONDS:g} and NORMALIZER_BYTES = "
+            f"{NORMALIZER_BYTES / 2**30:g} GiB{hint}")
+    log_extra = 0.0
+    if plan.dropped:
+        _, (_, inv_k, counts_k, reduced, axes, const) = _plan_approx(psi, reliability, grad)
+        keep = [j for j in range(psi.shape[-1]) if j not in plan.dropped]
+        p_all = reliability
+        reliability = p_all[..., keep]
+        # (axes and const index the kept features)
+        dropped = list(plan.dropped)
+        log_extra = 0.5 * (torch.log(p_all[..., dropped]) + torch.log1p(
+            -p_all[..., dropped])).sum(-1, keepdim=True)
+        inverse, counts = inv_k[inverse], counts_k
+    logz = _reduced_log_normalizer(reduced, torch.log(counts.to(psi.dtype)), reliability,
+                                   axes, const, plan)
+    return (logz + log_extra)[..., inverse]
+
+
+def _reduced_log_normalizer(reduced, log_c, p, axes, const, plan) -> torch.Tensor:
+    """``log Z(u)`` ``[B.., U]`` on the reduced axes, by ``plan``'s method."""
+    (a, b), logs, log_const = _axis_kernels(p, axes, const)
+    if reduced.shape[1] == 0:
+        logz = torch.logsumexp(log_c, -1).expand(*p.shape[:-1], reduced.shape[0])
+    elif plan.method.endswith("axes"):
+        logz = _axes_transform(reduced, log_c, a, b, logs)
+    elif plan.method.endswith("sparse"):
+        logz = _sparse_transform(reduced, log_c, a, b, logs, plan.order)
     else:
-        logz = _normalizer_direct(uniq, log_c, reliability)
-    return logz[..., inverse]
+        logz = _direct_sum(reduced, log_c, logs)
+    return logz + log_const[..., None]
 
 
 def _normalizer_by_axes(uniq, log_c, reliability):
+    """The axis-by-axis normalizer on unreduced features (tests)."""
+    axes = tuple((j,) for j in range(uniq.shape[1]))
+    (a, b), logs, _ = _axis_kernels(reliability, axes, ())
+    return _axes_transform(uniq, log_c, a, b, logs)
+
+
+def _normalizer_sparse(uniq, log_c, reliability, order=None):
+    """The sparse transform on unreduced features (tests)."""
+    axes = tuple((j,) for j in range(uniq.shape[1]))
+    (a, b), logs, _ = _axis_kernels(reliability, axes, ())
+    order = tuple(range(uniq.shape[1])) if order is None else order
+    return _sparse_transform(uniq, log_c, a, b, logs, order)
+
+
+def _normalizer_direct(uniq, log_c, reliability):
+    """The direct sum on unreduced features (tests)."""
+    axes = tuple((j,) for j in range(uniq.shape[1]))
+    _, logs, _ = _axis_kernels(reliability, axes, ())
+    return _direct_sum(uniq, log_c, logs)
+
+
+def _axes_transform(uniq, log_c, a, b, logs):
     """Axis by axis in probability space (2x2 products: cheap, and cheap to differentiate);
     in log space if a value nears the underflow limit (reliabilities within ~1e-12 of 0
     or 1 on many features)."""
     M = uniq.shape[1]
-    batch = reliability.shape[:-1]
+    batch = a.shape[:-1]
     bits = 2 ** torch.arange(M - 1, -1, -1, device=uniq.device)
     cell = (uniq.long() * bits).sum(-1)  # row-major index of each vector in {0,1}^M
-    p = reliability
     x = log_c.new_zeros(2**M).index_put((cell,), log_c.exp()).expand(*batch, 2**M)
-    for j in range(M):  # apply [[p, 1-p], [1-p, p]] along axis j
+    grad = _needs_graph(a, b)
+    for j in range(M):  # apply [[a, b], [b, a]] along axis j
         x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
-        a, b = p[..., j, None, None], 1.0 - p[..., j, None, None]
+        aj, bj = a[..., j, None, None], b[..., j, None, None]
         x0, x1 = x[..., 0, :], x[..., 1, :]
-        x = torch.stack([a * x0 + b * x1, b * x0 + a * x1], -2)
+        if grad or j == 0:
+            x = torch.stack([aj * x0 + bj * x1, bj * x0 + aj * x1], -2)
+        else:  # in place: a x0 + b x1 = (a - b) x0 + b (x0 + x1)
+            s = (x0 + x1).mul_(bj)
+            x.mul_((aj - bj)[..., None, :]).add_(s[..., None, :])
     z = x.reshape(*batch, 2**M)[..., cell]
     if bool((z.detach() < 1e-250).any()):
-        return _log_normalizer_by_axes(cell, log_c, reliability)
+        return _log_axes_transform(cell, log_c, logs)
     return z.log()
 
 
-def _log_normalizer_by_axes(cell, log_c, reliability):
-    M = reliability.shape[-1]
-    batch = reliability.shape[:-1]
-    cube = log_c.new_full((2**M,), _LOG_ZERO).index_put((cell,), log_c)
-    x = cube.expand(*batch, 2**M)
-    log_p, log_q, one, zero = _log_factors(reliability)
-    lp = torch.where(zero > 0, _LOG_ZERO, log_p.clamp_min(_LOG_ZERO))
-    lq = torch.where(one > 0, _LOG_ZERO, log_q.clamp_min(_LOG_ZERO))
+def _log_kernel(la, lb, za, zb):
+    """Finite log kernels, ``_LOG_ZERO`` at exact zeros."""
+    return (torch.where(za, _LOG_ZERO, la.clamp_min(_LOG_ZERO)),
+            torch.where(zb, _LOG_ZERO, lb.clamp_min(_LOG_ZERO)))
+
+
+def _log_axes_transform(cell, log_c, logs):
+    la, lb = _log_kernel(*logs)
+    M = la.shape[-1]
+    batch = la.shape[:-1]
+    x = log_c.new_full((2**M,), _LOG_ZERO).index_put((cell,), log_c).expand(*batch, 2**M)
     for j in range(M):
         x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
-        a, b = lp[..., j, None, None], lq[..., j, None, None]
+        a, b = la[..., j, None, None], lb[..., j, None, None]
         x0, x1 = x[..., 0, :], x[..., 1, :]
         x = torch.stack([torch.logaddexp(a + x0, b + x1), torch.logaddexp(b + x0, a + x1)], -2)
     return x.reshape(*batch, 2**M)[..., cell]
 
 
-def _normalizer_direct(uniq, log_c, reliability):
+def _sparse_steps(x: torch.Tensor):
+    """Index maps of the sparse transform for rows ``x`` ``[U, M]`` (0/1, in axis order):
+    per step ``t``, the parent and bit of each target prefix of length ``t + 1``, and for
+    each source suffix from ``t + 1`` the index of its extension by bit 0 and by 1 among
+    the suffixes from ``t`` (``-1``: none); and the prefix id of each row at the end."""
+    U, M = x.shape
+    xl = x.long()
+    pre = torch.zeros(U, dtype=torch.long)
+    parents, pbits = [], []
+    for t in range(M):
+        keys, pre = torch.unique(pre * 2 + xl[:, t], return_inverse=True)
+        parents.append(keys // 2)
+        pbits.append(keys % 2)
+    suf = torch.zeros(U, dtype=torch.long)
+    n_next = 1
+    ext = [None] * M
+    first = None
+    for t in range(M - 1, -1, -1):
+        keys, suf_t = torch.unique(suf * 2 + xl[:, t], return_inverse=True)
+        child, bit = keys // 2, keys % 2
+        e = torch.full((2, n_next), -1, dtype=torch.long)
+        e[bit, child] = torch.arange(keys.numel())
+        ext[t] = e
+        suf, n_next = suf_t, keys.numel()
+        first = suf_t
+    return parents, pbits, ext, first, pre
+
+
+def _sparse_transform(uniq, log_c, a, b, logs, order):
+    """The axis steps over occupied (target prefix, source suffix) pairs: ``X_t[p, s] =
+    sum over sources with suffix s from axis t of c(u') prod_{i < t} K_i(p_i, u'_i)``."""
+    x = uniq[:, list(order)] > 0.5
+    parents, pbits, ext, first, last = _sparse_steps(x)
+    a, b = a[..., list(order)], b[..., list(order)]
+    batch = a.shape[:-1]
+    n0 = int(first.max()) + 1
+    X = log_c.new_zeros(n0).index_put((first,), log_c.exp()).expand(*batch, 1, n0)
+    grad = _needs_graph(a, b)
+    for t in range(x.shape[1]):
+        par, pb, e = parents[t], pbits[t], ext[t]
+        n_suf = X.shape[-1]
+        Xp = torch.cat([X, X.new_zeros(*batch, X.shape[-2], 1)], -1)  # a zero column
+        e = torch.where(e < 0, n_suf, e)
+        flat = Xp.reshape(*batch, -1)
+        base = (par * (n_suf + 1))[:, None]
+        g0 = flat[..., base + e[0][None, :]]  # [B.., n_pre', n_suf']
+        g1 = flat[..., base + e[1][None, :]]
+        aj, bj = a[..., t, None, None], b[..., t, None, None]
+        same0 = (pb == 0)[:, None]
+        w0 = torch.where(same0, aj, bj)  # kernel of (prefix bit, source bit 0)
+        w1 = torch.where(same0, bj, aj)
+        X = w0 * g0 + w1 * g1 if grad else g0.mul_(w0).add_(g1.mul_(w1))
+    z = X[..., 0][..., last]
+    if bool((z.detach() < 1e-250).any()):
+        return _log_sparse_transform(x, log_c, logs, order, parents, pbits, ext, first,
+                                     last)
+    return z.log()
+
+
+def _log_sparse_transform(x, log_c, logs, order, parents, pbits, ext, first, last):
+    la, lb = _log_kernel(*logs)
+    la, lb = la[..., list(order)], lb[..., list(order)]
+    batch = la.shape[:-1]
+    n0 = int(first.max()) + 1
+    X = log_c.new_full((n0,), _LOG_ZERO).index_put((first,), log_c).expand(*batch, 1, n0)
+    for t in range(x.shape[1]):
+        par, pb, e = parents[t], pbits[t], ext[t]
+        n_suf = X.shape[-1]
+        Xp = torch.cat([X, X.new_full((*batch, X.shape[-2], 1), _LOG_ZERO)], -1)
+        e = torch.where(e < 0, n_suf, e)
+        flat = Xp.reshape(*batch, -1)
+        base = (par * (n_suf + 1))[:, None]
+        g0 = flat[..., base + e[0][None, :]]
+        g1 = flat[..., base + e[1][None, :]]
+        aj, bj = la[..., t, None, None], lb[..., t, None, None]
+        same0 = (pb == 0)[:, None]
+        X = torch.logaddexp(torch.where(same0, aj, bj) + g0, torch.where(same0, bj, aj) + g1)
+    return X[..., 0][..., last]
+
+
+def _direct_sum(uniq, log_c, logs):
+    """``log sum_{u'} c(u') k(u', u)`` over pairs of distinct vectors, in blocks (log
+    space; exact ``-inf`` kernels where an axis's kernel is exactly 0)."""
+    la, lb, za, zb = logs
+    la, lb = la.masked_fill(za, 0.0), lb.masked_fill(zb, 0.0)
     U, M = uniq.shape
     rows = max(1, _BLOCK // max(U * M, 1))
     parts = []
+    masks = bool(za.any()) or bool(zb.any())
     for start in range(0, U, rows):
-        logk = kernel_log_rows(uniq, uniq[start:start + rows], reliability)  # [B.., r, U]
+        x = uniq[start:start + rows]
+        logk = _agreement_sum(uniq, x, la, lb)  # [B.., r, U]
+        if masks:
+            impossible = _agreement_sum(uniq, x, za.to(la.dtype), zb.to(la.dtype))
+            logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
         parts.append(torch.logsumexp(logk.clamp_min(_LOG_ZERO) + log_c, -1))
     return torch.cat(parts, -1)
 
@@ -286,9 +682,12 @@ class FeatureNoise(ObservationModel):
         normalized: ``True`` (default): the likelihood ``k(o, g) / Z(g)``, normalized over
             the valid observations (generative; what the authors' code does).  ``False``:
             the raw kernel ``k(o, g)``, an unnormalized likelihood.
+        normalizer: ``"exact"`` (default; raises where no exact method fits the limits)
+            or ``"approx"`` (allows :func:`log_normalizer`'s bounded approximation there).
     """
 
-    def __init__(self, obs_features=None, reliability=None, normalized: bool = True):
+    def __init__(self, obs_features=None, reliability=None, normalized: bool = True,
+                 normalizer: str = "exact"):
         self.obs_features = None if obs_features is None else as_tensor(obs_features,
                                                                          "obs_features")
         if reliability is None:
@@ -297,10 +696,14 @@ class FeatureNoise(ObservationModel):
         self.reliability = (_check_reliability(reliability, M) if M is not None
                             else as_tensor(reliability, "reliability"))
         self.normalized = bool(normalized)
+        if normalizer not in ("exact", "approx"):
+            raise MDPValidationError("normalizer", "expected 'exact' or 'approx'",
+                                     value=normalizer)
+        self.normalizer = normalizer
         self._cache: dict[str, tuple] = {}
 
     def with_reliability(self, reliability) -> FeatureNoise:
-        return FeatureNoise(self.obs_features, reliability, self.normalized)
+        return FeatureNoise(self.obs_features, reliability, self.normalized, self.normalizer)
 
     def _memo(self, key: str, mdp: TabularMDP, make):
         hit = self._cache.get(key)
@@ -324,7 +727,8 @@ class FeatureNoise(ObservationModel):
         psi = self.features(mdp)
 
         def make():
-            return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]))
+            return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]),
+                                  approx=self.normalizer == "approx")
 
         # (not kept when it carries an autograd graph: a backward pass frees it)
         return make() if self.reliability.requires_grad else self._memo("logz", mdp, make)
