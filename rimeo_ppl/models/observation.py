@@ -24,6 +24,7 @@ import weakref
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
@@ -194,10 +195,11 @@ def _cached(psi: torch.Tensor, key: str, make):
 #: approximation is allowed.
 NORMALIZER_SECONDS = 60.0
 NORMALIZER_BYTES = 2**31
-#: Measured seconds (one core) per unit of work: a cell of one axis step of the cube, a
-#: state of one step of the sparse transform, a (pair, feature) of the direct sum's product
-#: and a pair of its logsumexp.
-_UNIT = {"axes": 2.5e-9, "sparse": 1.2e-8, "direct_mm": 2e-10, "direct_exp": 1.2e-8}
+#: Measured seconds (one core, 2 shared cores) per unit of work: a cell of one axis step
+#: of the cube, a state of one step of the sparse transform (and a (row, axis) of its
+#: index maps), a (pair, feature) of the direct sum's product and a pair of its logsumexp.
+_UNIT = {"axes": 5e-9, "sparse": 2.5e-8, "sparse_index": 1e-7, "direct_mm": 4e-10,
+         "direct_exp": 1.6e-8}
 #: Below this estimate (seconds) the cube or the direct sum is taken without planning the
 #: sparse transform (whose feature order costs O(U M^2) to choose).
 _PLAN_SPARSE_ABOVE = 0.5
@@ -342,7 +344,8 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
         for order in _orders(xb):
             states = _sparse_states(xb, order)
             total, peak = sum(states), max(states)
-            cand = NormalizerPlan("sparse", total * batch * _UNIT["sparse"],
+            cand = NormalizerPlan("sparse", total * batch * _UNIT["sparse"]
+                                  + 2 * U * M * _UNIT["sparse_index"],
                                   ((3 * total) if grad else 4 * peak) * f8 + 16 * U * M,
                                   True, order=order)
             if best is None or cand.seconds < best.seconds:
@@ -579,53 +582,66 @@ def _sparse_steps(x: torch.Tensor):
 
 def _sparse_transform(uniq, log_c, a, b, logs, order):
     """The axis steps over occupied (target prefix, source suffix) pairs: ``X_t[p, s] =
-    sum over sources with suffix s from axis t of c(u') prod_{i < t} K_i(p_i, u'_i)``."""
+    sum over sources with suffix s from axis t of c(u') prod_{i < t} K_i(p_i, u'_i)``
+    (one zero column at the end stands for the absent suffixes)."""
     x = uniq[:, list(order)] > 0.5
-    parents, pbits, ext, first, last = _sparse_steps(x)
+    steps = _sparse_steps(x)
     a, b = a[..., list(order)], b[..., list(order)]
-    batch = a.shape[:-1]
-    n0 = int(first.max()) + 1
-    X = log_c.new_zeros(n0).index_put((first,), log_c.exp()).expand(*batch, 1, n0)
-    grad = _needs_graph(a, b)
-    for t in range(x.shape[1]):
-        par, pb, e = parents[t], pbits[t], ext[t]
-        n_suf = X.shape[-1]
-        Xp = torch.cat([X, X.new_zeros(*batch, X.shape[-2], 1)], -1)  # a zero column
-        e = torch.where(e < 0, n_suf, e)
-        flat = Xp.reshape(*batch, -1)
-        base = (par * (n_suf + 1))[:, None]
-        g0 = flat[..., base + e[0][None, :]]  # [B.., n_pre', n_suf']
-        g1 = flat[..., base + e[1][None, :]]
-        aj, bj = a[..., t, None, None], b[..., t, None, None]
-        same0 = (pb == 0)[:, None]
-        w0 = torch.where(same0, aj, bj)  # kernel of (prefix bit, source bit 0)
-        w1 = torch.where(same0, bj, aj)
-        X = w0 * g0 + w1 * g1 if grad else g0.mul_(w0).add_(g1.mul_(w1))
-    z = X[..., 0][..., last]
+    if _needs_graph(a, b, log_c):
+        z = _sparse_run(log_c.exp(), a, b, steps, 0.0,
+                        lambda w0, g0, w1, g1, grad: w0 * g0 + w1 * g1)
+    else:
+        z = torch.from_numpy(_sparse_run_numpy(log_c.exp(), a, b, steps))
     if bool((z.detach() < 1e-250).any()):
-        return _log_sparse_transform(x, log_c, logs, order, parents, pbits, ext, first,
-                                     last)
+        la, lb = _log_kernel(*logs)
+        la, lb = la[..., list(order)], lb[..., list(order)]
+        return _sparse_run(log_c, la, lb, steps, _LOG_ZERO, lambda w0, g0, w1, g1, grad:
+                           torch.logaddexp(w0 + g0, w1 + g1))
     return z.log()
 
 
-def _log_sparse_transform(x, log_c, logs, order, parents, pbits, ext, first, last):
-    la, lb = _log_kernel(*logs)
-    la, lb = la[..., list(order)], lb[..., list(order)]
-    batch = la.shape[:-1]
+def _sparse_run_numpy(c, a, b, steps):
+    """:func:`_sparse_run` in probability space without autograd, in numpy (whose ``take``
+    gathers along any axis ~5x faster than ``index_select`` here)."""
+    parents, pbits, ext, first, last = steps
+    batch = tuple(a.shape[:-1])
+    a, b = a.detach().numpy(), b.detach().numpy()
     n0 = int(first.max()) + 1
-    X = log_c.new_full((n0,), _LOG_ZERO).index_put((first,), log_c).expand(*batch, 1, n0)
-    for t in range(x.shape[1]):
-        par, pb, e = parents[t], pbits[t], ext[t]
-        n_suf = X.shape[-1]
-        Xp = torch.cat([X, X.new_full((*batch, X.shape[-2], 1), _LOG_ZERO)], -1)
+    X = np.zeros(n0 + 1)
+    X[first.numpy()] = c.detach().numpy()
+    X = np.broadcast_to(X, batch + (1, n0 + 1))
+    for t, (par, pb, e) in enumerate(zip(parents, pbits, ext)):
+        n_suf = X.shape[-1] - 1
+        e = e.numpy()
+        e = np.concatenate([np.where(e < 0, n_suf, e), np.full((2, 1), n_suf)], 1)
+        R = np.take(X, par.numpy(), axis=-2)
+        g0, g1 = np.take(R, e[0], axis=-1), np.take(R, e[1], axis=-1)
+        same0 = (pb == 0).numpy()[:, None]
+        aj, bj = a[..., t, None, None], b[..., t, None, None]
+        g0 *= np.where(same0, aj, bj)
+        g1 *= np.where(same0, bj, aj)
+        g0 += g1
+        X = g0
+    return np.take(X[..., 0], last.numpy(), axis=-1)
+
+
+def _sparse_run(c, a, b, steps, zero, combine):
+    """``Z`` of each row by the sparse steps, with ``combine(w0, g0, w1, g1, grad)`` the
+    kernel step (``w0 g0 + w1 g1`` in probability space, a logaddexp in log space)."""
+    parents, pbits, ext, first, last = steps
+    batch = a.shape[:-1]
+    grad = _needs_graph(a, b, c)
+    n0 = int(first.max()) + 1
+    X = c.new_full((n0 + 1,), zero).index_put((first,), c).expand(*batch, 1, n0 + 1)
+    for t, (par, pb, e) in enumerate(zip(parents, pbits, ext)):
+        n_suf = X.shape[-1] - 1
         e = torch.where(e < 0, n_suf, e)
-        flat = Xp.reshape(*batch, -1)
-        base = (par * (n_suf + 1))[:, None]
-        g0 = flat[..., base + e[0][None, :]]
-        g1 = flat[..., base + e[1][None, :]]
-        aj, bj = la[..., t, None, None], lb[..., t, None, None]
+        e = torch.cat([e, e.new_full((2, 1), n_suf)], 1)  # the zero column stays last
+        R = X.index_select(-2, par)
+        g0, g1 = R.index_select(-1, e[0]), R.index_select(-1, e[1])
         same0 = (pb == 0)[:, None]
-        X = torch.logaddexp(torch.where(same0, aj, bj) + g0, torch.where(same0, bj, aj) + g1)
+        aj, bj = a[..., t, None, None], b[..., t, None, None]
+        X = combine(torch.where(same0, aj, bj), g0, torch.where(same0, bj, aj), g1, grad)
     return X[..., 0][..., last]
 
 
