@@ -203,6 +203,8 @@ _UNIT = {"axes": 5e-9, "sparse": 2.5e-8, "sparse_index": 1e-7, "direct_mm": 4e-1
 #: Below this estimate (seconds) the cube or the direct sum is taken without planning the
 #: sparse transform (whose feature order costs O(U M^2) to choose).
 _PLAN_SPARSE_ABOVE = 0.5
+#: A method every exact plan takes where it can (tests).
+_FORCE: str | None = None
 
 
 @dataclass(frozen=True)
@@ -337,7 +339,7 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
         U * U, _BLOCK)) * f8 + 8 * U * M, True))
     cheap = [q for q in plans if q.bytes <= NORMALIZER_BYTES
              and q.seconds <= _PLAN_SPARSE_ABOVE]
-    if not cheap and M > 1:
+    if (not cheap or _FORCE == "sparse") and M > 0:
         xb = reduced > 0.5
         t0 = time.perf_counter()
         best = None
@@ -353,6 +355,8 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
         spent = time.perf_counter() - t0
         plans.append(NormalizerPlan(best.method, best.seconds + spent, best.bytes, True,
                                     order=best.order))
+    if _FORCE is not None:  # (tests)
+        plans = [q for q in plans if q.method == _FORCE] or plans
     fitting = [q for q in plans if q.bytes <= NORMALIZER_BYTES]
     pick = min(fitting or plans, key=lambda q: q.seconds)
     ok = pick.bytes <= NORMALIZER_BYTES and pick.seconds <= NORMALIZER_SECONDS
@@ -375,7 +379,7 @@ def normalizer_plan(psi: torch.Tensor, reliability: torch.Tensor, *, grad: bool 
     the limits, the approximation (:func:`log_normalizer`) that fits."""
     uniq, _, counts, reduced, axes, const = _structure(psi)
     batch = max(1, math.prod(reliability.shape[:-1]))
-    key = ("plan", batch, grad, NORMALIZER_SECONDS, NORMALIZER_BYTES)
+    key = ("plan", batch, grad, NORMALIZER_SECONDS, NORMALIZER_BYTES, _FORCE)
     plan = _cached(psi, key, lambda: _plan_exact(reduced, batch, grad))
     if plan.fits or not approx:
         return plan
@@ -401,7 +405,10 @@ def _make_plan_approx(psi, p, grad):
         if not math.isfinite(float(logit[j])):
             break
         kept.remove(j)
-        sub, inv = torch.unique(uniq[:, kept], dim=0, return_inverse=True)
+        if kept:
+            sub, inv = torch.unique(uniq[:, kept], dim=0, return_inverse=True)
+        else:
+            sub, inv = uniq[:1, :0], torch.zeros(uniq.shape[0], dtype=torch.long)
         axes, const = _reduce(sub)
         red = sub[:, [g[0] for g in axes]] if axes else sub[:, :0]
         plan = _plan_exact(red, batch, grad)
@@ -524,9 +531,10 @@ def _axes_transform(uniq, log_c, a, b, logs):
         x0, x1 = x[..., 0, :], x[..., 1, :]
         if grad or j == 0:
             x = torch.stack([aj * x0 + bj * x1, bj * x0 + aj * x1], -2)
-        else:  # in place: a x0 + b x1 = (a - b) x0 + b (x0 + x1)
-            s = (x0 + x1).mul_(bj)
-            x.mul_((aj - bj)[..., None, :]).add_(s[..., None, :])
+        else:  # in place, one half-size copy
+            x0_ = x0.clone()
+            x0.mul_(aj).addcmul_(x1, bj)
+            x1.mul_(aj).addcmul_(x0_, bj)
     z = x.reshape(*batch, 2**M)[..., cell]
     if bool((z.detach() < 1e-250).any()):
         return _log_axes_transform(cell, log_c, logs)
