@@ -174,8 +174,25 @@ _GROUPS: dict[int, tuple] = {}
 def _distinct_vectors(psi: torch.Tensor):
     """``(unique rows [U, M], inverse [P], counts [U])`` of ``psi``, cached per tensor (the
     same ``psi`` serves every session of a learner)."""
-    return _cached(psi, "rows", lambda: torch.unique(psi, dim=0, return_inverse=True,
-                                                     return_counts=True))
+    return _cached(psi, "rows", lambda: _unique_rows(psi))
+
+
+def _row_keys(x: torch.Tensor) -> torch.Tensor | None:
+    """Rows of 0/1 values as int64 keys, column 0 the most significant bit (the order of
+    ``torch.unique(x, dim=0)``); ``None`` for other values or more than 62 columns."""
+    if x.shape[-1] > 62 or not bool(((x == 0) | (x == 1)).all()):
+        return None
+    bits = 2 ** torch.arange(x.shape[-1] - 1, -1, -1, device=x.device)
+    return (x.long() * bits).sum(-1)
+
+
+def _unique_rows(x: torch.Tensor):
+    keys = _row_keys(x)
+    if keys is None:
+        return torch.unique(x, dim=0, return_inverse=True, return_counts=True)
+    uk, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
+    first = torch.empty_like(uk).scatter_(0, inverse, torch.arange(x.shape[0]))
+    return x[first], inverse, counts
 
 
 def _cached(psi: torch.Tensor, key: str, make):
@@ -197,9 +214,10 @@ NORMALIZER_SECONDS = 60.0
 NORMALIZER_BYTES = 2**31
 #: Measured seconds (one core, 2 shared cores) per unit of work: a cell of one axis step
 #: of the cube, a state of one step of the sparse transform (and a (row, axis) of its
-#: index maps), a (pair, feature) of the direct sum's product and a pair of its logsumexp.
-_UNIT = {"axes": 5e-9, "sparse": 2.5e-8, "sparse_index": 1e-7, "direct_mm": 4e-10,
-         "direct_exp": 1.6e-8}
+#: index maps), a (pair, feature) of the direct sum's product and a pair of its logsumexp,
+#: and a (row, feature, step) of choosing the sparse transform's axis order.
+_UNIT = {"axes": 1e-8, "sparse": 2.5e-8, "sparse_index": 1e-7, "direct_mm": 4e-10,
+         "direct_exp": 1.6e-8, "greedy": 1e-8}
 #: Below this estimate (seconds) the cube or the direct sum is taken without planning the
 #: sparse transform (whose feature order costs O(U M^2) to choose).
 _PLAN_SPARSE_ABOVE = 0.5
@@ -285,7 +303,8 @@ def _prefix_counts(x: torch.Tensor) -> torch.Tensor:
     ``[U, M]`` (0/1, distinct rows), ``t = 0..M``: a lexicographic sort and the first
     column where neighbours differ."""
     U, M = x.shape
-    xs = torch.unique(x, dim=0)
+    keys = _row_keys(x)
+    xs = torch.unique(x, dim=0) if keys is None else x[torch.argsort(keys)]
     first = torch.full((U - 1,), M, dtype=torch.long)
     if U > 1:
         diff = xs[1:] != xs[:-1]
@@ -307,21 +326,17 @@ def _greedy_order(x: torch.Tensor) -> tuple[int, ...]:
     that splits the fewest current prefix groups (a function of the features already
     taken splits none)."""
     U, M = x.shape
-    xl = x.to(torch.uint8)
+    xl = x.long()
     group = torch.zeros(U, dtype=torch.long)
     left, order = list(range(M)), []
     for _ in range(M):
         n = int(group.max()) + 1
-        cols = xl[:, left]
-        idx = group[:, None].expand_as(cols)
-        hi = cols.new_zeros(n, len(left)).scatter_reduce(0, idx, cols, "amax",
-                                                         include_self=False)
-        lo = cols.new_ones(n, len(left)).scatter_reduce(0, idx, cols, "amin",
-                                                        include_self=False)
-        j = left[int((hi != lo).sum(0).argmin())]
+        size = torch.bincount(group, minlength=n)[:, None]
+        ones = torch.zeros(n, len(left), dtype=torch.long).index_add_(0, group, xl[:, left])
+        j = left[int(((ones > 0) & (ones < size)).sum(0).argmin())]
         order.append(j)
         left.remove(j)
-        _, group = torch.unique(group * 2 + xl[:, j].long(), return_inverse=True)
+        _, group = torch.unique(group * 2 + xl[:, j], return_inverse=True)
     return tuple(order)
 
 
@@ -342,16 +357,21 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
     if (not cheap or _FORCE == "sparse") and M > 0:
         xb = reduced > 0.5
         t0 = time.perf_counter()
-        best = None
-        for order in _orders(xb):
+        others = min([q.seconds for q in plans if q.bytes <= NORMALIZER_BYTES] or [math.inf])
+
+        def sparse(order):
             states = _sparse_states(xb, order)
             total, peak = sum(states), max(states)
-            cand = NormalizerPlan("sparse", total * batch * _UNIT["sparse"]
+            return NormalizerPlan("sparse", total * batch * _UNIT["sparse"]
                                   + 2 * U * M * _UNIT["sparse_index"],
                                   ((3 * total) if grad else 4 * peak) * f8 + 16 * U * M,
                                   True, order=order)
-            if best is None or cand.seconds < best.seconds:
-                best = cand
+
+        best = sparse(tuple(range(M)))
+        # a better axis order (functions of a few features next to them) where it pays
+        if min(best.seconds, others) > 10 * U * M * M * _UNIT["greedy"]:
+            greedy = _greedy_order(xb)
+            best = min([best, sparse(greedy), sparse(greedy[::-1])], key=lambda q: q.seconds)
         spent = time.perf_counter() - t0
         plans.append(NormalizerPlan(best.method, best.seconds + spent, best.bytes, True,
                                     order=best.order))
@@ -361,14 +381,6 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
     pick = min(fitting or plans, key=lambda q: q.seconds)
     ok = pick.bytes <= NORMALIZER_BYTES and pick.seconds <= NORMALIZER_SECONDS
     return NormalizerPlan(pick.method, pick.seconds, pick.bytes, ok, order=pick.order)
-
-
-def _orders(xb: torch.Tensor):
-    M = xb.shape[1]
-    yield tuple(range(M))
-    greedy = _greedy_order(xb)
-    yield greedy
-    yield greedy[::-1]
 
 
 def normalizer_plan(psi: torch.Tensor, reliability: torch.Tensor, *, grad: bool = False,
