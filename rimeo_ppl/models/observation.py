@@ -180,9 +180,13 @@ def _distinct_vectors(psi: torch.Tensor):
 def _row_keys(x: torch.Tensor) -> torch.Tensor | None:
     """Rows of 0/1 values as int64 keys, column 0 the most significant bit (the order of
     ``torch.unique(x, dim=0)``); ``None`` for other values or more than 62 columns."""
-    if x.shape[-1] > 62 or not bool(((x == 0) | (x == 1)).all()):
+    M = x.shape[-1]
+    if M > 62 or (x.dtype != torch.bool and not bool(((x == 0) | (x == 1)).all())):
         return None
-    bits = 2 ** torch.arange(x.shape[-1] - 1, -1, -1, device=x.device)
+    if M <= 52:  # a float64 product is exact below 2^53, and fast
+        return (x.to(torch.float64) @ (2.0 ** torch.arange(M - 1, -1, -1, dtype=torch.float64,
+                                                          device=x.device))).long()
+    bits = 2 ** torch.arange(M - 1, -1, -1, device=x.device)
     return (x.long() * bits).sum(-1)
 
 
@@ -216,8 +220,8 @@ NORMALIZER_BYTES = 2**31
 #: of the cube, a state of one step of the sparse transform (and a (row, axis) of its
 #: index maps), a (pair, feature) of the direct sum's product and a pair of its logsumexp,
 #: and a (row, feature, step) of choosing the sparse transform's axis order.
-_UNIT = {"axes": 1e-8, "sparse": 2.5e-8, "sparse_index": 1e-7, "direct_mm": 4e-10,
-         "direct_exp": 1.6e-8, "greedy": 1e-8}
+_UNIT = {"axes": 1e-8, "sparse": 4e-8, "sparse_index": 1e-7, "direct_mm": 4e-10,
+         "direct_exp": 1.6e-8, "greedy": 2e-8}
 #: Below this estimate (seconds) the cube or the direct sum is taken without planning the
 #: sparse transform (whose feature order costs O(U M^2) to choose).
 _PLAN_SPARSE_ABOVE = 0.5
@@ -326,17 +330,20 @@ def _greedy_order(x: torch.Tensor) -> tuple[int, ...]:
     that splits the fewest current prefix groups (a function of the features already
     taken splits none)."""
     U, M = x.shape
-    xl = x.long()
+    xf = x.to(torch.float32 if U < 2**24 else torch.float64)
     group = torch.zeros(U, dtype=torch.long)
     left, order = list(range(M)), []
-    for _ in range(M):
+    while left:
         n = int(group.max()) + 1
-        size = torch.bincount(group, minlength=n)[:, None]
-        ones = torch.zeros(n, len(left), dtype=torch.long).index_add_(0, group, xl[:, left])
+        if n == U:  # every row its own prefix: the rest splits nothing
+            return tuple(order + left)
+        size = torch.bincount(group, minlength=n).to(xf.dtype)[:, None]
+        cols = xf.index_select(1, torch.tensor(left))
+        ones = xf.new_zeros(n, len(left)).index_add_(0, group, cols)
         j = left[int(((ones > 0) & (ones < size)).sum(0).argmin())]
         order.append(j)
         left.remove(j)
-        _, group = torch.unique(group * 2 + xl[:, j], return_inverse=True)
+        _, group = torch.unique(group * 2 + x[:, j].long(), return_inverse=True)
     return tuple(order)
 
 
@@ -362,14 +369,15 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
         def sparse(order):
             states = _sparse_states(xb, order)
             total, peak = sum(states), max(states)
-            return NormalizerPlan("sparse", total * batch * _UNIT["sparse"]
+            # (autograd runs it in torch, whose gathers are ~4x slower than numpy's)
+            return NormalizerPlan("sparse", total * batch * _UNIT["sparse"] * (4 if grad else 1)
                                   + 2 * U * M * _UNIT["sparse_index"],
                                   ((3 * total) if grad else 4 * peak) * f8 + 16 * U * M,
                                   True, order=order)
 
         best = sparse(tuple(range(M)))
         # a better axis order (functions of a few features next to them) where it pays
-        if min(best.seconds, others) > 10 * U * M * M * _UNIT["greedy"]:
+        if min(best.seconds, others) > 2 * U * M * M * _UNIT["greedy"]:
             greedy = _greedy_order(xb)
             best = min([best, sparse(greedy), sparse(greedy[::-1])], key=lambda q: q.seconds)
         spent = time.perf_counter() - t0
