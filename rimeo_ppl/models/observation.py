@@ -212,7 +212,7 @@ def _cached(psi: torch.Tensor, key: str, make):
 
 
 #: What one exact normalizer may cost, estimated before it starts: seconds on one core and
-#: bytes of working memory.  Beyond both limits :func:`log_normalizer` raises, unless the
+#: bytes of working memory.  Beyond either limit :func:`log_normalizer` raises, unless the
 #: approximation is allowed.
 NORMALIZER_SECONDS = 60.0
 NORMALIZER_BYTES = 2**31
