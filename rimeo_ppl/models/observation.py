@@ -217,11 +217,12 @@ def _cached(psi: torch.Tensor, key: str, make):
 NORMALIZER_SECONDS = 60.0
 NORMALIZER_BYTES = 2**31
 #: Measured seconds (one core, 2 shared cores) per unit of work: a cell of one axis step
-#: of the cube, a state of one step of the sparse transform (and a (row, axis) of its
-#: index maps), a (pair, feature) of the direct sum's product and a pair of its logsumexp,
-#: and a (row, feature, step) of choosing the sparse transform's axis order.
-_UNIT = {"axes": 1e-8, "sparse": 4e-8, "sparse_index": 1e-7, "direct_mm": 4e-10,
-         "direct_exp": 1.6e-8, "greedy": 2e-8}
+#: of the cube (``axes_big`` beyond 2^24 cells: 2.3e-8 measured at 2^26), a state of one
+#: step of the sparse transform (and a (row, axis) of its index maps), a (pair, feature)
+#: of the direct sum's product and a pair of its logsumexp, and a (row, feature, step) of
+#: choosing the sparse transform's axis order.
+_UNIT = {"axes": 1e-8, "axes_big": 2.5e-8, "sparse": 4e-8, "sparse_index": 1e-7,
+         "direct_mm": 4e-10, "direct_exp": 1.6e-8, "greedy": 2e-8}
 #: Below this estimate (seconds) the cube or the direct sum is taken without planning the
 #: sparse transform (whose feature order costs O(U M^2) to choose).
 _PLAN_SPARSE_ABOVE = 0.5
@@ -347,14 +348,16 @@ def _greedy_order(x: torch.Tensor) -> tuple[int, ...]:
     return tuple(order)
 
 
-def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan:
+def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool, search: bool = True
+                ) -> NormalizerPlan:
     U, M = reduced.shape
     f8 = 8 * batch
     keep = 3 * M if grad else 3  # tensors alive: autograd keeps every step's
     plans = []
     if M < 63:
         cells = 2**M
-        plans.append(NormalizerPlan("axes", M * cells * batch * _UNIT["axes"],
+        unit = _UNIT["axes"] if cells * batch <= 2**24 else _UNIT["axes_big"]
+        plans.append(NormalizerPlan("axes", M * cells * batch * unit,
                                     keep * cells * f8 + 16 * U, True))
     direct_s = U * U * batch * (M * _UNIT["direct_mm"] + _UNIT["direct_exp"])
     plans.append(NormalizerPlan("direct", direct_s, (U * U if grad else 3 * min(
@@ -377,7 +380,7 @@ def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool) -> NormalizerPlan
 
         best = sparse(tuple(range(M)))
         # a better axis order (functions of a few features next to them) where it pays
-        if min(best.seconds, others) > 2 * U * M * M * _UNIT["greedy"]:
+        if search and min(best.seconds, others) > 2 * U * M * M * _UNIT["greedy"]:
             greedy = _greedy_order(xb)
             best = min([best, sparse(greedy), sparse(greedy[::-1])], key=lambda q: q.seconds)
         spent = time.perf_counter() - t0
@@ -431,7 +434,7 @@ def _make_plan_approx(psi, p, grad):
             sub, inv = uniq[:1, :0], torch.zeros(uniq.shape[0], dtype=torch.long)
         axes, const = _reduce(sub)
         red = sub[:, [g[0] for g in axes]] if axes else sub[:, :0]
-        plan = _plan_exact(red, batch, grad)
+        plan = _plan_exact(red, batch, grad, search=False)
         if plan.fits:
             dropped = tuple(sorted(set(range(uniq.shape[1])) - set(kept)))
             bound = float(0.5 * logit[list(dropped)].sum())
