@@ -153,8 +153,11 @@ def expected_reliability_log_likelihood(stats: EMStatistics, psi: torch.Tensor,
 
 
 #: :func:`normalizer_term` sums directly over at most this many (visited, distinct) vector
-#: pairs; beyond, autograd through :func:`~rimeo_ppl.models.observation.log_normalizer`.
+#: pairs where the normalizer's plan fits; beyond, autograd through
+#: :func:`~rimeo_ppl.models.observation.log_normalizer`.
 DIRECT_CELLS = 2**26
+#: Measured seconds per (visited, distinct) pair of the closed form, value and gradient.
+CLOSED_FORM_UNIT = 6e-8
 
 
 def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
@@ -176,8 +179,7 @@ def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
     cells = rows.numel() * U
     # the direct sum only where it is cheaper than the normalizer's plan (the same cost
     # and memory model): never O(P^2) on identity-coded features
-    unit = _obs._UNIT
-    closed = cells * (M * unit["direct_mm"] + unit["direct_exp"])
+    closed = cells * CLOSED_FORM_UNIT
     plan = normalizer_plan(psi, reliability, grad=True)
     if visits.requires_grad or closed > _obs.NORMALIZER_SECONDS or (
             plan.fits and (cells > DIRECT_CELLS or plan.seconds < closed)):

@@ -222,7 +222,7 @@ NORMALIZER_BYTES = 2**31
 #: of the direct sum's product and a pair of its logsumexp, and a (row, feature, step) of
 #: choosing the sparse transform's axis order.
 _UNIT = {"axes": 1e-8, "axes_big": 2.5e-8, "sparse": 4e-8, "sparse_index": 1e-7,
-         "direct_mm": 4e-10, "direct_exp": 1.6e-8, "greedy": 2e-8}
+         "direct_mm": 2e-10, "direct_exp": 6e-9, "greedy": 2e-8}
 #: Below this estimate (seconds) the cube or the direct sum is taken without planning the
 #: sparse transform (whose feature order costs O(U M^2) to choose).
 _PLAN_SPARSE_ABOVE = 0.5
@@ -678,19 +678,35 @@ def _sparse_run(c, a, b, steps, zero, combine):
 
 def _direct_sum(uniq, log_c, logs):
     """``log sum_{u'} c(u') k(u', u)`` over pairs of distinct vectors, in blocks (log
-    space; exact ``-inf`` kernels where an axis's kernel is exactly 0)."""
+    kernels, exact ``-inf`` where an axis's kernel is exactly 0; without autograd summed
+    as ``exp(log k - top) @ c`` with ``top`` the largest possible kernel, logsumexp where
+    that underflows)."""
     la, lb, za, zb = logs
     la, lb = la.masked_fill(za, 0.0), lb.masked_fill(zb, 0.0)
     U, M = uniq.shape
     rows = max(1, _BLOCK // max(U * M, 1))
     parts = []
     masks = bool(za.any()) or bool(zb.any())
+    fast = not _needs_graph(la, lb, log_c)
+    if fast:  # no kernel exceeds exp(top): shift by it, exp in place, sum by a product
+        top = torch.maximum(la.masked_fill(za, -math.inf), lb.masked_fill(zb, -math.inf)
+                            ).sum(-1)[..., None, None]
+        fast = bool(torch.isfinite(top).all())
+        c = log_c.exp()
     for start in range(0, U, rows):
         x = uniq[start:start + rows]
         logk = _agreement_sum(uniq, x, la, lb)  # [B.., r, U]
         if masks:
             impossible = _agreement_sum(uniq, x, za.to(la.dtype), zb.to(la.dtype))
             logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
+        if fast:
+            z = logk.sub_(top).exp_() @ c
+            if bool((z > 1e-280).all()):
+                parts.append(z.log_() + top[..., 0])
+                continue
+            logk = _agreement_sum(uniq, x, la, lb)  # (all below exp(top - 645): rare)
+            if masks:
+                logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
         parts.append(torch.logsumexp(logk.clamp_min(_LOG_ZERO) + log_c, -1))
     return torch.cat(parts, -1)
 

@@ -186,6 +186,21 @@ def test_every_normalizer_method_equals_the_dense_sum(P, M, seed, kind, edge, ba
             assert_log_z_close(log_normalizer(psi.clone(), p), ref)
 
 
+def test_underflowing_normalizers_take_their_log_space_paths():
+    """Every Z near 1e-288: each method's log-space path (and the direct sum's logsumexp
+    fallback) is exact."""
+    psi = torch.tensor([[0.0] * 20, [1.0] * 20, [1.0] * 20], dtype=DTYPE)
+    p = torch.tensor([1e-200] * 2 + [1 - 2**-53] * 18, dtype=DTYPE)
+    ref = dense_log_z(psi, p)  # self terms 1e-400, cross terms (1.1e-16)^18 ~ 1e-288
+    assert -700 < float(ref.min()) and float(ref.max()) < -600
+    uniq, inv, cnt = torch.unique(psi, dim=0, return_inverse=True, return_counts=True)
+    for fn in (_normalizer_by_axes, _normalizer_direct, _normalizer_sparse):
+        assert_log_z_close(fn(uniq, cnt.to(DTYPE).log(), p)[inv], ref, tol=1e-12)
+    for method in ("axes", "sparse", "direct"):
+        with forced(method):
+            assert_log_z_close(log_normalizer(psi.clone(), p), ref, tol=1e-12)
+
+
 class forced:
     """Every exact plan takes ``method`` (where it applies)."""
 
