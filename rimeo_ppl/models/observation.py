@@ -136,9 +136,11 @@ def _log_factors(reliability: torch.Tensor):
 
 
 def _agreement_sum(psi: torch.Tensor, psi_o: torch.Tensor, on_agree: torch.Tensor,
-                   on_disagree: torch.Tensor) -> torch.Tensor:
+                   on_disagree: torch.Tensor, psi_t: torch.Tensor | None = None
+                   ) -> torch.Tensor:
     """``sum_j [a_j] x_j + [not a_j] y_j`` for every row of ``psi [P, M]`` against each
-    ``psi_o [..., M]``: ``[B..., ..., P]`` (``x, y`` ``[B..., M]``).
+    ``psi_o [..., M]``: ``[B..., ..., P]`` (``x, y`` ``[B..., M]``; ``psi_t``: ``psi.t()``
+    contiguous, for many calls).
 
     With ``a_j = 1 - psi_j(o) - psi_j(g) + 2 psi_j(o) psi_j(g)`` the sum is affine in
     ``psi(g)``: one ``[P, M] @ [M, n]`` product, ``O(P M)`` per observed step.
@@ -150,7 +152,7 @@ def _agreement_sum(psi: torch.Tensor, psi_o: torch.Tensor, on_agree: torch.Tenso
     e_ = e.reshape(tuple(batch) + ones + (e.shape[-1],))
     const = on_disagree.sum(-1).reshape(tuple(batch) + ones) + (e_ * (1 - psi_o)).sum(-1)
     slope = e_ * (2 * psi_o - 1)  # [B.., ..., M]
-    return const.unsqueeze(-1) + slope @ psi.t()
+    return const.unsqueeze(-1) + slope @ (psi.t() if psi_t is None else psi_t)
 
 
 def kernel_log_rows(psi: torch.Tensor, psi_o: torch.Tensor, reliability: torch.Tensor
@@ -693,9 +695,10 @@ def _direct_sum(uniq, log_c, logs):
                             ).sum(-1)[..., None, None]
         fast = bool(torch.isfinite(top).all())
         c = log_c.exp()
+    uniq_t = uniq.t().contiguous()
     for start in range(0, U, rows):
         x = uniq[start:start + rows]
-        logk = _agreement_sum(uniq, x, la, lb)  # [B.., r, U]
+        logk = _agreement_sum(uniq, x, la, lb, uniq_t)  # [B.., r, U]
         if masks:
             impossible = _agreement_sum(uniq, x, za.to(la.dtype), zb.to(la.dtype))
             logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
@@ -704,7 +707,7 @@ def _direct_sum(uniq, log_c, logs):
             if bool((z > 1e-280).all()):
                 parts.append(z.log_() + top[..., 0])
                 continue
-            logk = _agreement_sum(uniq, x, la, lb)  # (all below exp(top - 645): rare)
+            logk = _agreement_sum(uniq, x, la, lb, uniq_t)  # (all below exp(top - 645))
             if masks:
                 logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
         parts.append(torch.logsumexp(logk.clamp_min(_LOG_ZERO) + log_c, -1))
