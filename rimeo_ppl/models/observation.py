@@ -19,9 +19,12 @@ adds the confidence score as a noisy reading of the kernel (``docs/DESIGN.md``, 
 from __future__ import annotations
 
 import math
+import time
 import weakref
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
@@ -35,7 +38,9 @@ __all__ = [
     "Perfect",
     "feature_agreement",
     "kernel_log_rows",
+    "NormalizerPlan",
     "log_normalizer",
+    "normalizer_plan",
     "pair_obs_features",
 ]
 
@@ -44,8 +49,6 @@ __all__ = [
 _LOG_ZERO = -1e30
 #: Work budget (multiply-adds) of one block of the direct normalizer sum.
 _BLOCK = 2**24
-#: The axis-by-axis normalizer is used when ``M 2^M`` is below this and below the direct cost.
-_MAX_CUBE = 2**27
 
 
 class ObservationModel(ABC):
@@ -133,9 +136,11 @@ def _log_factors(reliability: torch.Tensor):
 
 
 def _agreement_sum(psi: torch.Tensor, psi_o: torch.Tensor, on_agree: torch.Tensor,
-                   on_disagree: torch.Tensor) -> torch.Tensor:
+                   on_disagree: torch.Tensor, psi_t: torch.Tensor | None = None
+                   ) -> torch.Tensor:
     """``sum_j [a_j] x_j + [not a_j] y_j`` for every row of ``psi [P, M]`` against each
-    ``psi_o [..., M]``: ``[B..., ..., P]`` (``x, y`` ``[B..., M]``).
+    ``psi_o [..., M]``: ``[B..., ..., P]`` (``x, y`` ``[B..., M]``; ``psi_t``: ``psi.t()``
+    contiguous, for many calls).
 
     With ``a_j = 1 - psi_j(o) - psi_j(g) + 2 psi_j(o) psi_j(g)`` the sum is affine in
     ``psi(g)``: one ``[P, M] @ [M, n]`` product, ``O(P M)`` per observed step.
@@ -147,7 +152,7 @@ def _agreement_sum(psi: torch.Tensor, psi_o: torch.Tensor, on_agree: torch.Tenso
     e_ = e.reshape(tuple(batch) + ones + (e.shape[-1],))
     const = on_disagree.sum(-1).reshape(tuple(batch) + ones) + (e_ * (1 - psi_o)).sum(-1)
     slope = e_ * (2 * psi_o - 1)  # [B.., ..., M]
-    return const.unsqueeze(-1) + slope @ psi.t()
+    return const.unsqueeze(-1) + slope @ (psi.t() if psi_t is None else psi_t)
 
 
 def kernel_log_rows(psi: torch.Tensor, psi_o: torch.Tensor, reliability: torch.Tensor
@@ -171,83 +176,540 @@ _GROUPS: dict[int, tuple] = {}
 def _distinct_vectors(psi: torch.Tensor):
     """``(unique rows [U, M], inverse [P], counts [U])`` of ``psi``, cached per tensor (the
     same ``psi`` serves every session of a learner)."""
+    return _cached(psi, "rows", lambda: _unique_rows(psi))
+
+
+def _row_keys(x: torch.Tensor) -> torch.Tensor | None:
+    """Rows of 0/1 values as int64 keys, column 0 the most significant bit (the order of
+    ``torch.unique(x, dim=0)``); ``None`` for other values or more than 62 columns."""
+    M = x.shape[-1]
+    if M > 62 or (x.dtype != torch.bool and not bool(((x == 0) | (x == 1)).all())):
+        return None
+    if M <= 52:  # a float64 product is exact below 2^53, and fast
+        return (x.to(torch.float64) @ (2.0 ** torch.arange(M - 1, -1, -1, dtype=torch.float64,
+                                                          device=x.device))).long()
+    bits = 2 ** torch.arange(M - 1, -1, -1, device=x.device)
+    return (x.long() * bits).sum(-1)
+
+
+def _unique_rows(x: torch.Tensor):
+    keys = _row_keys(x)
+    if keys is None:
+        return torch.unique(x, dim=0, return_inverse=True, return_counts=True)
+    uk, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
+    first = torch.empty_like(uk).scatter_(0, inverse, torch.arange(x.shape[0]))
+    return x[first], inverse, counts
+
+
+def _cached(psi: torch.Tensor, key: str, make):
     hit = _GROUPS.get(id(psi))
-    if hit is not None and hit[0]() is psi and hit[1] == psi._version:
-        return hit[2]
-    out = torch.unique(psi, dim=0, return_inverse=True, return_counts=True)
-    if len(_GROUPS) > 64:
-        _GROUPS.clear()
-    _GROUPS[id(psi)] = (weakref.ref(psi), psi._version, out)
-    return out
+    if hit is None or hit[0]() is not psi or hit[1] != psi._version:
+        if len(_GROUPS) > 64:
+            _GROUPS.clear()
+        hit = (weakref.ref(psi), psi._version, {})
+        _GROUPS[id(psi)] = hit
+    if key not in hit[2]:
+        hit[2][key] = make()
+    return hit[2][key]
 
 
-def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor) -> torch.Tensor:
+#: What one exact normalizer may cost, estimated before it starts: seconds on one core and
+#: bytes of working memory.  Beyond either limit :func:`log_normalizer` raises, unless the
+#: approximation is allowed.
+NORMALIZER_SECONDS = 60.0
+NORMALIZER_BYTES = 2**31
+#: Measured seconds (one core, 2 shared cores) per unit of work: a cell of one axis step
+#: of the cube (``axes_big`` beyond 2^24 cells: 2.3e-8 measured at 2^26), a state of one
+#: step of the sparse transform (and a (row, axis) of its index maps), a (pair, feature)
+#: of the direct sum's product and a pair of its logsumexp, and a (row, feature, step) of
+#: choosing the sparse transform's axis order.
+_UNIT = {"axes": 1e-8, "axes_big": 2.5e-8, "sparse": 4e-8, "sparse_index": 1e-7,
+         "direct_mm": 2e-10, "direct_exp": 6e-9, "greedy": 2e-8}
+#: Below this estimate (seconds) the cube or the direct sum is taken without planning the
+#: sparse transform (whose feature order costs O(U M^2) to choose).
+_PLAN_SPARSE_ABOVE = 0.5
+#: A method every exact plan takes where it can (tests).
+_FORCE: str | None = None
+
+
+@dataclass(frozen=True)
+class NormalizerPlan:
+    """How :func:`log_normalizer` computes ``Z`` for a problem, decided before it starts.
+
+    Attributes:
+        method: ``"axes"``, ``"sparse"`` or ``"direct"`` (exact), on the reduced features.
+        seconds, bytes: its estimated time (one core) and peak working memory.
+        fits: whether both are within ``NORMALIZER_SECONDS`` and ``NORMALIZER_BYTES``.
+        dropped: features treated as uninformative (the approximation only).
+        error_bound: a bound on ``|log Z_approx(g) - log Z(g)|`` for every ``g`` (0: exact).
+        order: the sparse transform's axis order.
+    """
+
+    method: str
+    seconds: float
+    bytes: int
+    fits: bool
+    dropped: tuple[int, ...] = ()
+    error_bound: float = 0.0
+    order: tuple[int, ...] | None = None
+
+
+def _reduce(uniq: torch.Tensor):
+    """Constant features (one value over every valid pair: a constant factor ``p_j``) and
+    duplicated or complementary ones (the same agreement: one axis with the product
+    kernel) of the distinct vectors: ``(axes, const)``, the features behind each axis."""
+    U, M = uniq.shape
+    if M == 0:
+        return (), ()
+    const = (uniq == uniq[:1]).all(0)
+    canon = torch.where(uniq[:1] > 0.5, 1.0 - uniq, uniq).t()  # [M, U], first entry 0
+    _, group = torch.unique(canon, dim=0, return_inverse=True)
+    axes: dict[int, list[int]] = {}
+    for j in range(M):
+        if not bool(const[j]):
+            axes.setdefault(int(group[j]), []).append(j)
+    return (tuple(tuple(v) for v in sorted(axes.values())),
+            tuple(int(j) for j in const.nonzero().flatten()))
+
+
+def _structure(psi: torch.Tensor):
+    """``(uniq, inverse, counts, reduced [U, M'], axes, const)``, cached per tensor."""
+    def make():
+        uniq, inverse, counts = _distinct_vectors(psi)
+        axes, const = _reduce(uniq)
+        reduced = uniq[:, [g[0] for g in axes]] if axes else uniq[:, :0]
+        return uniq, inverse, counts, reduced, axes, const
+    return _cached(psi, "structure", make)
+
+
+def _axis_kernels(p: torch.Tensor, axes, const):
+    """Per reduced axis: the kernel in probability space ``(a, b)`` (agree, disagree) and in
+    log space ``(la, lb)`` with masks ``(za, zb)`` of exact zeros, ``[B.., M']``; and the
+    constant features' ``log prod p_j`` ``[B..]`` (``_LOG_ZERO`` at 0)."""
+    log_p, log_q, one, zero = _log_factors(p)
+    batch = p.shape[:-1]
+
+    def per_axis(x, op):
+        if not axes:
+            return p.new_zeros(*batch, 0)
+        return torch.stack([op(x[..., list(g)], -1) for g in axes], -1)
+
+    a, b = per_axis(p, torch.prod), per_axis(1.0 - p, torch.prod)
+    la, lb = per_axis(log_p, torch.sum), per_axis(log_q, torch.sum)
+    za, zb = per_axis(zero, torch.amax) > 0, per_axis(one, torch.amax) > 0
+    if const:
+        c = list(const)
+        log_const = torch.where(zero[..., c].amax(-1) > 0, _LOG_ZERO, log_p[..., c].sum(-1))
+    else:
+        log_const = p.new_zeros(batch)
+    return (a, b), (la, lb, za, zb), log_const
+
+
+def _prefix_counts(x: torch.Tensor) -> torch.Tensor:
+    """``n[t]`` = the number of distinct prefixes of length ``t`` of the rows of ``x``
+    ``[U, M]`` (0/1, distinct rows), ``t = 0..M``: a lexicographic sort and the first
+    column where neighbours differ."""
+    U, M = x.shape
+    keys = _row_keys(x)
+    xs = torch.unique(x, dim=0) if keys is None else x[torch.argsort(keys)]
+    first = torch.full((U - 1,), M, dtype=torch.long)
+    if U > 1:
+        diff = xs[1:] != xs[:-1]
+        first = diff.to(torch.uint8).argmax(-1)
+    hist = torch.bincount(first, minlength=M + 1)
+    return 1 + torch.cat([hist.new_zeros(1), hist.cumsum(0)[:M]])
+
+
+def _sparse_states(x: torch.Tensor, order) -> list[int]:
+    """States of each step of the sparse transform in ``order``: ``n_pre(t) n_suf(t)``."""
+    y = x[:, list(order)]
+    pre = _prefix_counts(y)
+    suf = _prefix_counts(y.flip(1)).flip(0)
+    return [int(pre[t + 1]) * int(suf[t + 1]) for t in range(y.shape[1])]
+
+
+def _greedy_order(x: torch.Tensor) -> tuple[int, ...]:
+    """An axis order that keeps the distinct prefixes few: each step takes the feature
+    that splits the fewest current prefix groups (a function of the features already
+    taken splits none)."""
+    U, M = x.shape
+    xf = x.to(torch.float32 if U < 2**24 else torch.float64)
+    group = torch.zeros(U, dtype=torch.long)
+    left, order = list(range(M)), []
+    while left:
+        n = int(group.max()) + 1
+        if n == U:  # every row its own prefix: the rest splits nothing
+            return tuple(order + left)
+        size = torch.bincount(group, minlength=n).to(xf.dtype)[:, None]
+        cols = xf.index_select(1, torch.tensor(left))
+        ones = xf.new_zeros(n, len(left)).index_add_(0, group, cols)
+        j = left[int(((ones > 0) & (ones < size)).sum(0).argmin())]
+        order.append(j)
+        left.remove(j)
+        _, group = torch.unique(group * 2 + x[:, j].long(), return_inverse=True)
+    return tuple(order)
+
+
+def _plan_exact(reduced: torch.Tensor, batch: int, grad: bool, search: bool = True
+                ) -> NormalizerPlan:
+    U, M = reduced.shape
+    f8 = 8 * batch
+    keep = 3 * M if grad else 3  # tensors alive: autograd keeps every step's
+    plans = []
+    if M < 63:
+        cells = 2**M
+        unit = _UNIT["axes"] if cells * batch <= 2**24 else _UNIT["axes_big"]
+        plans.append(NormalizerPlan("axes", M * cells * batch * unit,
+                                    keep * cells * f8 + 16 * U, True))
+    direct_s = U * U * batch * (M * _UNIT["direct_mm"] + _UNIT["direct_exp"])
+    plans.append(NormalizerPlan("direct", direct_s, (U * U if grad else 3 * min(
+        U * U, _BLOCK)) * f8 + 8 * U * M, True))
+    cheap = [q for q in plans if q.bytes <= NORMALIZER_BYTES
+             and q.seconds <= _PLAN_SPARSE_ABOVE]
+    if (not cheap or _FORCE == "sparse") and M > 0:
+        xb = reduced > 0.5
+        t0 = time.perf_counter()
+        others = min([q.seconds for q in plans if q.bytes <= NORMALIZER_BYTES] or [math.inf])
+
+        def sparse(order):
+            states = _sparse_states(xb, order)
+            total, peak = sum(states), max(states)
+            # (autograd runs it in torch, whose gathers are ~4x slower than numpy's)
+            return NormalizerPlan("sparse", total * batch * _UNIT["sparse"] * (4 if grad else 1)
+                                  + 2 * U * M * _UNIT["sparse_index"],
+                                  ((3 * total) if grad else 4 * peak) * f8 + 16 * U * M,
+                                  True, order=order)
+
+        best = sparse(tuple(range(M)))
+        # a better axis order (functions of a few features next to them) where it pays
+        if search and min(best.seconds, others) > 2 * U * M * M * _UNIT["greedy"]:
+            greedy = _greedy_order(xb)
+            best = min([best, sparse(greedy), sparse(greedy[::-1])], key=lambda q: q.seconds)
+        spent = time.perf_counter() - t0
+        plans.append(NormalizerPlan(best.method, best.seconds + spent, best.bytes, True,
+                                    order=best.order))
+    if _FORCE is not None:  # (tests)
+        plans = [q for q in plans if q.method == _FORCE] or plans
+    fitting = [q for q in plans if q.bytes <= NORMALIZER_BYTES]
+    pick = min(fitting or plans, key=lambda q: q.seconds)
+    ok = pick.bytes <= NORMALIZER_BYTES and pick.seconds <= NORMALIZER_SECONDS
+    return NormalizerPlan(pick.method, pick.seconds, pick.bytes, ok, order=pick.order)
+
+
+def normalizer_plan(psi: torch.Tensor, reliability: torch.Tensor, *, grad: bool = False,
+                    approx: bool = False) -> NormalizerPlan:
+    """The method :func:`log_normalizer` takes for ``psi [P, M]`` and ``reliability
+    [B.., M]``, with its estimated cost: the cheapest exact method within the memory limit
+    (``grad``: with autograd's saved tensors); with ``approx`` and no exact method within
+    the limits, the approximation (:func:`log_normalizer`) that fits."""
+    uniq, _, counts, reduced, axes, const = _structure(psi)
+    batch = max(1, math.prod(reliability.shape[:-1]))
+    key = ("plan", batch, grad, NORMALIZER_SECONDS, NORMALIZER_BYTES, _FORCE)
+    plan = _cached(psi, key, lambda: _plan_exact(reduced, batch, grad))
+    if plan.fits or not approx:
+        return plan
+    return _plan_approx(psi, reliability, grad)[0]
+
+
+def _plan_approx(psi, reliability, grad):
+    """Drop the features nearest reliability 1/2 until an exact method on the rest fits:
+    ``(plan, structure of the kept features)`` (cached per tensor and reliabilities)."""
+    p = reliability.detach().reshape(-1, reliability.shape[-1])
+    key = ("approx", grad, tuple(p.reshape(-1).tolist()), NORMALIZER_SECONDS,
+           NORMALIZER_BYTES)
+    return _cached(psi, key, lambda: _make_plan_approx(psi, p, grad))
+
+
+def _make_plan_approx(psi, p, grad):
+    uniq, _, counts, _, _, _ = _structure(psi)
+    batch = p.shape[0]
+    logit = (torch.log(p) - torch.log1p(-p)).abs().amax(0)  # inf at p in {0, 1}
+    rank = [int(j) for j in torch.argsort(logit, stable=True)]
+    kept = list(range(uniq.shape[1]))
+    for j in rank:
+        if not math.isfinite(float(logit[j])):
+            break
+        kept.remove(j)
+        if kept:
+            sub, inv = torch.unique(uniq[:, kept], dim=0, return_inverse=True)
+        else:
+            sub, inv = uniq[:1, :0], torch.zeros(uniq.shape[0], dtype=torch.long)
+        axes, const = _reduce(sub)
+        red = sub[:, [g[0] for g in axes]] if axes else sub[:, :0]
+        plan = _plan_exact(red, batch, grad, search=False)
+        if plan.fits:
+            dropped = tuple(sorted(set(range(uniq.shape[1])) - set(kept)))
+            bound = float(0.5 * logit[list(dropped)].sum())
+            full = NormalizerPlan("approx-" + plan.method, plan.seconds, plan.bytes, True,
+                                  dropped, bound, plan.order)
+            c = counts.new_zeros(sub.shape[0]).index_add_(0, inv, counts)
+            return full, (sub, inv, c, red, axes, const)
+    raise MDPValidationError("normalizer", "no approximation fits the limits either")
+
+
+def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor, *,
+                   approx: bool = False) -> torch.Tensor:
     """``log Z(g) = log sum_{o valid} k(o, g)`` of the normalized Eq. 6 model, ``[B..., P]``.
 
     Exact, without enumerating pairs x pairs.  ``Z`` depends on ``g`` only through its
-    feature vector, so the valid pairs are grouped into their ``U`` distinct vectors with
-    counts ``c(u)``, and ``Z(u) = sum_{u'} c(u') k(u', u)`` is computed by whichever of two
-    exact methods costs less:
+    feature vector: over the ``U`` distinct vectors with counts ``c(u)``, constant features
+    factor out and duplicated (or complementary) ones merge into one axis, and ``Z(u) =
+    sum_{u'} c(u') k(u', u)`` on the ``M'`` axes left is computed by the method of least
+    estimated cost within the memory limit (:func:`normalizer_plan`, ``docs/DESIGN.md``):
 
-    * axis by axis: ``c`` as a tensor on ``{0, 1}^M`` and the 2x2 kernel of each feature
-      applied along its axis: ``O(M 2^M)`` (small ``M``);
-    * directly over the distinct vectors, in blocks: ``O(U^2 M)`` time, ``O(U M + block)``
-      memory (features with many distinct vectors, e.g. an identity code).
+    * ``axes``: ``c`` on the cube ``{0, 1}^M'``, each axis's 2x2 kernel in turn,
+      ``O(M' 2^M')``;
+    * ``sparse``: the same steps over occupied (target prefix, source suffix) pairs only,
+      ``O(sum_t n_pre(t) n_suf(t))``, near-linear in ``U`` for features that are functions
+      of a few others (one-hot blocks, flags of a code);
+    * ``direct``: over pairs of distinct vectors, in blocks, ``O(U^2 M')``.
+
+    If none fits ``NORMALIZER_SECONDS`` and ``NORMALIZER_BYTES``, raises
+    :class:`MDPValidationError` naming the approximation, unless ``approx``: the features
+    nearest reliability 1/2 are then dropped, each a factor ``sqrt(p_j (1 - p_j))``, until
+    an exact method fits; ``|log Z_approx - log Z| <= sum_dropped |logit p_j| / 2``.
     """
-    uniq, inverse, counts = _distinct_vectors(psi)
-    U, M = uniq.shape
-    log_c = torch.log(counts.to(psi.dtype))
-    # (per unit of work the direct sum, a matrix product, runs ~8x faster: measured)
-    if M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= U * U * M:
-        logz = _normalizer_by_axes(uniq, log_c, reliability)
+    uniq, inverse, counts, reduced, axes, const = _structure(psi)
+    grad = _needs_graph(reliability)
+    plan = normalizer_plan(psi, reliability, grad=grad, approx=approx)
+    if not plan.fits and not plan.dropped:
+        alt = None
+        try:
+            alt = _plan_approx(psi, reliability, grad)[0]
+        except MDPValidationError:
+            pass
+        hint = ("" if alt is None else
+                f"; FeatureNoise(..., normalizer='approx') would treat features "
+                f"{list(alt.dropped)} as uninformative, with |log Z error| <= "
+                f"{alt.error_bound:.3g} nats for every pair (~{alt.seconds:.1f} s)")
+        raise MDPValidationError(
+            "normalizer", f"the exact normalizer of {psi.shape[-1]} observation features "
+            f"over {uniq.shape[0]} distinct vectors would take about {plan.seconds:.3g} s "
+            f"and {plan.bytes / 2**30:.3g} GiB by its cheapest method ({plan.method}), over "
+            f"the limits NORMALIZER_SECONDS = {NORMALIZER_SECONDS:g} and NORMALIZER_BYTES = "
+            f"{NORMALIZER_BYTES / 2**30:g} GiB{hint}")
+    log_extra = 0.0
+    if plan.dropped:
+        _, (_, inv_k, counts_k, reduced, axes, const) = _plan_approx(psi, reliability, grad)
+        keep = [j for j in range(psi.shape[-1]) if j not in plan.dropped]
+        p_all = reliability
+        reliability = p_all[..., keep]
+        # (axes and const index the kept features)
+        dropped = list(plan.dropped)
+        log_extra = 0.5 * (torch.log(p_all[..., dropped]) + torch.log1p(
+            -p_all[..., dropped])).sum(-1, keepdim=True)
+        inverse, counts = inv_k[inverse], counts_k
+    logz = _reduced_log_normalizer(reduced, torch.log(counts.to(psi.dtype)), reliability,
+                                   axes, const, plan)
+    return (logz + log_extra)[..., inverse]
+
+
+def _reduced_log_normalizer(reduced, log_c, p, axes, const, plan) -> torch.Tensor:
+    """``log Z(u)`` ``[B.., U]`` on the reduced axes, by ``plan``'s method."""
+    (a, b), logs, log_const = _axis_kernels(p, axes, const)
+    if reduced.shape[1] == 0:
+        logz = torch.logsumexp(log_c, -1).expand(*p.shape[:-1], reduced.shape[0])
+    elif plan.method.endswith("axes"):
+        logz = _axes_transform(reduced, log_c, a, b, logs)
+    elif plan.method.endswith("sparse"):
+        logz = _sparse_transform(reduced, log_c, a, b, logs, plan.order)
     else:
-        logz = _normalizer_direct(uniq, log_c, reliability)
-    return logz[..., inverse]
+        logz = _direct_sum(reduced, log_c, logs)
+    return logz + log_const[..., None]
 
 
 def _normalizer_by_axes(uniq, log_c, reliability):
+    """The axis-by-axis normalizer on unreduced features (tests)."""
+    axes = tuple((j,) for j in range(uniq.shape[1]))
+    (a, b), logs, _ = _axis_kernels(reliability, axes, ())
+    return _axes_transform(uniq, log_c, a, b, logs)
+
+
+def _normalizer_sparse(uniq, log_c, reliability, order=None):
+    """The sparse transform on unreduced features (tests)."""
+    axes = tuple((j,) for j in range(uniq.shape[1]))
+    (a, b), logs, _ = _axis_kernels(reliability, axes, ())
+    order = tuple(range(uniq.shape[1])) if order is None else order
+    return _sparse_transform(uniq, log_c, a, b, logs, order)
+
+
+def _normalizer_direct(uniq, log_c, reliability):
+    """The direct sum on unreduced features (tests)."""
+    axes = tuple((j,) for j in range(uniq.shape[1]))
+    _, logs, _ = _axis_kernels(reliability, axes, ())
+    return _direct_sum(uniq, log_c, logs)
+
+
+def _axes_transform(uniq, log_c, a, b, logs):
     """Axis by axis in probability space (2x2 products: cheap, and cheap to differentiate);
     in log space if a value nears the underflow limit (reliabilities within ~1e-12 of 0
     or 1 on many features)."""
     M = uniq.shape[1]
-    batch = reliability.shape[:-1]
+    batch = a.shape[:-1]
     bits = 2 ** torch.arange(M - 1, -1, -1, device=uniq.device)
     cell = (uniq.long() * bits).sum(-1)  # row-major index of each vector in {0,1}^M
-    p = reliability
     x = log_c.new_zeros(2**M).index_put((cell,), log_c.exp()).expand(*batch, 2**M)
-    for j in range(M):  # apply [[p, 1-p], [1-p, p]] along axis j
+    grad = _needs_graph(a, b)
+    for j in range(M):  # apply [[a, b], [b, a]] along axis j
         x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
-        a, b = p[..., j, None, None], 1.0 - p[..., j, None, None]
+        aj, bj = a[..., j, None, None], b[..., j, None, None]
         x0, x1 = x[..., 0, :], x[..., 1, :]
-        x = torch.stack([a * x0 + b * x1, b * x0 + a * x1], -2)
+        if grad or j == 0:
+            x = torch.stack([aj * x0 + bj * x1, bj * x0 + aj * x1], -2)
+        else:  # in place, one half-size copy
+            x0_ = x0.clone()
+            x0.mul_(aj).addcmul_(x1, bj)
+            x1.mul_(aj).addcmul_(x0_, bj)
     z = x.reshape(*batch, 2**M)[..., cell]
     if bool((z.detach() < 1e-250).any()):
-        return _log_normalizer_by_axes(cell, log_c, reliability)
+        return _log_axes_transform(cell, log_c, logs)
     return z.log()
 
 
-def _log_normalizer_by_axes(cell, log_c, reliability):
-    M = reliability.shape[-1]
-    batch = reliability.shape[:-1]
-    cube = log_c.new_full((2**M,), _LOG_ZERO).index_put((cell,), log_c)
-    x = cube.expand(*batch, 2**M)
-    log_p, log_q, one, zero = _log_factors(reliability)
-    lp = torch.where(zero > 0, _LOG_ZERO, log_p.clamp_min(_LOG_ZERO))
-    lq = torch.where(one > 0, _LOG_ZERO, log_q.clamp_min(_LOG_ZERO))
+def _log_kernel(la, lb, za, zb):
+    """Finite log kernels, ``_LOG_ZERO`` at exact zeros."""
+    return (torch.where(za, _LOG_ZERO, la.clamp_min(_LOG_ZERO)),
+            torch.where(zb, _LOG_ZERO, lb.clamp_min(_LOG_ZERO)))
+
+
+def _log_axes_transform(cell, log_c, logs):
+    la, lb = _log_kernel(*logs)
+    M = la.shape[-1]
+    batch = la.shape[:-1]
+    x = log_c.new_full((2**M,), _LOG_ZERO).index_put((cell,), log_c).expand(*batch, 2**M)
     for j in range(M):
         x = x.reshape(*batch, 2**j, 2, 2 ** (M - j - 1))
-        a, b = lp[..., j, None, None], lq[..., j, None, None]
+        a, b = la[..., j, None, None], lb[..., j, None, None]
         x0, x1 = x[..., 0, :], x[..., 1, :]
         x = torch.stack([torch.logaddexp(a + x0, b + x1), torch.logaddexp(b + x0, a + x1)], -2)
     return x.reshape(*batch, 2**M)[..., cell]
 
 
-def _normalizer_direct(uniq, log_c, reliability):
+def _sparse_steps(x: torch.Tensor):
+    """Index maps of the sparse transform for rows ``x`` ``[U, M]`` (0/1, in axis order):
+    per step ``t``, the parent and bit of each target prefix of length ``t + 1``, and for
+    each source suffix from ``t + 1`` the index of its extension by bit 0 and by 1 among
+    the suffixes from ``t`` (``-1``: none); and the prefix id of each row at the end."""
+    U, M = x.shape
+    xl = x.long()
+    pre = torch.zeros(U, dtype=torch.long)
+    parents, pbits = [], []
+    for t in range(M):
+        keys, pre = torch.unique(pre * 2 + xl[:, t], return_inverse=True)
+        parents.append(keys // 2)
+        pbits.append(keys % 2)
+    suf = torch.zeros(U, dtype=torch.long)
+    n_next = 1
+    ext = [None] * M
+    first = None
+    for t in range(M - 1, -1, -1):
+        keys, suf_t = torch.unique(suf * 2 + xl[:, t], return_inverse=True)
+        child, bit = keys // 2, keys % 2
+        e = torch.full((2, n_next), -1, dtype=torch.long)
+        e[bit, child] = torch.arange(keys.numel())
+        ext[t] = e
+        suf, n_next = suf_t, keys.numel()
+        first = suf_t
+    return parents, pbits, ext, first, pre
+
+
+def _sparse_transform(uniq, log_c, a, b, logs, order):
+    """The axis steps over occupied (target prefix, source suffix) pairs: ``X_t[p, s] =
+    sum over sources with suffix s from axis t of c(u') prod_{i < t} K_i(p_i, u'_i)``
+    (one zero column at the end stands for the absent suffixes)."""
+    x = uniq[:, list(order)] > 0.5
+    steps = _sparse_steps(x)
+    a, b = a[..., list(order)], b[..., list(order)]
+    if _needs_graph(a, b, log_c):
+        z = _sparse_run(log_c.exp(), a, b, steps, 0.0,
+                        lambda w0, g0, w1, g1, grad: w0 * g0 + w1 * g1)
+    else:
+        z = torch.from_numpy(_sparse_run_numpy(log_c.exp(), a, b, steps))
+    if bool((z.detach() < 1e-250).any()):
+        la, lb = _log_kernel(*logs)
+        la, lb = la[..., list(order)], lb[..., list(order)]
+        return _sparse_run(log_c, la, lb, steps, _LOG_ZERO, lambda w0, g0, w1, g1, grad:
+                           torch.logaddexp(w0 + g0, w1 + g1))
+    return z.log()
+
+
+def _sparse_run_numpy(c, a, b, steps):
+    """:func:`_sparse_run` in probability space without autograd, in numpy (whose ``take``
+    gathers along any axis ~5x faster than ``index_select`` here)."""
+    parents, pbits, ext, first, last = steps
+    batch = tuple(a.shape[:-1])
+    a, b = a.detach().numpy(), b.detach().numpy()
+    n0 = int(first.max()) + 1
+    X = np.zeros(n0 + 1)
+    X[first.numpy()] = c.detach().numpy()
+    X = np.broadcast_to(X, batch + (1, n0 + 1))
+    for t, (par, pb, e) in enumerate(zip(parents, pbits, ext)):
+        n_suf = X.shape[-1] - 1
+        e = e.numpy()
+        e = np.concatenate([np.where(e < 0, n_suf, e), np.full((2, 1), n_suf)], 1)
+        R = np.take(X, par.numpy(), axis=-2)
+        g0, g1 = np.take(R, e[0], axis=-1), np.take(R, e[1], axis=-1)
+        same0 = (pb == 0).numpy()[:, None]
+        aj, bj = a[..., t, None, None], b[..., t, None, None]
+        g0 *= np.where(same0, aj, bj)
+        g1 *= np.where(same0, bj, aj)
+        g0 += g1
+        X = g0
+    return np.take(X[..., 0], last.numpy(), axis=-1)
+
+
+def _sparse_run(c, a, b, steps, zero, combine):
+    """``Z`` of each row by the sparse steps, with ``combine(w0, g0, w1, g1, grad)`` the
+    kernel step (``w0 g0 + w1 g1`` in probability space, a logaddexp in log space)."""
+    parents, pbits, ext, first, last = steps
+    batch = a.shape[:-1]
+    grad = _needs_graph(a, b, c)
+    n0 = int(first.max()) + 1
+    X = c.new_full((n0 + 1,), zero).index_put((first,), c).expand(*batch, 1, n0 + 1)
+    for t, (par, pb, e) in enumerate(zip(parents, pbits, ext)):
+        n_suf = X.shape[-1] - 1
+        e = torch.where(e < 0, n_suf, e)
+        e = torch.cat([e, e.new_full((2, 1), n_suf)], 1)  # the zero column stays last
+        R = X.index_select(-2, par)
+        g0, g1 = R.index_select(-1, e[0]), R.index_select(-1, e[1])
+        same0 = (pb == 0)[:, None]
+        aj, bj = a[..., t, None, None], b[..., t, None, None]
+        X = combine(torch.where(same0, aj, bj), g0, torch.where(same0, bj, aj), g1, grad)
+    return X[..., 0][..., last]
+
+
+def _direct_sum(uniq, log_c, logs):
+    """``log sum_{u'} c(u') k(u', u)`` over pairs of distinct vectors, in blocks (log
+    kernels, exact ``-inf`` where an axis's kernel is exactly 0; without autograd summed
+    as ``exp(log k - top) @ c`` with ``top`` the largest possible kernel, logsumexp where
+    that underflows)."""
+    la, lb, za, zb = logs
+    la, lb = la.masked_fill(za, 0.0), lb.masked_fill(zb, 0.0)
     U, M = uniq.shape
     rows = max(1, _BLOCK // max(U * M, 1))
     parts = []
+    masks = bool(za.any()) or bool(zb.any())
+    fast = not _needs_graph(la, lb, log_c)
+    if fast:  # no kernel exceeds exp(top): shift by it, exp in place, sum by a product
+        top = torch.maximum(la.masked_fill(za, -math.inf), lb.masked_fill(zb, -math.inf)
+                            ).sum(-1)[..., None, None]
+        fast = bool(torch.isfinite(top).all())
+        c = log_c.exp()
+    uniq_t = uniq.t().contiguous()
     for start in range(0, U, rows):
-        logk = kernel_log_rows(uniq, uniq[start:start + rows], reliability)  # [B.., r, U]
+        x = uniq[start:start + rows]
+        logk = _agreement_sum(uniq, x, la, lb, uniq_t)  # [B.., r, U]
+        if masks:
+            impossible = _agreement_sum(uniq, x, za.to(la.dtype), zb.to(la.dtype))
+            logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
+        if fast:
+            z = logk.sub_(top).exp_() @ c
+            if bool((z > 1e-280).all()):
+                parts.append(z.log_() + top[..., 0])
+                continue
+            logk = _agreement_sum(uniq, x, la, lb, uniq_t)  # (all below exp(top - 645))
+            if masks:
+                logk = logk.masked_fill(impossible > 0.5, _LOG_ZERO)
         parts.append(torch.logsumexp(logk.clamp_min(_LOG_ZERO) + log_c, -1))
     return torch.cat(parts, -1)
 
@@ -298,9 +760,12 @@ class FeatureNoise(ObservationModel):
         normalized: ``True`` (default): the likelihood ``k(o, g) / Z(g)``, normalized over
             the valid observations (generative; what the authors' code does).  ``False``:
             the raw kernel ``k(o, g)``, an unnormalized likelihood.
+        normalizer: ``"exact"`` (default; raises where no exact method fits the limits)
+            or ``"approx"`` (allows :func:`log_normalizer`'s bounded approximation there).
     """
 
-    def __init__(self, obs_features=None, reliability=None, normalized: bool = True):
+    def __init__(self, obs_features=None, reliability=None, normalized: bool = True,
+                 normalizer: str = "exact"):
         self.obs_features = None if obs_features is None else as_tensor(obs_features,
                                                                          "obs_features")
         if reliability is None:
@@ -309,10 +774,14 @@ class FeatureNoise(ObservationModel):
         self.reliability = (_check_reliability(reliability, M) if M is not None
                             else as_tensor(reliability, "reliability"))
         self.normalized = bool(normalized)
+        if normalizer not in ("exact", "approx"):
+            raise MDPValidationError("normalizer", "expected 'exact' or 'approx'",
+                                     value=normalizer)
+        self.normalizer = normalizer
         self._cache: dict[str, tuple] = {}
 
     def with_reliability(self, reliability) -> FeatureNoise:
-        return FeatureNoise(self.obs_features, reliability, self.normalized)
+        return FeatureNoise(self.obs_features, reliability, self.normalized, self.normalizer)
 
     def _memo(self, key: str, mdp: TabularMDP, make):
         hit = self._cache.get(key)
@@ -336,7 +805,8 @@ class FeatureNoise(ObservationModel):
         psi = self.features(mdp)
 
         def make():
-            return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]))
+            return log_normalizer(psi, _check_reliability(self.reliability, psi.shape[-1]),
+                                  approx=self.normalizer == "approx")
 
         # (not kept when it carries an autograd graph: a backward pass frees it)
         return make() if self.reliability.requires_grad else self._memo("logz", mdp, make)
