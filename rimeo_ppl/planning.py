@@ -539,7 +539,12 @@ def discounted_feature_counts(mdp: TabularMDP, steps: torch.Tensor,
     T = mask.shape[-1]
     disc = (mdp.discount ** torch.arange(T, dtype=mdp.dtype, device=phi.device)) * mask
     if steps.is_floating_point():
-        occ = torch.einsum("...ntp,nt->...np", steps, disc)
+        if steps.dim() == 3 and steps.permute(1, 2, 0).is_contiguous():
+            # posterior marginals are [N, T, P] views of [T, P, N] messages: reduce over t in
+            # that layout (an einsum on the view costs ~8x more)
+            occ = (steps.permute(1, 2, 0) * disc.t().unsqueeze(1)).sum(0).t()
+        else:
+            occ = torch.einsum("...ntp,nt->...np", steps, disc)
         counts = occ @ phi
     else:
         counts = torch.einsum("...ntk,nt->...nk", phi[steps.clamp_min(0)], disc)
