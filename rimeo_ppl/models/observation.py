@@ -262,8 +262,14 @@ def _reduce(uniq: torch.Tensor):
     if M == 0:
         return (), ()
     const = (uniq == uniq[:1]).all(0)
-    canon = torch.where(uniq[:1] > 0.5, 1.0 - uniq, uniq).t()  # [M, U], first entry 0
-    _, group = torch.unique(canon, dim=0, return_inverse=True)
+    b = uniq if uniq.dtype == torch.bool else uniq > 0.5
+    canon = (b ^ b[:1]).t()  # [M, U], first entry 0: complements coincide
+    # equal columns by a random projection, checked exactly (else unique over columns)
+    weights = torch.rand(U, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    _, group = torch.unique(canon.to(torch.float64) @ weights, return_inverse=True)
+    first = torch.empty_like(group).scatter_(0, group, torch.arange(M))
+    if not torch.equal(canon, canon[first[group]]):
+        _, group = torch.unique(canon, dim=0, return_inverse=True)
     axes: dict[int, list[int]] = {}
     for j in range(M):
         if not bool(const[j]):
@@ -423,28 +429,39 @@ def _plan_approx(psi, reliability, grad):
 def _make_plan_approx(psi, p, grad):
     uniq, _, counts, _, _, _ = _structure(psi)
     batch = p.shape[0]
+    bits = uniq > 0.5
     logit = (torch.log(p) - torch.log1p(-p)).abs().amax(0)  # inf at p in {0, 1}
     rank = [int(j) for j in torch.argsort(logit, stable=True)]
-    kept = list(range(uniq.shape[1]))
-    for j in rank:
-        if not math.isfinite(float(logit[j])):
-            break
-        kept.remove(j)
+    droppable = sum(math.isfinite(float(logit[j])) for j in rank)
+
+    def attempt(k):  # drop the k features nearest 1/2
+        kept = sorted(rank[k:])
         if kept:
-            sub, inv = torch.unique(uniq[:, kept], dim=0, return_inverse=True)
+            sub, inv, _ = _unique_rows(bits[:, kept])
         else:
-            sub, inv = uniq[:1, :0], torch.zeros(uniq.shape[0], dtype=torch.long)
+            sub, inv = bits[:1, :0], torch.zeros(uniq.shape[0], dtype=torch.long)
         axes, const = _reduce(sub)
-        red = sub[:, [g[0] for g in axes]] if axes else sub[:, :0]
-        plan = _plan_exact(red, batch, grad, search=False)
+        red = (sub[:, [g[0] for g in axes]] if axes else sub[:, :0]).to(uniq.dtype)
+        return _plan_exact(red, batch, grad, search=False), (sub, inv, red, axes, const)
+
+    # the cost only falls as features are dropped: the fewest that fit, by bisection
+    lo, hi, found = 1, droppable, None
+    while lo <= hi:
+        k = (lo + hi) // 2
+        plan, parts = attempt(k)
         if plan.fits:
-            dropped = tuple(sorted(set(range(uniq.shape[1])) - set(kept)))
-            bound = float(0.5 * logit[list(dropped)].sum())
-            full = NormalizerPlan("approx-" + plan.method, plan.seconds, plan.bytes, True,
-                                  dropped, bound, plan.order)
-            c = counts.new_zeros(sub.shape[0]).index_add_(0, inv, counts)
-            return full, (sub, inv, c, red, axes, const)
-    raise MDPValidationError("normalizer", "no approximation fits the limits either")
+            found, hi = (k, plan, parts), k - 1
+        else:
+            lo = k + 1
+    if found is None:
+        raise MDPValidationError("normalizer", "no approximation fits the limits either")
+    k, plan, (sub, inv, red, axes, const) = found
+    dropped = tuple(sorted(rank[:k]))
+    bound = float(0.5 * logit[list(dropped)].sum())
+    full = NormalizerPlan("approx-" + plan.method, plan.seconds, plan.bytes, True, dropped,
+                          bound, plan.order)
+    c = counts.new_zeros(sub.shape[0]).index_add_(0, inv, counts)
+    return full, (sub.to(uniq.dtype), inv, c, red, axes, const)
 
 
 def log_normalizer(psi: torch.Tensor, reliability: torch.Tensor, *,
