@@ -295,9 +295,14 @@ def _axis_kernels(p: torch.Tensor, axes, const):
     log_p, log_q, one, zero = _log_factors(p)
     batch = p.shape[:-1]
 
+    single = all(len(g) == 1 for g in axes)
+    idx = torch.tensor([g[0] for g in axes], dtype=torch.long) if single else None
+
     def per_axis(x, op):
         if not axes:
             return p.new_zeros(*batch, 0)
+        if single:  # (the common case: one gather)
+            return x.index_select(-1, idx)
         return torch.stack([op(x[..., list(g)], -1) for g in axes], -1)
 
     a, b = per_axis(p, torch.prod), per_axis(1.0 - p, torch.prod)
