@@ -46,7 +46,8 @@ def planning_demo(seed: int = 0) -> dict:
         "irl_iterations": res.iterations,
         "feature_matching_error": res.error,
         "feature_error_vs_expert": float((res.feature_expectations - mu_true).abs().max()),
-        "lba_vs_optimal": learned_behavior_accuracy(res.policy, optimal_policy(mdp, theta)),
+        "lba_vs_optimal": float(learned_behavior_accuracy(res.policy,
+                                                         optimal_policy(mdp, theta))),
     }
 
 

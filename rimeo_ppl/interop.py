@@ -35,8 +35,10 @@ transition stays there with reward 0), or are ignored (``terminal="ignore"``).
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -47,7 +49,10 @@ from .extras import require
 from .mdp import DTYPE, MDPValidationError, TabularMDP
 from .seeding import Seed, as_generator
 
+log = logging.getLogger(__name__)
+
 __all__ = [
+    "SimulationInfo",
     "TabularProblem",
     "binary_codes",
     "from_gymnasium",
@@ -122,6 +127,18 @@ class TabularProblem:
     def mdp(self) -> TabularMDP:
         return self._mdp
 
+    @property
+    def absorbing_states(self) -> torch.Tensor:
+        """``[S]`` bool: the states that every allowed action leaves with probability 0
+        (terminal states made absorbing, FrozenLake's holes and goal).  No action matters
+        there, so :func:`~rimeo_ppl.metrics.learned_behavior_accuracy` leaves them out when
+        given the problem."""
+        if getattr(self, "_absorbing", None) is None:
+            m = self._mdp
+            stay = m.dense_transitions().diagonal(dim1=0, dim2=2).T  # [S, A]: T[s, a, s]
+            self._absorbing = ((stay >= 1.0 - 1e-9) | ~m.allowed).all(-1)
+        return self._absorbing.clone()
+
     def true_theta(self) -> torch.Tensor | None:
         return self._theta
 
@@ -159,22 +176,119 @@ class TabularProblem:
         return 1.0 - flips
 
     def simulate(self, num_trajectories: int, length: int,
-                 noise: float | Mapping[str, float] = 0.2, seed: Seed = None,
-                 policy: torch.Tensor | None = None
-                 ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
+                 noise: float | Mapping[str, float] | None = None, seed: Seed = None,
+                 policy: torch.Tensor | None = None, *, wrong_steps: float | None = None,
+                 return_info: bool = False):
         """Simulated demonstrations ``(noisy, truth)``: the expert (or ``policy``) rolled out
         from the initial distribution, each pair perceived through the Eq. 6 observation
         model with :meth:`true_reliability` ``(noise)``; the confidence is the Eq. 6
         kernel value (:func:`rimeo_ppl.domains.common.sample_observations`).  A seeded
-        ``torch.Generator`` is advanced (a stream of sessions); an int seeds one call."""
-        from .domains.common import sample_observations
+        ``torch.Generator`` is advanced (a stream of sessions); an int seeds one call.
 
-        gen = as_generator(seed)
+        ``noise`` (default 0.2) is a flip probability *per observation feature*: with the
+        binary psi of a converted environment (state bits and a one-hot action) 0.1
+        misperceives about half of the steps.  ``wrong_steps`` instead targets the expected
+        fraction of misperceived steps (the flip rate on :attr:`noisy_features` is solved
+        for on the rolled-out pairs).  The fractions drawn are logged (INFO) and, with
+        ``return_info=True``, returned as a third element: a :class:`SimulationInfo`.
+        """
+        from .domains.common import sample_observations
+        from .metrics import misperception
+
         m = self._mdp
+        length = _positive_count(length, "length")
+        if m.horizon is not None and length > m.horizon:
+            raise MDPValidationError("length", f"longer than the horizon {m.horizon} of "
+                                     f"problem {self.name!r} (simulate at most {m.horizon} "
+                                     "steps)", value=length)
+        if wrong_steps is not None and noise is not None:
+            raise MDPValidationError("noise", "give noise (a flip rate per feature) or "
+                                     "wrong_steps (a fraction of steps), not both",
+                                     value=noise)
+        gen = as_generator(seed)
         pol = self.expert_policy() if policy is None else torch.as_tensor(policy, dtype=DTYPE)
         truth = m.rollout(pol, num_trajectories, length, seed=gen)
-        noisy = sample_observations(m, truth, self.true_reliability(noise), gen)
-        return noisy, truth
+        if wrong_steps is not None:
+            noise = self.flip_rate_for(wrong_steps, truth)
+        noise = 0.2 if noise is None else noise
+        reliability = self.true_reliability(noise)
+        noisy = sample_observations(m, truth, reliability, gen)
+        drawn = misperception(m, noisy, truth)
+        log.info("%s: simulated noise %s: %s", self.name, _noise_label(noise), drawn)
+        if not return_info:
+            return noisy, truth
+        return noisy, truth, SimulationInfo(noise, reliability, drawn.steps, drawn.wrong_steps,
+                                            drawn.wrong_features, drawn.per_feature,
+                                            drawn.feature_names)
+
+    def expected_wrong_steps(self, noise: float | Mapping[str, float],
+                             truth: Sequence[Trajectory]) -> float:
+        """The expected fraction of misperceived steps on the true pairs of ``truth`` at
+        flip rate ``noise``: the mean of ``1 - P(o = g | g)`` (Eq. 6, normalized)."""
+        from .data import observed_batch
+        from .models.observation import FeatureNoise
+
+        m = self._mdp
+        batch = observed_batch(m, truth, field="truth")
+        g, counts = batch.pairs[batch.mask].unique(return_counts=True)
+        model = FeatureNoise(None, self.true_reliability(noise))
+        log_stay = model.log_prob(m, g).gather(-1, g[:, None]).squeeze(-1)
+        return float((counts * (1.0 - log_stay.exp())).sum() / counts.sum())
+
+    def flip_rate_for(self, wrong_steps: float, truth: Sequence[Trajectory]) -> float:
+        """The flip rate on :attr:`noisy_features` at which the expected fraction of
+        misperceived steps of ``truth`` is ``wrong_steps`` (bisection on ``[0, 0.5]``)."""
+        target = float(wrong_steps) if isinstance(wrong_steps, (int, float)) and not \
+            isinstance(wrong_steps, bool) else float("nan")
+        top = self.expected_wrong_steps(0.5, truth)
+        if not 0.0 <= target <= top:
+            raise MDPValidationError("wrong_steps", f"expected a fraction of misperceived "
+                                     f"steps in [0, {top:.3f}] (at flip rate 0.5 on "
+                                     f"{len(self.noisy_features)} features every "
+                                     "observation is a guess)", value=wrong_steps)
+        lo, hi = 0.0, 0.5
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if self.expected_wrong_steps(mid, truth) < target:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+
+@dataclass(frozen=True)
+class SimulationInfo:
+    """What :meth:`TabularProblem.simulate` drew (``return_info=True``).
+
+    Attributes:
+        noise: the flip rate (per feature, or by feature name) used.
+        reliability: ``[M]`` the true ``P(psi_j)``.
+        steps: number of simulated steps.
+        wrong_steps: fraction of steps whose perceived pair is not the true one.
+        wrong_features: fraction of observation features perceived wrong.
+        per_feature: ``[M]`` fraction of steps on which each feature is wrong.
+        feature_names: the observation feature names.
+    """
+
+    noise: float | Mapping[str, float]
+    reliability: torch.Tensor
+    steps: int
+    wrong_steps: float
+    wrong_features: float
+    per_feature: torch.Tensor
+    feature_names: tuple[str, ...]
+
+
+def _noise_label(noise) -> str:
+    if isinstance(noise, Mapping):
+        return "{" + ", ".join(f"{k}: {float(v):.3g}" for k, v in noise.items()) + "}"
+    return f"{float(noise):.3g} per feature"
+
+
+def _positive_count(x, field: str) -> int:
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
+        raise MDPValidationError(field, "expected a positive int", value=x)
+    return int(x)
 
 
 # ---------------------------------------------------------------------- features

@@ -1,6 +1,7 @@
 """Evaluation metrics: LBA, KL of the learned observation model, ILE, EVD, LL trend.
 
-All metrics take plain tensors (policies ``[S, A]``), so any learner's output can be scored.
+All metrics take plain tensors (policies ``[S, A]``; LBA also ``[H, S, A]``, first steps),
+so any learner's output can be scored.
 """
 
 from __future__ import annotations
@@ -16,12 +17,15 @@ from .mdp import MDPValidationError, TabularMDP, _real_scalar, as_tensor
 from .planning import optimal_policy, policy_values
 
 __all__ = [
+    "Accuracy",
     "LikelihoodTrend",
+    "Misperception",
     "expected_value_difference",
     "inverse_learning_error",
     "kl_reliability",
     "learned_behavior_accuracy",
     "log_likelihood_trend",
+    "misperception",
 ]
 
 
@@ -75,29 +79,88 @@ def _nonneg_number(x, field: str) -> float:
     return v
 
 
-def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | None = None,
-                              *, states=None, tie_tol: float = 1e-9) -> float:
+class Accuracy(float):
+    """A learned behavior accuracy: a ``float`` that also says which states it averaged.
+
+    Attributes:
+        num_states: how many states were averaged.
+        excluded: the absorbing states left out by default (a problem's
+            ``absorbing_states``); empty when ``states`` was given or there were none.
+    """
+
+    num_states: int
+    excluded: tuple[int, ...]
+
+    def __new__(cls, value: float, num_states: int, excluded: Sequence[int] = ()):
+        obj = super().__new__(cls, value)
+        obj.num_states = int(num_states)
+        obj.excluded = tuple(int(s) for s in excluded)
+        return obj
+
+    def __reduce__(self):
+        return (Accuracy, (float(self), self.num_states, self.excluded))
+
+    @property
+    def note(self) -> str:
+        """A sentence on the states averaged (for printing beside the value)."""
+        text = f"over {self.num_states} states"
+        if self.excluded:
+            text += f"; {len(self.excluded)} absorbing states excluded {list(self.excluded)}"
+        return text
+
+    def __repr__(self) -> str:
+        return f"Accuracy({float(self)!r}, {self.note})"
+
+
+def _first_step_policy(x, field: str) -> torch.Tensor:
+    p = as_tensor(x, field).detach()
+    p = p.to_dense() if p.is_sparse else p
+    if p.dim() == 3 and p.shape[0] >= 1:
+        p = p[0]
+    if p.dim() != 2 or p.numel() == 0:
+        raise MDPValidationError(field, "expected a policy [S, A] (stationary) or [H, S, A] "
+                                 "(finite horizon)", value=tuple(p.shape))
+    return p
+
+
+def learned_behavior_accuracy(learned_policy, expert_policy, mdp=None, *, states=None,
+                              tie_tol: float = 1e-9) -> Accuracy:
     """LBA: the fraction of states where the learned policy's most probable action is the
     expert's action (Section 6).
 
-    The expert's action is its most probable action (lowest index on ties; one-hot for a
+    Either policy may be ``[S, A]`` (stationary) or ``[H, S, A]`` (finite horizon): the
+    first steps are compared (the action chosen in each state at ``t = 0``).  The
+    expert's action is its most probable action (lowest index on ties; one-hot for a
     deterministic expert).  Ties in the learned policy (actions within ``tie_tol`` of its
     maximum probability) get fractional credit ``1 / (number tied)`` when the expert's
     action is among them: the expected accuracy under uniform tie-breaking, so a uniform
-    (uninformed) policy is not credited with a perfect score.  ``states`` restricts the
-    average to a subset (default: all states); with ``mdp``, disallowed actions are
-    ignored.
+    (uninformed) policy is not credited with a perfect score.
+
+    Args:
+        mdp: a :class:`TabularMDP` (disallowed actions are ignored), or a converted
+            problem (:class:`rimeo_ppl.interop.TabularProblem`): its MDP, and its
+            ``absorbing_states`` are left out unless ``states`` is given (no action
+            matters there).
+        states: restrict the average to these states (indices or a boolean ``[S]`` mask).
+
+    Returns:
+        an :class:`Accuracy` (a float; ``.num_states`` and ``.excluded`` say what it
+        averaged).
     """
-    learned = as_tensor(learned_policy, "learned_policy").detach()
-    expert = as_tensor(expert_policy, "expert_policy").detach()
-    learned = learned.to_dense() if learned.is_sparse else learned
-    expert = expert.to_dense() if expert.is_sparse else expert
-    if learned.dim() != 2 or learned.shape != expert.shape or learned.numel() == 0:
-        raise MDPValidationError("learned_policy", "expected [S, A] matching expert_policy",
+    learned = _first_step_policy(learned_policy, "learned_policy")
+    expert = _first_step_policy(expert_policy, "expert_policy")
+    if learned.shape != expert.shape:
+        raise MDPValidationError("learned_policy", "expected the same [S, A] as "
+                                 "expert_policy (first steps)",
                                  value=(tuple(learned.shape), tuple(expert.shape)))
     _check_finite(learned, "learned_policy")
     _check_finite(expert, "expert_policy")
     tie_tol = _nonneg_number(tie_tol, "tie_tol")
+    absorbing = None
+    if mdp is not None and not isinstance(mdp, TabularMDP) and callable(
+            getattr(mdp, "mdp", None)) and hasattr(mdp, "absorbing_states"):
+        absorbing = mdp.absorbing_states
+        mdp = mdp.mdp()
     if mdp is not None:
         _check_mdp(mdp)
         if tuple(learned.shape) != (mdp.num_states, mdp.num_actions):
@@ -111,9 +174,13 @@ def learned_behavior_accuracy(learned_policy, expert_policy, mdp: TabularMDP | N
     tied = learned >= best - tie_tol
     credit = tied.gather(-1, expert_action[:, None]).squeeze(-1).to(torch.float64)
     credit = credit / tied.sum(-1)
+    excluded: list[int] = []
     if states is not None:
         credit = credit[_state_selection(states, credit.numel())]
-    return float(credit.mean())
+    elif absorbing is not None and bool(absorbing.any()) and not bool(absorbing.all()):
+        excluded = absorbing.nonzero().reshape(-1).tolist()
+        credit = credit[~absorbing]
+    return Accuracy(float(credit.mean()), credit.numel(), excluded)
 
 
 def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
@@ -214,3 +281,57 @@ def log_likelihood_trend(values: Sequence[float], tol: float = 1e-9) -> Likeliho
         else:
             break
     return LikelihoodTrend(vals, inc, start)
+
+
+@dataclass(frozen=True)
+class Misperception:
+    """How far perceived demonstrations are from the truth (:func:`misperception`).
+
+    Attributes:
+        steps: number of steps compared.
+        wrong_steps: fraction of steps whose perceived pair differs from the true one.
+        wrong_features: fraction of observation features ``psi_j`` that differ, over all
+            steps and features.
+        per_feature: ``[M]`` fraction of steps on which feature ``j`` differs.
+        feature_names: the MDP's observation feature names.
+    """
+
+    steps: int
+    wrong_steps: float
+    wrong_features: float
+    per_feature: torch.Tensor
+    feature_names: tuple[str, ...]
+
+    def __str__(self) -> str:
+        return (f"{self.wrong_steps:.1%} of {self.steps} steps misperceived, "
+                f"{self.wrong_features:.1%} of observation features wrong")
+
+
+def misperception(mdp: TabularMDP, noisy: Sequence, truth: Sequence) -> Misperception:
+    """Compare perceived trajectories with the true ones, step by step: the fraction of
+    misperceived steps and of wrong observation features (``psi`` of the perceived pair
+    against ``psi`` of the true pair).  ``noisy[n]`` and ``truth[n]`` must have the same
+    length; the MDP needs observation features."""
+    from .data import DataValidationError, observed_batch
+
+    _check_mdp(mdp)
+    if mdp.obs_features is None:
+        raise MDPValidationError("mdp", "has no observation features (obs_features)")
+    if len(noisy) != len(truth):
+        raise DataValidationError("noisy", f"expected {len(truth)} trajectories, one per "
+                                  "true trajectory", value=len(noisy))
+    o = observed_batch(mdp, noisy, field="noisy")
+    g = observed_batch(mdp, truth, field="truth")
+    if not torch.equal(o.lengths, g.lengths):
+        n = int((o.lengths != g.lengths).nonzero()[0, 0])
+        raise DataValidationError(f"noisy[{n}]", f"expected {int(g.lengths[n])} steps like "
+                                  f"truth[{n}]", value=int(o.lengths[n]))
+    po, pg = o.pairs[o.mask], g.pairs[g.mask]
+    psi = mdp.obs_features[mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]]  # [P, M]
+    diff = (psi[po] != psi[pg]).to(torch.float64)  # [steps, M]
+    steps = int(po.numel())
+    if steps == 0:
+        raise DataValidationError("truth", "no steps to compare")
+    return Misperception(steps, float((po != pg).to(torch.float64).mean()),
+                         float(diff.mean()), diff.mean(0),
+                         tuple(mdp.obs_feature_names))

@@ -255,6 +255,8 @@ def run_one(spec: ExperimentSpec, run: int) -> RunResult:
     dom = _load_domain(spec.domain)
     mdp = dom.mdp()
     expert = _first_step(dom.expert_policy())
+    # A converted problem (interop.TabularProblem) scores LBA without its absorbing states.
+    scorer = dom if hasattr(dom, "absorbing_states") else mdp
     stream, p_true = _data_stream(spec, dom, run)
     metrics: dict[str, dict[str, list]] = {}
     arrays: dict[str, np.ndarray] = {"true_reliability": p_true.numpy()}
@@ -274,7 +276,7 @@ def run_one(spec: ExperimentSpec, run: int) -> RunResult:
             res = learner.session(data)
             rel = res.reliability
             rec["kl"].append(None if rel is None else kl_reliability(p_true, rel))
-            rec["lba"].append(learned_behavior_accuracy(_first_step(res.policy), expert, mdp))
+            rec["lba"].append(float(learned_behavior_accuracy(res.policy, expert, scorer)))
             rec["seconds"].append(res.seconds)
             rec["log_likelihood"].append(res.log_likelihood)
             thetas.append(res.theta.detach().numpy())

@@ -61,8 +61,9 @@ class SessionResult:
     Attributes:
         session: 1-based index of the session.
         theta: reward weights ``theta^i`` ``[K]``.
-        policy: the soft-optimal policy for ``theta^i`` ``[S, A]`` (``[H, S, A]`` for a
-            finite horizon).
+        policy: the soft-optimal policy for ``theta^i``: ``[S, A]`` for an
+            infinite-horizon MDP (``mdp.horizon`` None; the first step of the policy
+            planned over the demonstration horizon), ``[H, S, A]`` for a finite one.
         reliability: ``P*`` ``[M]`` (``None`` for methods without an observation model).
         log_likelihood: mean over this session's trajectories of
             ``log P(xi_o | theta^i, P*_i)`` (Lemma 1's session log-likelihood).
@@ -224,13 +225,26 @@ class IncrementalLearner:
             self._planning_cache[h] = self.mdp.with_horizon(h)
         return self._planning_cache[h]
 
-    def policy(self, state: dict | None = None) -> torch.Tensor:
-        """The soft-optimal policy of ``state["theta"]`` in the planning MDP (``[H, S, A]``
-        for a demonstration horizon, ``[S, A]`` for an infinite one)."""
+    def planning_policy(self, state: dict | None = None) -> torch.Tensor:
+        """The soft-optimal policy of ``state["theta"]`` in the planning MDP, every step
+        (``[H, S, A]`` for a demonstration horizon, ``[S, A]`` for an infinite one)."""
         from ..planning import soft_policy
 
         state = self.state if state is None else state
         return soft_policy(self.planning_mdp(state), state["theta"])
+
+    def policy(self, state: dict | None = None) -> torch.Tensor:
+        """The learned policy, shaped as the learner's MDP: ``[S, A]`` when ``mdp.horizon``
+        is None (the first step of the planning policy), else ``[H, S, A]`` (the same
+        rule as :attr:`SessionResult.policy`; see :meth:`planning_policy`)."""
+        return self.reported_policy(self.planning_policy(state))
+
+    def reported_policy(self, policy: torch.Tensor) -> torch.Tensor:
+        """``policy`` in the reported shape: its first step ``[S, A]`` for an
+        infinite-horizon MDP, all of it for a finite one."""
+        if self.mdp.horizon is None and policy.dim() == 3:
+            return policy[0]
+        return policy
 
     def fix_horizon(self, batch: ObservedBatch, state: dict) -> TabularMDP:
         """Fix the demonstration horizon on the first session (in ``state``) and return the

@@ -149,7 +149,7 @@ class _NoiseBlindLearner(IncrementalLearner):
         log_policy = log_policy.detach()
         policy = log_policy.exp()
         ll = _action_log_likelihood(mdp, log_policy, batch)
-        return {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+        return {"theta": theta, "policy": self.reported_policy(policy),
                 "reliability": None, "log_likelihood": float(ll.mean()),
                 "diagnostics": diagnostics}
 

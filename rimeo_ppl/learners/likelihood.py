@@ -216,7 +216,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         diagnostics = {"em_log_likelihood": trace, "confidence_scale": self._scale(state),
                        "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
                        "mlirl_converged": fit.converged}
-        return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+        return new_state, {"theta": theta, "policy": self.reported_policy(policy),
                            "reliability": rel, "log_likelihood": float(ll.mean()),
                            "diagnostics": diagnostics}
 

@@ -185,7 +185,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         # 1. O-hat running sums (Eq. 7).
         conf = ConfidenceStats(state["conf_sums"], state["conf_counts"]).update(batch)
         # 2-3. Observation step under the previous model (theta^{i-1}, P*_{1:i-1}) -> P*_{1:i}.
-        policy_prev = self.policy(state)
+        policy_prev = self.planning_policy(state)
         rel, obs_state, obs_diag = self._observation_step(batch, state, policy_prev, conf)
         # 4. Posterior feature expectations under theta^{i-1} and the new model (Eq. 9).
         phi_i = self._feature_expectations(policy_prev, rel, batch, state, generator)
@@ -203,7 +203,7 @@ class RobustIncrementalLearner(IncrementalLearner):
                      "conf_sums": conf.sums, "conf_counts": conf.counts}
         diagnostics = {"irl_error": irl.error, "irl_iterations": irl.iterations,
                        "irl_converged": irl.converged, **obs_diag}
-        policy = irl.policy[0] if irl.policy.dim() == 3 else irl.policy
+        policy = self.reported_policy(irl.policy)
         return new_state, {"theta": irl.theta, "policy": policy, "reliability": rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
 

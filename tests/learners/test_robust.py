@@ -85,7 +85,7 @@ def test_eq9_eq10_composition(mdp, stream, confidence_scale):
     for data in stream[:3]:
         prev = dict(learner.state)
         first = int(prev["num_sessions"]) == 0
-        policy_prev = None if first else learner.policy(prev)
+        policy_prev = None if first else learner.planning_policy(prev)
         res = learner.session(data)
         pmdp = learner.planning_mdp()
         if first:
