@@ -129,3 +129,67 @@ def test_metric_input_checks():
         log_likelihood_trend([1.0, float("nan")])
     with _pytest.raises(MDPValidationError, match="values"):
         log_likelihood_trend(None)
+
+
+def test_lba_takes_either_shape_against_either_and_compares_first_steps():
+    g = torch.Generator().manual_seed(3)
+    first = torch.rand(6, 4, generator=g, dtype=D)
+    expert = torch.eye(4, dtype=D)[torch.tensor([0, 1, 2, 3, 0, 1])]
+    first[:3] += 2 * expert[:3]                       # right in states 0-2 only
+    later = torch.rand(5, 6, 4, generator=g, dtype=D)
+    finite = torch.cat([first[None], later])        # [H, S, A]: step 0 is `first`
+    want = learned_behavior_accuracy(first, expert)
+    assert 0 < want < 1
+    for lp in (first, finite):
+        for ep in (expert, torch.stack([expert, expert.flip(-1)])):
+            assert learned_behavior_accuracy(lp, ep) == want
+    with pytest.raises(MDPValidationError, match=r"\[S, A\].*\[H, S, A\]"):
+        learned_behavior_accuracy(torch.ones(2, 3, 6, 4), expert)
+    with pytest.raises(MDPValidationError, match="first steps"):
+        learned_behavior_accuracy(torch.ones(3, 5, 4), expert)
+
+
+class _Problem:  # what LBA reads from a converted problem (interop.TabularProblem)
+    def __init__(self, mdp, absorbing):
+        self._mdp, self.absorbing_states = mdp, absorbing
+
+    def mdp(self):
+        return self._mdp
+
+
+def test_lba_leaves_out_a_problems_absorbing_states_and_says_so():
+    mdp, _ = _mdp(S=5, A=3)
+    expert = torch.eye(3, dtype=D)[torch.tensor([0, 1, 2, 0, 1])]
+    learned = expert.clone()
+    learned[3:] = torch.eye(3, dtype=D)[2]           # wrong in states 3 and 4
+    absorbing = torch.tensor([False, False, False, True, True])
+    plain = learned_behavior_accuracy(learned, expert, mdp)
+    assert plain == pytest.approx(3 / 5) and plain.excluded == () and plain.num_states == 5
+    got = learned_behavior_accuracy(learned, expert, _Problem(mdp, absorbing))
+    assert got == 1.0 and got.excluded == (3, 4) and got.num_states == 3
+    assert "2 absorbing states excluded" in repr(got)
+    # explicit states win; an all-absorbing problem is scored over every state
+    assert learned_behavior_accuracy(learned, expert, _Problem(mdp, absorbing),
+                                     states=[3, 4]) == 0.0
+    assert learned_behavior_accuracy(learned, expert,
+                                     _Problem(mdp, torch.ones(5, dtype=torch.bool))) == plain
+
+
+def test_misperception_counts_wrong_steps_and_features():
+    from rimeo_ppl.data import NoisyTrajectory, Trajectory
+    from rimeo_ppl.metrics import misperception
+
+    S, A = 4, 2
+    T = torch.full((S, A, S), 1.0 / S, dtype=D)
+    psi = torch.cat([torch.eye(S, dtype=D)[:, None, :].expand(S, A, S),
+                     torch.eye(A, dtype=D)[None].expand(S, A, A)], -1)  # M = 6
+    mdp = TabularMDP(T, torch.ones(S, A, 1, dtype=D), torch.full((S,), 0.25, dtype=D), 0.9,
+                     obs_features=psi)
+    truth = [Trajectory([0, 1, 2], [0, 0, 1]), Trajectory([3], [1])]
+    noisy = [NoisyTrajectory([0, 2, 2], [1, 0, 1]), NoisyTrajectory([3], [1])]
+    m = misperception(mdp, noisy, truth)
+    # step 0: action wrong (2 bits), step 1: state wrong (2 bits); 4 steps, 24 bits
+    assert m.steps == 4 and m.wrong_steps == 0.5 and m.wrong_features == pytest.approx(4 / 24)
+    assert m.per_feature.tolist() == [0, 0.25, 0.25, 0, 0.25, 0.25]
+    with pytest.raises(MDPValidationError, match=r"noisy\[1\]"):
+        misperception(mdp, [noisy[0], NoisyTrajectory([3, 3], [1, 1])], truth)

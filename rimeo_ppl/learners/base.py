@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -26,6 +27,7 @@ import torch
 
 from ..data import (
     DataValidationError,
+    NoisyTrajectory,
     ObservedBatch,
     Trajectory,
     _as_path,
@@ -40,6 +42,7 @@ from ..errors import (
     LearnerOptionError,
     LearnerStateError,
     MDPValidationError,
+    RimeoWarning,
     UnknownOptionError,
 )
 from ..mdp import TabularMDP, check_horizon
@@ -142,6 +145,9 @@ class IncrementalLearner:
 
     method: ClassVar[str] = "base"
     requires_noisy: ClassVar[bool] = True
+    #: What the confidence scores feed, for learners that learn nothing without them
+    #: (a session with no score at all warns); ``None``: scores are optional.
+    needs_scores_for: ClassVar[str | None] = None
 
     def __new__(cls, *args, **kwargs):
         # Checked here, before any subclass __init__ touches the MDP (RIMEO(None) must be
@@ -287,10 +293,18 @@ class IncrementalLearner:
                                           value=type(t).__name__)
         if self.requires_noisy:
             for n, t in enumerate(trajectories):
-                if getattr(t, "confidence", None) is None:
-                    raise DataValidationError(f"trajectories[{n}]", "expected a "
-                                              "NoisyTrajectory with confidence scores",
-                                              value=type(t).__name__)
+                if not isinstance(t, NoisyTrajectory):
+                    raise DataValidationError(
+                        f"trajectories[{n}]", f"{type(self).__name__} learns from perceived "
+                        "demonstrations: expected a NoisyTrajectory (states, actions, "
+                        "confidence; the scores may be missing: NoisyTrajectory(states, "
+                        "actions)), not a plain Trajectory of true pairs",
+                        value=type(t).__name__)
+            if self.needs_scores_for and not any(t.has_confidence for t in trajectories):
+                warnings.warn(f"{type(self).__name__}: no confidence scores in this session "
+                              f"({len(trajectories)} trajectories): {self.needs_scores_for} "
+                              "learns nothing from it (rimeo-ml and rimeo-bayes learn P* "
+                              "without scores)", RimeoWarning, stacklevel=3)
         return observed_batch(self.mdp, trajectories)
 
     def session_generator(self, session_index: int) -> torch.Generator:

@@ -253,6 +253,8 @@ class RIMEO(RobustIncrementalLearner):
             warm-started, the next session goes on from where this one stopped).
     """
 
+    needs_scores_for: ClassVar[str | None] = "its observation model P* (the O-hat targets of Eq. 7)"
+
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
                 "constraints": "cumulative", "targets": "estimate",
