@@ -51,7 +51,8 @@ test-installed: wheel $(PEERS_STAMP)
 	$(PEERS_PY) -m pip install --quiet -c constraints.txt $(WHEEL_DIR)/rimeo_ppl-*.whl
 	$(PEERS_PY) -m pip install --quiet --force-reinstall --no-deps $(WHEEL_DIR)/rimeo_ppl-*.whl
 	OMP_NUM_THREADS=1 RIMEO_INSTALLED_WHEEL=1 $(PEERS_PY) -P -m pytest -q -p no:cacheprovider \
-		tests/installed tests/test_interop.py tests/test_docs.py
+		tests/installed tests/test_interop.py tests/test_interop_problem.py \
+		tests/test_docs.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -58,6 +58,7 @@ __all__ = [
     "from_gymnasium",
     "from_imitation",
     "from_seals",
+    "gymnasium_id",
     "to_imitation",
 ]
 
@@ -376,16 +377,59 @@ def _initial(initial, default, S: int, absorbing: torch.Tensor | None = None) ->
 
 
 # ---------------------------------------------------------------------- gymnasium
+#: The toy-text ids of each gymnasium series (the converters read both).
+GYMNASIUM_IDS = {
+    "0.29": ("FrozenLake-v1", "FrozenLake8x8-v1", "CliffWalking-v0", "Taxi-v3"),
+    "1.x": ("FrozenLake-v1", "FrozenLake8x8-v1", "CliffWalking-v1", "CliffWalkingSlippery-v1",
+            "Taxi-v4"),
+}
+
+
+def gymnasium_id(name: str) -> str:
+    """The installed gymnasium's id for ``name``: an unversioned name (``"CliffWalking"``)
+    gives its newest registered version (``CliffWalking-v0`` on gymnasium 0.29,
+    ``CliffWalking-v1`` on 1.x); a versioned id is returned if registered, else refused
+    with the versions that are."""
+    gym = require("gymnasium", "gym", "Making a gymnasium environment")
+    if not isinstance(name, str) or not name:
+        raise MDPValidationError("env", "expected a gymnasium id such as 'FrozenLake-v1'",
+                                 value=name)
+    registry = gym.registry
+    base, _, version = name.rpartition("-v")
+    if not (base and version.isdigit()):
+        base = name
+    if base != name and name in registry and not _deprecated(registry[name]):
+        return name
+    known = sorted((k for k in registry if k.rpartition("-v")[0] == base
+                    and k.rpartition("-v")[2].isdigit() and not _deprecated(registry[k])),
+                   key=lambda k: int(k.rpartition("-v")[2]))
+    if base == name and known:
+        return known[-1]
+    raise MDPValidationError("env", f"gymnasium {getattr(gym, '__version__', '?')} has no "
+                             f"environment {name!r}" + (f" (it has {', '.join(known)})" if known
+                                                        else ""), value=name)
+
+
+def _deprecated(spec) -> bool:
+    entry = getattr(spec, "entry_point", None)
+    return entry is None or (isinstance(entry, str) and "deprecat" in entry.lower())
+
+
 def from_gymnasium(env, *, discount: float = 0.95, horizon: int | None = None,
                    reward_features="state", obs_features="binary",
                    terminal: str = "absorb", initial=None,
                    noisy_features: Sequence[str] | None = None,
-                   name: str | None = None) -> TabularProblem:
+                   name: str | None = None, make_kwargs: Mapping[str, Any] | None = None
+                   ) -> TabularProblem:
     """A :class:`TabularProblem` from a discrete gymnasium environment with ``unwrapped.P``.
 
     Args:
         env: e.g. ``gym.make("FrozenLake-v1", map_name="8x8")``, ``"CliffWalking-v1"`` (or
-            ``-v0``), ``"Taxi-v3"``.  Wrappers are looked through (``env.unwrapped``).
+            ``-v0`` on gymnasium 0.29), ``"Taxi-v4"`` (``-v3`` on 0.29).  Wrappers are
+            looked through (``env.unwrapped``).  A string is made with ``gym.make`` (an
+            unversioned name: the installed version's id, :func:`gymnasium_id`).
+        make_kwargs: keyword arguments of ``gym.make`` for a string ``env``
+            (``{"map_name": "8x8"}``).
         discount, horizon: the MDP's (the environment has none; ``horizon=None`` is the
             discounted infinite horizon).
         reward_features, obs_features: see the module docstring.
@@ -396,6 +440,12 @@ def from_gymnasium(env, *, discount: float = 0.95, horizon: int | None = None,
         noisy_features: observation features a float noise perturbs (default: all).
         name: a label (default: the environment's id).
     """
+    if isinstance(env, str):
+        gym = require("gymnasium", "gym", "Making a gymnasium environment")
+        env = gym.make(gymnasium_id(env), **dict(make_kwargs or {}))
+    elif make_kwargs:
+        raise MDPValidationError("make_kwargs", "only for an environment given by its id",
+                                 value=sorted(make_kwargs))
     base = getattr(env, "unwrapped", env)
     table = getattr(base, "P", None)
     if not isinstance(table, Mapping) and not isinstance(table, Sequence):

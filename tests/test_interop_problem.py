@@ -12,7 +12,7 @@ import torch
 
 from rimeo_ppl.data import NoisyTrajectory
 from rimeo_ppl.errors import DataValidationError, MDPValidationError, RimeoWarning
-from rimeo_ppl.interop import SimulationInfo, from_gymnasium, from_seals
+from rimeo_ppl.interop import GYMNASIUM_IDS, SimulationInfo, from_gymnasium, from_seals
 from rimeo_ppl.learners import RIMEO, make_learner
 from rimeo_ppl.metrics import learned_behavior_accuracy, misperception
 
@@ -106,3 +106,35 @@ def test_perceived_demonstrations_are_asked_for_by_name(lake):
         warnings.simplefilter("error", RimeoWarning)
         make_learner("rimeo-ml", lake.mdp()).session(unscored)   # scores are optional
         RIMEO(lake.mdp()).session(noisy)
+
+
+ALL_IDS = sorted({i for ids in GYMNASIUM_IDS.values() for i in ids})
+
+
+@pytest.mark.parametrize("env_id", ALL_IDS)
+def test_every_documented_id_converts_where_installed(env_id):
+    """The ids of gymnasium 0.29 and of 1.x: the one the installed version lacks is
+    skipped, and refused by name."""
+    from rimeo_ppl.interop import gymnasium_id
+
+    spec = gym.registry.get(env_id)
+    if spec is None:
+        with pytest.raises(MDPValidationError, match=f"no environment '{env_id}'"):
+            gymnasium_id(env_id)
+        pytest.skip(f"gymnasium {gym.__version__} has no {env_id}")
+    prob = from_gymnasium(env_id, discount=0.9)
+    assert prob.name == env_id and gymnasium_id(env_id) == env_id
+    assert gymnasium_id(env_id.rpartition("-v")[0]).rpartition("-v")[0] == \
+        env_id.rpartition("-v")[0]
+    noisy, truth = prob.simulate(2, 6, noise=0.05, seed=0)
+    res = make_learner("rimeo-ml", prob.mdp(), seed=0, em_iterations=1).session(noisy)
+    acc = learned_behavior_accuracy(res.policy, prob.expert_policy(), prob)
+    assert res.policy.shape == (prob.mdp().num_states, prob.mdp().num_actions)
+    assert 0 <= acc <= 1 and acc.num_states + len(acc.excluded) == prob.mdp().num_states
+
+
+def test_make_kwargs_only_with_an_id():
+    prob = from_gymnasium("FrozenLake", make_kwargs={"map_name": "8x8"})
+    assert prob.mdp().num_states == 64
+    with pytest.raises(MDPValidationError, match="make_kwargs"):
+        from_gymnasium(gym.make("FrozenLake-v1"), make_kwargs={"map_name": "8x8"})
