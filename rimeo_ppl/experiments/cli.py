@@ -152,11 +152,100 @@ def add_experiment_parser(sub) -> None:
                     "results.csv, runs.npz, results.json and the figures in --out. Each "
                     "run's shard is kept in --out/runs/ as it finishes: the same command "
                     "again resumes an interrupted experiment.")
-    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment")
+    _add_problem_arguments(p)
     _add_run_arguments(p, "")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output folder (default: runs/NAME)")
     p.set_defaults(func=_cmd_experiment, parser=p)
+
+
+def experiment_name(text: str) -> str:
+    """A named experiment or ``gym:ENV_ID``."""
+    from .problems import GYM_PREFIX
+
+    if text in EXPERIMENTS or (text.startswith(GYM_PREFIX) and len(text) > len(GYM_PREFIX)):
+        return text
+    raise argparse.ArgumentTypeError(f"unknown experiment {text!r}; choose from "
+                                     f"{', '.join(sorted(EXPERIMENTS))}, or gym:ENV_ID "
+                                     "(or --problem module:attribute)")
+
+
+def _make_kwarg(text: str) -> tuple[str, object]:
+    method, key, value = parse_option(text)
+    if method is not None:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key, value
+
+
+def _add_problem_arguments(p) -> None:
+    """The positional NAME and the flags of a user's problem (``experiment``, ``sweep``)."""
+    from .problems import PROBLEM_DEFAULTS
+
+    p.add_argument("name", nargs="?", type=experiment_name, default=None,
+                   metavar="NAME|gym:ENV_ID",
+                   help=f"a named experiment ({', '.join(sorted(EXPERIMENTS))}) or a "
+                        "discrete gymnasium environment, gym:FrozenLake-v1 (omit it with "
+                        "--problem)")
+    p.add_argument("--problem", default=None, metavar="MODULE:ATTRIBUTE",
+                   help="your own problem instead of NAME: a TabularProblem "
+                        "(rimeo_ppl.interop), or a function returning one; sizes "
+                        f"default to {PROBLEM_DEFAULTS['runs']} runs, "
+                        f"{PROBLEM_DEFAULTS['sessions']} sessions of "
+                        f"{PROBLEM_DEFAULTS['trajectories']} trajectories of "
+                        f"{PROBLEM_DEFAULTS['length']} steps, noise "
+                        f"{PROBLEM_DEFAULTS['noise']}, methods "
+                        f"{','.join(PROBLEM_DEFAULTS['methods'])} (default: none)")
+    p.add_argument("--discount", type=_unit_float, default=None,
+                   help="with gym:ENV_ID: the MDP's discount in [0, 1) (default: 0.95)")
+    p.add_argument("--make", type=_make_kwarg, action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="with gym:ENV_ID: a gym.make keyword argument, VALUE as JSON "
+                        "(repeatable; e.g. map_name=8x8, is_slippery=false) (default: none)")
+
+
+def _unit_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a discount in [0, 1), got {text}")
+    return v
+
+
+def _problem_spec(args):
+    """The spec of a user's problem (``gym:ENV_ID`` or ``--problem``), or ``None`` for a
+    named experiment; ``parser.error`` (exit 2) naming what is wrong."""
+    from ..errors import RimeoError
+    from ..extras import MissingExtraError
+    from .problems import GYM_PREFIX, load_problem, problem_experiment
+
+    name, ref = args.name, args.problem
+    if name is not None and ref is not None:
+        args.parser.error(f"give NAME ({name}) or --problem ({ref}), not both")
+    if name is None and ref is None:
+        args.parser.error("give NAME (a named experiment or gym:ENV_ID) or --problem "
+                          "MODULE:ATTRIBUTE")
+    if ref is None and not name.startswith(GYM_PREFIX):
+        if args.discount is not None or args.make:
+            args.parser.error("--discount and --make apply to gym:ENV_ID only")
+        return None
+    try:
+        problem = load_problem(name or ref, discount=args.discount,
+                               make_kwargs=dict(args.make) or None)
+    except MissingExtraError as exc:
+        args.parser.error(str(exc))
+    except (RimeoError, TypeError, ValueError) as exc:
+        args.parser.error(f"{name or '--problem ' + ref}: {exc}")
+    methods = args.methods
+    try:
+        return problem_experiment(
+            problem, methods=methods, runs=args.runs, sessions=args.sessions,
+            trajectories=args.trajectories, length=args.length, noise=args.noise,
+            seed=args.seed, method_options=learner_options(
+                methods or problem_experiment(problem).methods, args.option, args.parser))
+    except RimeoError as exc:
+        args.parser.error(f"--length: {exc}")
 
 
 def grid_arg(text: str) -> tuple[str, tuple]:
@@ -182,7 +271,7 @@ def add_sweep_parser(sub) -> None:
                     "grid key) and figures of each final metric against each parameter "
                     "(95% bands). Resumable as a whole: the same command again skips "
                     "every finished run.")
-    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment")
+    _add_problem_arguments(p)
     p.add_argument("--grid", type=grid_arg, action="append", required=True,
                    metavar="KEY=V1,V2,...",
                    help=f"a grid axis (repeatable; cells are the Cartesian product): KEY "
@@ -267,6 +356,11 @@ def _check_learners(spec, parser, where: str = "") -> None:
 
 
 def _base_spec(args):
+    spec = _problem_spec(args)
+    if spec is not None:
+        if args.address is not None and args.executor != "ray":
+            args.parser.error("--address applies to --executor ray only")
+        return spec
     methods = args.methods or EXPERIMENTS[args.name].methods
     spec = experiment(args.name, methods=args.methods, runs=args.runs, sessions=args.sessions,
                       trajectories=args.trajectories, length=args.length, noise=args.noise,
