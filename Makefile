@@ -64,6 +64,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/methods.py
 	$(PY) benchmarks/simulation.py
 	$(PY) benchmarks/executors.py
+	$(PY) benchmarks/first_call.py
 
 # Every comparison at the paper's sizes (long: tens of minutes on 2 cores), then
 # docs/results.md with our numbers beside the paper's.

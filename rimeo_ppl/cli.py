@@ -66,9 +66,12 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    from .experiments.report import ReportError, write_report
+    from .experiments.report import ReportError, render_report, write_report
 
     try:
+        if args.out == "-":
+            print(render_report(args.runs_dir))
+            return 0
         path = write_report(args.runs_dir, args.out)
     except ReportError as exc:
         args.parser.exit(1, f"rimeo report: error: {exc}\n")
@@ -97,14 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_experiment_parser(sub)
     add_sweep_parser(sub)
     add_plot_parser(sub)
-    p = sub.add_parser("report", help="write docs/results.md from experiment result files",
+    p = sub.add_parser("report", help="write a results report from experiment result files",
                        description="Tables and figures of every results.json found under "
                                    "--runs-dir, beside the paper's numbers.")
     p.add_argument("--runs-dir", default="runs", metavar="DIR",
                    help="searched at any depth for results.json (default: runs)")
-    p.add_argument("--out", default="docs/results.md", metavar="FILE",
-                   help="the markdown report; figures go to figures/ beside it "
-                        "(default: docs/results.md)")
+    p.add_argument("--out", default=None, metavar="FILE|-",
+                   help="the markdown report; figures go to figures/ beside it; '-' "
+                        "prints it (default: RUNS_DIR/results.md, next to the runs)")
     p.set_defaults(func=_cmd_report, parser=p)
     return parser
 

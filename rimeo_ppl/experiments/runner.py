@@ -305,9 +305,10 @@ def _fmt_opt(x) -> str:
 
 
 def _warm_up() -> None:
-    """Pay one-time costs before timing sessions: the first ``torch.optim`` optimizer in a
-    process imports ``torch._dynamo`` (about 1-2 s), which is not the learner's work."""
-    torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])
+    """Pay one-time costs before timing sessions (:func:`rimeo_ppl.learners.warm_up`)."""
+    from ..learners import warm_up
+
+    warm_up()
 
 
 def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,

@@ -11,13 +11,15 @@ on), the expected agreement of feature ``j`` at a step is ``psi_j(o) E_j + (1 - 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import pyro.distributions as dist
 import torch
 
 from ..data import DataValidationError, ObservedBatch
 from ..mdp import DTYPE, MDPValidationError, as_tensor
+
+if TYPE_CHECKING:  # Pyro is imported on first use (it costs `import rimeo_ppl` 0.2-0.4 s)
+    import pyro.distributions as dist
 
 __all__ = [
     "AgreementCounts",
@@ -173,4 +175,6 @@ class BetaReliability:
 
     def to_distribution(self) -> dist.Beta:
         """``pyro.distributions.Beta(alpha, beta)`` (batch shape ``[M]``)."""
+        import pyro.distributions as dist
+
         return dist.Beta(self.alpha, self.beta)

@@ -26,6 +26,7 @@ __all__ = [
     "RobustMLIRL",
     "SessionResult",
     "make_learner",
+    "warm_up",
 ]
 
 #: CLI method key -> learner class.
@@ -52,3 +53,13 @@ def make_learner(method: str, mdp, *, seed: int = 0, **options) -> IncrementalLe
         raise UnknownMethodError("method", f"unknown method; choose from "
                                  f"{', '.join(METHODS)}", value=method)
     return METHODS[method](mdp, seed=seed, **options)
+
+
+def warm_up() -> None:
+    """Pay the process's one-time costs now: the first ``torch.optim`` optimizer of a
+    process imports ``torch._dynamo`` (1-4 s on 2 shared cores; torch's, once per
+    process, ``benchmarks/first_call.py``), which the first session would pay otherwise.
+    The experiment runner calls it before timing sessions."""
+    import torch
+
+    torch.optim.LBFGS([torch.zeros(1, requires_grad=True)])

@@ -62,3 +62,22 @@ def test_report_sorting_table(tmp_path):
     text = write_report(tmp_path / "runs", tmp_path / "r.md").read_text()
     assert "| rimeo | 12 | 1 | 11 | 0 | 0.923 | 1.000 |" in text
     assert "| expert | 11 | 0 | 12 | 1 | 1.000 | 0.917 |" in text
+
+
+def test_report_defaults_to_next_to_the_runs_or_prints(tmp_path, monkeypatch, capsys):
+    runs = tmp_path / "runs"
+    spec = experiment("onion-sim", runs=2, sessions=1, methods=("rimeo",))
+    run_experiment(spec, runs / "onion-sim", progress=False)
+    monkeypatch.chdir(tmp_path)
+    assert main(["report", "--runs-dir", "runs"]) == 0
+    assert "wrote runs/results.md" in capsys.readouterr().out
+    assert (runs / "results.md").exists() and (runs / "figures" / "onion-sim-lba.png").exists()
+    assert not (tmp_path / "docs").exists()               # nothing under the current folder
+    (runs / "results.md").unlink()
+    assert main(["report", "--runs-dir", "runs", "--out", "-"]) == 0
+    text = capsys.readouterr().out
+    assert "## onion-sim" in text and "(runs/onion-sim/lba.png)" in text
+    assert not (runs / "results.md").exists()             # printed only
+    with pytest.raises(SystemExit) as e:
+        main(["report", "--runs-dir", "nothing-here", "--out", "-"])
+    assert e.value.code == 1 and "no result files" in capsys.readouterr().err
