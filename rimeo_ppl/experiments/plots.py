@@ -6,7 +6,8 @@ arrays) of a results folder and writes:
 * ``lba.png`` and ``kl.png``: per-session mean with its 95% confidence band over runs, one
   line per method; LBA bands clipped to [0, 1]; KL on a symmetric-log axis whose linear
   part near 0 holds the robust oracle (given the true ``P(psi)``, its KL is ~0) while
-  the learners' curves sit on the log part; bands clipped at 0;
+  the learners' curves sit on the log part, with ticks labelled 1, 2, 5 per decade;
+  bands clipped at 0;
 * ``reliability.png``: learned ``P*`` (final session) vs the reference ``P(psi)`` per
   observation feature, mean with 95% intervals over runs;
 * ``sorting.png`` (onion-sorting): precision and recall of each policy with the pooled
@@ -14,7 +15,9 @@ arrays) of a results folder and writes:
 * ``patrol.png`` (perimeter patrol): each method's learned reward and greedy policy on
   the hallway grid, beside the expert's.
 
-Titles state "mean ± 95% CI over n runs"; legends sit outside the data.  Matplotlib is
+Titles state "mean ± 95% CI over n runs"; legends sit outside the data.  Every method has
+one colour and one (open) marker in every figure and sweep (:data:`METHOD_COLORS`,
+:data:`METHOD_MARKERS`); bands are transparent with thin edges, under every line.  Matplotlib is
 used through its object API with an Agg canvas (never pyplot: a notebook's backend is
 left alone).
 """
@@ -34,8 +37,14 @@ from ..data import atomic_write
 from .runner import CSV_COLUMNS, mean_ci
 
 __all__ = [
+    "BAND_ALPHA",
+    "METHOD_COLORS",
+    "METHOD_MARKERS",
     "ResultsFileError",
+    "draw_band",
     "load_results",
+    "method_color",
+    "method_marker",
     "plot_dir",
     "plot_patrol",
     "plot_reliability",
@@ -44,6 +53,8 @@ __all__ = [
     "read_results_csv",
     "rows_from_tidy",
     "session_band",
+    "session_figures",
+    "symlog_axis",
 ]
 
 LEVEL = "95% CI"
@@ -186,19 +197,75 @@ def kl_linthresh(means: list[np.ndarray], floor: float = 1e-4) -> float:
     return 10.0 ** math.floor(math.log10(min(lows))) if lows else floor / 100
 
 
+#: One colour (and marker) per method, the same in every figure and sweep: a method keeps
+#: its colour whatever the other methods drawn beside it (tab10 order; the learners with
+#: an observation model first).
+METHOD_COLORS: dict[str, str] = {
+    "rimeo": "C0", "rifom": "C1", "rimeo-bayes": "C2", "rimeo-ml": "C3", "mlirl": "C4",
+    "airl": "C5", "i2rl": "C6", "robust-oracle": "C7", "rimeo-ml-oracle": "C8",
+}
+#: Open markers of distinct shapes: a line drawn over another leaves its markers visible.
+METHOD_MARKERS: dict[str, str] = {
+    "rimeo": "o", "rifom": "s", "rimeo-bayes": "^", "rimeo-ml": "D", "mlirl": "v",
+    "airl": "P", "i2rl": "X", "robust-oracle": "*", "rimeo-ml-oracle": "h",
+}
+_SPARE = ("C9", "#17becf", "#393b79", "#8c6d31", "#843c39", "#7b4173")
+BAND_ALPHA = 0.15
+
+
+def method_color(method: str) -> str:
+    """The fixed colour of a method (:data:`METHOD_COLORS`); other names get a spare
+    colour chosen by their name (stable across figures and processes)."""
+    if method in METHOD_COLORS:
+        return METHOD_COLORS[method]
+    import zlib
+
+    return _SPARE[zlib.crc32(method.encode()) % len(_SPARE)]
+
+
+def method_marker(method: str) -> str:
+    return METHOD_MARKERS.get(method, "o")
+
+
 def _colors(methods: list[str]) -> dict[str, str]:
-    """One colour per method, the same in every figure of a folder."""
-    return {m: f"C{i % 10}" for i, m in enumerate(methods)}
+    """One colour per method, the same in every figure (:func:`method_color`)."""
+    return {m: method_color(m) for m in methods}
 
 
-def plot_sessions(table: dict, out: Path, name: str | None = None,
-                  methods: list[str] | None = None) -> list[Path]:
-    """``lba.png`` and ``kl.png`` (see the module docstring)."""
-    out = Path(out)
+def draw_band(ax, x, mean, lo, hi, method: str, order: int = 0, count: int = 1) -> None:
+    """A method's mean line with open markers over its transparent 95% band (edges
+    drawn thin): bands below every line, the first methods' lines on top."""
+    color = method_color(method)
+    ax.fill_between(x, lo, hi, alpha=BAND_ALPHA, color=color, linewidth=0, zorder=1)
+    ax.plot(x, lo, color=color, linewidth=0.6, alpha=0.5, zorder=1.5)
+    ax.plot(x, hi, color=color, linewidth=0.6, alpha=0.5, zorder=1.5)
+    ax.plot(x, mean, color=color, marker=method_marker(method), ms=5, mfc="none", mew=1.2,
+            linewidth=1.5, label=method, zorder=3 + (count - order) / (count + 1))
+
+
+def symlog_axis(ax, linthresh: float, top: float | None = None) -> None:
+    """A symmetric-log y axis from 0 with labelled ticks near the data: 1, 2 and 5 per
+    decade (decades only when the range spans more than four), labelled as numbers."""
+    from matplotlib.ticker import FuncFormatter, NullLocator, SymmetricalLogLocator
+
+    ax.set_yscale("symlog", linthresh=linthresh, linscale=0.5)
+    ax.set_ylim(0.0, top)
+    hi = ax.get_ylim()[1]
+    decades = math.log10(max(hi, linthresh * 10) / linthresh)
+    subs = (1.0, 2.0, 5.0) if decades <= 4 else (1.0,)
+    ax.yaxis.set_major_locator(SymmetricalLogLocator(linthresh=linthresh, base=10,
+                                                     subs=subs))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.yaxis.set_minor_locator(NullLocator())
+
+
+def session_figures(table: dict, name: str | None = None,
+                    methods: list[str] | None = None) -> dict[str, object]:
+    """``{"lba": Figure, "kl": Figure}`` of the per-session curves (``kl`` only with a
+    learned observation model); :func:`plot_sessions` writes them."""
     name = name or (str(table["experiment"][0]) if len(table["experiment"]) else "")
     methods = methods or _methods(table)
-    colors = _colors(methods)
-    written = []
+    figures = {}
     for metric, ylabel in (("lba", "LBA"), ("kl", "KL(P || P*)")):
         curves = {m: _series(table, m, metric) for m in methods}
         curves = {m: v for m, v in curves.items() if v.size}
@@ -207,16 +274,14 @@ def plot_sessions(table: dict, out: Path, name: str | None = None,
         fig = _figure()
         ax = fig.subplots()
         n = max((v.shape[0] for v in curves.values()), default=0)
-        means = []
-        for m, v in curves.items():
+        means, tops = [], []
+        for i, (m, v) in enumerate(curves.items()):
             mean, lo, hi = session_band(v, metric)
             means.append(mean)
-            x = np.arange(1, len(mean) + 1)
-            ax.plot(x, mean, marker="o", ms=3, label=m, color=colors[m])
-            ax.fill_between(x, lo, hi, alpha=0.2, color=colors[m])
+            tops.append(np.nanmax(hi) if np.isfinite(hi).any() else 0.0)
+            draw_band(ax, np.arange(1, len(mean) + 1), mean, lo, hi, m, i, len(curves))
         if metric == "kl" and curves:
-            ax.set_yscale("symlog", linthresh=kl_linthresh(means), linscale=0.5)
-            ax.set_ylim(bottom=0.0)
+            symlog_axis(ax, kl_linthresh(means), max(max(tops), 1e-12) * 1.3)
         if metric == "lba":
             ax.set_ylim(-0.02, 1.02)
         ax.xaxis.get_major_locator().set_params(integer=True)
@@ -226,8 +291,16 @@ def plot_sessions(table: dict, out: Path, name: str | None = None,
         ax.grid(alpha=0.3)
         if curves:
             _legend_outside(ax)
-        written.append(_save(fig, out / f"{metric}.png"))
-    return written
+        figures[metric] = fig
+    return figures
+
+
+def plot_sessions(table: dict, out: Path, name: str | None = None,
+                  methods: list[str] | None = None) -> list[Path]:
+    """``lba.png`` and ``kl.png`` (see the module docstring)."""
+    out = Path(out)
+    return [_save(fig, out / f"{metric}.png")
+            for metric, fig in session_figures(table, name, methods).items()]
 
 
 def plot_reliability(arrays: dict, out: Path, name: str = "",
@@ -254,8 +327,8 @@ def plot_reliability(arrays: dict, out: Path, name: str = "",
         mean, half = mean_ci(final)
         lo, hi = np.clip(mean - half, 0, 1), np.clip(mean + half, 0, 1)
         m = k[: -len(".reliability")]
-        ax.errorbar(x - 0.4 + (i + 0.5) * width, mean, yerr=[mean - lo, hi - mean], fmt="o",
-                    ms=4, capsize=2, label=m, color=colors[m])
+        ax.errorbar(x - 0.4 + (i + 0.5) * width, mean, yerr=[mean - lo, hi - mean],
+                    fmt=method_marker(m), ms=4, capsize=2, label=m, color=colors[m])
     ax.set_xticks(x)
     ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
     ax.set_ylim(-0.02, 1.02)

@@ -54,6 +54,7 @@ __all__ = [
     "run_sweep",
     "split_values",
     "sweep_bands",
+    "sweep_figures",
 ]
 
 log = logging.getLogger("rimeo_ppl.experiments")
@@ -344,18 +345,14 @@ def sweep_bands(cols: dict, keys: Sequence[str], key: str, metric: str) -> list[
     return points
 
 
-def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = None
-               ) -> list[Path]:
-    """``final_<metric>_vs_<key>.png`` of a sweep folder (module docstring), from its
-    ``results.csv`` alone (:func:`sweep_bands`); returns the paths written."""
-    from .plots import _colors, _figure, _legend_outside, _methods, _save, kl_linthresh
+def sweep_figures(sweep_dir: str | os.PathLike) -> dict[str, object]:
+    """``{file name: Figure}`` of a sweep folder (:func:`plot_sweep` writes them): one
+    panel per combination of the other keys, every panel on the same y-range."""
+    from .plots import _figure, _legend_outside, draw_band, kl_linthresh, symlog_axis
 
     keys, cols = read_sweep_csv(Path(sweep_dir) / "results.csv")
-    out = Path(sweep_dir if dest is None else dest)
-    out.mkdir(parents=True, exist_ok=True)
     name = str(cols["experiment"][0]) if len(cols["experiment"]) else ""
-    colors = _colors(_methods(cols))
-    written = []
+    figures = {}
     for key in keys:
         for metric, label in SWEEP_METRICS:
             if not (cols["metric"] == metric).any():
@@ -367,31 +364,42 @@ def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = No
             fig = _figure(width=3.6 * ncols + 1.8, height=3.0 * nrows + 0.8)
             fig.set_layout_engine("constrained")
             axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+            methods = list(dict.fromkeys(p["method"] for p in points))
+            means = [np.array([p["mean"] for p in points if p["method"] == m])
+                     for m in methods]
             for ax, combo in zip(axes, combos):
                 mine = [p for p in points if tuple(p["others"].items()) == combo]
-                means = []
-                for m in dict.fromkeys(p["method"] for p in mine):
+                for i, m in enumerate(methods):
                     line = [p for p in mine if p["method"] == m]
-                    x = [p["x"] for p in line]
-                    means.append(np.array([p["mean"] for p in line]))
-                    ax.plot(x, means[-1], marker="o", ms=3, label=m, color=colors[m])
-                    ax.fill_between(x, [p["lo"] for p in line], [p["hi"] for p in line],
-                                    alpha=0.2, color=colors[m])
+                    if not line:
+                        continue
+                    draw_band(ax, [p["x"] for p in line], [p["mean"] for p in line],
+                              [p["lo"] for p in line], [p["hi"] for p in line], m, i,
+                              len(methods))
                 if not isinstance(mine[0]["x"], float):  # categorical values
                     ticks = list(dict.fromkeys((p["x"], p["x_text"]) for p in mine))
                     ax.set_xticks([t for t, _ in ticks])
                     ax.set_xticklabels([t for _, t in ticks], rotation=30, ha="right",
                                        fontsize=7)
+                else:  # ticks at the swept values
+                    ax.set_xticks(sorted({p["x"] for p in mine}))
                 ax.set_xlabel(key)
                 ax.set_ylabel(label)
-                if metric in ("lba", "breach_success_rate"):  # zoomed on the data
-                    ax.set_ylim(max(-0.02, min(p["lo"] for p in mine) - 0.05), 1.02)
-                elif metric == "kl":  # as kl.png: the oracle's ~0 stays visible
-                    ax.set_yscale("symlog", linthresh=kl_linthresh(means), linscale=0.5)
-                    ax.set_ylim(bottom=0.0)
                 if combo:
                     ax.set_title(", ".join(f"{k}={v}" for k, v in combo), fontsize=8)
                 ax.grid(alpha=0.3)
+            # one y-range for every panel (from every panel's data)
+            lows = [p["lo"] for p in points if math.isfinite(p["lo"])]
+            highs = [p["hi"] for p in points if math.isfinite(p["hi"])]
+            for ax in axes[:len(combos)]:
+                if metric in ("lba", "breach_success_rate"):  # zoomed on the data
+                    ax.set_ylim(max(-0.02, min(lows, default=0.0) - 0.05), 1.02)
+                elif metric == "kl":  # as kl.png: the oracle's ~0 stays visible
+                    symlog_axis(ax, kl_linthresh(means), max(max(highs, default=0.0),
+                                                             1e-12) * 1.3)
+                elif lows and highs:
+                    pad = 0.05 * (max(highs) - min(lows) or 1.0)
+                    ax.set_ylim(min(lows) - pad, max(highs) + pad)
             for ax in axes[len(combos):]:
                 ax.set_visible(False)
             _legend_outside(axes[ncols - 1])
@@ -399,5 +407,17 @@ def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = No
             fig.suptitle(f"{name}: {label} vs {key}\nmean ± 95% CI over {n} run"
                          f"{'s' if n != 1 else ''} per point", fontsize=10)
             safe = re.sub(r"[^A-Za-z0-9._=+\-]", "_", key)
-            written.append(_save(fig, out / f"final_{metric}_vs_{safe}.png"))
-    return written
+            figures[f"final_{metric}_vs_{safe}.png"] = fig
+    return figures
+
+
+def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = None
+               ) -> list[Path]:
+    """``final_<metric>_vs_<key>.png`` of a sweep folder (module docstring), from its
+    ``results.csv`` alone (:func:`sweep_bands`); returns the paths written."""
+    from .plots import _save
+
+    out = Path(sweep_dir if dest is None else dest)
+    figures = sweep_figures(sweep_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [_save(fig, out / fname) for fname, fig in figures.items()]
