@@ -11,13 +11,13 @@ PEERS_PY := $(PEERS)/bin/python
 PEERS_STAMP := $(PEERS)/.installed
 WHEEL_DIR := build/wheel
 
-.PHONY: demo test test-suite test-installed wheel lint bench results venv clean-venv
+.PHONY: demo test test-suite test-installed wheel lint bench results venv clean-venv docs
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip "setuptools>=77" wheel
 	$(PIP) install --quiet -c constraints.txt torch==2.13.0
-	$(PIP) install --quiet -c constraints.txt -e ".[test,sim,ray]"
+	$(PIP) install --quiet -c constraints.txt -e ".[test,sim,ray,docs]"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -53,6 +53,12 @@ test-installed: wheel $(PEERS_STAMP)
 	OMP_NUM_THREADS=1 RIMEO_INSTALLED_WHEEL=1 $(PEERS_PY) -P -m pytest -q -p no:cacheprovider \
 		tests/installed tests/test_interop.py tests/test_interop_problem.py \
 		tests/test_docs.py
+
+# The API reference (docs/api: Sphinx, autodoc + napoleon; warnings are errors) in
+# build/docs/html; tests/test_api_docs.py builds it too.
+docs: $(STAMP)
+	$(PY) -m sphinx -b html -W --keep-going -q docs/api build/docs/html
+	@echo "wrote build/docs/html/index.html"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -52,6 +52,7 @@ from .seeding import Seed, as_generator
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "GYMNASIUM_IDS",
     "SimulationInfo",
     "TabularProblem",
     "binary_codes",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+from .problems import load_problem, problem_experiment
 from .runner import (
     ExperimentResult,
     ExperimentSpec,
@@ -24,9 +25,11 @@ __all__ = [
     "RunResult",
     "experiment",
     "format_summary",
+    "load_problem",
     "merge",
     "plot_dir",
     "plot_results",
+    "problem_experiment",
     "run_demo",
     "run_experiment",
     "run_one",

@@ -227,7 +227,7 @@ class MLIRL(_NoiseBlindLearner):
     observed data (as the paper runs it; observations taken as ground truth).
 
     Each session adds the observed ``(t, s, a)`` counts to the state's table ``[H, S, A]``
-    (``[1, S, A]`` for ``horizon="mdp"``) and maximizes
+    (``[1, S, A]`` for ``horizon="mdp"``) and maximizes::
 
         L(theta) = (1 / |Xi_{1:i}|) sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta)
                    - (l2 / 2) |theta|^2

@@ -64,9 +64,10 @@ _NOT_USED = ("sampler", "num_samples", "nuts_concentration", "irl_l2", "irl_tol"
 class RobustMLIRL(RobustIncrementalLearner):
     """``rimeo-ml``: robust MLIRL with a learned Eq. 6 observation model (module docs).
 
-    Options (besides ``init_reliability``, ``normalized``, ``horizon``,
-    ``confidence_scale`` and ``threads`` as in
-    :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`):
+    Besides ``init_reliability``, ``normalized``, ``horizon``, ``confidence_scale`` and
+    ``threads`` as in :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`:
+
+    Options:
         em_iterations: E/M passes per session (default 1: online EM).
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).

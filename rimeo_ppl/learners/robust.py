@@ -65,7 +65,7 @@ SAMPLERS = ("exact", "ffbs", "infer-discrete", "nuts")
 class RobustIncrementalLearner(IncrementalLearner):
     """Shared pipeline of the learners with a learned feature-noise observation model.
 
-    Options (keyword arguments):
+    Options:
         sampler: one of :data:`SAMPLERS` (step 4 of the module docs).
         num_samples: draws per session for the sampling samplers (``"nuts"``: posterior
             samples of ``P*`` after as many warm-up steps).
