@@ -1,11 +1,19 @@
 """Learners: the session pipeline (Eqs. 7-10, 5), state handling, save/load/resume."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
 
 import rimeo_ppl.domains.onion_sorting as onion
-from rimeo_ppl import DataValidationError, MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl import (
+    DataValidationError,
+    MDPValidationError,
+    NoisyTrajectory,
+    RimeoWarning,
+    Trajectory,
+)
 from rimeo_ppl.inference.posterior import ground_truth_posterior
 from rimeo_ppl.learners import (
     METHODS,
@@ -218,7 +226,11 @@ def test_sessions_without_scores(mdp, stream, method):
             torch.arange(len(t)) < keep, t.confidence, float("nan"))) for t in session]
 
     learner = make_learner(method, mdp, seed=0)
-    res = learner.session(unscored(stream[0], 0))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RimeoWarning)
+        res = learner.session(unscored(stream[0], 0))
+    said = [w for w in caught if "no confidence scores" in str(w.message)]
+    assert len(said) == (method == "rimeo")   # RIMEO's P* learns only from the scores
     assert torch.isfinite(res.theta).all() and np.isfinite(res.log_likelihood)
     if method == "rimeo":
         torch.testing.assert_close(res.reliability, torch.full_like(res.reliability, 0.9))
