@@ -35,6 +35,7 @@ transition stays there with reward 0), or are ignored (``terminal="ignore"``).
 
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -395,6 +396,12 @@ def gymnasium_id(name: str) -> str:
     if not isinstance(name, str) or not name:
         raise MDPValidationError("env", "expected a gymnasium id such as 'FrozenLake-v1'",
                                  value=name)
+    namespace = name.partition("/")[0] if "/" in name else None
+    if namespace and not any(k.startswith(namespace + "/") for k in gym.registry):
+        try:  # seals registers its environments on import
+            importlib.import_module(namespace)
+        except ImportError:
+            pass
     registry = gym.registry
     base, _, version = name.rpartition("-v")
     if not (base and version.isdigit()):

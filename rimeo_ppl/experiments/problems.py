@@ -39,11 +39,13 @@ def load_problem(ref: str, *, discount: float | None = None,
 
     Args:
         ref: ``"gym:ID"`` (a discrete gymnasium environment through
-            :func:`~rimeo_ppl.interop.from_gymnasium`; ``ID`` may be unversioned) or
+            :func:`~rimeo_ppl.interop.from_gymnasium`, ``ID`` may be unversioned; a
+            ``seals/...`` id through :func:`~rimeo_ppl.interop.from_seals`) or
             ``"module:attribute"`` (a ``TabularProblem``, or a function of no arguments
             returning one; ``module`` importable, e.g. a file ``mymodule.py`` in the
             current folder).
-        discount: for ``gym:`` (default 0.95); a module's problem has its own.
+        discount: for ``gym:`` (default 0.95; seals: 1 with its finite horizon); a
+            module's problem has its own.
         make_kwargs: ``gym.make`` keyword arguments for ``gym:`` (``{"map_name": "8x8"}``).
 
     Raises:
@@ -56,6 +58,14 @@ def load_problem(ref: str, *, discount: float | None = None,
                                  value=ref)
     if ref.startswith(GYM_PREFIX):
         env_id = ref[len(GYM_PREFIX):]
+        if env_id.startswith("seals/"):  # a seals tabular model (its own horizon)
+            from ..extras import require
+            from ..interop import from_seals, gymnasium_id
+
+            gym = require("gymnasium", "seals", "Making a seals environment")
+            require("seals", "seals", "Making a seals environment")
+            return from_seals(gym.make(gymnasium_id(env_id), **dict(make_kwargs or {})),
+                              discount=discount)
         return from_gymnasium(env_id, discount=0.95 if discount is None else discount,
                               make_kwargs=make_kwargs)
     if discount is not None or make_kwargs:

@@ -65,9 +65,8 @@ def test_module_attribute_problem_and_its_defaults(tmp_path, monkeypatch, named_
 
 def test_a_finite_horizon_caps_the_length():
     pytest.importorskip("seals")
-    from rimeo_ppl.interop import from_seals
-
-    prob = from_seals(gym.make("seals/CliffWorld7x4-v0"))
+    prob = load_problem("gym:seals/CliffWorld7x4-v0")      # seals: through from_seals
+    assert (prob.mdp().horizon, prob.mdp().discount) == (9, 1.0)
     assert problem_label(prob) == "seals-CliffWorld7x4-v0"
     assert problem_experiment(prob).length == 9
     with pytest.raises(MDPValidationError, match="horizon 9"):
