@@ -5,6 +5,7 @@ package's ``__all__``)."""
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
 import re
 import subprocess
@@ -16,8 +17,9 @@ import pytest
 pytest.importorskip("sphinx")
 pytest.importorskip("myst_parser")
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "docs" / "api"))
-conf = importlib.import_module("conf")
+_spec = importlib.util.spec_from_file_location("rimeo_docs_conf", ROOT / "docs" / "api" / "conf.py")
+conf = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(conf)
 
 
 @pytest.fixture(scope="module")
