@@ -147,8 +147,10 @@ def _add_run_arguments(p, what: str) -> None:
 
 def add_experiment_parser(sub) -> None:
     p = sub.add_parser(
-        "experiment", help="run a named experiment (the paper's figures)",
-        description="Run a named experiment: every method on the same data streams, then "
+        "experiment", help="run a named experiment (the paper's figures) or your own problem",
+        description="Run a named experiment, or your own problem (gym:ENV_ID, or --problem "
+                    "module:attribute; the size flags then default as --problem says): "
+                    "every method on the same data streams, then "
                     "results.csv, runs.npz, results.json and the figures in --out. Each "
                     "run's shard is kept in --out/runs/ as it finishes: the same command "
                     "again resumes an interrupted experiment.")
