@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from ..data import ObservedBatch
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, _prob_tol, as_tensor, check_policy_values
 from .observation import ObservationModel
 
 __all__ = ["PairHMM", "PairTransitions", "emission_log_probs", "pair_hmm"]
@@ -67,6 +67,7 @@ class PairTransitions:
             v = dense[p, s2]
         self.nnz = int(v.numel())
         self.sparse = self.nnz <= SPARSE_MAX_DENSITY * P * S
+        self._log_entries: dict[str, tuple] = {}
         if self.sparse:
             self._T = _csr(p, s2, v, (P, S))  # pair -> next state
             self._Tt = _csr(s2, p, v, (S, P))  # next state -> predecessor pairs
@@ -80,6 +81,31 @@ class PairTransitions:
     def pull(self, y: torch.Tensor) -> torch.Tensor:
         z = y.new_zeros(self.num_states, y.shape[1]).index_add_(0, self.pair_state, y)
         return self._T @ z
+
+    def push_log(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`push` in log space, exact however far apart the entries: a logsumexp
+        per destination over ``T``'s entries, ``O(nnz(T) n)``."""
+        dest, pred, log_v = self._entries("push")
+        return _segment_logsumexp(x[pred] + log_v, dest, self.num_states)[self.pair_state]
+
+    def pull_log(self, y: torch.Tensor) -> torch.Tensor:
+        """:meth:`pull` in log space, ``O(nnz(T) n + P n)``."""
+        z = _segment_logsumexp(y, self.pair_state, self.num_states)
+        src, nxt, log_v = self._entries("pull")
+        return _segment_logsumexp(z[nxt] + log_v, src, int(self.pair_state.numel()))
+
+    def _entries(self, way: str):
+        """``(segment, gathered index, log T [nnz, 1])`` of ``T``'s entries, grouped by
+        destination state (``push``) or by source pair (``pull``); built once."""
+        hit = self._log_entries.get(way)
+        if hit is None:
+            T = self._T.to_sparse_coo() if self.sparse else self._T.to_sparse()
+            (p, s2), v = T.coalesce().indices(), T.coalesce().values()
+            seg, idx = (s2, p) if way == "push" else (p, s2)
+            order = torch.argsort(seg, stable=True)
+            hit = (seg[order], idx[order], torch.log(v[order]).unsqueeze(1))
+            self._log_entries[way] = hit
+        return hit
 
     def predecessors(self):
         """CSR arrays of ``T^T`` (``crow [S + 1]``, pair ``col``, ``values``), for sampling."""
@@ -151,21 +177,29 @@ class PairHMM:
 def pair_hmm(mdp: TabularMDP, policy: torch.Tensor, obs_model: ObservationModel) -> PairHMM:
     """The pair-HMM of ``(mdp, policy, obs_model)``; ``policy`` ``[S, A]`` or ``[H, S, A]``.
 
+    The policy is checked (MDPValidationError naming the entry): finite, non-negative,
+    exactly 0 on disallowed actions, rows summing to 1 within ``PROB_TOL``.
     ``O(nnz(T) + H P)``; differentiable in the policy and the observation model."""
+    if not isinstance(mdp, TabularMDP):
+        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
     S, A = mdp.num_states, mdp.num_actions
-    pol = policy if torch.is_tensor(policy) else torch.as_tensor(policy, dtype=mdp.dtype)
+    pol = policy if torch.is_tensor(policy) else as_tensor(policy, "policy", mdp.dtype)
+    if pol.is_sparse:
+        pol = pol.to_dense()
+    if pol.is_complex():
+        raise MDPValidationError("policy", "complex values are not supported",
+                                 value=str(pol.dtype))
+    if not pol.is_floating_point():
+        pol = pol.to(mdp.dtype)
     if pol.shape[-2:] != (S, A) or pol.dim() not in (2, 3):
         raise MDPValidationError("policy", f"expected [{S}, {A}] or [H, {S}, {A}]",
                                  value=tuple(pol.shape))
     if not isinstance(obs_model, ObservationModel):
         raise MDPValidationError("obs_model", "expected an ObservationModel",
                                  value=type(obs_model).__name__)
+    check_policy_values(mdp, pol, "policy", _prob_tol(pol))
     ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]
     pi_pairs = pol[..., ps, pa]  # [P] or [H, P]
-    with torch.no_grad():
-        bad = ~torch.isfinite(pi_pairs) | (pi_pairs < 0)
-    if bad.any():
-        raise MDPValidationError("policy", "must be finite and non-negative")
     log_pi = _safe_log(pi_pairs)
     log_initial = _safe_log(mdp.initial[ps]) + (log_pi[0] if pol.dim() == 3 else log_pi)
     return PairHMM(log_initial, log_pi, _transitions(mdp), obs_model, mdp)
@@ -178,6 +212,16 @@ def _transitions(mdp: TabularMDP) -> PairTransitions:
         ops = PairTransitions(mdp)
         mdp._pair_transitions = ops
     return ops
+
+
+def _segment_logsumexp(x: torch.Tensor, seg: torch.Tensor, num: int) -> torch.Tensor:
+    """``out[k] = log sum_{i: seg_i = k} exp(x_i)`` over rows ``x [E, n]`` (``-inf`` for an
+    empty segment): each segment shifted by its own maximum."""
+    idx = seg.unsqueeze(1).expand_as(x)
+    top = x.new_full((num, x.shape[1]), float("-inf")).scatter_reduce(0, idx, x, "amax")
+    top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+    total = x.new_zeros(num, x.shape[1]).index_add(0, seg, torch.exp(x - top[seg]))
+    return _safe_log(total) + top
 
 
 def _safe_log(x: torch.Tensor) -> torch.Tensor:
