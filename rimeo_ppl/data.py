@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from .errors import CorruptFileError, DataValidationError, MDPValidationError
-from .mdp import DTYPE, TabularMDP
+from .mdp import DTYPE, TabularMDP, mdp_type_error
 
 __all__ = [
     "DataValidationError",
@@ -209,7 +209,7 @@ def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     of a NoisyTrajectory may be disallowed pairs only if ``allow_disallowed`` is set.
     """
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     trajectories = trajectory_list(trajectories, field)
     if len(trajectories) == 0:
         raise DataValidationError(field, "empty: a session needs at least one trajectory")
@@ -294,7 +294,7 @@ def observed_batch(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     the MDP, and for trajectories longer than a finite horizon.
     """
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     trajectories = trajectory_list(trajectories, field)
     if not trajectories:
         raise DataValidationError(field, "empty: need at least one trajectory")

@@ -46,7 +46,14 @@ from .errors import (
     RegularizedFitWarning,
     UnattainableTargetError,
 )
-from .mdp import MDPValidationError, TabularMDP, _positive_int, _real_scalar, as_tensor
+from .mdp import (
+    MDPValidationError,
+    TabularMDP,
+    _positive_int,
+    _real_scalar,
+    as_tensor,
+    mdp_type_error,
+)
 from .planning import _feature_expectations, discounted_feature_counts, soft_bellman
 
 __all__ = [
@@ -129,7 +136,7 @@ def empirical_feature_expectations(mdp: TabularMDP,
     comparable with the infinite-horizon expectations.
     """
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     batch = observed_batch(mdp, trajectory_list(trajectories))
     return discounted_feature_counts(mdp, batch.pairs, batch.mask).mean(0)
 
@@ -161,7 +168,7 @@ def attainable_distance(mdp: TabularMDP, target) -> AttainableDistance | None:
     from scipy.optimize import linprog
 
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     tgt = _target_vector(mdp, target)
     S, P = mdp.num_states, mdp.num_pairs
     ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]
@@ -294,7 +301,7 @@ def maxent_irl(
             positive ``l2`` and an attainable target this does not happen in practice).
     """
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     trajectories = None
     if isinstance(target_features, Trajectory) or (
             isinstance(target_features, (list, tuple)) and target_features

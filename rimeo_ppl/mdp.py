@@ -151,6 +151,21 @@ def _check_finite(t: torch.Tensor, field: str) -> None:
         raise MDPValidationError(field, "must be finite", idx, float(vals[bad][0]))
 
 
+def mdp_type_error(x: Any, field: str = "mdp") -> MDPValidationError:
+    """The error for an ``mdp`` that is not a :class:`TabularMDP`, with a hint for what a
+    user passes by mistake: a converted problem or a domain module (``.mdp()``), or the
+    ``mdp`` method itself."""
+    import inspect
+
+    what = x.__name__ if inspect.ismodule(x) else type(x).__name__
+    hint = ""
+    if callable(getattr(x, "mdp", None)):
+        hint = f"; a {'module' if inspect.ismodule(x) else type(x).__name__}'s MDP is its .mdp()"
+    elif inspect.ismethod(x) and x.__name__ == "mdp":
+        hint = "; call the method: .mdp()"
+    return MDPValidationError(field, "expected a TabularMDP" + hint, value=what)
+
+
 def _check_shape(t: torch.Tensor, field: str, shape: tuple) -> None:
     if tuple(t.shape) != tuple(shape):
         raise MDPValidationError(field, f"expected shape {tuple(shape)}", value=tuple(t.shape))
@@ -656,7 +671,7 @@ def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length
     from .seeding import as_generator
 
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     N = _positive_int(num_trajectories, "num_trajectories")
     length = _positive_int(length, "length")
     if N * length > MAX_ROLLOUT_STEPS:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .mdp import MDPValidationError, TabularMDP, _real_scalar, as_tensor
+from .mdp import MDPValidationError, TabularMDP, _real_scalar, as_tensor, mdp_type_error
 from .planning import optimal_policy, policy_values
 
 __all__ = [
@@ -64,7 +64,7 @@ def _state_selection(states, S: int) -> torch.Tensor:
 
 def _check_mdp(mdp) -> None:
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
 
 
 def _check_finite(t: torch.Tensor, field: str) -> None:

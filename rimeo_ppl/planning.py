@@ -29,6 +29,7 @@ from .mdp import (
     _real_scalar,
     as_tensor,
     check_policy_values,
+    mdp_type_error,
 )
 
 __all__ = [
@@ -93,7 +94,7 @@ class SoftSolution:
 
 def _check_mdp(mdp) -> None:
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
 
 
 def _masked(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:

@@ -138,3 +138,19 @@ def test_make_kwargs_only_with_an_id():
     assert prob.mdp().num_states == 64
     with pytest.raises(MDPValidationError, match="make_kwargs"):
         from_gymnasium(gym.make("FrozenLake-v1"), make_kwargs={"map_name": "8x8"})
+
+
+def test_what_a_new_user_passes_by_mistake_is_named(lake):
+    import rimeo_ppl as rp
+
+    with pytest.raises(MDPValidationError, match=r"TabularProblem's MDP is its \.mdp\(\)"):
+        RIMEO(lake)
+    with pytest.raises(MDPValidationError, match=r"call the method: \.mdp\(\)"):
+        learned_behavior_accuracy(lake.expert_policy(), lake.expert_policy(), lake.mdp)
+    with pytest.raises(MDPValidationError, match="module's MDP is its .mdp()") as e:
+        import rimeo_ppl.domains.onion_sorting as onion
+        rp.soft_policy(onion, torch.zeros(3))
+    assert e.value.value == "rimeo_ppl.domains.onion_sorting"
+    with pytest.raises(DataValidationError, match="pass noisy") as e:
+        RIMEO(lake.mdp()).session(lake.simulate(2, 5, seed=0))   # the (noisy, truth) pair
+    assert e.value.field == "trajectories[0]" and e.value.value == "list of 2"

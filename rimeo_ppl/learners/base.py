@@ -45,7 +45,7 @@ from ..errors import (
     RimeoWarning,
     UnknownOptionError,
 )
-from ..mdp import TabularMDP, check_horizon
+from ..mdp import TabularMDP, check_horizon, mdp_type_error
 from ..threads import run_with_threads
 from .options import SHARED_CHECKS, Check, check_seed
 
@@ -155,15 +155,14 @@ class IncrementalLearner:
         if args or kwargs:
             mdp = args[0] if args else kwargs.get("mdp")
             if not isinstance(mdp, TabularMDP):
-                raise MDPValidationError("mdp", "expected a TabularMDP",
-                                         value=type(mdp).__name__)
+                raise mdp_type_error(mdp)
             if "seed" in kwargs:
                 check_seed(kwargs["seed"])
         return super().__new__(cls)
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         self.mdp = mdp
         self.seed = check_seed(seed)
         self._planning_cache: dict[int, TabularMDP] = {}
@@ -288,6 +287,12 @@ class IncrementalLearner:
             raise DataValidationError("trajectories", "empty session: a session needs at "
                                       "least one trajectory")
         for n, t in enumerate(trajectories):
+            if isinstance(t, (list, tuple)) and t and all(
+                    isinstance(x, Trajectory) for x in t):
+                raise DataValidationError(
+                    f"trajectories[{n}]", "expected a Trajectory, got a list of them: a "
+                    "session is one list (simulate returns (noisy, truth): pass noisy)",
+                    value=f"{type(t).__name__} of {len(t)}")
             if not isinstance(t, Trajectory):
                 raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
                                           value=type(t).__name__)
@@ -489,7 +494,7 @@ class IncrementalLearner:
         for a bad ``mdp`` or ``path`` argument); never returns a partial learner.
         """
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         path = _as_path(path)
 
         def fail(message: str, where: str = "file") -> LearnerStateError:

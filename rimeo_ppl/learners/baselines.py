@@ -48,7 +48,7 @@ import torch
 from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..errors import LearnerOptionError
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP, as_tensor
+from ..mdp import MDPValidationError, TabularMDP, as_tensor, mdp_type_error
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..planning import discounted_feature_counts, soft_bellman
 from . import options as opt
@@ -101,7 +101,7 @@ def observed_step_counts(mdp: TabularMDP, batch: ObservedBatch, horizon: int) ->
 
 def _check_batch(mdp: TabularMDP, batch) -> None:
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     if not isinstance(batch, ObservedBatch):
         raise MDPValidationError("batch", "expected an ObservedBatch (from observed_batch)",
                                  value=type(batch).__name__)

@@ -50,7 +50,7 @@ from ..inference.maxent_step import (
 from ..inference.ohat import ConfidenceStats, ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, mdp_type_error
 from ..models.observation import ConfidenceEvidence, FeatureNoise, pair_obs_features
 from ..models.pair_hmm import PairHMM, pair_hmm
 from . import options as opt
@@ -107,7 +107,7 @@ class RobustIncrementalLearner(IncrementalLearner):
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         if mdp.obs_features is None:
             raise MDPValidationError("mdp.obs_features", f"{type(self).__name__} needs an MDP "
                                      "with observation features psi [S, A, M]")

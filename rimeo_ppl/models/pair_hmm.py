@@ -23,7 +23,14 @@ from dataclasses import dataclass
 import torch
 
 from ..data import ObservedBatch
-from ..mdp import MDPValidationError, TabularMDP, _prob_tol, as_tensor, check_policy_values
+from ..mdp import (
+    MDPValidationError,
+    TabularMDP,
+    _prob_tol,
+    as_tensor,
+    check_policy_values,
+    mdp_type_error,
+)
 from .observation import ObservationModel
 
 __all__ = ["PairHMM", "PairTransitions", "emission_log_probs", "pair_hmm"]
@@ -181,7 +188,7 @@ def pair_hmm(mdp: TabularMDP, policy: torch.Tensor, obs_model: ObservationModel)
     exactly 0 on disallowed actions, rows summing to 1 within ``PROB_TOL``.
     ``O(nnz(T) + H P)``; differentiable in the policy and the observation model."""
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     S, A = mdp.num_states, mdp.num_actions
     pol = policy if torch.is_tensor(policy) else as_tensor(policy, "policy", mdp.dtype)
     if pol.is_sparse:

@@ -62,7 +62,7 @@ from pyro.ops.indexing import Vindex
 from torch.distributions import Distribution
 
 from ..data import NoisyTrajectory, ObservedBatch, Trajectory, observed_batch
-from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
+from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor, mdp_type_error
 from ..planning import soft_policy
 from ..seeding import Seed, pyro_random_state
 from .observation import FeatureNoise, ObservationModel
@@ -134,7 +134,7 @@ class _Spec:
 def _resolve(mdp: TabularMDP, reliability, theta, policy, obs_model_factory,
              normalized: bool) -> _Spec:
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     if obs_model_factory is None:
         M = mdp.num_obs_features
         psi = mdp.obs_features
