@@ -265,7 +265,7 @@ class TabularProblem:
                                      f"{len(self.noisy_features)} features every "
                                      "observation is a guess)", value=wrong_steps)
         lo, hi = 0.0, 0.5
-        for _ in range(60):
+        while hi - lo > 1e-12:
             mid = 0.5 * (lo + hi)
             if self.expected_wrong_steps(mid, truth) < target:
                 lo = mid
