@@ -107,5 +107,19 @@ def write_reference(app=None) -> None:
             path.unlink()
 
 
+def learner_signature(app, what, name, obj, options, signature, return_annotation):
+    """The learners check their MDP in ``__new__(cls, *args, **kwargs)``: show the
+    signature of their ``__init__`` instead."""
+    from rimeo_ppl.learners import IncrementalLearner
+
+    if what == "class" and inspect.isclass(obj) and issubclass(obj, IncrementalLearner):
+        sig = inspect.signature(obj.__init__)
+        params = list(sig.parameters.values())[1:]  # without self
+        text = str(sig.replace(parameters=params, return_annotation=sig.empty))
+        return text.replace("'", ""), None
+    return None
+
+
 def setup(app):
     app.connect("builder-inited", write_reference)
+    app.connect("autodoc-process-signature", learner_signature)
