@@ -48,7 +48,7 @@ import torch
 from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..errors import LearnerOptionError
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP, as_tensor
+from ..mdp import MDPValidationError, TabularMDP, as_tensor, mdp_type_error
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..planning import discounted_feature_counts, soft_bellman
 from . import options as opt
@@ -101,7 +101,7 @@ def observed_step_counts(mdp: TabularMDP, batch: ObservedBatch, horizon: int) ->
 
 def _check_batch(mdp: TabularMDP, batch) -> None:
     if not isinstance(mdp, TabularMDP):
-        raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+        raise mdp_type_error(mdp)
     if not isinstance(batch, ObservedBatch):
         raise MDPValidationError("batch", "expected an ObservedBatch (from observed_batch)",
                                  value=type(batch).__name__)
@@ -149,7 +149,7 @@ class _NoiseBlindLearner(IncrementalLearner):
         log_policy = log_policy.detach()
         policy = log_policy.exp()
         ll = _action_log_likelihood(mdp, log_policy, batch)
-        return {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+        return {"theta": theta, "policy": self.reported_policy(policy),
                 "reliability": None, "log_likelihood": float(ll.mean()),
                 "diagnostics": diagnostics}
 
@@ -227,7 +227,7 @@ class MLIRL(_NoiseBlindLearner):
     observed data (as the paper runs it; observations taken as ground truth).
 
     Each session adds the observed ``(t, s, a)`` counts to the state's table ``[H, S, A]``
-    (``[1, S, A]`` for ``horizon="mdp"``) and maximizes
+    (``[1, S, A]`` for ``horizon="mdp"``) and maximizes::
 
         L(theta) = (1 / |Xi_{1:i}|) sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta)
                    - (l2 / 2) |theta|^2

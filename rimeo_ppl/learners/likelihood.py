@@ -65,9 +65,10 @@ _NOT_USED = ("sampler", "num_samples", "nuts_concentration", "irl_l2", "irl_tol"
 class RobustMLIRL(RobustIncrementalLearner):
     """``rimeo-ml``: robust MLIRL with a learned Eq. 6 observation model (module docs).
 
-    Options (besides ``init_reliability``, ``normalized``, ``horizon``,
-    ``confidence_scale`` and ``threads`` as in
-    :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`):
+    Besides ``init_reliability``, ``normalized``, ``horizon``, ``confidence_scale`` and
+    ``threads`` as in :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`:
+
+    Options:
         em_iterations: E/M passes per session (default 1: online EM).
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
@@ -221,7 +222,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         diagnostics = {"em_log_likelihood": trace, "confidence_scale": self._scale(state),
                        "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
                        "mlirl_converged": fit.converged}
-        return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+        return new_state, {"theta": theta, "policy": self.reported_policy(policy),
                            "reliability": rel, "log_likelihood": float(ll.mean()),
                            "diagnostics": diagnostics}
 

@@ -50,7 +50,7 @@ from ..inference.maxent_step import (
 from ..inference.ohat import ConfidenceStats, ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, mdp_type_error
 from ..models.observation import ConfidenceEvidence, FeatureNoise, pair_obs_features
 from ..models.pair_hmm import PairHMM, pair_hmm
 from . import options as opt
@@ -65,7 +65,7 @@ SAMPLERS = ("exact", "ffbs", "infer-discrete", "nuts")
 class RobustIncrementalLearner(IncrementalLearner):
     """Shared pipeline of the learners with a learned feature-noise observation model.
 
-    Options (keyword arguments):
+    Options:
         sampler: one of :data:`SAMPLERS` (step 4 of the module docs).
         num_samples: draws per session for the sampling samplers (``"nuts"``: posterior
             samples of ``P*`` after as many warm-up steps).
@@ -107,7 +107,7 @@ class RobustIncrementalLearner(IncrementalLearner):
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         if mdp.obs_features is None:
             raise MDPValidationError("mdp.obs_features", f"{type(self).__name__} needs an MDP "
                                      "with observation features psi [S, A, M]")
@@ -185,7 +185,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         # 1. O-hat running sums (Eq. 7).
         conf = ConfidenceStats(state["conf_sums"], state["conf_counts"]).update(batch)
         # 2-3. Observation step under the previous model (theta^{i-1}, P*_{1:i-1}) -> P*_{1:i}.
-        policy_prev = self.policy(state)
+        policy_prev = self.planning_policy(state)
         rel, obs_state, obs_diag = self._observation_step(batch, state, policy_prev, conf)
         # 4. Posterior feature expectations under theta^{i-1} and the new model (Eq. 9).
         phi_i = self._feature_expectations(policy_prev, rel, batch, state, generator)
@@ -203,7 +203,7 @@ class RobustIncrementalLearner(IncrementalLearner):
                      "conf_sums": conf.sums, "conf_counts": conf.counts}
         diagnostics = {"irl_error": irl.error, "irl_iterations": irl.iterations,
                        "irl_converged": irl.converged, **obs_diag}
-        policy = irl.policy[0] if irl.policy.dim() == 3 else irl.policy
+        policy = self.reported_policy(irl.policy)
         return new_state, {"theta": irl.theta, "policy": policy, "reliability": rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
 
@@ -252,6 +252,8 @@ class RIMEO(RobustIncrementalLearner):
             ``max_iter=100, max_rounds=5, max_escapes=0``: each session's solve is capped;
             warm-started, the next session goes on from where this one stopped).
     """
+
+    needs_scores_for: ClassVar[str | None] = "its observation model P* (the O-hat targets of Eq. 7)"
 
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
