@@ -115,7 +115,8 @@ def sessions(mdp, theta, rel, num_sessions, num_trajectories, length, seed=0):
         batch = observed_batch(mdp, truth)
         g = batch.pairs[batch.mask]
         o = model.sample(mdp, g, gen)
-        c = model.log_kernel(mdp, o).gather(-1, g[:, None]).squeeze(-1).exp()
+        psi = model.features(mdp)  # the kernel of each (o, g) step, O(n M) memory
+        c = torch.where(psi[o] == psi[g], rel.log(), torch.log1p(-rel)).sum(-1).exp()
         vp = mdp.valid_pairs
         noisy = [NoisyTrajectory(vp[o[k * length:(k + 1) * length], 0],
                                  vp[o[k * length:(k + 1) * length], 1],

@@ -81,17 +81,37 @@ class ObservationModel(ABC):
         return True
 
 
-def _draw(log_rows: torch.Tensor, seed: Seed) -> torch.Tensor:
-    """One inverse-CDF draw per row of log-probabilities ``[n, P]``; zero entries never."""
+#: Rows of log-probabilities held at once when drawing observations (memory, not results:
+#: the uniforms are drawn for every row first).
+_DRAW_CELLS = 2**22
+
+
+def _draw_rows(rows, n: int, seed: Seed) -> torch.Tensor:
+    """:func:`_draw` over ``n`` rows made by ``rows(start, stop)`` in blocks of about
+    ``_DRAW_CELLS`` entries: the same draws as one block, in bounded memory."""
+    first = rows(0, min(n, 1))
+    block = max(1, _DRAW_CELLS // max(int(first.shape[-1]), 1))
+    u = torch.rand(n, 1, generator=as_generator(seed), dtype=first.dtype)
+    out = [_draw(rows(i, min(i + block, n)), None, u[i:i + block], offset=i)
+           for i in range(0, n, block)]
+    return torch.cat(out) if out else u.new_zeros(0).long()
+
+
+def _draw(log_rows: torch.Tensor, seed: Seed, u: torch.Tensor | None = None, offset: int = 0
+          ) -> torch.Tensor:
+    """One inverse-CDF draw per row of log-probabilities ``[n, P]``; zero entries never
+    (``u`` ``[n, 1]``: the uniforms, else drawn from ``seed``; ``offset``: of the first row,
+    in errors)."""
     top = log_rows.amax(-1, keepdim=True)
     if torch.isneginf(top).any():
-        g = int(torch.isneginf(top).nonzero()[0, 0])
+        g = offset + int(torch.isneginf(top).nonzero()[0, 0])
         raise MDPValidationError("reliability", "no valid observation has positive "
                                  "probability for this ground truth", g)
     probs = torch.exp(log_rows - top)
     cdf = probs.cumsum(-1)
     total = cdf[:, -1:].contiguous()
-    u = torch.rand(cdf.shape[0], 1, generator=as_generator(seed), dtype=cdf.dtype)
+    if u is None:
+        u = torch.rand(cdf.shape[0], 1, generator=as_generator(seed), dtype=cdf.dtype)
     idx = torch.searchsorted(cdf, u * total, right=True).squeeze(-1)
     last = torch.searchsorted(cdf, total, right=False).squeeze(-1)  # last positive entry
     return torch.minimum(idx, last)
@@ -854,10 +874,9 @@ class FeatureNoise(ObservationModel):
         if not self.normalized:
             return super().sample(mdp, ground_truth, seed)
         g = _check_observed(mdp, ground_truth)
-        rows = self.log_kernel(mdp, g)
-        if rows.dim() != 2:
+        if self.reliability.dim() != 1:
             raise MDPValidationError("reliability", "sampling needs one reliability vector")
-        return _draw(rows, seed)
+        return _draw_rows(lambda i, j: self.log_kernel(mdp, g[i:j]), g.numel(), seed)
 
     def parameters(self) -> dict[str, torch.Tensor]:
         return {"reliability": self.reliability}
