@@ -141,8 +141,8 @@ def expected_reliability_log_likelihood(stats: EMStatistics, psi: torch.Tensor,
                                         pairs: torch.Tensor, reliability: torch.Tensor, *,
                                         num_trajectories: float, normalized: bool,
                                         confidence_scale: float | None,
-                                        prior: tuple[torch.Tensor, torch.Tensor] | None = None
-                                        ) -> torch.Tensor:
+                                        prior: tuple[torch.Tensor, torch.Tensor] | None = None,
+                                        approx: bool = False) -> torch.Tensor:
     """The part of the expected complete-data log-likelihood of ``num_trajectories``
     trajectories (``stats`` per trajectory) that depends on ``P*``, ``num_trajectories``
     times
@@ -156,7 +156,7 @@ def expected_reliability_log_likelihood(stats: EMStatistics, psi: torch.Tensor,
     lp, lq = torch.log(reliability), torch.log1p(-reliability)
     out = stats.agree @ lp + stats.disagree @ lq
     if normalized:
-        out = out - normalizer_term(psi, stats.pair_visits(pairs), reliability)
+        out = out - normalizer_term(psi, stats.pair_visits(pairs), reliability, approx=approx)
     if confidence_scale is not None:
         u = torch.cat([lp, lq])
         out = out - (u @ stats.conf_quadratic @ u - 2 * stats.conf_linear @ u) / (
@@ -177,8 +177,9 @@ CLOSED_FORM_UNIT = 6e-8
 
 
 def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
-                    reliability: torch.Tensor) -> torch.Tensor:
-    """``sum_g visits(g) log Z(g; p)``, differentiable in ``p`` ``[M]``.
+                    reliability: torch.Tensor, *, approx: bool = False) -> torch.Tensor:
+    """``sum_g visits(g) log Z(g; p)``, differentiable in ``p`` ``[M]`` (``approx``: the
+    normalizer's bounded approximation allowed where no exact method fits).
 
     Directly over the distinct feature vectors ``u`` that are visited, against all ``U``:
     ``O(U_visited U M)``, when that costs less than the normalizer's own plan with
@@ -199,7 +200,7 @@ def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
     plan = normalizer_plan(psi, reliability, grad=True)
     if visits.requires_grad or closed > _obs.NORMALIZER_SECONDS or (
             plan.fits and (cells > DIRECT_CELLS or plan.seconds < closed)):
-        return visits @ log_normalizer(psi, reliability)
+        return visits @ log_normalizer(psi, reliability, approx=approx)
     return _NormalizerTerm.apply(reliability, uniq, torch.log(counts.to(psi.dtype)),
                                  rows, w[rows])
 
@@ -232,7 +233,8 @@ def reliability_m_step(stats: EMStatistics, psi: torch.Tensor, pairs: torch.Tens
                        init: torch.Tensor, *, num_trajectories: float, normalized: bool,
                        confidence_scale: float | None,
                        prior: tuple[torch.Tensor, torch.Tensor] | None,
-                       clip: float, max_iter: int = 15, tol: float = 1e-6) -> torch.Tensor:
+                       clip: float, max_iter: int = 15, tol: float = 1e-6,
+                       approx: bool = False) -> torch.Tensor:
     """``argmax_p`` of :func:`expected_reliability_log_likelihood` over ``p`` in
     ``[clip, 1 - clip]^M`` (L-BFGS over ``z``, ``p = clip + (1 - 2 clip) sigmoid(z)``),
     warm-started from ``init``."""
@@ -249,7 +251,7 @@ def reliability_m_step(stats: EMStatistics, psi: torch.Tensor, pairs: torch.Tens
         p = clip + width * torch.sigmoid(z)
         loss = -expected_reliability_log_likelihood(
             stats, psi, pairs, p, num_trajectories=num_trajectories, normalized=normalized,
-            confidence_scale=confidence_scale, prior=prior)
+            confidence_scale=confidence_scale, prior=prior, approx=approx)
         loss.backward()
         return loss
 

@@ -233,6 +233,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         if opts["obs_step"] == "likelihood":
             new = reliability_m_step(stats, self._psi, self.mdp.valid_pairs, rel,
                                      num_trajectories=n, normalized=opts["normalized"],
+                                     approx=opts["normalizer"] == "approx",
                                      confidence_scale=self._scale(state),
                                      prior=self._prior(), clip=self.CLIP)
             return new, None

@@ -73,6 +73,9 @@ class RobustIncrementalLearner(IncrementalLearner):
             ``Beta`` with mean ``P*_{1:i}`` and this concentration (``alpha + beta``).
         init_reliability: ``P*_0`` before any data, a float or ``[M]`` (default 0.9).
         normalized: the normalized Eq. 6 likelihood (default) or the raw kernel.
+        normalizer: ``"exact"`` (default: a session whose normalizer no exact method can
+            compute within the limits stops with a message) or ``"approx"`` (the bounded
+            approximation of :func:`~rimeo_ppl.models.observation.log_normalizer` there).
         horizon: ``None`` (default: the demonstration length, fixed by the first
             session), an int, or ``"mdp"`` (the MDP's own horizon).
         confidence_scale: ``s``: each confidence score is evidence on the ground truth,
@@ -89,6 +92,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         "nuts_concentration": 50.0,
         "init_reliability": 0.9,
         "normalized": True,
+        "normalizer": "exact",
         "irl_l2": 0.05,
         "horizon": None,
         "confidence_scale": 0.5,
@@ -102,6 +106,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         "nuts_concentration": opt.real(0.0, low_open=True),
         "init_reliability": opt.probability_vector(open_interval=True),
         "normalized": opt.boolean(),
+        "normalizer": opt.choice("exact", "approx"),
         "confidence_scale": opt.optional(opt.real(0.0, low_open=True)),
     }
 
@@ -158,7 +163,8 @@ class RobustIncrementalLearner(IncrementalLearner):
         model = self._models.get(key)
         if model is None:  # one model (and normalizer) per value of P*, the last two kept
             model = FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
-                                 normalized=self.options["normalized"])
+                                 normalized=self.options["normalized"],
+                                 normalizer=self.options["normalizer"])
             if key is not None:
                 self._models = {**dict(list(self._models.items())[-1:]), key: model}
         scale = self.options["confidence_scale"]

@@ -80,6 +80,7 @@ def _bad_values(M: int, P: int) -> dict[str, list]:
         "init_reliability": [NAN, 0, 1, 1.5, -0.1, [0.5] * (M + 1), "0.9", None, [NAN] * M,
                              True],
         "normalized": [1, "yes", None],
+        "normalizer": ["fast", None, 1],
         "confidence_scale": [0, -1, NAN, INF, "0.5"],
         "obs_objective": ["bogus", "penalty", None],
         "constraints": ["all", None],

@@ -263,3 +263,17 @@ def test_rimeo_reuses_the_g_hat_posterior_when_p_star_is_unchanged(monkeypatch):
     r2 = expected.session(bare)
     assert len(calls) == 3
     torch.testing.assert_close(r.theta, r2.theta, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("method", ["rimeo", "rimeo-ml"])
+def test_normalizer_option_reaches_the_approximation(method, monkeypatch):
+    """Where no exact normalizer fits the limits (here: a time budget of 0.1 us), the default
+    stops with the message naming the option; ``normalizer="approx"`` runs."""
+    import rimeo_ppl.models.observation as obs
+
+    monkeypatch.setattr(obs, "NORMALIZER_SECONDS", 1e-7)
+    noisy, _ = onion.simulate(2, 3, noise=0.2, seed=0)
+    with pytest.raises(MDPValidationError, match="normalizer='approx'"):
+        make_learner(method, onion.mdp(), seed=0).session(noisy)
+    r = make_learner(method, onion.mdp(), seed=0, normalizer="approx").session(noisy)
+    assert torch.isfinite(r.theta).all()
