@@ -255,12 +255,14 @@ def test_rimeo_reuses_the_g_hat_posterior_when_p_star_is_unchanged(monkeypatch):
     monkeypatch.setattr(posterior_module, "posterior_from_hmm",
                         lambda *a, **k: calls.append(1) or real(*a, **k))
     learner = RIMEO(onion.mdp(), seed=0)
-    r = learner.session(bare)
+    with pytest.warns(UserWarning, match="no confidence scores"):
+        r = learner.session(bare)
     assert len(calls) == 1
     fresh = RobustIncrementalLearner._feature_expectations
     expected = RIMEO(onion.mdp(), seed=0)
     monkeypatch.setattr(RIMEO, "_feature_expectations", fresh)
-    r2 = expected.session(bare)
+    with pytest.warns(UserWarning, match="no confidence scores"):
+        r2 = expected.session(bare)
     assert len(calls) == 3
     torch.testing.assert_close(r.theta, r2.theta, rtol=0, atol=0)
 
