@@ -385,7 +385,9 @@ def _marginals(alpha, beta, ar: _Arithmetic):
     top = _finite(g.amax(1, keepdim=True)) if ar.log_space else 0.0
     g = (g - top).exp() if ar.log_space else g  # normalized in probability space: sums to 1
     z = g.sum(1, keepdim=True)
-    return g / torch.where(z > 0, z, torch.ones_like(z)), (_safe_log(z) + top).squeeze(1)
+    d = torch.where(z > 0, z, torch.ones_like(z))
+    grad = torch.is_grad_enabled() and g.requires_grad
+    return (g / d if grad else g.div_(d)), (_safe_log(z) + top).squeeze(1)
 
 
 def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult
@@ -431,7 +433,8 @@ def backward_smoother(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResul
         beta = beta.index_copy(2, cols, (lb - _finite(lb.amax(1, keepdim=True))).exp())
     keep = batch.mask.t().unsqueeze(1) & torch.isfinite(filtering.log_likelihood)
     if not bool(keep.all()):  # padded steps and impossible trajectories: zero marginals
-        marg = marg.masked_fill(~keep, 0.0)
+        grad = torch.is_grad_enabled() and marg.requires_grad
+        marg = marg.masked_fill(~keep, 0.0) if grad else marg.masked_fill_(~keep, 0.0)
     return SmootherResult(beta, marg.permute(2, 0, 1), cols, lb)
 
 
