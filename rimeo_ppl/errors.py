@@ -186,9 +186,9 @@ class MCMCDiagnosticsWarning(RimeoWarning):
 
 
 class NoConfidenceWarning(RimeoWarning):
-    """A RIMEO session had no confidence score: its observation step (Eqs. 7-8) has
-    nothing to match, so ``P*`` stays where it is; ``rimeo-ml`` learns the observation
-    model from the observations alone."""
+    """A session had no confidence score for a learner whose ``P*`` learns only from
+    scores (RIMEO, Eqs. 7-8): ``P*`` stays where it is; ``rimeo-ml`` learns the
+    observation model from the observations alone."""
 
 
 class DemonstrationHorizonWarning(RimeoWarning):

@@ -24,11 +24,12 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..data import ObservedBatch
+from ..models import observation as _obs
 from ..models.observation import (
-    _MAX_CUBE,
     _distinct_vectors,
     kernel_log_rows,
     log_normalizer,
+    normalizer_plan,
 )
 from ..models.pair_hmm import PairHMM
 from .counts import confidence_moments, expected_agreement_counts
@@ -140,8 +141,8 @@ def expected_reliability_log_likelihood(stats: EMStatistics, psi: torch.Tensor,
                                         pairs: torch.Tensor, reliability: torch.Tensor, *,
                                         num_trajectories: float, normalized: bool,
                                         confidence_scale: float | None,
-                                        prior: tuple[torch.Tensor, torch.Tensor] | None = None
-                                        ) -> torch.Tensor:
+                                        prior: tuple[torch.Tensor, torch.Tensor] | None = None,
+                                        approx: bool = False) -> torch.Tensor:
     """The part of the expected complete-data log-likelihood of ``num_trajectories``
     trajectories (``stats`` per trajectory) that depends on ``P*``, ``num_trajectories``
     times
@@ -155,7 +156,7 @@ def expected_reliability_log_likelihood(stats: EMStatistics, psi: torch.Tensor,
     lp, lq = torch.log(reliability), torch.log1p(-reliability)
     out = stats.agree @ lp + stats.disagree @ lq
     if normalized:
-        out = out - normalizer_term(psi, stats.pair_visits(pairs), reliability)
+        out = out - normalizer_term(psi, stats.pair_visits(pairs), reliability, approx=approx)
     if confidence_scale is not None:
         u = torch.cat([lp, lq])
         out = out - (u @ stats.conf_quadratic @ u - 2 * stats.conf_linear @ u) / (
@@ -168,17 +169,23 @@ def expected_reliability_log_likelihood(stats: EMStatistics, psi: torch.Tensor,
 
 
 #: :func:`normalizer_term` sums directly over at most this many (visited, distinct) vector
-#: pairs; beyond, autograd through :func:`~rimeo_ppl.models.observation.log_normalizer`.
+#: pairs where the normalizer's plan fits; beyond, autograd through
+#: :func:`~rimeo_ppl.models.observation.log_normalizer`.
 DIRECT_CELLS = 2**26
+#: Measured seconds per (visited, distinct) pair of the closed form, value and gradient.
+CLOSED_FORM_UNIT = 6e-8
 
 
 def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
-                    reliability: torch.Tensor) -> torch.Tensor:
-    """``sum_g visits(g) log Z(g; p)``, differentiable in ``p`` ``[M]``.
+                    reliability: torch.Tensor, *, approx: bool = False) -> torch.Tensor:
+    """``sum_g visits(g) log Z(g; p)``, differentiable in ``p`` ``[M]`` (``approx``: the
+    normalizer's bounded approximation allowed where no exact method fits).
 
     Directly over the distinct feature vectors ``u`` that are visited, against all ``U``:
-    ``O(U_visited U M)``, when that costs less than the axis-by-axis normalizer (else
-    autograd through :func:`~rimeo_ppl.models.observation.log_normalizer`), with the
+    ``O(U_visited U M)``, when that costs less than the normalizer's own plan with
+    autograd (:func:`~rimeo_ppl.models.observation.normalizer_plan`: the same cost and
+    memory model), or when that plan does not fit; else autograd through
+    :func:`~rimeo_ppl.models.observation.log_normalizer`.  With the
     gradient in closed form, ``d/dp_j = Abar_j / p_j -
     (W - Abar_j) / (1 - p_j)``, ``Abar_j = sum_u w(u) E_{o ~ P(. | u)}[a_j(o, u)]`` the
     expected agreements the model itself implies and ``W = sum_u w(u)``."""
@@ -187,11 +194,13 @@ def normalizer_term(psi: torch.Tensor, visits: torch.Tensor,
     rows = (w > 0).nonzero().squeeze(-1)
     U, M = uniq.shape
     cells = rows.numel() * U
-    # the direct sum only where it is cheaper than the axis-by-axis normalizer (the same
-    # measured cost rule as log_normalizer): never O(P^2) on identity-coded features
-    if visits.requires_grad or cells > DIRECT_CELLS or (
-            M * 2**M <= _MAX_CUBE and 8 * M * 2**M <= cells * M):
-        return visits @ log_normalizer(psi, reliability)
+    # the direct sum only where it is cheaper than the normalizer's plan (the same cost
+    # and memory model): never O(P^2) on identity-coded features
+    closed = cells * CLOSED_FORM_UNIT
+    plan = normalizer_plan(psi, reliability, grad=True)
+    if visits.requires_grad or closed > _obs.NORMALIZER_SECONDS or (
+            plan.fits and (cells > DIRECT_CELLS or plan.seconds < closed)):
+        return visits @ log_normalizer(psi, reliability, approx=approx)
     return _NormalizerTerm.apply(reliability, uniq, torch.log(counts.to(psi.dtype)),
                                  rows, w[rows])
 
@@ -224,7 +233,8 @@ def reliability_m_step(stats: EMStatistics, psi: torch.Tensor, pairs: torch.Tens
                        init: torch.Tensor, *, num_trajectories: float, normalized: bool,
                        confidence_scale: float | None,
                        prior: tuple[torch.Tensor, torch.Tensor] | None,
-                       clip: float, max_iter: int = 15, tol: float = 1e-6) -> torch.Tensor:
+                       clip: float, max_iter: int = 15, tol: float = 1e-6,
+                       approx: bool = False) -> torch.Tensor:
     """``argmax_p`` of :func:`expected_reliability_log_likelihood` over ``p`` in
     ``[clip, 1 - clip]^M`` (L-BFGS over ``z``, ``p = clip + (1 - 2 clip) sigmoid(z)``),
     warm-started from ``init``."""
@@ -241,7 +251,7 @@ def reliability_m_step(stats: EMStatistics, psi: torch.Tensor, pairs: torch.Tens
         p = clip + width * torch.sigmoid(z)
         loss = -expected_reliability_log_likelihood(
             stats, psi, pairs, p, num_trajectories=num_trajectories, normalized=normalized,
-            confidence_scale=confidence_scale, prior=prior)
+            confidence_scale=confidence_scale, prior=prior, approx=approx)
         loss.backward()
         return loss
 

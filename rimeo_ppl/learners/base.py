@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -26,6 +27,7 @@ import torch
 
 from ..data import (
     DataValidationError,
+    NoisyTrajectory,
     ObservedBatch,
     Trajectory,
     _as_path,
@@ -40,9 +42,10 @@ from ..errors import (
     LearnerOptionError,
     LearnerStateError,
     MDPValidationError,
+    NoConfidenceWarning,
     UnknownOptionError,
 )
-from ..mdp import TabularMDP, check_horizon
+from ..mdp import TabularMDP, check_horizon, mdp_type_error
 from ..threads import run_with_threads
 from .options import SHARED_CHECKS, Check, check_seed
 
@@ -61,8 +64,9 @@ class SessionResult:
     Attributes:
         session: 1-based index of the session.
         theta: reward weights ``theta^i`` ``[K]``.
-        policy: the soft-optimal policy for ``theta^i`` ``[S, A]`` (``[H, S, A]`` for a
-            finite horizon).
+        policy: the soft-optimal policy for ``theta^i``: ``[S, A]`` for an
+            infinite-horizon MDP (``mdp.horizon`` None; the first step of the policy
+            planned over the demonstration horizon), ``[H, S, A]`` for a finite one.
         reliability: ``P*`` ``[M]`` (``None`` for methods without an observation model).
         log_likelihood: mean over this session's trajectories of
             ``log P(xi_o | theta^i, P*_i)`` (Lemma 1's session log-likelihood).
@@ -142,6 +146,9 @@ class IncrementalLearner:
 
     method: ClassVar[str] = "base"
     requires_noisy: ClassVar[bool] = True
+    #: What the confidence scores feed, for learners that learn nothing without them
+    #: (a session with no score at all warns); ``None``: scores are optional.
+    needs_scores_for: ClassVar[str | None] = None
 
     def __new__(cls, *args, **kwargs):
         # Checked here, before any subclass __init__ touches the MDP (RIMEO(None) must be
@@ -149,15 +156,14 @@ class IncrementalLearner:
         if args or kwargs:
             mdp = args[0] if args else kwargs.get("mdp")
             if not isinstance(mdp, TabularMDP):
-                raise MDPValidationError("mdp", "expected a TabularMDP",
-                                         value=type(mdp).__name__)
+                raise mdp_type_error(mdp)
             if "seed" in kwargs:
                 check_seed(kwargs["seed"])
         return super().__new__(cls)
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         self.mdp = mdp
         self.seed = check_seed(seed)
         self._planning_cache: dict[int, TabularMDP] = {}
@@ -225,13 +231,26 @@ class IncrementalLearner:
             self._planning_cache[h] = self.mdp.with_horizon(h)
         return self._planning_cache[h]
 
-    def policy(self, state: dict | None = None) -> torch.Tensor:
-        """The soft-optimal policy of ``state["theta"]`` in the planning MDP (``[H, S, A]``
-        for a demonstration horizon, ``[S, A]`` for an infinite one)."""
+    def planning_policy(self, state: dict | None = None) -> torch.Tensor:
+        """The soft-optimal policy of ``state["theta"]`` in the planning MDP, every step
+        (``[H, S, A]`` for a demonstration horizon, ``[S, A]`` for an infinite one)."""
         from ..planning import soft_policy
 
         state = self.state if state is None else state
         return soft_policy(self.planning_mdp(state), state["theta"])
+
+    def policy(self, state: dict | None = None) -> torch.Tensor:
+        """The learned policy, shaped as the learner's MDP: ``[S, A]`` when ``mdp.horizon``
+        is None (the first step of the planning policy), else ``[H, S, A]`` (the same
+        rule as :attr:`SessionResult.policy`; see :meth:`planning_policy`)."""
+        return self.reported_policy(self.planning_policy(state))
+
+    def reported_policy(self, policy: torch.Tensor) -> torch.Tensor:
+        """``policy`` in the reported shape: its first step ``[S, A]`` for an
+        infinite-horizon MDP, all of it for a finite one."""
+        if self.mdp.horizon is None and policy.dim() == 3:
+            return policy[0]
+        return policy
 
     def fix_horizon(self, batch: ObservedBatch, state: dict) -> TabularMDP:
         """Fix the demonstration horizon on the first session (in ``state``) and return the
@@ -269,15 +288,29 @@ class IncrementalLearner:
             raise DataValidationError("trajectories", "empty session: a session needs at "
                                       "least one trajectory")
         for n, t in enumerate(trajectories):
+            if isinstance(t, (list, tuple)) and t and all(
+                    isinstance(x, Trajectory) for x in t):
+                raise DataValidationError(
+                    f"trajectories[{n}]", "expected a Trajectory, got a list of them: a "
+                    "session is one list (simulate returns (noisy, truth): pass noisy)",
+                    value=f"{type(t).__name__} of {len(t)}")
             if not isinstance(t, Trajectory):
                 raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
                                           value=type(t).__name__)
         if self.requires_noisy:
             for n, t in enumerate(trajectories):
-                if getattr(t, "confidence", None) is None:
-                    raise DataValidationError(f"trajectories[{n}]", "expected a "
-                                              "NoisyTrajectory with confidence scores",
-                                              value=type(t).__name__)
+                if not isinstance(t, NoisyTrajectory):
+                    raise DataValidationError(
+                        f"trajectories[{n}]", f"{type(self).__name__} learns from perceived "
+                        "demonstrations: expected a NoisyTrajectory (states, actions, "
+                        "confidence; the scores may be missing: NoisyTrajectory(states, "
+                        "actions)), not a plain Trajectory of true pairs",
+                        value=type(t).__name__)
+            if self.needs_scores_for and not any(t.has_confidence for t in trajectories):
+                warnings.warn(f"{type(self).__name__}: no confidence scores in this session "
+                              f"({len(trajectories)} trajectories): {self.needs_scores_for} "
+                              "learns nothing from it (rimeo-ml and rimeo-bayes learn P* "
+                              "without scores)", NoConfidenceWarning, stacklevel=3)
         return observed_batch(self.mdp, trajectories)
 
     def session_generator(self, session_index: int) -> torch.Generator:
@@ -466,7 +499,7 @@ class IncrementalLearner:
         for a bad ``mdp`` or ``path`` argument); never returns a partial learner.
         """
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         path = _as_path(path)
 
         def fail(message: str, where: str = "file") -> LearnerStateError:

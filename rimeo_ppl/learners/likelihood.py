@@ -117,9 +117,10 @@ def as_learnable(model) -> LearnableObservation:
 class RobustMLIRL(RobustIncrementalLearner):
     """``rimeo-ml``: robust MLIRL with a learned Eq. 6 observation model (module docs).
 
-    Options (besides ``init_reliability``, ``normalized``, ``horizon``,
-    ``confidence_scale`` and ``threads`` as in
-    :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`):
+    Besides ``init_reliability``, ``normalized``, ``horizon``, ``confidence_scale`` and
+    ``threads`` as in :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`:
+
+    Options:
         em_iterations: E/M passes per session (default 1: online EM).
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
@@ -223,7 +224,8 @@ class RobustMLIRL(RobustIncrementalLearner):
                 init = torch.as_tensor(self.options["init_reliability"], dtype=self.mdp.dtype)
                 init = init.expand(self.mdp.num_obs_features).clone()
                 fam = family_from_name(self.options.get("obs_model") or "eq6", self.mdp, init,
-                                       self.options["normalized"])
+                                       self.options["normalized"],
+                                       self.options.get("normalizer", "exact"))
             if self.confidence_model == "calibrated":
                 fam = CalibratedConfidence(fam)
             self._family_template = fam
@@ -394,7 +396,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         diagnostics = {"em_log_likelihood": trace, "confidence_scale": self._scale(state),
                        "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
                        "mlirl_converged": fit.converged}
-        return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+        return new_state, {"theta": theta, "policy": self.reported_policy(policy),
                            "reliability": rel, "log_likelihood": float(ll.mean()),
                            "diagnostics": diagnostics}
 
@@ -407,6 +409,7 @@ class RobustMLIRL(RobustIncrementalLearner):
                 return self._labelled_reliability_step(stats, n, state, rel), None
             new = reliability_m_step(stats, self._psi, self.mdp.valid_pairs, rel,
                                      num_trajectories=n, normalized=opts["normalized"],
+                                     approx=opts["normalizer"] == "approx",
                                      confidence_scale=self._scale(state),
                                      prior=self._prior(), clip=self.CLIP)
             return new, None
@@ -440,6 +443,7 @@ class RobustMLIRL(RobustIncrementalLearner):
                              stats.log_likelihood)
         return reliability_m_step(total, self._psi, pairs, rel, num_trajectories=1.0,
                                   normalized=self.options["normalized"],
+                                  approx=self.options.get("normalizer") == "approx",
                                   confidence_scale=self._scale(state), prior=self._prior(),
                                   clip=self.CLIP)
 

@@ -29,14 +29,13 @@ cumulative constraints, confidences as evidence, clipping) are options, describe
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import torch
 
 from ..data import ObservedBatch, Trajectory
-from ..errors import LearnerOptionError, NoConfidenceWarning
+from ..errors import LearnerOptionError
 from ..inference.counts import (
     AgreementCounts,
     BetaReliability,
@@ -52,7 +51,7 @@ from ..inference.maxent_step import (
 from ..inference.ohat import ConfidenceStats, ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
 from ..irl import maxent_irl
-from ..mdp import MDPValidationError, TabularMDP
+from ..mdp import MDPValidationError, TabularMDP, mdp_type_error
 from ..models.observation import ConfidenceEvidence, FeatureNoise, pair_obs_features
 from ..models.pair_hmm import PairHMM, pair_hmm
 from . import options as opt
@@ -67,7 +66,7 @@ SAMPLERS = ("exact", "ffbs", "infer-discrete", "nuts")
 class RobustIncrementalLearner(IncrementalLearner):
     """Shared pipeline of the learners with a learned feature-noise observation model.
 
-    Options (keyword arguments):
+    Options:
         sampler: one of :data:`SAMPLERS` (step 4 of the module docs).
         num_samples: draws per session for the sampling samplers (``"nuts"``: posterior
             samples of ``P*`` after as many warm-up steps).
@@ -75,6 +74,9 @@ class RobustIncrementalLearner(IncrementalLearner):
             ``Beta`` with mean ``P*_{1:i}`` and this concentration (``alpha + beta``).
         init_reliability: ``P*_0`` before any data, a float or ``[M]`` (default 0.9).
         normalized: the normalized Eq. 6 likelihood (default) or the raw kernel.
+        normalizer: ``"exact"`` (default: a session whose normalizer no exact method can
+            compute within the limits stops with a message) or ``"approx"`` (the bounded
+            approximation of :func:`~rimeo_ppl.models.observation.log_normalizer` there).
         horizon: ``None`` (default: the demonstration length, fixed by the first
             session), an int, or ``"mdp"`` (the MDP's own horizon).
         confidence_scale: ``s``: each confidence score is evidence on the ground truth,
@@ -91,6 +93,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         "nuts_concentration": 50.0,
         "init_reliability": 0.9,
         "normalized": True,
+        "normalizer": "exact",
         "irl_l2": 0.05,
         "horizon": None,
         "confidence_scale": 0.5,
@@ -104,12 +107,13 @@ class RobustIncrementalLearner(IncrementalLearner):
         "nuts_concentration": opt.real(0.0, low_open=True),
         "init_reliability": opt.probability_vector(open_interval=True),
         "normalized": opt.boolean(),
+        "normalizer": opt.choice("exact", "approx"),
         "confidence_scale": opt.optional(opt.real(0.0, low_open=True)),
     }
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         if not isinstance(mdp, TabularMDP):
-            raise MDPValidationError("mdp", "expected a TabularMDP", value=type(mdp).__name__)
+            raise mdp_type_error(mdp)
         if mdp.obs_features is None:
             raise MDPValidationError("mdp.obs_features", f"{type(self).__name__} needs an MDP "
                                      "with observation features psi [S, A, M]")
@@ -160,7 +164,8 @@ class RobustIncrementalLearner(IncrementalLearner):
         model = self._models.get(key)
         if model is None:  # one model (and normalizer) per value of P*, the last two kept
             model = FeatureNoise(self._psi, rel.clamp(self.CLIP, 1 - self.CLIP),
-                                 normalized=self.options["normalized"])
+                                 normalized=self.options["normalized"],
+                                 normalizer=self.options["normalizer"])
             if key is not None:
                 self._models = {**dict(list(self._models.items())[-1:]), key: model}
         scale = self.options["confidence_scale"]
@@ -187,7 +192,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         # 1. O-hat running sums (Eq. 7).
         conf = ConfidenceStats(state["conf_sums"], state["conf_counts"]).update(batch)
         # 2-3. Observation step under the previous model (theta^{i-1}, P*_{1:i-1}) -> P*_{1:i}.
-        policy_prev = self.policy(state)
+        policy_prev = self.planning_policy(state)
         rel, obs_state, obs_diag = self._observation_step(batch, state, policy_prev, conf)
         # 4. Posterior feature expectations under theta^{i-1} and the new model (Eq. 9).
         phi_i = self._feature_expectations(policy_prev, rel, batch, state, generator)
@@ -205,7 +210,7 @@ class RobustIncrementalLearner(IncrementalLearner):
                      "conf_sums": conf.sums, "conf_counts": conf.counts}
         diagnostics = {"irl_error": irl.error, "irl_iterations": irl.iterations,
                        "irl_converged": irl.converged, **obs_diag}
-        policy = irl.policy[0] if irl.policy.dim() == 3 else irl.policy
+        policy = self.reported_policy(irl.policy)
         return new_state, {"theta": irl.theta, "policy": policy, "reliability": rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
 
@@ -255,6 +260,8 @@ class RIMEO(RobustIncrementalLearner):
             warm-started, the next session goes on from where this one stopped).
     """
 
+    needs_scores_for: ClassVar[str | None] = "its observation model P* (the O-hat targets of Eq. 7)"
+
     method = "rimeo"
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
                 "constraints": "cumulative", "targets": "estimate",
@@ -276,9 +283,16 @@ class RIMEO(RobustIncrementalLearner):
                 "constraint_conf_sums": table.conf_sums}
 
     def _observation_step(self, batch, state, policy, conf):
-        # g-hat: per-step MAP of the posterior under the previous model.
+        # g-hat: per-step MAP of the posterior under the previous model.  With the exact
+        # sampler the same pass gives Eq. 9 under that model, reused by the Eq. 9 step
+        # when P* comes out unchanged (e.g. a session without scores).
         hmm = self.pair_hmm(policy, state["reliability"], state)
-        g_hat = posterior_statistics(hmm, batch, {"g": lambda post: post.map_pairs()})["g"]
+        wanted = {"g": lambda post: post.map_pairs()}
+        if self.options["sampler"] == "exact":
+            wanted["phi"] = lambda post: post.feature_expectations().per_trajectory
+        out = posterior_statistics(hmm, batch, wanted)
+        g_hat = out["g"]
+        self._unchanged_model_phi = (state["reliability"], out.get("phi"))
         P = self.mdp.num_pairs
         past = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
                                state["constraint_conf_sums"], P)
@@ -287,12 +301,6 @@ class RIMEO(RobustIncrementalLearner):
             ConstraintTable.empty(P).add(batch, g_hat)
         obs_state = {"constraint_keys": table.keys, "constraint_counts": table.counts,
                      "constraint_conf_sums": table.conf_sums}
-        if not bool(batch.has_confidence.any()) and not self.__dict__.get("_warned_scores"):
-            self._warned_scores = True
-            warnings.warn("RIMEO: this session has no confidence scores, so P* cannot move "
-                          "(Eqs. 7-8 match scores); make_learner('rimeo-ml', ...) learns the "
-                          "observation model from the observations alone",
-                          NoConfidenceWarning, stacklevel=4)
         if used.keys.numel() == 0:  # no confidence score yet: nothing to match, keep P*
             return state["reliability"], obs_state, {"obs_constraints": 0}
         target = (used.mean_confidence() if self.options["targets"] == "estimate"
@@ -308,6 +316,14 @@ class RIMEO(RobustIncrementalLearner):
                 "obs_constraints": cons.num_constraints,
                 "g_hat_differs": float((g_hat != batch.pairs)[real].to(torch.float64).mean())}
         return res.reliability, obs_state, diag
+
+
+    def _feature_expectations(self, policy, rel, batch, state, generator):
+        prev, phi = getattr(self, "_unchanged_model_phi", (None, None))
+        self._unchanged_model_phi = (None, None)
+        if phi is not None and torch.equal(prev, rel):  # the g-hat pass's posterior
+            return phi.mean(0)
+        return super()._feature_expectations(policy, rel, batch, state, generator)
 
 
 class RIFOM(RobustIncrementalLearner):

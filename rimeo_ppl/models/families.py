@@ -32,7 +32,6 @@ from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
 from .observation import (
     _BLOCK,
     _LOG_ZERO,
-    _MAX_CUBE,
     FeatureNoise,
     ObservationModel,
     _check_observed,
@@ -40,6 +39,10 @@ from .observation import (
     _draw,
     pair_obs_features,
 )
+
+#: The cube (axis-by-axis) normalizer of a 2x2 table is used when ``M 2^M`` is below this
+#: and below the direct cost (the rule ``log_normalizer`` used before its planner).
+_MAX_CUBE = 2**27
 
 __all__ = [
     "FAMILIES",
@@ -157,7 +160,7 @@ def table_log_normalizer(psi: torch.Tensor, table: torch.Tensor) -> torch.Tensor
     vectors (counts ``c``), and ``Z(u) = sum_{u'} c(u') k(u', u)`` is summed either axis
     by axis on the count cube of ``{0, 1}^M`` (``x <- T_j^T x`` along axis ``j``, in log
     space: ``O(M 2^M)``) or directly over the distinct vectors in blocks (``O(U^2 M)``),
-    by the cost rule of :func:`~rimeo_ppl.models.observation.log_normalizer`."""
+    whichever costs less (:data:`_MAX_CUBE`)."""
     uniq, inverse, counts = _distinct_vectors(psi)
     U, M = uniq.shape
     log_c = torch.log(counts.to(psi.dtype))
@@ -263,17 +266,26 @@ class Eq6(FeatureNoise, LearnableObservation):
 
     @classmethod
     def from_feature_noise(cls, model: FeatureNoise) -> Eq6:
-        return model if isinstance(model, Eq6) else cls(model.obs_features,
-                                                         model.reliability, model.normalized)
+        return model if isinstance(model, Eq6) else cls(
+            model.obs_features, model.reliability, model.normalized,
+            getattr(model, "normalizer", "exact"))
 
     def parameter_vector(self):
         return self.reliability.reshape(-1)
 
+    def _same(self, reliability) -> Eq6:
+        return Eq6(self.obs_features, reliability, self.normalized,
+                   getattr(self, "normalizer", "exact"))
+
     def with_parameter_vector(self, vector):
-        return Eq6(self.obs_features, vector, self.normalized)
+        return self._same(vector)
 
     def with_reliability(self, reliability):
-        return Eq6(self.obs_features, reliability, self.normalized)
+        return self._same(reliability)
+
+    @property
+    def _approx(self) -> bool:
+        return getattr(self, "normalizer", "exact") == "approx"
 
     def statistics_size(self, mdp):
         return 2 * self.features(mdp).shape[1] + mdp.num_pairs
@@ -305,7 +317,8 @@ class Eq6(FeatureNoise, LearnableObservation):
         return expected_reliability_log_likelihood(
             self._em_statistics(mdp, statistics), self.features(mdp), mdp.valid_pairs,
             self.reliability, num_trajectories=1.0, normalized=self.normalized,
-            confidence_scale=None, prior=None if prior is None else (prior[0], prior[1]))
+            confidence_scale=None, prior=None if prior is None else (prior[0], prior[1]),
+            approx=self._approx)
 
     def m_step(self, mdp, statistics, prior=None, *, clip=1e-4):
         from ..inference.em import reliability_m_step
@@ -314,7 +327,7 @@ class Eq6(FeatureNoise, LearnableObservation):
                                  mdp.valid_pairs, self.reliability, num_trajectories=1.0,
                                  normalized=self.normalized, confidence_scale=None,
                                  prior=None if prior is None else (prior[0], prior[1]),
-                                 clip=clip, max_iter=50)
+                                 clip=clip, max_iter=50, approx=self._approx)
         return self.with_parameter_vector(rel)
 
     def reliability_summary(self):
@@ -636,12 +649,12 @@ FAMILIES: dict[str, type[LearnableObservation]] = {
 
 
 def family_from_name(name: str, mdp: TabularMDP, init: torch.Tensor,
-                     normalized: bool) -> LearnableObservation:
+                     normalized: bool, normalizer: str = "exact") -> LearnableObservation:
     """The named family at its initial parameters (``init`` the initial ``P*`` ``[M]``:
     Eq. 6's reliability, or the asymmetric hit rate with false alarm ``1 - init``)."""
     psi = pair_obs_features(mdp)
     if name == "eq6":
-        return Eq6(psi, init, normalized)
+        return Eq6(psi, init, normalized, normalizer)
     if name == "asymmetric":
         return AsymmetricFeatureNoise(psi, init, 1.0 - init, normalized)
     raise MDPValidationError("obs_model", f"unknown family; choose from {sorted(FAMILIES)}",

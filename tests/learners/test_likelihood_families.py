@@ -167,16 +167,16 @@ def test_options_are_checked(mdp):
         make_learner(method, mdp, obs_model="eq6")
 
 
-def test_rimeo_without_scores_warns_once(mdp, data):
+def test_rimeo_without_scores_warns(mdp, data):
     blind = [NoisyTrajectory(t.states, t.actions, torch.full((len(t),), float("nan")))
              for t in data[0][:4]]
     learner = make_learner("rimeo", mdp)
     with pytest.warns(NoConfidenceWarning, match="rimeo-ml"):
         learner.session(blind)
+    assert torch.equal(learner.reliability, torch.full((3,), 0.9, dtype=D))
     with warnings.catch_warnings():
         warnings.simplefilter("error", NoConfidenceWarning)
-        learner.session(blind)
-    assert torch.equal(learner.reliability, torch.full((3,), 0.9, dtype=D))
+        make_learner("rimeo-ml", mdp, obs_model="asymmetric").session(blind)
 
 
 # ---------------------------------------------------------------- labelled steps

@@ -1,11 +1,19 @@
 """Learners: the session pipeline (Eqs. 7-10, 5), state handling, save/load/resume."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
 
 import rimeo_ppl.domains.onion_sorting as onion
-from rimeo_ppl import DataValidationError, MDPValidationError, NoisyTrajectory, Trajectory
+from rimeo_ppl import (
+    DataValidationError,
+    MDPValidationError,
+    NoisyTrajectory,
+    RimeoWarning,
+    Trajectory,
+)
 from rimeo_ppl.inference.posterior import ground_truth_posterior
 from rimeo_ppl.learners import (
     METHODS,
@@ -85,7 +93,7 @@ def test_eq9_eq10_composition(mdp, stream, confidence_scale):
     for data in stream[:3]:
         prev = dict(learner.state)
         first = int(prev["num_sessions"]) == 0
-        policy_prev = None if first else learner.policy(prev)
+        policy_prev = None if first else learner.planning_policy(prev)
         res = learner.session(data)
         pmdp = learner.planning_mdp()
         if first:
@@ -218,7 +226,11 @@ def test_sessions_without_scores(mdp, stream, method):
             torch.arange(len(t)) < keep, t.confidence, float("nan"))) for t in session]
 
     learner = make_learner(method, mdp, seed=0)
-    res = learner.session(unscored(stream[0], 0))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RimeoWarning)
+        res = learner.session(unscored(stream[0], 0))
+    said = [w for w in caught if "no confidence scores" in str(w.message)]
+    assert len(said) == (method == "rimeo")   # RIMEO's P* learns only from the scores
     assert torch.isfinite(res.theta).all() and np.isfinite(res.log_likelihood)
     if method == "rimeo":
         torch.testing.assert_close(res.reliability, torch.full_like(res.reliability, 0.9))
@@ -227,3 +239,43 @@ def test_sessions_without_scores(mdp, stream, method):
     res = learner.session(unscored(stream[1], 1))  # one score per trajectory
     assert float(learner.state["conf_counts"].sum()) == len(stream[1])
     assert torch.isfinite(res.reliability).all()
+
+
+def test_rimeo_reuses_the_g_hat_posterior_when_p_star_is_unchanged(monkeypatch):
+    """A session without confidence scores keeps P*: its Eq. 9 posterior is the g-hat
+    pass's (one forward-backward, plus the session likelihood's filter), and the result
+    equals a fresh computation."""
+    import rimeo_ppl.inference.posterior as posterior_module
+    from rimeo_ppl.learners.robust import RobustIncrementalLearner
+
+    noisy, _ = onion.simulate(3, 3, noise=0.2, seed=1)
+    bare = [NoisyTrajectory(t.states, t.actions) for t in noisy]
+    calls = []
+    real = posterior_module.posterior_from_hmm
+    monkeypatch.setattr(posterior_module, "posterior_from_hmm",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    learner = RIMEO(onion.mdp(), seed=0)
+    with pytest.warns(UserWarning, match="no confidence scores"):
+        r = learner.session(bare)
+    assert len(calls) == 1
+    fresh = RobustIncrementalLearner._feature_expectations
+    expected = RIMEO(onion.mdp(), seed=0)
+    monkeypatch.setattr(RIMEO, "_feature_expectations", fresh)
+    with pytest.warns(UserWarning, match="no confidence scores"):
+        r2 = expected.session(bare)
+    assert len(calls) == 3
+    torch.testing.assert_close(r.theta, r2.theta, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("method", ["rimeo", "rimeo-ml"])
+def test_normalizer_option_reaches_the_approximation(method, monkeypatch):
+    """Where no exact normalizer fits the limits (here: a time budget of 0.1 us), the default
+    stops with the message naming the option; ``normalizer="approx"`` runs."""
+    import rimeo_ppl.models.observation as obs
+
+    monkeypatch.setattr(obs, "NORMALIZER_SECONDS", 1e-7)
+    noisy, _ = onion.simulate(2, 3, noise=0.2, seed=0)
+    with pytest.raises(MDPValidationError, match="normalizer='approx'"):
+        make_learner(method, onion.mdp(), seed=0).session(noisy)
+    r = make_learner(method, onion.mdp(), seed=0, normalizer="approx").session(noisy)
+    assert torch.isfinite(r.theta).all()
