@@ -31,8 +31,6 @@ DTYPE = torch.float64
 #: probabilities computed or stored in single precision (or printed with 7 digits) in
 #: every dtype alike; inputs of half precision get ``4 * eps`` of their dtype.
 PROB_TOL = 1e-6
-#: Kept for compatibility: the tolerance used for single-precision inputs (= PROB_TOL).
-PROB_TOL_LOW_PRECISION = 1e-6
 #: Rows whose sum is within this of 1 are kept bit for bit (not renormalized), so that
 #: exactly normalized inputs keep their fingerprint.
 _RENORMALIZE_ABOVE = 1e-12
@@ -127,11 +125,6 @@ def _input_eps(x: Any) -> float:
     if dt is not None and isinstance(dt, np.dtype) and dt.kind == "f":
         return float(np.finfo(dt).eps)
     return 2.0**-52
-
-
-def _low_precision(x: Any) -> bool:
-    """Whether ``x`` holds floating-point data of less than double precision."""
-    return _input_eps(x) > 2.0**-52
 
 
 def _prob_tol(*inputs: Any) -> float:

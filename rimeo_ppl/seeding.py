@@ -19,7 +19,7 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-__all__ = ["Seed", "as_generator", "as_numpy_generator", "draw_seed", "pyro_random_state"]
+__all__ = ["Seed", "as_generator", "draw_seed", "pyro_random_state"]
 
 Seed = int | torch.Generator | None
 
@@ -55,11 +55,6 @@ def draw_seed(seed: Seed = None) -> int:
     if isinstance(seed, torch.Generator):
         return int(torch.randint(0, 2**62, (1,), generator=seed))
     return int(seed)
-
-
-def as_numpy_generator(seed: Seed = None) -> np.random.Generator:
-    """A ``numpy.random.Generator`` for ``seed`` (module docs)."""
-    return np.random.default_rng(draw_seed(seed))
 
 
 _PYRO_LOCK = threading.RLock()

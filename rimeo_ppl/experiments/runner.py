@@ -70,7 +70,6 @@ __all__ = [
     "format_summary",
     "mean_ci",
     "merge",
-    "plot_results",
     "run_experiment",
     "run_one",
     "sorting_table",
@@ -647,10 +646,3 @@ def _rate(rates: list[float] | None) -> str:
         return "-"
     mean, half = _mean_band([[r] for r in rates])
     return f"{mean[0]:.3f} ± {half[0]:.3f}"
-
-
-def plot_results(results: dict, out: str | os.PathLike) -> list[Path]:
-    """Write ``kl.png`` and ``lba.png`` from a results dict (see :mod:`.plots`)."""
-    from .plots import plot_sessions, rows_from_tidy
-
-    return plot_sessions(rows_from_tidy(tidy_rows(results)), Path(out))

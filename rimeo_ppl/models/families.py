@@ -280,9 +280,6 @@ class Eq6(FeatureNoise, LearnableObservation):
     def with_parameter_vector(self, vector):
         return self._same(vector)
 
-    def with_reliability(self, reliability):
-        return self._same(reliability)
-
     @property
     def _approx(self) -> bool:
         return getattr(self, "normalizer", "exact") == "approx"

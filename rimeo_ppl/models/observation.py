@@ -36,7 +36,6 @@ __all__ = [
     "KnownObservation",
     "ObservationModel",
     "Perfect",
-    "feature_agreement",
     "kernel_log_rows",
     "NormalizerPlan",
     "log_normalizer",
@@ -139,11 +138,6 @@ def pair_obs_features(mdp: TabularMDP, obs_features=None) -> torch.Tensor:
         raise MDPValidationError("obs_features", f"expected [S, A, M] or [P={mdp.num_pairs}, M]",
                                  value=tuple(psi.shape))
     return psi.to(DTYPE)
-
-
-def feature_agreement(psi_o: torch.Tensor, psi_g: torch.Tensor) -> torch.Tensor:
-    """``a_j(o, g) = 1[psi_j(o) = psi_j(g)]`` (Section 4) for aligned rows ``[..., M]``."""
-    return psi_o == psi_g
 
 
 def _log_factors(reliability: torch.Tensor):
@@ -821,9 +815,6 @@ class FeatureNoise(ObservationModel):
                                      value=normalizer)
         self.normalizer = normalizer
         self._cache: dict[str, tuple] = {}
-
-    def with_reliability(self, reliability) -> FeatureNoise:
-        return FeatureNoise(self.obs_features, reliability, self.normalized, self.normalizer)
 
     def _memo(self, key: str, mdp: TabularMDP, make):
         hit = self._cache.get(key)

@@ -165,10 +165,6 @@ class PairHMM:
         """``[P, K]`` reward features of the valid pairs."""
         return self.mdp.reward_features[self.pairs[:, 0], self.pairs[:, 1]]
 
-    def log_policy_at(self, t: int) -> torch.Tensor:
-        """``[P]`` ``log pi_t`` of each pair."""
-        return self.log_policy[t] if self.time_indexed else self.log_policy
-
     def dense(self, num_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``(log_initial [P], log_transition [num_steps - 1, P, P])`` as dense tensors,
         for Pyro's ``DiscreteHMM`` and the enumerated program (``O(T P^2)``: small MDPs)."""
