@@ -63,6 +63,7 @@ from .mdp import (
     _check_finite,
     _dense,
 )
+from .metrics import Misperception, misperception
 from .seeding import Seed, as_generator
 
 log = logging.getLogger(__name__)
@@ -211,7 +212,6 @@ class TabularProblem:
         ``return_info=True``, returned as a third element: a :class:`SimulationInfo`.
         """
         from .domains.common import sample_observations
-        from .metrics import misperception
 
         m = self._mdp
         length = _positive_count(length, "length")
@@ -235,9 +235,8 @@ class TabularProblem:
         log.info("%s: simulated noise %s: %s", self.name, _noise_label(noise), drawn)
         if not return_info:
             return noisy, truth
-        return noisy, truth, SimulationInfo(noise, reliability, drawn.steps, drawn.wrong_steps,
-                                            drawn.wrong_features, drawn.per_feature,
-                                            drawn.feature_names)
+        return noisy, truth, SimulationInfo(**vars(drawn), noise=noise,
+                                            reliability=reliability)
 
     def expected_wrong_steps(self, noise: float | Mapping[str, float],
                              truth: Sequence[Trajectory]) -> float:
@@ -275,26 +274,17 @@ class TabularProblem:
 
 
 @dataclass(frozen=True)
-class SimulationInfo:
-    """What :meth:`TabularProblem.simulate` drew (``return_info=True``).
+class SimulationInfo(Misperception):
+    """What :meth:`TabularProblem.simulate` drew (``return_info=True``): the
+    :class:`~rimeo_ppl.metrics.Misperception` of the drawn data, plus
 
     Attributes:
         noise: the flip rate (per feature, or by feature name) used.
         reliability: ``[M]`` the true ``P(psi_j)``.
-        steps: number of simulated steps.
-        wrong_steps: fraction of steps whose perceived pair is not the true one.
-        wrong_features: fraction of observation features perceived wrong.
-        per_feature: ``[M]`` fraction of steps on which each feature is wrong.
-        feature_names: the observation feature names.
     """
 
     noise: float | Mapping[str, float]
     reliability: torch.Tensor
-    steps: int
-    wrong_steps: float
-    wrong_features: float
-    per_feature: torch.Tensor
-    feature_names: tuple[str, ...]
 
 
 def _noise_label(noise) -> str:
