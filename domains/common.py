@@ -25,10 +25,10 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from rimeo_ppl.data import NoisyTrajectory, Trajectory, observed_batch
+from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP
-from rimeo_ppl.models.observation import FeatureNoise, pair_obs_features
-from rimeo_ppl.seeding import Seed
+from rimeo_ppl.models.observation import pair_obs_features
+from rimeo_ppl.models.perception import sample_observations
 
 __all__ = [
     "check_policy",
@@ -86,27 +86,6 @@ def check_identifiable(mdp: TabularMDP) -> None:
                   mdp.action_names[int(mdp.valid_pairs[i, 1])]) for i in twins]
         raise MDPValidationError("obs_features", "valid pairs share an observation feature "
                                  "vector", twins, names)
-
-
-def sample_observations(mdp: TabularMDP, truth: Sequence[Trajectory], reliability,
-                        seed: Seed = None) -> list[NoisyTrajectory]:
-    """Draw one observed pair per ground-truth step from ``P(o | g)`` (Eq. 6, normalized:
-    :class:`~rimeo_ppl.models.observation.FeatureNoise`), with the confidence ``k(o, g)``
-    (the Eq. 6 kernel of the observed pair against the true one).
-
-    Vectorized over all steps of all trajectories, ``O(steps P M)``; deterministic for an
-    int ``seed`` (:mod:`rimeo_ppl.seeding`).  Ragged trajectory lengths are fine.
-    """
-    batch = observed_batch(mdp, truth, field="truth")
-    model = FeatureNoise(None, reliability)
-    g = batch.pairs[batch.mask]  # true pair of every real step
-    o = model.sample(mdp, g, seed)
-    conf = model.log_kernel(mdp, o).gather(-1, g[:, None]).squeeze(-1).exp()
-    obs_s = torch.zeros_like(batch.pairs).masked_scatter_(batch.mask, mdp.valid_pairs[o, 0])
-    obs_a = torch.zeros_like(batch.pairs).masked_scatter_(batch.mask, mdp.valid_pairs[o, 1])
-    obs_c = torch.ones_like(batch.confidence).masked_scatter_(batch.mask, conf)
-    return [NoisyTrajectory(obs_s[i, :L], obs_a[i, :L], obs_c[i, :L])
-            for i, L in enumerate(batch.lengths.tolist())]
 
 
 def check_policy(policy, mdp: TabularMDP, allowed_only: bool = False) -> torch.Tensor:

@@ -64,6 +64,7 @@ from .mdp import (
     _dense,
 )
 from .metrics import Misperception, misperception
+from .models.perception import sample_observations
 from .seeding import Seed, as_generator
 
 log = logging.getLogger(__name__)
@@ -201,7 +202,7 @@ class TabularProblem:
         """Simulated demonstrations ``(noisy, truth)``: the expert (or ``policy``) rolled out
         from the initial distribution, each pair perceived through the Eq. 6 observation
         model with :meth:`true_reliability` ``(noise)``; the confidence is the Eq. 6
-        kernel value (:func:`rimeo_ppl.domains.common.sample_observations`).  A seeded
+        kernel value (:func:`rimeo_ppl.models.perception.sample_observations`).  A seeded
         ``torch.Generator`` is advanced (a stream of sessions); an int seeds one call.
 
         ``noise`` (default 0.2) is a flip probability *per observation feature*: with the
@@ -211,8 +212,6 @@ class TabularProblem:
         for on the rolled-out pairs).  The fractions drawn are logged (INFO) and, with
         ``return_info=True``, returned as a third element: a :class:`SimulationInfo`.
         """
-        from .domains.common import sample_observations
-
         m = self._mdp
         length = _positive_count(length, "length")
         if m.horizon is not None and length > m.horizon:

@@ -1,4 +1,5 @@
-"""Generative pieces: observation models, the pair-HMM and the Pyro program."""
+"""Generative pieces: observation models, the pair-HMM, simulated perception and the Pyro
+program."""
 
 from .families import (
     AsymmetricFeatureNoise,
@@ -15,6 +16,7 @@ from .observation import (
     pair_obs_features,
 )
 from .pair_hmm import PairHMM, pair_hmm
+from .perception import sample_observations
 
 __all__ = [
     "AsymmetricFeatureNoise",
@@ -29,4 +31,5 @@ __all__ = [
     "Perfect",
     "pair_hmm",
     "pair_obs_features",
+    "sample_observations",
 ]
