@@ -34,6 +34,7 @@ __all__ = [
     "cell_position",
     "expert_policy",
     "factored",
+    "figures",
     "is_open",
     "mdp",
     "recorded_reliability",
@@ -48,9 +49,13 @@ __all__ = [
 def __getattr__(name: str):
     """Lazy exports: ``recorded_sessions``, ``recorded_reliability`` (:mod:`.recorded`;
     they record with PyBullet only when called), so that importing the tabular domain
-    does not import pybullet."""
+    does not import pybullet; ``figures`` (:mod:`.plots`)."""
     if name in ("recorded_sessions", "recorded_reliability"):
         from . import recorded
 
         return getattr(recorded, name)
+    if name == "figures":  # the experiments' figure hook (imports matplotlib when used)
+        from .plots import figures
+
+        return figures
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,8 +12,9 @@ arrays) of a results folder and writes:
   observation feature, mean with 95% intervals over runs;
 * ``sorting.png`` (onion-sorting): precision and recall of each policy with the pooled
   TP / FP / TN / FN counts as a table;
-* ``patrol.png`` (perimeter patrol): each method's learned reward and greedy policy on
-  the hallway grid, beside the expert's.
+* a domain's own figures: the ``figures(arrays, out, name)`` hook of the experiment's
+  domain module (perimeter patrol: ``patrol.png``, each method's learned reward and
+  greedy policy on the hallway grid, beside the expert's).
 
 Titles state "mean ± 95% CI over n runs"; legends sit outside the data.  Every method has
 one colour and one (open) marker in every figure and sweep (:data:`METHOD_COLORS`,
@@ -47,7 +48,6 @@ __all__ = [
     "method_color",
     "method_marker",
     "plot_dir",
-    "plot_patrol",
     "plot_reliability",
     "plot_sessions",
     "plot_sorting",
@@ -389,69 +389,6 @@ def plot_sorting(table: dict, out: Path, name: str = "") -> Path | None:
     return _save(fig, out / "sorting.png")
 
 
-_PATROL_GLYPH = {"TurnLeft": "↺", "TurnRight": "↻", "Stop": "•"}
-_HEADING_ARROW = ("→", "↑", "←", "↓")
-_HEADING_OFFSET = ((0.28, 0.0), (0.0, -0.28), (-0.28, 0.0), (0.0, 0.28))  # (dx, dy) in cells
-
-
-def plot_patrol(arrays: dict, out: Path, name: str = "") -> Path | None:
-    """``patrol.png``: learned reward (colour: mean over headings of the best action's
-    reward, each run's reward scaled to max |r| = 1, then averaged) and the greedy action
-    of the run-averaged final policy for each heading, on the hallway grid; the expert's
-    (true theta) first."""
-    import importlib
-
-    patrol = importlib.import_module("rimeo_ppl.domains.perimeter_patrol.mdp")
-
-    mdp = patrol.mdp()
-    poses = [patrol.state_pose(s) for s in range(mdp.num_states)]
-    phi = mdp.reward_features.numpy()
-    panels = []
-    if "true_theta" in arrays:
-        panels.append(("expert (true reward)", np.asarray(arrays["true_theta"])[None],
-                       np.asarray(arrays["expert_policy"])))
-    for k in sorted(a for a in arrays if a.endswith(".theta")):
-        m = k[: -len(".theta")]
-        if f"{m}.policy" in arrays:
-            panels.append((m, np.asarray(arrays[k])[:, -1, :],
-                           np.asarray(arrays[f"{m}.policy"]).mean(0)))
-    if not panels:
-        return None
-    fig = _figure(width=2.6 * len(panels) + 1.2, height=5.6)
-    axes = np.atleast_1d(fig.subplots(1, len(panels)))
-    import matplotlib as mpl
-
-    norm = mpl.colors.Normalize(-1, 1)
-    cmap = mpl.colormaps["RdBu_r"]
-    for ax, (label, thetas, policy) in zip(axes, panels):
-        r = np.einsum("sak,nk->nsa", phi, thetas)
-        r = r / np.maximum(np.abs(r).max(axis=(1, 2), keepdims=True), 1e-12)
-        best = r.max(-1).mean(0)  # [S]
-        grid = np.full((patrol.NUM_ROWS, patrol.NUM_COLS), np.nan)
-        acc = defaultdict(list)
-        for s, (row, col, _h) in enumerate(poses):
-            acc[row, col].append(best[s])
-        for (row, col), v in acc.items():
-            grid[row, col] = float(np.mean(v))
-        ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, norm=norm)
-        greedy = policy.argmax(-1)
-        for s, (row, col, h) in enumerate(poses):
-            a = mdp.action_names[int(greedy[s])]
-            glyph = _HEADING_ARROW[h] if a == "MoveForward" else _PATROL_GLYPH.get(a, "?")
-            dx, dy = _HEADING_OFFSET[h]
-            ax.text(col + dx, row + dy, glyph, ha="center", va="center", fontsize=6)
-        ax.set_title(label, fontsize=9)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    n = max(t.shape[0] for _, t, _ in panels)
-    fig.suptitle(f"{name}: reward (colour) and greedy action per heading, on the hallway\n"
-                 f"reward scaled per run, mean over {n} run{'s' if n != 1 else ''}",
-                 fontsize=10)
-    sm = mpl.cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=list(axes), shrink=0.6, label="scaled reward")
-    return _save(fig, out / "patrol.png")
-
-
 def plot_dir(results_dir: str | os.PathLike, dest: str | os.PathLike | None = None
              ) -> list[Path]:
     """Draw every figure of a results folder (its ``results.csv`` and ``runs.npz``) into
@@ -466,8 +403,22 @@ def plot_dir(results_dir: str | os.PathLike, dest: str | os.PathLike | None = No
     for path in (plot_reliability(arrays, out, name, methods), plot_sorting(table, out, name)):
         if path is not None:
             written.append(path)
-    if str(config.get("domain", "")).endswith("perimeter_patrol") and arrays:
-        path = plot_patrol(arrays, out, name)
-        if path is not None:
-            written.append(path)
+    hook = _domain_figures(config.get("domain"))
+    if hook is not None and arrays:  # a domain's own figures (``figures(arrays, out, name)``)
+        written += [p for p in hook(arrays, out, name) if p is not None]
     return written
+
+
+def _domain_figures(domain):
+    """The ``figures`` hook a domain module registers (``None`` for a domain without one,
+    or one given as an object rather than an importable module path)."""
+    if not isinstance(domain, str) or not domain:
+        return None
+    import importlib
+
+    try:
+        module = importlib.import_module(domain)
+    except ImportError:
+        return None
+    hook = getattr(module, "figures", None)
+    return hook if callable(hook) else None

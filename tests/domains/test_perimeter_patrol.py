@@ -1,5 +1,6 @@
 """Tests for domains/perimeter_patrol/mdp.py: the tabular perimeter-patrol domain."""
 
+import numpy as np
 import pytest
 import torch
 from eq6_reference import brute_obs_matrix
@@ -166,3 +167,18 @@ def test_simulate_flip_frequencies_and_confidences_match_the_noise_model():
             torch.testing.assert_close(q[(q > 0)], torch.full_like(q[q > 0], 0.3))
         else:
             assert not flipped.any(), name
+
+
+def test_patrol_figure_on_the_hallway(tmp_path):
+    import rimeo_ppl.domains.perimeter_patrol as patrol
+    from rimeo_ppl.domains.perimeter_patrol.plots import plot_patrol
+
+    m = patrol.mdp()
+    expert = patrol.expert_policy().numpy()
+    arrays = {"true_theta": patrol.true_theta().numpy(), "expert_policy": expert,
+              "rimeo.theta": np.tile(patrol.true_theta().numpy(), (2, 3, 1)),
+              "rimeo.policy": np.stack([expert, expert])}
+    path = plot_patrol(arrays, tmp_path, "patrol-sim")
+    assert patrol.figures(arrays, tmp_path, "patrol-sim") == [path]  # the domain's hook
+    assert path.name == "patrol.png" and path.stat().st_size > 10_000
+    assert m.num_states == 124

@@ -6,7 +6,6 @@ import pytest
 from rimeo_ppl.experiments.plots import (
     ResultsFileError,
     kl_linthresh,
-    plot_patrol,
     plot_reliability,
     plot_sorting,
     read_results_csv,
@@ -72,14 +71,3 @@ def test_reliability_and_sorting_figures(tmp_path):
     assert plot_sorting(rows_from_tidy(rows[-1:]), tmp_path) is None
 
 
-def test_patrol_figure_on_the_hallway(tmp_path):
-    import rimeo_ppl.domains.perimeter_patrol as patrol
-
-    m = patrol.mdp()
-    expert = patrol.expert_policy().numpy()
-    arrays = {"true_theta": patrol.true_theta().numpy(), "expert_policy": expert,
-              "rimeo.theta": np.tile(patrol.true_theta().numpy(), (2, 3, 1)),
-              "rimeo.policy": np.stack([expert, expert])}
-    path = plot_patrol(arrays, tmp_path, "patrol-sim")
-    assert path.name == "patrol.png" and path.stat().st_size > 10_000
-    assert m.num_states == 124
