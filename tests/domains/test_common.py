@@ -1,26 +1,14 @@
 """Tests for domains/common.py: the domains' Eq. 6 kernel and reliability helpers (the
 observation sampler: tests/models/test_perception.py)."""
 
-import itertools
-
 import pytest
 import torch
+from eq6_reference import brute_obs_matrix
 
 from rimeo_ppl import MDPValidationError
 from rimeo_ppl.domains import onion_sorting
 from rimeo_ppl.domains.common import check_identifiable, reliability_vector
-from rimeo_ppl.models.observation import FeatureNoise, pair_obs_features
-
-
-def brute_kernel(psi, p):
-    P, M = psi.shape
-    out = torch.empty(P, P, dtype=torch.float64)
-    for g, o in itertools.product(range(P), range(P)):
-        v = 1.0
-        for j in range(M):
-            v *= p[j] if psi[o, j] == psi[g, j] else 1 - p[j]
-        out[g, o] = v
-    return out
+from rimeo_ppl.models.observation import FeatureNoise
 
 
 def test_simulation_uses_the_library_feature_noise_model():
@@ -28,7 +16,7 @@ def test_simulation_uses_the_library_feature_noise_model():
     p = onion_sorting.true_reliability({"BlemishedOnion": 0.3, "HandAtEye": 0.2,
                                         "OnionToBin": 0.1})
     lib = FeatureNoise(reliability=p).log_matrix(m).exp()
-    brute = brute_kernel(pair_obs_features(m), p)
+    brute = torch.as_tensor(brute_obs_matrix(m, p, normalized=False))
     torch.testing.assert_close(lib, brute / brute.sum(-1, keepdim=True))
 
 

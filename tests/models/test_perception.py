@@ -1,25 +1,13 @@
 """Tests for models/perception.py: the Eq. 6 observation sampler."""
 
-import itertools
-
 import pytest
 import torch
+from eq6_reference import brute_obs_matrix
 
 from rimeo_ppl import MDPValidationError, Trajectory
 from rimeo_ppl.domains import onion_sorting
-from rimeo_ppl.models.observation import FeatureNoise, pair_obs_features
+from rimeo_ppl.models.observation import FeatureNoise
 from rimeo_ppl.models.perception import sample_observations
-
-
-def brute_kernel(psi, p):
-    P, M = psi.shape
-    out = torch.empty(P, P, dtype=torch.float64)
-    for g, o in itertools.product(range(P), range(P)):
-        v = 1.0
-        for j in range(M):
-            v *= p[j] if psi[o, j] == psi[g, j] else 1 - p[j]
-        out[g, o] = v
-    return out
 
 
 def test_sampler_reproduces_one_row_of_the_observation_model():
@@ -40,7 +28,7 @@ def test_sampler_reproduces_one_row_of_the_observation_model():
     assert (freq[row == 0] == 0).all()
     assert (row > 0).sum() == 4  # itself, blemish flip, bin/conveyor swap, both
     # Confidence: the Eq. 6 kernel of the observed pair against the true one.
-    k = brute_kernel(pair_obs_features(m), p)
+    k = torch.as_tensor(brute_obs_matrix(m, p, normalized=False))
     torch.testing.assert_close(obs.confidence, k[g, o])
 
 
