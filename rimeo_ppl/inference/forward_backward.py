@@ -89,10 +89,7 @@ class FilterResult:
     @cached_property
     def log_filter(self) -> torch.Tensor:
         """``[T, P, N]`` ``log P(g_t = p | o_{0:t})``, exact in every column."""
-        out = _safe_log(self.alpha)
-        if self.log_columns.numel():
-            out = out.index_copy(2, self.log_columns, self.log_alpha_columns)
-        return out
+        return _exact_log(self.alpha, self.log_columns, self.log_alpha_columns)
 
     @property
     def log_alpha(self) -> torch.Tensor:
@@ -122,10 +119,7 @@ class SmootherResult:
     @cached_property
     def log_beta(self) -> torch.Tensor:
         """``[T, P, N]`` ``log beta_t``, exact in every column."""
-        out = _safe_log(self.beta)
-        if self.log_columns.numel():
-            out = out.index_copy(2, self.log_columns, self.log_beta_columns)
-        return out
+        return _exact_log(self.beta, self.log_columns, self.log_beta_columns)
 
 
 @dataclass(frozen=True, eq=False)
@@ -169,6 +163,13 @@ class GroundTruthSamples:
         out = [[Trajectory(self.states[d, n, :L], self.actions[d, n, :L])
                 for n, L in enumerate(self.lengths.tolist())] for d in draws]
         return out if sample is None else out[0]
+
+
+def _exact_log(prob: torch.Tensor, cols: torch.Tensor, log_cols: torch.Tensor) -> torch.Tensor:
+    """``log prob`` ``[T, P, N]`` with the columns ``cols`` taken from their exact log-space
+    messages ``log_cols``."""
+    out = _safe_log(prob)
+    return out.index_copy(2, cols, log_cols) if cols.numel() else out
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
