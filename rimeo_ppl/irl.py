@@ -34,6 +34,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -60,10 +61,13 @@ __all__ = [
     "DEFAULT_L2",
     "RIDGE_LADDER",
     "AttainableDistance",
+    "MLIRLFit",
     "MaxEntIRLResult",
     "attainable_distance",
     "empirical_feature_expectations",
     "maxent_irl",
+    "mlirl_fit",
+    "mlirl_log_likelihood",
 ]
 
 #: The default (``l2=None``) matches exactly (``l2 = 0``) and, only if that does not
@@ -300,6 +304,61 @@ def maxent_irl(
         ConvergenceError: a soft-Bellman solve failed inside the optimizer (with a
             positive ``l2`` and an attainable target this does not happen in practice).
     """
+    p = _setup(mdp, target_features, init, l2, tol, max_iter, history_size)
+    if p.hint:
+        warnings.warn(DemonstrationHorizonWarning(p.hint), stacklevel=2)
+    if p.strict or p.exact:
+        _check_feature_box(p)
+    stage = _fit(mdp, p.target, p.theta0, p.l2, p.tol, p.max_iter, p.history_size)
+    distance, ridge_note = None, ""
+    if p.strict and not stage.converged:  # exact matching failed: the continuation
+        distance = _check_attainable(mdp, p.target, p.attain_tol, p.hint, True, stage.failure)
+        stage, ridge_note = _ridge_continuation(p, stage, distance)
+    failure, run = stage.failure, stage.run
+    if distance is None and (failure is not None or (p.exact and not stage.converged)):
+        distance = _check_attainable(mdp, p.target, p.attain_tol, p.hint, p.strict, failure)
+    if failure is not None:
+        raise ConvergenceError(
+            f"maxent_irl: a soft-Bellman solve failed at |theta| = "
+            f"{float(failure.theta.abs().max()):.3g} ({failure.cause}); "
+            + ("the target is attainable (distance "
+               f"{distance:.3g}): " if distance is not None else "")
+            + "try a larger l2") from failure.cause
+    if ridge_note:
+        warnings.warn(RegularizedFitWarning(ridge_note), stacklevel=2)
+    if not stage.converged:
+        warnings.warn(ConvergenceWarning(_not_converged(p, stage, distance)), stacklevel=2)
+    theta, sol = stage.theta, stage.sol
+    objective = float(sol.log_partition - theta @ p.target
+                      + 0.5 * stage.l2 * (theta @ theta))
+    return MaxEntIRLResult(
+        theta=theta, policy=sol.policy, feature_expectations=stage.mu, target=p.target,
+        error=stage.error, grad_norm=stage.gnorm, objective=objective,
+        iterations=run.iterations, function_evals=run.evals, converged=stage.converged,
+        l2=stage.l2, attainable_distance=distance)
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """The checked arguments of :func:`maxent_irl` and what follows from them."""
+
+    mdp: TabularMDP
+    target: torch.Tensor
+    theta0: torch.Tensor
+    l2: float
+    tol: float
+    max_iter: int
+    history_size: int
+    strict: bool  # l2=None: exact, then the ridge ladder
+    exact: bool  # l2=0: exact only
+    feature_scale: float
+    scale: float
+    attain_tol: float
+    hint: str
+
+
+def _setup(mdp, target_features, init, l2, tol, max_iter, history_size) -> _Problem:
+    """Validate the arguments of :func:`maxent_irl` (raises for bad ones)."""
     if not isinstance(mdp, TabularMDP):
         raise mdp_type_error(mdp)
     trajectories = None
@@ -323,98 +382,66 @@ def maxent_irl(
     max_iter = _positive_int(max_iter, "max_iter")
     history_size = _positive_int(history_size, "history_size")
     strict = l2 is None
+    l2v = 0.0 if strict else _real_scalar(l2, "l2")  # exact first; the ladder if that fails
+    if not (l2v >= 0 and math.isfinite(l2v)):
+        raise MDPValidationError("l2", "must be a non-negative finite number", value=l2)
     feature_scale = float(mdp.reward_features.abs().max())
-    if l2 is None:
-        l2v = 0.0  # exact first; the ridge ladder only if that fails
-    else:
-        l2v = _real_scalar(l2, "l2")
-        if not (l2v >= 0 and math.isfinite(l2v)):
-            raise MDPValidationError("l2", "must be a non-negative finite number", value=l2)
-    exact = l2v == 0.0 and not strict
     scale = max(float(target.abs().max()), _occupancy_mass(mdp) * feature_scale, 1e-300)
     attain_tol = (UNATTAINABLE_RTOL if strict else EXACT_ATTAINABLE_RTOL) * scale
-    hint = _horizon_hint(mdp, trajectories)
-    if hint:
-        warnings.warn(DemonstrationHorizonWarning(hint), stacklevel=2)
+    return _Problem(mdp, target, theta0, l2v, tol, max_iter, history_size, strict,
+                    l2v == 0.0 and not strict, feature_scale, scale, attain_tol,
+                    _horizon_hint(mdp, trajectories))
 
-    if strict or exact:  # cheap necessary test: the per-feature bounds of mu
-        lo, hi = _feature_box(mdp)
-        out = torch.maximum(lo - target, target - hi)
-        if float(out.max()) > attain_tol:
-            k = int(out.argmax())
-            raise UnattainableTargetError(
-                "target_features", f"no policy attains it: feature {k} "
-                f"({mdp.reward_feature_names[k]}) = {float(target[k]):.6g} lies outside "
-                f"[{float(lo[k]):.6g}, {float(hi[k]):.6g}], the range any policy can reach"
-                + _advice(hint, strict), k, float(target[k]),
-                distance=float(out.max()))
 
-    stage = _fit(mdp, target, theta0, l2v, tol, max_iter, history_size)
-    distance = None
-    ridge_note = ""
-    if strict and not stage.converged:  # exact matching failed: the continuation
-        distance = _check_attainable(mdp, target, attain_tol, hint, strict, stage.failure)
-        exact_stage = stage
-        for r in _ridge_ladder(feature_scale):
-            stage = _fit(mdp, target, theta0, r, tol, max_iter, history_size)
-            if stage.converged:
-                break
-        if stage.failure is not None and exact_stage.failure is None:
-            stage = exact_stage  # every ridge failed: the exact fit's best point
-        l2v = stage.l2
+def _check_feature_box(p: _Problem) -> None:
+    """The cheap necessary test of attainability: the per-feature bounds of ``mu``."""
+    lo, hi = _feature_box(p.mdp)
+    out = torch.maximum(lo - p.target, p.target - hi)
+    if float(out.max()) > p.attain_tol:
+        k = int(out.argmax())
+        raise UnattainableTargetError(
+            "target_features", f"no policy attains it: feature {k} "
+            f"({p.mdp.reward_feature_names[k]}) = {float(p.target[k]):.6g} lies outside "
+            f"[{float(lo[k]):.6g}, {float(hi[k]):.6g}], the range any policy can reach"
+            + _advice(p.hint, p.strict), k, float(p.target[k]), distance=float(out.max()))
+
+
+def _ridge_continuation(p: _Problem, exact_stage: _Stage, distance: float | None
+                        ) -> tuple[_Stage, str]:
+    """After exact matching failed: the smallest ridge of the ladder that converges (the
+    exact fit's best point if every ridge fails) and the warning text naming it."""
+    for r in _ridge_ladder(p.feature_scale):
+        stage = _fit(p.mdp, p.target, p.theta0, r, p.tol, p.max_iter, p.history_size)
         if stage.converged:
-            where = ("on the boundary of the attainable set" if distance is None
-                     or distance <= EXACT_ATTAINABLE_RTOL * scale else
-                     f"outside the attainable set, at sup-distance {distance:.3g}")
-            ridge_note = (
-                f"maxent_irl: exact matching (l2=0) did not converge (the target is "
-                f"{where}); fitted with the smallest ridge that converged, "
-                f"l2 = {l2v:.3g} (feature-matching error {stage.error:.3g}); pass l2= to "
-                "choose the ridge yourself")
-    failure = stage.failure
-    theta, sol, mu = stage.theta, stage.sol, stage.mu
-    error, gnorm, converged, run = stage.error, stage.gnorm, stage.converged, stage.run
+            break
+    if stage.failure is not None and exact_stage.failure is None:
+        stage = exact_stage  # every ridge failed: the exact fit's best point
+    if not stage.converged:
+        return stage, ""
+    where = ("on the boundary of the attainable set" if distance is None
+             or distance <= EXACT_ATTAINABLE_RTOL * p.scale else
+             f"outside the attainable set, at sup-distance {distance:.3g}")
+    return stage, (
+        f"maxent_irl: exact matching (l2=0) did not converge (the target is "
+        f"{where}); fitted with the smallest ridge that converged, "
+        f"l2 = {stage.l2:.3g} (feature-matching error {stage.error:.3g}); pass l2= to "
+        "choose the ridge yourself")
 
-    if distance is None and (failure is not None or (exact and not converged)):
-        distance = _check_attainable(mdp, target, attain_tol, hint, strict, failure)
-    if failure is not None:
-        raise ConvergenceError(
-            f"maxent_irl: a soft-Bellman solve failed at |theta| = "
-            f"{float(failure.theta.abs().max()):.3g} ({failure.cause}); "
-            + ("the target is attainable (distance "
-               f"{distance:.3g}): " if distance is not None else "")
-            + "try a larger l2") from failure.cause
 
-    if ridge_note:
-        warnings.warn(RegularizedFitWarning(ridge_note), stacklevel=2)
-    if not converged:
-        if run.iterations >= max_iter or run.evals >= 2 * max_iter:
-            why = f"the budget is spent: raise max_iter (now {max_iter})"
-        elif exact and distance is not None:
-            why = ("the target is on the boundary of the attainable set (distance "
-                   f"{distance:.3g}), where the unregularized dual has no maximizer: pass "
-                   "l2 > 0 or leave the default l2=None")
-        else:
-            why = "the optimizer stalled: loosen tol or pass a larger l2"
-        warnings.warn(ConvergenceWarning(
-            f"maxent_irl did not converge: gradient {gnorm:.3g} > 10 * tol = {10 * tol:.3g} "
-            f"after {run.iterations} iterations ({run.evals} solves), feature-matching "
-            f"error {error:.3g}; {why}"), stacklevel=2)
-    objective = float(sol.log_partition - theta @ target + 0.5 * l2v * (theta @ theta))
-    return MaxEntIRLResult(
-        theta=theta,
-        policy=sol.policy,
-        feature_expectations=mu,
-        target=target,
-        error=error,
-        grad_norm=gnorm,
-        objective=objective,
-        iterations=run.iterations,
-        function_evals=run.evals,
-        converged=converged,
-        l2=l2v,
-        attainable_distance=distance,
-    )
+def _not_converged(p: _Problem, stage: _Stage, distance: float | None) -> str:
+    """The ConvergenceWarning text for a fit that stopped above ``10 * tol``."""
+    run = stage.run
+    if run.iterations >= p.max_iter or run.evals >= 2 * p.max_iter:
+        why = f"the budget is spent: raise max_iter (now {p.max_iter})"
+    elif p.exact and distance is not None:
+        why = ("the target is on the boundary of the attainable set (distance "
+               f"{distance:.3g}), where the unregularized dual has no maximizer: pass "
+               "l2 > 0 or leave the default l2=None")
+    else:
+        why = "the optimizer stalled: loosen tol or pass a larger l2"
+    return (f"maxent_irl did not converge: gradient {stage.gnorm:.3g} > 10 * tol = "
+            f"{10 * p.tol:.3g} after {run.iterations} iterations ({run.evals} solves), "
+            f"feature-matching error {stage.error:.3g}; {why}")
 
 
 def _ridge_ladder(feature_scale: float) -> list[float]:
@@ -596,3 +623,65 @@ class _Solve:
                 return
             theta, sol, mu, grad = new, s_new, m_new, g_new
             self.current = (theta, sol, mu, grad)
+
+
+# ---------------------------------------------------------------------- MLIRL
+def mlirl_log_likelihood(mdp: TabularMDP, theta: torch.Tensor,
+                         counts: torch.Tensor) -> torch.Tensor:
+    """``sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta)`` (MLIRL's objective).
+
+    ``pi`` is the soft-optimal (Boltzmann, temperature 1) policy of ``phi @ theta`` in
+    ``mdp``; ``counts`` is ``[H, S, A]`` for a finite horizon ``H`` or ``[1, S, A]`` for a
+    stationary policy.  Differentiable in ``theta`` (dense MDPs for the infinite horizon).
+    """
+    lp = soft_bellman(mdp, theta).log_policy
+    lp = lp.unsqueeze(0) if lp.dim() == 2 else lp
+    counts = as_tensor(counts, "counts", mdp.dtype)
+    if tuple(counts.shape) != tuple(lp.shape[-3:]) or lp.dim() != 3:
+        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, {mdp.num_states}, "
+                                 f"{mdp.num_actions}] (theta [K] only)",
+                                 value=tuple(counts.shape))
+    if not torch.isfinite(counts).all() or (counts < 0).any():
+        raise MDPValidationError("counts", "must be finite and non-negative")
+    pos = counts > 0
+    return (torch.where(pos, lp, torch.zeros_like(lp)) * counts).sum()
+
+
+class MLIRLFit(NamedTuple):
+    """Result of :func:`mlirl_fit`: ``theta``, the objective there, its gradient's sup
+    norm, the L-BFGS iterations and whether that norm is within ``10 tol``."""
+
+    theta: torch.Tensor
+    objective: float
+    grad_norm: float
+    iterations: int
+    converged: bool
+
+
+def mlirl_fit(mdp: TabularMDP, counts: torch.Tensor, *, init: torch.Tensor, l2: float,
+              tol: float, max_iter: int) -> MLIRLFit:
+    """``argmax_theta sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta) - (l2 / 2) |theta|^2``
+    (:func:`mlirl_log_likelihood`; ``counts`` per trajectory, observed or expected) by
+    L-BFGS with a strong Wolfe line search, warm-started from ``init``."""
+    param = init.detach().clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([param], lr=1.0, max_iter=max_iter, max_eval=2 * max_iter,
+                            tolerance_grad=tol, tolerance_change=0.0, history_size=20,
+                            line_search_fn="strong_wolfe")
+
+    def objective(theta):
+        return mlirl_log_likelihood(mdp, theta, counts) - 0.5 * l2 * (theta @ theta)
+
+    def closure():
+        opt.zero_grad()
+        loss = -objective(param)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    theta = param.detach().clone()
+    th = theta.clone().requires_grad_(True)
+    obj = objective(th)
+    (grad,) = torch.autograd.grad(obj, th)
+    g = float(grad.abs().max())
+    return MLIRLFit(theta, float(obj.detach()), g,
+                    int(opt.state[opt._params[0]].get("n_iter", 0)), g <= 10 * tol)

@@ -8,7 +8,7 @@ that likelihood with fixed-size sufficient statistics:
   expected feature agreements and disagreements ``[M]``, and (with confidences as
   evidence) the confidence moments ``Q [2M, 2M]``, ``b [2M]``.
 * M-step of ``theta``: MLIRL on the expected counts
-  (:func:`rimeo_ppl.learners.baselines.mlirl_fit`).
+  (:func:`rimeo_ppl.irl.mlirl_fit`).
 * M-step of ``P*``: :func:`reliability_m_step`, the maximizer of
   :func:`expected_reliability_log_likelihood` (exact for the normalized Eq. 6 model: its
   normalizer ``Z(g)`` enters through the expected visits of each pair).

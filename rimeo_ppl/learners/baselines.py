@@ -41,13 +41,13 @@ oracle reports Lemma 1's ``log P(xi_o | theta^i, O)`` like RIMEO.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar
 
 import torch
 
 from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..errors import LearnerOptionError
-from ..irl import maxent_irl
+from ..irl import maxent_irl, mlirl_fit, mlirl_log_likelihood
 from ..mdp import MDPValidationError, TabularMDP, as_tensor, mdp_type_error
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..planning import discounted_feature_counts, soft_bellman
@@ -60,11 +60,8 @@ __all__ = [
     "I2RL",
     "MLIRL",
     "KnownObservationMixin",
-    "MLIRLFit",
     "RobustI2RL",
     "airl_discriminator_loss",
-    "mlirl_fit",
-    "mlirl_log_likelihood",
     "observed_step_counts",
 ]
 
@@ -202,26 +199,6 @@ class I2RL(_NoiseBlindLearner):
 
 
 # ---------------------------------------------------------------- MLIRL
-def mlirl_log_likelihood(mdp: TabularMDP, theta: torch.Tensor,
-                         counts: torch.Tensor) -> torch.Tensor:
-    """``sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta)`` (MLIRL's objective).
-
-    ``pi`` is the soft-optimal (Boltzmann, temperature 1) policy of ``phi @ theta`` in
-    ``mdp``; ``counts`` is ``[H, S, A]`` for a finite horizon ``H`` or ``[1, S, A]`` for a
-    stationary policy.  Differentiable in ``theta`` (dense MDPs for the infinite horizon).
-    """
-    lp = _time_indexed(soft_bellman(mdp, theta).log_policy)
-    counts = as_tensor(counts, "counts", mdp.dtype)
-    if tuple(counts.shape) != tuple(lp.shape[-3:]) or lp.dim() != 3:
-        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, {mdp.num_states}, "
-                                 f"{mdp.num_actions}] (theta [K] only)",
-                                 value=tuple(counts.shape))
-    if not torch.isfinite(counts).all() or (counts < 0).any():
-        raise MDPValidationError("counts", "must be finite and non-negative")
-    pos = counts > 0
-    return (torch.where(pos, lp, torch.zeros_like(lp)) * counts).sum()
-
-
 class MLIRL(_NoiseBlindLearner):
     """Maximum-likelihood IRL (Babes-Vroman et al. 2011) in batch mode on the accumulated
     observed data (as the paper runs it; observations taken as ground truth).
@@ -295,46 +272,6 @@ class MLIRL(_NoiseBlindLearner):
         diag = {"objective": fit.objective, "grad_norm": fit.grad_norm,
                 "iterations": fit.iterations, "converged": fit.converged}
         return state, self._result(mdp, fit.theta, batch, diag)
-
-
-class MLIRLFit(NamedTuple):
-    """Result of :func:`mlirl_fit`: ``theta``, the objective there, its gradient's sup
-    norm, the L-BFGS iterations and whether that norm is within ``10 tol``."""
-
-    theta: torch.Tensor
-    objective: float
-    grad_norm: float
-    iterations: int
-    converged: bool
-
-
-def mlirl_fit(mdp: TabularMDP, counts: torch.Tensor, *, init: torch.Tensor, l2: float,
-              tol: float, max_iter: int) -> MLIRLFit:
-    """``argmax_theta sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta) - (l2 / 2) |theta|^2``
-    (:func:`mlirl_log_likelihood`; ``counts`` per trajectory, observed or expected) by
-    L-BFGS with a strong Wolfe line search, warm-started from ``init``."""
-    param = init.detach().clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([param], lr=1.0, max_iter=max_iter, max_eval=2 * max_iter,
-                            tolerance_grad=tol, tolerance_change=0.0, history_size=20,
-                            line_search_fn="strong_wolfe")
-
-    def objective(theta):
-        return mlirl_log_likelihood(mdp, theta, counts) - 0.5 * l2 * (theta @ theta)
-
-    def closure():
-        opt.zero_grad()
-        loss = -objective(param)
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    theta = param.detach().clone()
-    th = theta.clone().requires_grad_(True)
-    obj = objective(th)
-    (grad,) = torch.autograd.grad(obj, th)
-    g = float(grad.abs().max())
-    return MLIRLFit(theta, float(obj.detach()), g,
-                    int(opt.state[opt._params[0]].get("n_iter", 0)), g <= 10 * tol)
 
 
 # ---------------------------------------------------------------- AIRL

@@ -16,7 +16,7 @@ a Beta prior on ``P*`` (the initial ``P*`` as pseudo-steps).  Each session runs
    ``kappa < 1`` forgets the statistics of early sessions (computed under a poorer model)
    faster.
 3. **M-step theta**: MLIRL on the blended expected counts
-   (:func:`~rimeo_ppl.learners.baselines.mlirl_fit`), warm-started.
+   (:func:`~rimeo_ppl.irl.mlirl_fit`), warm-started.
 4. **M-step P***: the exact maximizer of the expected complete-data log-likelihood
    (:func:`~rimeo_ppl.inference.em.reliability_m_step`), or RIMEO's MaxEnt step (Eq. 8)
    on the ``(o, g-hat)`` combinations with ``g-hat`` the E-step's per-step MAP
@@ -55,6 +55,7 @@ from ..inference.em import (
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
+from ..irl import mlirl_fit
 from ..models.families import (
     FAMILIES,
     CalibratedConfidence,
@@ -67,7 +68,7 @@ from ..models.pair_hmm import PairHMM, pair_hmm
 from ..planning import soft_policy
 from ..threads import run_with_threads
 from . import options as opt
-from .baselines import KnownObservationMixin, mlirl_fit
+from .baselines import KnownObservationMixin
 from .robust import RobustIncrementalLearner
 
 __all__ = ["OracleMLIRL", "RobustMLIRL"]

@@ -8,7 +8,7 @@ import torch
 import rimeo_ppl.domains.onion_sorting as onion
 from rimeo_ppl import Trajectory
 from rimeo_ppl.domains.common import sample_observations
-from rimeo_ppl.irl import empirical_feature_expectations
+from rimeo_ppl.irl import empirical_feature_expectations, mlirl_log_likelihood
 from rimeo_ppl.learners import (
     AIRL,
     I2RL,
@@ -18,7 +18,7 @@ from rimeo_ppl.learners import (
     RobustI2RL,
     make_learner,
 )
-from rimeo_ppl.learners.baselines import airl_discriminator_loss, mlirl_log_likelihood
+from rimeo_ppl.learners.baselines import airl_discriminator_loss
 from rimeo_ppl.mdp import MDPValidationError, TabularMDP
 from rimeo_ppl.metrics import learned_behavior_accuracy
 from rimeo_ppl.models.observation import FeatureNoise, KnownObservation

@@ -34,6 +34,7 @@ from rimeo_ppl.inference.em import (
     e_step,
     expected_reliability_log_likelihood,
 )
+from rimeo_ppl.irl import mlirl_log_likelihood
 from rimeo_ppl.learners import (
     METHODS,
     MLIRL,
@@ -42,7 +43,6 @@ from rimeo_ppl.learners import (
     RobustMLIRL,
     make_learner,
 )
-from rimeo_ppl.learners.baselines import mlirl_log_likelihood
 from rimeo_ppl.models.observation import (
     ConfidenceEvidence,
     FeatureNoise,
