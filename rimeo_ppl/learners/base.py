@@ -176,6 +176,8 @@ class IncrementalLearner:
     #: ``None``: the caller's setting); see :mod:`rimeo_ppl.threads`.
     _options: ClassVar[dict[str, Any]] = {"threads": 1}
     _option_checks: ClassVar[dict[str, Check]] = {}
+    #: Removed options, with the one value they may still be given (saved files).
+    _retired: ClassVar[dict[str, Any]] = {}
 
     @classmethod
     def option_checks(cls) -> dict[str, Check]:
@@ -188,6 +190,10 @@ class IncrementalLearner:
                 if name in out or name in SHARED_CHECKS}
 
     def _check_options(self, options: dict) -> dict:
+        for name, kept in self._retired.items():
+            if name in options and options.pop(name) != kept:
+                raise UnknownOptionError(name, f"{type(self).__name__}: option {name!r} was "
+                                         f"removed; the learner always does {name}={kept!r}")
         unknown = set(options) - set(self._options)
         if unknown:
             raise UnknownOptionError(

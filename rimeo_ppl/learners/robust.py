@@ -251,10 +251,6 @@ class RIMEO(RobustIncrementalLearner):
         obs_objective: ``"lagrangian-gradient"`` (the paper's ``L'``) or
             ``"augmented-lagrangian"``; see
             :func:`~rimeo_ppl.inference.maxent_step.maxent_observation_step`.
-        constraints: ``"cumulative"`` (default: every ``(o, g-hat)`` seen so far) or
-            ``"session"`` (this session's only).
-        targets: ``"estimate"`` (default: O-hat over the steps of each ``(o, g-hat)``) or
-            ``"observation"`` (Eq. 7 as written: O-hat over every step observing ``o``).
         obs_options: keyword arguments for ``maxent_observation_step`` (default
             ``max_iter=100, max_rounds=5, max_escapes=0``: each session's solve is capped;
             warm-started, the next session goes on from where this one stopped).
@@ -263,16 +259,16 @@ class RIMEO(RobustIncrementalLearner):
     needs_scores_for: ClassVar[str | None] = "its observation model P* (the O-hat targets of Eq. 7)"
 
     method = "rimeo"
+    #: Removed options (no run used another value): the constraints are always cumulative,
+    #: the targets always O-hat per ``(o, g-hat)`` (``docs/DESIGN.md``).
+    _retired = {"constraints": "cumulative", "targets": "estimate"}
     _options = {**RobustIncrementalLearner._options, "obs_objective": "lagrangian-gradient",
-                "constraints": "cumulative", "targets": "estimate",
                 "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0},
                 "obs_model": "eq6"}
 
     _option_checks = {
         "obs_model": lambda value, name, mdp: _eq6_only(value, name, "RIMEO's Eq. 7-8 step"),
         "obs_objective": opt.choice(*OBJECTIVES),
-        "constraints": opt.choice("cumulative", "session"),
-        "targets": opt.choice("estimate", "observation"),
         "obs_options": opt.keyword_options(maxent_observation_step,
                                            exclude=("constraints", "init", "objective")),
     }
@@ -296,17 +292,13 @@ class RIMEO(RobustIncrementalLearner):
         P = self.mdp.num_pairs
         past = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
                                state["constraint_conf_sums"], P)
-        table = past.add(batch, g_hat)
-        used = table if self.options["constraints"] == "cumulative" else \
-            ConstraintTable.empty(P).add(batch, g_hat)
+        used = table = past.add(batch, g_hat)
         obs_state = {"constraint_keys": table.keys, "constraint_counts": table.counts,
                      "constraint_conf_sums": table.conf_sums}
         if used.keys.numel() == 0:  # no confidence score yet: nothing to match, keep P*
             return state["reliability"], obs_state, {"obs_constraints": 0}
-        target = (used.mean_confidence() if self.options["targets"] == "estimate"
-                  else conf.o_hat()[used.observed])
         cons = ObservationConstraints.from_pairs(self._psi, used.observed, used.ground_truth,
-                                                 target, used.counts)
+                                                 used.mean_confidence(), used.counts)
         res = maxent_observation_step(cons, init=state["reliability"],
                                       objective=self.options["obs_objective"],
                                       **self.options["obs_options"])

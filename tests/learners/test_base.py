@@ -83,8 +83,6 @@ def _bad_values(M: int, P: int) -> dict[str, list]:
         "normalizer": ["fast", None, 1],
         "confidence_scale": [0, -1, NAN, INF, "0.5"],
         "obs_objective": ["bogus", "penalty", None],
-        "constraints": ["all", None],
-        "targets": ["x", None],
         "obs_options": [None, {"nope": 1}, {"max_iter": 0}, {"tol": -1.0}, "max_iter=3",
                         {"max_iter": 2.5}],
         "prior": [(0, 1), (1,), (1, 2, 3), "ab", (NAN, 1), (-1, 2), None, 3.0],
@@ -152,6 +150,15 @@ def test_option_values_are_normalized_and_saved(tmp_path, mdp):
     assert b.options["prior"] == (4.0, 1.0)
     v = [0.9] * mdp.num_obs_features
     assert RIMEO(mdp, init_reliability=np.array(v)).options["init_reliability"] == v
+
+
+def test_removed_rimeo_options_are_refused(mdp):
+    for name, value in (("constraints", "session"), ("targets", "observation")):
+        with pytest.raises(UnknownOptionError, match="removed") as e:
+            RIMEO(mdp, **{name: value})
+        assert e.value.field == name
+    kept = RIMEO(mdp, constraints="cumulative", targets="estimate")  # files saved before
+    assert "constraints" not in kept.options and "targets" not in kept.options
 
 
 def test_unknown_options_methods_and_seeds(mdp):
