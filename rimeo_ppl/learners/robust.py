@@ -30,19 +30,15 @@ cumulative constraints, confidences as evidence, clipping) are options, describe
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, ClassVar
 
 import torch
 
 from ..data import ObservedBatch, Trajectory
 from ..errors import LearnerOptionError
-from ..inference.counts import (
-    AgreementCounts,
-    BetaReliability,
-    FeatureFrequencyStats,
-    confidence_moments,
-    expected_agreement_counts,
-)
+from ..inference.counts import AgreementCounts, BetaReliability, FeatureFrequencyStats
+from ..inference.em import e_step, reliability_m_step
 from ..inference.maxent_step import (
     OBJECTIVES,
     ObservationConstraints,
@@ -379,54 +375,30 @@ class BayesianRIMEO(RobustIncrementalLearner):
         state["reliability"] = BetaReliability(state["beta_alpha"], state["beta_beta"]).mean()
         return state
 
-    def _map(self, beta: BetaReliability, Q, b, init):
-        """The M-step's MAP reliability (L-BFGS over logits)."""
-        sigma = self.options["confidence_scale"]
-        z = torch.logit(init.clamp(1e-4, 1 - 1e-4)).clone().requires_grad_(True)
-        opt = torch.optim.LBFGS([z], max_iter=200, tolerance_grad=1e-10,
-                                tolerance_change=0.0, line_search_fn="strong_wolfe")
-        am1, bm1 = beta.alpha - 1.0, beta.beta - 1.0
-
-        def logsig(x):  # -softplus(-x): see inference.maxent_step._logsigmoid
-            return -torch.nn.functional.softplus(-x)
-
-        def closure():
-            opt.zero_grad()
-            lp, lq = logsig(z), logsig(-z)
-            u = torch.cat([lp, lq])
-            loss = -(am1 @ lp + bm1 @ lq) + (u @ Q @ u - 2 * b @ u) / (2 * sigma**2)
-            loss.backward()
-            return loss
-
-        opt.step(closure)
-        return torch.sigmoid(z.detach())
-
     def _observation_step(self, batch, state, policy, conf):
         base = BetaReliability(state["beta_alpha"], state["beta_beta"])
-        use_conf = self.options["confidence_scale"] is not None
-        psi = self._psi
-        M = psi.shape[1]
-
-        def statistics(post):  # E-step statistics of a chunk, flattened: [1, ...]
-            counts = expected_agreement_counts(post.pair_marginals, post.batch, psi)
-            parts = [counts.agree, counts.disagree]
-            if use_conf:
-                Q, b = confidence_moments(post.pair_marginals, post.batch, psi)
-                parts += [Q.reshape(-1), b]
-            return torch.cat(parts)[None]
-
+        scale = self.options["confidence_scale"]
+        N, M, dtype = batch.num_trajectories, self.mdp.num_obs_features, self.mdp.dtype
         rel, updated = state["reliability"], base
         Q, b = state["conf_quadratic"], state["conf_linear"]
-        for _ in range(max(1, int(self.options["em_iterations"]))):
+        for _ in range(int(self.options["em_iterations"])):
             hmm = self.pair_hmm(policy, rel, state)
-            flat = posterior_statistics(hmm, batch, {"em": statistics})["em"].sum(0)
-            updated = base.update(AgreementCounts(flat[:M], flat[M:2 * M]))
-            if use_conf:  # M-step with the confidence term
-                Q = state["conf_quadratic"] + flat[2 * M:2 * M + 4 * M * M].reshape(2 * M, 2 * M)
-                b = state["conf_linear"] + flat[2 * M + 4 * M * M:]
-                rel = self._map(updated, Q, b, rel)
-            else:
+            stats = e_step(hmm, batch, self._psi, 1, confidences=scale is not None)
+            updated = base.update(AgreementCounts(N * stats.agree, N * stats.disagree))
+            if scale is None:
                 rel = updated.mean()
+                continue
+            Q = state["conf_quadratic"] + N * stats.conf_quadratic
+            b = state["conf_linear"] + N * stats.conf_linear
+            # the MAP of the Beta posterior times the confidence term: em.py's objective
+            # with no agreement term of its own (the Beta carries it)
+            zero = torch.zeros(M, dtype=dtype)
+            total = replace(stats, agree=zero, disagree=zero, conf_quadratic=Q, conf_linear=b)
+            rel = reliability_m_step(total, self._psi, self.mdp.valid_pairs, rel,
+                                     num_trajectories=1.0, normalized=False,
+                                     confidence_scale=scale,
+                                     prior=(updated.alpha, updated.beta), clip=0.0,
+                                     max_iter=200, tol=1e-10)
         return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta,
                      "conf_quadratic": Q, "conf_linear": b}, {}
 
