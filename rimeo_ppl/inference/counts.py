@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, NamedTuple
 import torch
 
 from ..data import DataValidationError, ObservedBatch
-from ..mdp import DTYPE, MDPValidationError, as_tensor
+from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
+from .statistic import check_array
 
 if TYPE_CHECKING:  # Pyro is imported on first use (it costs `import rimeo_ppl` 0.2-0.4 s)
     import pyro.distributions as dist
@@ -60,6 +61,12 @@ class FeatureFrequencyStats:
             raise DataValidationError("trajectories", "no observed step in the session")
         return FeatureFrequencyStats(self.activations + psi[o].sum(0),
                                      self.steps + float(o.numel()))
+
+    def check(self, mdp: TabularMDP, prefix: str = "") -> None:
+        """Raise :class:`~rimeo_ppl.errors.LearnerStateError` unless it fits ``mdp``."""
+        check_array(prefix + "activations", self.activations, (mdp.num_obs_features,),
+                    "nonneg")
+        check_array(prefix + "steps", self.steps, (), "nonneg")
 
     def reliability(self) -> torch.Tensor:
         """``P*`` ``[M]`` in ``[0, 1]``; 0.5 everywhere before any data."""
@@ -164,6 +171,12 @@ class BetaReliability:
         """The same ``Beta(alpha, beta)`` prior on every feature (default uniform)."""
         return cls(torch.full((int(num_features),), float(alpha), dtype=DTYPE),
                    torch.full((int(num_features),), float(beta), dtype=DTYPE))
+
+    def check(self, mdp: TabularMDP, prefix: str = "") -> None:
+        """Raise :class:`~rimeo_ppl.errors.LearnerStateError` unless it fits ``mdp``."""
+        for name in ("alpha", "beta"):
+            check_array(prefix + name, getattr(self, name), (mdp.num_obs_features,),
+                        "positive")
 
     def update(self, counts: AgreementCounts) -> BetaReliability:
         """``Beta(alpha + agree, beta + disagree)`` (a new object)."""

@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..data import ObservedBatch
+from ..mdp import TabularMDP
 from ..models import observation as _obs
 from ..models.observation import (
     _distinct_vectors,
@@ -34,6 +35,7 @@ from ..models.observation import (
 from ..models.pair_hmm import PairHMM
 from .counts import confidence_moments, expected_agreement_counts
 from .posterior import posterior_statistics
+from .statistic import check_array
 
 __all__ = ["EMStatistics", "confidence_scale_m_step", "e_step", "e_step_and_map_pairs",
            "expected_reliability_log_likelihood", "reliability_m_step"]
@@ -67,6 +69,27 @@ class EMStatistics:
         ``weight = N_i / N_{1:i}`` is the exact average over all trajectories)."""
         return EMStatistics(*[(1.0 - weight) * getattr(self, f.name)
                               + weight * getattr(new, f.name) for f in fields(self)])
+
+    def check(self, mdp: TabularMDP, prefix: str = "") -> None:
+        """Raise :class:`~rimeo_ppl.errors.LearnerStateError` unless it fits ``mdp`` (any
+        number of count rows: the learner knows how many)."""
+        M, S, A = mdp.num_obs_features, mdp.num_states, mdp.num_actions
+        shapes = {"counts": (self.counts.shape[0] if self.counts.dim() else -1, S, A),
+                  "agree": (M,), "disagree": (M,), "conf_quadratic": (2 * M, 2 * M),
+                  "conf_linear": (2 * M,), "conf_square": (), "conf_steps": ()}
+        for name, shape in shapes.items():
+            rule = "finite" if name in ("conf_quadratic", "conf_linear") else "nonneg"
+            check_array(prefix + name, getattr(self, name), shape, rule)
+
+    def to_arrays(self) -> dict[str, torch.Tensor]:
+        """The stored fields by name (not the E-step's ``log_likelihood``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name != "log_likelihood"}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, torch.Tensor]) -> EMStatistics:
+        """The inverse of :meth:`to_arrays` (``log_likelihood`` 0)."""
+        return cls(**arrays, log_likelihood=torch.zeros((), dtype=arrays["agree"].dtype))
 
     def pair_visits(self, pairs: torch.Tensor) -> torch.Tensor:
         """``[P]`` expected visits of each valid pair over all steps, ``sum_t E[n_t(g)]``."""

@@ -18,7 +18,9 @@ from dataclasses import dataclass
 import torch
 
 from ..data import DataValidationError, ObservedBatch
-from ..mdp import DTYPE, MDPValidationError
+from ..errors import LearnerStateError
+from ..mdp import DTYPE, MDPValidationError, TabularMDP
+from .statistic import check_array
 
 __all__ = ["ConfidenceStats", "ConstraintTable"]
 
@@ -58,6 +60,11 @@ class ConfidenceStats:
         """``[P]`` bool: pairs with at least one score (where ``O-hat`` is defined)."""
         return self.counts > 0
 
+    def check(self, mdp: TabularMDP, prefix: str = "") -> None:
+        """Raise :class:`~rimeo_ppl.errors.LearnerStateError` unless it fits ``mdp``."""
+        for name in ("sums", "counts"):
+            check_array(prefix + name, getattr(self, name), (mdp.num_pairs,), "nonneg")
+
     def update(self, batch: ObservedBatch) -> ConfidenceStats:
         """Add a batch's scored steps; returns a new statistic."""
         o, c = _scored_steps(batch)
@@ -91,6 +98,19 @@ class ConstraintTable:
     def empty(cls, num_pairs: int) -> ConstraintTable:
         z = torch.zeros(0, dtype=DTYPE)
         return cls(torch.zeros(0, dtype=torch.long), z, z.clone(), int(num_pairs))
+
+    def check(self, mdp: TabularMDP, prefix: str = "") -> None:
+        """Raise :class:`~rimeo_ppl.errors.LearnerStateError` unless it fits ``mdp``: at
+        most ``P^2`` strictly increasing keys in ``[0, P^2)``, non-negative sums."""
+        C, bound = self.keys.shape[0] if self.keys.dim() == 1 else -1, mdp.num_pairs ** 2
+        check_array(prefix + "keys", self.keys, (C,), dtype=torch.long)
+        for name in ("counts", "conf_sums"):
+            check_array(prefix + name, getattr(self, name), (C,), "nonneg")
+        k = self.keys
+        if C > bound or (C and (int(k.min()) < 0 or int(k.max()) >= bound
+                                or bool((k[1:] <= k[:-1]).any()))):
+            raise LearnerStateError(f"{prefix}keys: expected at most {bound} strictly "
+                                    f"increasing keys in [0, {bound})", field=prefix + "keys")
 
     def add(self, batch: ObservedBatch, ground_truth: torch.Tensor) -> ConstraintTable:
         """Add the scored steps of ``batch`` with estimated ground truth ``[N, T]``."""

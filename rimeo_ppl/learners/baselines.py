@@ -41,6 +41,7 @@ oracle reports Lemma 1's ``log P(xi_o | theta^i, O)`` like RIMEO.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, ClassVar
 
 import torch
@@ -54,6 +55,7 @@ from ..planning import discounted_feature_counts, soft_bellman
 from . import options as opt
 from .base import IncrementalLearner
 from .robust import RobustIncrementalLearner
+from .state import AIRLState, I2RLState, MLIRLState, count_rows
 
 __all__ = [
     "AIRL",
@@ -131,11 +133,9 @@ class _NoiseBlindLearner(IncrementalLearner):
     _options: ClassVar[dict[str, Any]] = {**IncrementalLearner._options, "horizon": None}
     _option_checks: ClassVar[dict[str, opt.Check]] = {"horizon": opt.horizon_option()}
 
-    def initial_state(self) -> dict[str, torch.Tensor]:
-        K = self.mdp.num_reward_features
-        return {"horizon": torch.tensor(self.horizon_code(self.options["horizon"])),
-                "num_sessions": torch.tensor(0), "num_trajectories": torch.tensor(0),
-                "theta": torch.zeros(K, dtype=self.mdp.dtype)}
+    def _base_state(self) -> dict:
+        return {"horizon": self.horizon_code(self.options["horizon"]),
+                "theta": torch.zeros(self.mdp.num_reward_features, dtype=self.mdp.dtype)}
 
     def _result(self, mdp: TabularMDP, theta: torch.Tensor, batch: ObservedBatch,
                 diagnostics: dict, log_policy: torch.Tensor | None = None) -> dict:
@@ -172,9 +172,8 @@ class I2RL(_NoiseBlindLearner):
                       "irl_tol": opt.real(0.0, low_open=True), "irl_max_iter": opt.integer(1)}
 
     def initial_state(self):
-        return {**super().initial_state(),
-                "feature_expectations": torch.zeros(self.mdp.num_reward_features,
-                                                    dtype=self.mdp.dtype)}
+        return I2RLState(**self._base_state(), feature_expectations=torch.zeros(
+            self.mdp.num_reward_features, dtype=self.mdp.dtype))
 
     def empirical_feature_expectations(self, mdp: TabularMDP,
                                        batch: ObservedBatch) -> torch.Tensor:
@@ -183,15 +182,15 @@ class I2RL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
+        state, mdp = self.fix_horizon(batch, state)
         N = batch.num_trajectories
         phi_i = self.empirical_feature_expectations(mdp, batch)
-        n_old = int(state["num_trajectories"])
-        cum = (n_old * state["feature_expectations"] + N * phi_i) / (n_old + N)  # Eq. 10
-        irl = maxent_irl(mdp, cum, init=state["theta"], l2=opts["irl_l2"], tol=opts["irl_tol"],
+        n_old = state.num_trajectories
+        cum = (n_old * state.feature_expectations + N * phi_i) / (n_old + N)  # Eq. 10
+        irl = maxent_irl(mdp, cum, init=state.theta, l2=opts["irl_l2"], tol=opts["irl_tol"],
                          max_iter=opts["irl_max_iter"])
-        state.update(num_trajectories=torch.tensor(n_old + N), theta=irl.theta,
-                     feature_expectations=cum)
+        state = replace(state, num_trajectories=n_old + N, theta=irl.theta,
+                        feature_expectations=cum)
         diag = {"irl_error": irl.error, "irl_iterations": irl.iterations,
                 "irl_converged": irl.converged}
         return state, self._result(mdp, irl.theta, batch, diag,
@@ -230,45 +229,31 @@ class MLIRL(_NoiseBlindLearner):
                                      "MDP (autograd through the linear solves)")
 
     def initial_state(self):
-        S, A = self.mdp.num_states, self.mdp.num_actions
-        h = self.horizon_code(self.options["horizon"])
-        rows = 1 if (h < 0 and self.mdp.horizon is None) else (
-            self.mdp.horizon if h < 0 else h)  # 0 until the first session fixes H
-        return {**super().initial_state(),
-                "counts": torch.zeros(rows, S, A, dtype=self.mdp.dtype)}
-
-    def expected_state_shape(self, name, state, initial):
-        """``counts`` has one row per step of the planning horizon (1 for an infinite one),
-        fixed by the first session."""
-        if name != "counts" or int(state["num_sessions"]) == 0:
-            return tuple(initial.shape)
-        mdp = self.planning_mdp(state)
-        rows = 1 if mdp.horizon is None else mdp.horizon
-        return (rows, self.mdp.num_states, self.mdp.num_actions)
+        base, (S, A) = self._base_state(), (self.mdp.num_states, self.mdp.num_actions)
+        rows = count_rows(self.mdp, base["horizon"])
+        return MLIRLState(**base, counts=torch.zeros(rows, S, A, dtype=self.mdp.dtype))
 
     def objective(self, theta: torch.Tensor, counts: torch.Tensor | None = None,
                   num_trajectories: int | None = None,
-                  state: dict | None = None) -> torch.Tensor:
+                  state: MLIRLState | None = None) -> torch.Tensor:
         """``L(theta)`` (class docs) for the accumulated ``counts`` of ``state``."""
         state = self.state if state is None else state
-        counts = state["counts"] if counts is None else counts
-        n = int(state["num_trajectories"]) if num_trajectories is None else num_trajectories
+        counts = state.counts if counts is None else counts
+        n = state.num_trajectories if num_trajectories is None else num_trajectories
         ll = mlirl_log_likelihood(self.planning_mdp(state), theta, counts)
         return ll / max(n, 1) - 0.5 * self.options["l2"] * (theta @ theta)
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
-        rows = 1 if mdp.horizon is None else mdp.horizon
-        counts = state["counts"]
+        state, mdp = self.fix_horizon(batch, state)
+        rows, counts = state.count_rows(self.mdp), state.counts
         if counts.shape[0] != rows:  # first session: the horizon is now known
             counts = torch.zeros(rows, *counts.shape[1:], dtype=counts.dtype)
         counts = counts + observed_step_counts(mdp, batch, rows)
-        n = int(state["num_trajectories"]) + batch.num_trajectories
-        state.update(counts=counts, num_trajectories=torch.tensor(n))
-        fit = mlirl_fit(mdp, counts / n, init=state["theta"], l2=opts["l2"], tol=opts["tol"],
+        n = state.num_trajectories + batch.num_trajectories
+        fit = mlirl_fit(mdp, counts / n, init=state.theta, l2=opts["l2"], tol=opts["tol"],
                         max_iter=opts["max_iter"])
-        state["theta"] = fit.theta
+        state = replace(state, counts=counts, num_trajectories=n, theta=fit.theta)
         diag = {"objective": fit.objective, "grad_norm": fit.grad_norm,
                 "iterations": fit.iterations, "converged": fit.converged}
         return state, self._result(mdp, fit.theta, batch, diag)
@@ -359,8 +344,8 @@ class AIRL(_NoiseBlindLearner):
                       "last_step": opt.choice("expected", "drop")}
 
     def initial_state(self):
-        return {**super().initial_state(),
-                "h": torch.zeros(self.mdp.num_states, dtype=self.mdp.dtype)}
+        return AIRLState(**self._base_state(),
+                         h=torch.zeros(self.mdp.num_states, dtype=self.mdp.dtype))
 
     def expert_weights(self, batch: ObservedBatch) -> torch.Tensor:
         """``E[t, s, a, s']`` ``[T, S, A, S]`` (sum 1): the observed transitions of the
@@ -404,12 +389,12 @@ class AIRL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
+        state, mdp = self.fix_horizon(batch, state)
         E = self.expert_weights(batch)
         time_w = E.sum((1, 2, 3))
-        theta = state["theta"].detach().clone().requires_grad_(True)
-        h = state["h"].detach().clone().requires_grad_(True)
-        index = int(state["num_sessions"]) + 1
+        theta = state.theta.detach().clone().requires_grad_(True)
+        h = state.h.detach().clone().requires_grad_(True)
+        index = state.num_sessions + 1
         lr = opts["lr"] * index ** -float(opts["lr_decay"])
         opt = (torch.optim.Adam([theta, h], lr=lr) if opts["optimizer"] == "adam"
                else torch.optim.SGD([theta, h], lr=lr))
@@ -436,8 +421,8 @@ class AIRL(_NoiseBlindLearner):
             with torch.no_grad():
                 losses.append((start, float(loss_fn(sol.log_policy, W))))
         theta, h = theta.detach().clone(), h.detach().clone()
-        n = int(state["num_trajectories"]) + batch.num_trajectories
-        state.update(theta=theta, h=h, num_trajectories=torch.tensor(n))
+        state = replace(state, theta=theta, h=h,
+                        num_trajectories=state.num_trajectories + batch.num_trajectories)
         diag = {"disc_loss": torch.tensor(losses, dtype=mdp.dtype),
                 "num_expert_steps": int(batch.mask.sum())}
         return state, self._result(mdp, theta, batch, diag)
@@ -530,8 +515,8 @@ class KnownObservationMixin:
     def initial_state(self):
         state = super().initial_state()
         if self.options["reliability"] is not None:
-            state["reliability"] = torch.as_tensor(self.options["reliability"],
-                                                   dtype=self.mdp.dtype).clone()
+            state = replace(state, reliability=torch.as_tensor(
+                self.options["reliability"], dtype=self.mdp.dtype).clone())
         return state
 
     def observation_model(self, reliability: torch.Tensor | None = None, *,
@@ -571,5 +556,5 @@ class RobustI2RL(KnownObservationMixin, RobustIncrementalLearner):
     method = "robust-oracle"
     _options = {**RobustIncrementalLearner._options, **KnownObservationMixin._known_options}
 
-    def _observation_step(self, batch, state, policy, conf):
-        return state["reliability"], {}, {}
+    def _observation_step(self, batch, state, policy):
+        return state.reliability, state, {}

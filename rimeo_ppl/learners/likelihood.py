@@ -44,7 +44,7 @@ from ..data import (
     observed_batch,
     trajectory_list,
 )
-from ..errors import LearnerOptionError
+from ..errors import LearnerOptionError, LearnerStateError, RimeoError
 from ..inference.em import (
     EMStatistics,
     confidence_scale_m_step,
@@ -55,6 +55,7 @@ from ..inference.em import (
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
+from ..inference.statistic import check_array
 from ..irl import mlirl_fit
 from ..models.families import (
     FAMILIES,
@@ -70,6 +71,7 @@ from ..threads import run_with_threads
 from . import options as opt
 from .baselines import KnownObservationMixin
 from .robust import RobustIncrementalLearner
+from .state import FamilyMLState, LikelihoodState, count_rows
 
 __all__ = ["OracleMLIRL", "RobustMLIRL"]
 
@@ -79,11 +81,6 @@ _NOT_USED = ("sampler", "num_samples", "nuts_concentration", "irl_l2", "irl_tol"
 
 #: ``confidence_model`` choices of rimeo-ml.
 CONFIDENCE_MODELS = ("kernel", "calibrated", "none")
-#: State arrays of the legacy Eq. 6 path that the family path does not use.
-_LEGACY_ONLY = ("em_agree", "em_disagree", "conf_quadratic", "conf_linear", "conf_square",
-                "conf_steps", "scale", "constraint_keys", "constraint_counts",
-                "constraint_conf_sums")
-
 
 def _obs_model_option() -> opt.Check:
     """``obs_model`` of rimeo-ml: a family name, or the saved description of an instance
@@ -232,92 +229,59 @@ class RobustMLIRL(RobustIncrementalLearner):
             self._family_template = fam
         return fam
 
-    def current_model(self, state: dict | None = None) -> LearnableObservation:
+    def current_model(self, state=None) -> LearnableObservation:
         """The learned observation model of ``state`` (default: the learner's)."""
         state = self.state if state is None else state
-        if self.family_path:
-            return self.family().with_parameter_vector(state["obs_parameters"])
-        return self.family().with_parameter_vector(state["reliability"])
+        return self.family().with_parameter_vector(
+            state.obs_parameters if self.family_path else state.reliability)
 
     def _obs_prior(self):
         return self.family().default_prior(self.mdp, float(self.options["prior_strength"]))
 
     # ------------------------------------------------------------ state
-    def initial_state(self):
-        state = self._legacy_initial_state()
-        fam = self.family()
-        size = fam.statistics_size(self.mdp)
-        state["labelled_statistics"] = torch.zeros(size, dtype=self.mdp.dtype)
-        state["labelled_steps"] = torch.zeros((), dtype=self.mdp.dtype)
-        if not self.family_path:
-            return state
-        for name in _LEGACY_ONLY:
-            del state[name]
-        params = fam.parameter_vector().detach().to(self.mdp.dtype).clone()
-        summary = fam.reliability_summary()
-        if summary is not None:
-            state["reliability"] = summary.detach().clamp(0.0, 1.0).clone()
-        return {**state, "obs_parameters": params,
-                "obs_statistics": torch.zeros(size, dtype=self.mdp.dtype)}
+    def initial_state(self) -> LikelihoodState | FamilyMLState:
+        base = self._robust_state()
+        for name in ("feature_expectations", "conf"):
+            del base[name]
+        fam, mdp = self.family(), self.mdp
+        M, (S, A), dtype = mdp.num_obs_features, (mdp.num_states, mdp.num_actions), mdp.dtype
+        size = fam.statistics_size(mdp)
+        base.update(labelled_statistics=torch.zeros(size, dtype=dtype),
+                    labelled_steps=torch.zeros((), dtype=dtype))
+        counts = torch.zeros(count_rows(mdp, base["horizon"]), S, A, dtype=dtype)
+        if self.family_path:
+            summary = fam.reliability_summary()
+            if summary is not None:
+                base["reliability"] = summary.detach().clamp(0.0, 1.0).clone()
+            return FamilyMLState(**base, counts=counts, obs_statistics=torch.zeros(
+                size, dtype=dtype), obs_parameters=fam.parameter_vector().detach().to(
+                dtype).clone())
+        z = torch.zeros((), dtype=dtype)
+        em = EMStatistics(counts, torch.zeros(M, dtype=dtype), torch.zeros(M, dtype=dtype),
+                          torch.zeros(2 * M, 2 * M, dtype=dtype),
+                          torch.zeros(2 * M, dtype=dtype), z, z.clone(), z.clone())
+        scale = torch.tensor(float(self.options["confidence_scale"] or 0.0), dtype=dtype)
+        return LikelihoodState(**base, em=em, scale=scale,
+                               constraint=ConstraintTable.empty(mdp.num_pairs))
 
-    #: State arrays that ``calibrate`` may change before the first session.
-    _CALIBRATED = ("labelled_statistics", "labelled_steps", "reliability", "obs_parameters")
+    _calibrated = ("labelled_statistics", "labelled_steps", "reliability", "obs_parameters")
 
-    def check_state(self, state):
-        if "labelled_steps" not in state and not self.family_path:  # saved before issue 19
-            ref = self.initial_state()
-            state["labelled_statistics"] = ref["labelled_statistics"]
-            state["labelled_steps"] = ref["labelled_steps"]
-        if "num_sessions" in state and int(state["num_sessions"]) == 0 and \
-                "labelled_steps" in state and float(state["labelled_steps"]) > 0:
-            ref = self.initial_state()
-            for name in self._CALIBRATED:  # calibrated before any session
-                if name in state and name in ref:
-                    self._check_array(name, state[name], ref[name], tuple(ref[name].shape))
-            super().check_state({**state, **{k: ref[k] for k in self._CALIBRATED
-                                             if k in ref}})
-            return
+    def check_state(self, state) -> None:
+        """As for every learner, and the family's statistics (its ``check_statistics``,
+        else their size) and parameters (their size)."""
         super().check_state(state)
-
-    def _legacy_initial_state(self):
-        state = super().initial_state()
-        for name in ("feature_expectations", "conf_sums", "conf_counts"):
-            del state[name]
-        M, (S, A) = self.mdp.num_obs_features, (self.mdp.num_states, self.mdp.num_actions)
-        dtype = self.mdp.dtype
-        table = ConstraintTable.empty(self.mdp.num_pairs)
-        return {**state,
-                "counts": torch.zeros(self._count_rows(state), S, A, dtype=dtype),
-                "em_agree": torch.zeros(M, dtype=dtype),
-                "em_disagree": torch.zeros(M, dtype=dtype),
-                "conf_quadratic": torch.zeros(2 * M, 2 * M, dtype=dtype),
-                "conf_linear": torch.zeros(2 * M, dtype=dtype),
-                "conf_square": torch.zeros((), dtype=dtype),
-                "conf_steps": torch.zeros((), dtype=dtype),
-                "scale": torch.tensor(float(self.options["confidence_scale"] or 0.0),
-                                      dtype=dtype),
-                "constraint_keys": table.keys, "constraint_counts": table.counts,
-                "constraint_conf_sums": table.conf_sums}
-
-    def _count_rows(self, state: dict) -> int:
-        """Rows of ``counts``: the planning horizon (1 if infinite; 0 before the first
-        session fixes the demonstration horizon)."""
-        h = int(state["horizon"])
-        if h == 0 and self.mdp.horizon is None:
-            return 0
-        mdp = self.planning_mdp(state)
-        return 1 if mdp.horizon is None else mdp.horizon
-
-    def expected_state_shape(self, name, state, initial):
-        if name == "counts" and int(state["num_sessions"]) > 0:
-            return (self._count_rows(state), self.mdp.num_states, self.mdp.num_actions)
-        return super().expected_state_shape(name, state, initial)
-
-    def _statistics(self, state: dict) -> EMStatistics:
-        return EMStatistics(state["counts"], state["em_agree"], state["em_disagree"],
-                            state["conf_quadratic"], state["conf_linear"],
-                            state["conf_square"], state["conf_steps"],
-                            torch.zeros((), dtype=self.mdp.dtype))
+        ref, fam = self.initial_state(), self.family()
+        for name in ("obs_parameters", "obs_statistics", "labelled_statistics"):
+            if not hasattr(ref, name):
+                continue
+            value, where = getattr(state, name), f"state/{name}"
+            if name != "obs_parameters" and hasattr(fam, "check_statistics"):
+                try:
+                    fam.check_statistics(self.mdp, value)
+                except RimeoError as exc:
+                    raise LearnerStateError(f"{where}: {exc}", field=where) from None
+            else:
+                check_array(where, value, tuple(getattr(ref, name).shape))
 
     def _prior(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``P*_0`` as ``c`` pseudo-steps: ``Beta(1 + c p0_j, 1 + c (1 - p0_j))``."""
@@ -326,14 +290,14 @@ class RobustMLIRL(RobustIncrementalLearner):
         p0 = p0.expand(self.mdp.num_obs_features)
         return 1.0 + c * p0, 1.0 + c * (1.0 - p0)
 
-    def _scale(self, state: dict) -> float | None:
+    def _scale(self, state) -> float | None:
         """The confidence evidence's current scale (``None``: no evidence)."""
         if self.options["confidence_scale"] is None or getattr(self, "_known", None) is not None \
                 or self.confidence_model == "none":
             return None  # no evidence, or a confusion matrix (no kernel to read)
-        return float(state["scale"])
+        return float(state.scale)
 
-    def pair_hmm(self, policy: torch.Tensor, reliability: torch.Tensor, state: dict,
+    def pair_hmm(self, policy: torch.Tensor, reliability: torch.Tensor, state,
                  evidence: bool = True) -> PairHMM:
         """As the other robust learners, with the state's (learned) confidence scale."""
         model = self.observation_model(reliability, evidence=False)
@@ -344,20 +308,19 @@ class RobustMLIRL(RobustIncrementalLearner):
 
     # ------------------------------------------------------------ session
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
-                 state: dict, generator: torch.Generator):
+                 state, generator: torch.Generator):
         if self.family_path:
             return self._family_session(batch, state)
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
-        rows = self._count_rows(state)
-        past = self._statistics(state)
+        state, mdp = self.fix_horizon(batch, state)
+        rows, past = state.count_rows(self.mdp), state.em
         if past.counts.shape[0] != rows:  # first session: the horizon is now known
             past = replace(past, counts=torch.zeros(rows, *past.counts.shape[1:],
                                                     dtype=mdp.dtype))
-        N, n_old = batch.num_trajectories, int(state["num_trajectories"])
+        N, n_old = batch.num_trajectories, state.num_trajectories
         n = n_old + N
         weight = (N / n) ** opts["step_exponent"]
-        theta, rel, state = state["theta"], state["reliability"], dict(state)
+        theta, rel = state.theta, state.reliability
         trace, table, fit = [], None, None
         for _ in range(opts["em_iterations"]):
             # 1. E-step under (theta, P*).
@@ -383,17 +346,11 @@ class RobustMLIRL(RobustIncrementalLearner):
                 scale = confidence_scale_m_step(stats, rel.clamp(self.CLIP, 1 - self.CLIP),
                                                 floor=opts["min_scale"])
                 if scale is not None:
-                    state["scale"] = torch.tensor(scale, dtype=mdp.dtype)
+                    state = replace(state, scale=torch.tensor(scale, dtype=mdp.dtype))
         policy = soft_policy(mdp, theta)  # of theta^i: reported, and Lemma 1's likelihood
         ll = log_likelihood(self.pair_hmm(policy, rel, state, evidence=False), batch)
-        new_state = {**state, "num_trajectories": torch.tensor(n), "theta": theta,
-                     "reliability": rel, "counts": stats.counts, "em_agree": stats.agree,
-                     "em_disagree": stats.disagree, "conf_quadratic": stats.conf_quadratic,
-                     "conf_linear": stats.conf_linear, "conf_square": stats.conf_square,
-                     "conf_steps": stats.conf_steps}
-        if table is not None:
-            new_state.update(constraint_keys=table.keys, constraint_counts=table.counts,
-                             constraint_conf_sums=table.conf_sums)
+        new_state = replace(state, num_trajectories=n, theta=theta, reliability=rel, em=stats,
+                            constraint=state.constraint if table is None else table)
         diagnostics = {"em_log_likelihood": trace, "confidence_scale": self._scale(state),
                        "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
                        "mlirl_converged": fit.converged}
@@ -402,11 +359,11 @@ class RobustMLIRL(RobustIncrementalLearner):
                            "diagnostics": diagnostics}
 
     def _reliability_step(self, stats: EMStatistics, n: int, g_hat: torch.Tensor,
-                          batch: ObservedBatch, state: dict, rel: torch.Tensor):
+                          batch: ObservedBatch, state, rel: torch.Tensor):
         """The M-step of ``P*``: the new reliability and RIMEO's updated table (or None)."""
         opts = self.options
         if opts["obs_step"] == "likelihood":
-            if float(state["labelled_steps"]) > 0:
+            if float(state.labelled_steps) > 0:
                 return self._labelled_reliability_step(stats, n, state, rel), None
             new = reliability_m_step(stats, self._psi, self.mdp.valid_pairs, rel,
                                      num_trajectories=n, normalized=opts["normalized"],
@@ -416,9 +373,7 @@ class RobustMLIRL(RobustIncrementalLearner):
             return new, None
         # Eq. 8 on the (o, g-hat) combinations, g-hat the E-step's per-step MAP (the same
         # forward-backward).
-        P = self.mdp.num_pairs
-        table = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
-                                state["constraint_conf_sums"], P).add(batch, g_hat)
+        table = state.constraint.add(batch, g_hat)
         if table.keys.numel() == 0:  # no confidence score yet: keep P*
             return rel, table
         cons = ObservationConstraints.from_pairs(self._psi, table.observed, table.ground_truth,
@@ -426,13 +381,13 @@ class RobustMLIRL(RobustIncrementalLearner):
         res = maxent_observation_step(cons, init=rel, **opts["obs_options"])
         return res.reliability, table
 
-    def _labelled_reliability_step(self, stats: EMStatistics, n: int, state: dict,
+    def _labelled_reliability_step(self, stats: EMStatistics, n: int, state,
                                    rel: torch.Tensor) -> torch.Tensor:
         """The Eq. 6 M-step on ``n`` trajectories' statistics plus the labelled steps'
         complete-data agreements and visits (their scores are not used by the kernel
         reading)."""
         M, P = self.mdp.num_obs_features, self.mdp.num_pairs
-        agree, disagree, visits = state["labelled_statistics"].split([M, M, P])
+        agree, disagree, visits = state.labelled_statistics.split([M, M, P])
         pairs = self.mdp.valid_pairs
         counts = stats.counts * n if stats.counts.shape[0] else stats.counts.new_zeros(
             1, self.mdp.num_states, self.mdp.num_actions)
@@ -448,20 +403,19 @@ class RobustMLIRL(RobustIncrementalLearner):
                                   confidence_scale=self._scale(state), prior=self._prior(),
                                   clip=self.CLIP)
 
-    def _family_session(self, batch: ObservedBatch, state: dict):
+    def _family_session(self, batch: ObservedBatch, state: FamilyMLState):
         """A session of EM on any :class:`LearnableObservation`: one forward-backward per
         iteration gives the expected counts (theta's M-step) and the family's statistics
         (its M-step), blended with the past sessions' like :class:`EMStatistics`."""
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
-        rows = self._count_rows(state)
-        past_counts = state["counts"]
+        state, mdp = self.fix_horizon(batch, state)
+        rows, past_counts = state.count_rows(self.mdp), state.counts
         if past_counts.shape[0] != rows:
             past_counts = torch.zeros(rows, *past_counts.shape[1:], dtype=mdp.dtype)
-        N, n_old = batch.num_trajectories, int(state["num_trajectories"])
+        N, n_old = batch.num_trajectories, state.num_trajectories
         n = n_old + N
         weight = (N / n) ** opts["step_exponent"]
-        theta, model, prior = state["theta"], self.current_model(state), self._obs_prior()
+        theta, model, prior = state.theta, self.current_model(state), self._obs_prior()
         S, A = mdp.num_states, mdp.num_actions
         trace, fit = [], None
         for _ in range(opts["em_iterations"]):
@@ -479,24 +433,23 @@ class RobustMLIRL(RobustIncrementalLearner):
             trace.append(float(out["log_likelihood"].mean()))
             counts = (1.0 - weight) * past_counts + weight * flat[:rows * S * A].reshape(
                 rows, S, A)
-            obs_stats = (1.0 - weight) * state["obs_statistics"] + weight * flat[rows * S * A:]
+            obs_stats = (1.0 - weight) * state.obs_statistics + weight * flat[rows * S * A:]
             fit = mlirl_fit(mdp, counts, init=theta, l2=opts["l2"] / n, tol=opts["tol"],
                             max_iter=opts["max_iter"])
             theta = fit.theta
-            model = model.m_step(self.mdp, n * obs_stats + state["labelled_statistics"],
+            model = model.m_step(self.mdp, n * obs_stats + state.labelled_statistics,
                                  prior, clip=self.CLIP)
         policy = soft_policy(mdp, theta)
         ll = log_likelihood(pair_hmm(mdp, policy, model), batch)
         summary = model.reliability_summary()
-        rel = state["reliability"] if summary is None else summary.detach().clamp(0.0, 1.0)
-        new_state = {**state, "num_trajectories": torch.tensor(n), "theta": theta,
-                     "reliability": rel, "counts": counts,
-                     "obs_parameters": model.parameter_vector().detach().to(mdp.dtype),
-                     "obs_statistics": obs_stats}
+        rel = state.reliability if summary is None else summary.detach().clamp(0.0, 1.0)
+        new_state = replace(state, num_trajectories=n, theta=theta, reliability=rel,
+                            counts=counts, obs_statistics=obs_stats,
+                            obs_parameters=model.parameter_vector().detach().to(mdp.dtype))
         diagnostics = {"em_log_likelihood": trace, "obs_model": repr(model),
                        "mlirl_grad_norm": fit.grad_norm, "mlirl_iterations": fit.iterations,
                        "mlirl_converged": fit.converged}
-        return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
+        return new_state, {"theta": theta, "policy": self.reported_policy(policy),
                            "reliability": None if summary is None else rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
 
@@ -524,33 +477,32 @@ class RobustMLIRL(RobustIncrementalLearner):
                                       f"({int(nb.lengths[k])} steps)",
                                       value=int(tb.lengths[k]))
         new_state, model = run_with_threads(self.options["threads"], self._calibrate, nb,
-                                            tb, dict(self.state))
-        self.state = {k: v.detach().clone() for k, v in new_state.items()}
+                                            tb, self.state)
+        self.state = new_state.detached()
         return model
 
-    def _calibrate(self, nb: ObservedBatch, tb: ObservedBatch, state: dict):
+    def _calibrate(self, nb: ObservedBatch, tb: ObservedBatch, state):
         model = self.current_model(state)
-        labelled = state["labelled_statistics"] + model.complete_statistics(
+        labelled = state.labelled_statistics + model.complete_statistics(
             self.mdp, nb, tb.pairs)
-        state = {**state, "labelled_statistics": labelled,
-                 "labelled_steps": state["labelled_steps"] + float(nb.mask.sum())}
-        n = int(state["num_trajectories"])
+        state = replace(state, labelled_statistics=labelled,
+                        labelled_steps=state.labelled_steps + float(nb.mask.sum()))
+        n = state.num_trajectories
         if self.family_path:
-            model = model.m_step(self.mdp, n * state["obs_statistics"] + labelled,
+            model = model.m_step(self.mdp, n * state.obs_statistics + labelled,
                                  self._obs_prior(), clip=self.CLIP)
-            state["obs_parameters"] = model.parameter_vector().detach().to(self.mdp.dtype)
             summary = model.reliability_summary()
-            if summary is not None:
-                state["reliability"] = summary.detach().clamp(0.0, 1.0)
+            state = replace(state, obs_parameters=model.parameter_vector().detach().to(
+                self.mdp.dtype), reliability=state.reliability if summary is None else
+                summary.detach().clamp(0.0, 1.0))
             return state, model
         if not self.learns_reliability:
             return state, model
-        stats = self._statistics(state)
+        stats = state.em
         if n == 0:
             stats = replace(stats, counts=stats.counts.new_zeros(0, *stats.counts.shape[1:]))
-        rel = self._labelled_reliability_step(stats, n, state, state["reliability"])
-        state["reliability"] = rel
-        return state, self.family().with_parameter_vector(rel)
+        rel = self._labelled_reliability_step(stats, n, state, state.reliability)
+        return replace(state, reliability=rel), self.family().with_parameter_vector(rel)
 
 
 class OracleMLIRL(KnownObservationMixin, RobustMLIRL):

@@ -52,6 +52,7 @@ from ..models.observation import ConfidenceEvidence, FeatureNoise, pair_obs_feat
 from ..models.pair_hmm import PairHMM, pair_hmm
 from . import options as opt
 from .base import IncrementalLearner
+from .state import BayesState, RIFOMState, RIMEOState, RobustState
 
 __all__ = ["RIFOM", "RIMEO", "SAMPLERS", "BayesianRIMEO", "RobustIncrementalLearner"]
 
@@ -118,33 +119,27 @@ class RobustIncrementalLearner(IncrementalLearner):
         self._models: dict[tuple, FeatureNoise] = {}
 
     # ------------------------------------------------------------ state
-    def initial_state(self) -> dict[str, torch.Tensor]:
+    def _robust_state(self) -> dict:
+        """The fields every robust learner's state has, at their initial values."""
         mdp = self.mdp
-        M, P, K = mdp.num_obs_features, mdp.num_pairs, mdp.num_reward_features
+        M, K = mdp.num_obs_features, mdp.num_reward_features
         init = torch.as_tensor(self.options["init_reliability"], dtype=mdp.dtype)
         rel = init.expand(M).clone() if init.dim() == 0 else init.clone()
         if rel.shape != (M,) or not ((rel > 0) & (rel < 1)).all():
             raise MDPValidationError("init_reliability", f"expected a float or [{M}] in (0, 1)",
                                      value=self.options["init_reliability"])
-        return {
-            "horizon": torch.tensor(self.horizon_code(self.options["horizon"])),
-            "num_sessions": torch.tensor(0),
-            "num_trajectories": torch.tensor(0),
-            "theta": torch.zeros(K, dtype=mdp.dtype),
-            "reliability": rel,
-            "feature_expectations": torch.zeros(K, dtype=mdp.dtype),
-            "conf_sums": torch.zeros(P, dtype=mdp.dtype),
-            "conf_counts": torch.zeros(P, dtype=mdp.dtype),
-            **self._initial_obs_state(),
-        }
+        return {"horizon": self.horizon_code(self.options["horizon"]),
+                "theta": torch.zeros(K, dtype=mdp.dtype), "reliability": rel,
+                "feature_expectations": torch.zeros(K, dtype=mdp.dtype),
+                "conf": ConfidenceStats.empty(mdp.num_pairs)}
 
-    def _initial_obs_state(self) -> dict[str, torch.Tensor]:
-        return {}
+    def initial_state(self) -> RobustState:
+        return RobustState(**self._robust_state())
 
     @property
     def reliability(self) -> torch.Tensor:
         """``P*`` (a copy: changing it does not change the learner)."""
-        return self.state["reliability"].clone()
+        return self.state.reliability.clone()
 
     #: The observation model used for inference clips ``P*`` to ``[CLIP, 1 - CLIP]``, so a
     #: feature estimated noiseless never makes a later flip an impossible observation.
@@ -155,7 +150,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         """The Eq. 6 model for ``reliability`` (default: the current ``P*``), clipped to
         ``[CLIP, 1 - CLIP]``; with ``evidence`` and ``confidence_scale`` set, the
         confidences are evidence too."""
-        rel = self.state["reliability"] if reliability is None else reliability
+        rel = self.state.reliability if reliability is None else reliability
         key = None if rel.requires_grad else tuple(rel.tolist())
         model = self._models.get(key)
         if model is None:  # one model (and normalizer) per value of P*, the last two kept
@@ -167,7 +162,7 @@ class RobustIncrementalLearner(IncrementalLearner):
         scale = self.options["confidence_scale"]
         return ConfidenceEvidence(model, scale) if evidence and scale is not None else model
 
-    def pair_hmm(self, policy: torch.Tensor, reliability: torch.Tensor, state: dict,
+    def pair_hmm(self, policy: torch.Tensor, reliability: torch.Tensor, state: RobustState,
                  evidence: bool = True) -> PairHMM:
         """The pair-HMM of ``policy`` and the observation model of ``reliability``, in the
         planning MDP (so Eq. 9 is on the scale of the IRL step's constraints)."""
@@ -175,35 +170,34 @@ class RobustIncrementalLearner(IncrementalLearner):
                         self.observation_model(reliability, evidence=evidence))
 
     # ------------------------------------------------------------ session
-    def _observation_step(self, batch: ObservedBatch, state: dict, policy: torch.Tensor,
-                          conf: ConfidenceStats) -> tuple[torch.Tensor, dict, dict]:
-        """Return the new reliability, the updated observation statistic and diagnostics."""
+    def _observation_step(self, batch: ObservedBatch, state: RobustState,
+                          policy: torch.Tensor) -> tuple[torch.Tensor, RobustState, dict]:
+        """The new reliability, the state with the updated observation statistic, and
+        diagnostics."""
         raise NotImplementedError
 
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
-                 state: dict, generator: torch.Generator):
+                 state: RobustState, generator: torch.Generator):
         opts = self.options
         N = batch.num_trajectories
-        mdp = self.fix_horizon(batch, state)
+        state, mdp = self.fix_horizon(batch, state)
         # 1. O-hat running sums (Eq. 7).
-        conf = ConfidenceStats(state["conf_sums"], state["conf_counts"]).update(batch)
+        conf = state.conf.update(batch)
         # 2-3. Observation step under the previous model (theta^{i-1}, P*_{1:i-1}) -> P*_{1:i}.
         policy_prev = self.planning_policy(state)
-        rel, obs_state, obs_diag = self._observation_step(batch, state, policy_prev, conf)
+        rel, state, obs_diag = self._observation_step(batch, state, policy_prev)
         # 4. Posterior feature expectations under theta^{i-1} and the new model (Eq. 9).
         phi_i = self._feature_expectations(policy_prev, rel, batch, state, generator)
         # 5. Cumulative expectations (Eq. 10).
-        n_old = int(state["num_trajectories"])
-        cum = (n_old * state["feature_expectations"] + N * phi_i) / (n_old + N)
+        n_old = state.num_trajectories
+        cum = (n_old * state.feature_expectations + N * phi_i) / (n_old + N)
         # 6. MaxEnt IRL (Eq. 5), warm-started from theta^{i-1}.
-        irl = maxent_irl(mdp, cum, init=state["theta"], l2=opts["irl_l2"], tol=opts["irl_tol"],
+        irl = maxent_irl(mdp, cum, init=state.theta, l2=opts["irl_l2"], tol=opts["irl_tol"],
                          max_iter=opts["irl_max_iter"])
         # Lemma 1's session log-likelihood log P(xi_o | theta^i, P*_i).
         ll = log_likelihood(self.pair_hmm(irl.policy, rel, state, evidence=False), batch)
-        new_state = {**state, **obs_state,
-                     "num_trajectories": torch.tensor(n_old + N), "theta": irl.theta,
-                     "reliability": rel, "feature_expectations": cum,
-                     "conf_sums": conf.sums, "conf_counts": conf.counts}
+        new_state = replace(state, num_trajectories=n_old + N, theta=irl.theta,
+                            reliability=rel, feature_expectations=cum, conf=conf)
         diagnostics = {"irl_error": irl.error, "irl_iterations": irl.iterations,
                        "irl_converged": irl.converged, **obs_diag}
         policy = self.reported_policy(irl.policy)
@@ -211,7 +205,7 @@ class RobustIncrementalLearner(IncrementalLearner):
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
 
     def _feature_expectations(self, policy: torch.Tensor, rel: torch.Tensor,
-                              batch: ObservedBatch, state: dict,
+                              batch: ObservedBatch, state: RobustState,
                               generator: torch.Generator) -> torch.Tensor:
         """``phi_hat^i`` of Eq. 9 by the chosen sampler, ``[K]``."""
         sampler, num = self.options["sampler"], self.options["num_samples"]
@@ -230,7 +224,7 @@ class RobustIncrementalLearner(IncrementalLearner):
             return mcmc.feature_expectations(hmm, batch, draws).mean
         prior = mcmc.beta_prior(rel.clamp(self.CLIP, 1 - self.CLIP),
                                 self.options["nuts_concentration"])
-        res = mcmc.run_mcmc(self.planning_mdp(state), batch, theta=state["theta"],
+        res = mcmc.run_mcmc(self.planning_mdp(state), batch, theta=state.theta,
                             reliability=prior, num_samples=num, warmup_steps=num,
                             seed=generator, obs_model_factory=self._nuts_model)
         return res.feature_expectations
@@ -269,33 +263,28 @@ class RIMEO(RobustIncrementalLearner):
                                            exclude=("constraints", "init", "objective")),
     }
 
-    def _initial_obs_state(self):
-        table = ConstraintTable.empty(self.mdp.num_pairs)
-        return {"constraint_keys": table.keys, "constraint_counts": table.counts,
-                "constraint_conf_sums": table.conf_sums}
+    def initial_state(self):
+        return RIMEOState(**self._robust_state(),
+                          constraint=ConstraintTable.empty(self.mdp.num_pairs))
 
-    def _observation_step(self, batch, state, policy, conf):
+    def _observation_step(self, batch, state, policy):
         # g-hat: per-step MAP of the posterior under the previous model.  With the exact
         # sampler the same pass gives Eq. 9 under that model, reused by the Eq. 9 step
         # when P* comes out unchanged (e.g. a session without scores).
-        hmm = self.pair_hmm(policy, state["reliability"], state)
+        hmm = self.pair_hmm(policy, state.reliability, state)
         wanted = {"g": lambda post: post.map_pairs()}
         if self.options["sampler"] == "exact":
             wanted["phi"] = lambda post: post.feature_expectations().per_trajectory
         out = posterior_statistics(hmm, batch, wanted)
         g_hat = out["g"]
-        self._unchanged_model_phi = (state["reliability"], out.get("phi"))
-        P = self.mdp.num_pairs
-        past = ConstraintTable(state["constraint_keys"], state["constraint_counts"],
-                               state["constraint_conf_sums"], P)
-        used = table = past.add(batch, g_hat)
-        obs_state = {"constraint_keys": table.keys, "constraint_counts": table.counts,
-                     "constraint_conf_sums": table.conf_sums}
-        if used.keys.numel() == 0:  # no confidence score yet: nothing to match, keep P*
-            return state["reliability"], obs_state, {"obs_constraints": 0}
-        cons = ObservationConstraints.from_pairs(self._psi, used.observed, used.ground_truth,
-                                                 used.mean_confidence(), used.counts)
-        res = maxent_observation_step(cons, init=state["reliability"],
+        self._unchanged_model_phi = (state.reliability, out.get("phi"))
+        table = state.constraint.add(batch, g_hat)
+        new_state = replace(state, constraint=table)
+        if table.keys.numel() == 0:  # no confidence score yet: nothing to match, keep P*
+            return state.reliability, new_state, {"obs_constraints": 0}
+        cons = ObservationConstraints.from_pairs(self._psi, table.observed, table.ground_truth,
+                                                 table.mean_confidence(), table.counts)
+        res = maxent_observation_step(cons, init=state.reliability,
                                       objective=self.options["obs_objective"],
                                       **self.options["obs_options"])
         real = batch.mask
@@ -303,7 +292,7 @@ class RIMEO(RobustIncrementalLearner):
                 "obs_converged": res.converged, "obs_iterations": res.iterations,
                 "obs_constraints": cons.num_constraints,
                 "g_hat_differs": float((g_hat != batch.pairs)[real].to(torch.float64).mean())}
-        return res.reliability, obs_state, diag
+        return res.reliability, new_state, diag
 
 
     def _feature_expectations(self, policy, rel, batch, state, generator):
@@ -321,15 +310,13 @@ class RIFOM(RobustIncrementalLearner):
 
     method = "rifom"
 
-    def _initial_obs_state(self):
-        stats = FeatureFrequencyStats.empty(self.mdp.num_obs_features)
-        return {"freq_activations": stats.activations, "freq_steps": stats.steps}
+    def initial_state(self):
+        return RIFOMState(**self._robust_state(),
+                          freq=FeatureFrequencyStats.empty(self.mdp.num_obs_features))
 
-    def _observation_step(self, batch, state, policy, conf):
-        stats = FeatureFrequencyStats(state["freq_activations"], state["freq_steps"])
-        stats = stats.update(batch, self._psi)
-        return stats.reliability(), {"freq_activations": stats.activations,
-                                     "freq_steps": stats.steps}, {}
+    def _observation_step(self, batch, state, policy):
+        freq = state.freq.update(batch, self._psi)
+        return freq.reliability(), replace(state, freq=freq), {}
 
 
 class BayesianRIMEO(RobustIncrementalLearner):
@@ -362,25 +349,20 @@ class BayesianRIMEO(RobustIncrementalLearner):
                       "obs_model": lambda value, name, mdp: _eq6_only(
                           value, name, "RIMEO-Bayes's Beta M-step")}
 
-    def _initial_obs_state(self):
+    def initial_state(self):
         a, b = self.options["prior"]
         M = self.mdp.num_obs_features
         prior = BetaReliability.prior(M, alpha=float(a), beta=float(b))
-        return {"beta_alpha": prior.alpha, "beta_beta": prior.beta,
-                "conf_quadratic": torch.zeros(2 * M, 2 * M, dtype=self.mdp.dtype),
-                "conf_linear": torch.zeros(2 * M, dtype=self.mdp.dtype)}
+        return BayesState(**{**self._robust_state(), "reliability": prior.mean()},
+                          beta=prior, conf_linear=torch.zeros(2 * M, dtype=self.mdp.dtype),
+                          conf_quadratic=torch.zeros(2 * M, 2 * M, dtype=self.mdp.dtype))
 
-    def initial_state(self):
-        state = super().initial_state()
-        state["reliability"] = BetaReliability(state["beta_alpha"], state["beta_beta"]).mean()
-        return state
-
-    def _observation_step(self, batch, state, policy, conf):
-        base = BetaReliability(state["beta_alpha"], state["beta_beta"])
+    def _observation_step(self, batch, state, policy):
+        base = state.beta
         scale = self.options["confidence_scale"]
         N, M, dtype = batch.num_trajectories, self.mdp.num_obs_features, self.mdp.dtype
-        rel, updated = state["reliability"], base
-        Q, b = state["conf_quadratic"], state["conf_linear"]
+        rel, updated = state.reliability, base
+        Q, b = state.conf_quadratic, state.conf_linear
         for _ in range(int(self.options["em_iterations"])):
             hmm = self.pair_hmm(policy, rel, state)
             stats = e_step(hmm, batch, self._psi, 1, confidences=scale is not None)
@@ -388,8 +370,8 @@ class BayesianRIMEO(RobustIncrementalLearner):
             if scale is None:
                 rel = updated.mean()
                 continue
-            Q = state["conf_quadratic"] + N * stats.conf_quadratic
-            b = state["conf_linear"] + N * stats.conf_linear
+            Q = state.conf_quadratic + N * stats.conf_quadratic
+            b = state.conf_linear + N * stats.conf_linear
             # the MAP of the Beta posterior times the confidence term: em.py's objective
             # with no agreement term of its own (the Beta carries it)
             zero = torch.zeros(M, dtype=dtype)
@@ -399,8 +381,7 @@ class BayesianRIMEO(RobustIncrementalLearner):
                                      confidence_scale=scale,
                                      prior=(updated.alpha, updated.beta), clip=0.0,
                                      max_iter=200, tol=1e-10)
-        return rel, {"beta_alpha": updated.alpha, "beta_beta": updated.beta,
-                     "conf_quadratic": Q, "conf_linear": b}, {}
+        return rel, replace(state, beta=updated, conf_quadratic=Q, conf_linear=b), {}
 
 
 def _eq6_only(value, name: str, step: str) -> str:

@@ -60,7 +60,9 @@ def _kwargs(method, mdp):
     return {}
 
 
-def _same_state(a: dict, b: dict) -> bool:
+def _same_state(a, b) -> bool:
+    """Two states (or their named arrays) hold the same arrays, dtypes included."""
+    a, b = (x if isinstance(x, dict) else x.to_arrays() for x in (a, b))
     return a.keys() == b.keys() and all(
         a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
 
@@ -219,17 +221,17 @@ def test_mutating_a_session_result_leaves_the_learner_unchanged(tmp_path, mdp, s
                                                                 method):
     learner = make_learner(method, mdp, seed=2, **_kwargs(method, mdp))
     res = learner.session(stream[0])
-    before = {k: v.clone() for k, v in learner.state.items()}
+    before = {k: v.clone() for k, v in learner.state.to_arrays().items()}
     hist = learner.history[-1]
     hist_theta, hist_policy = hist.theta.clone(), hist.policy.clone()
     for t in (res.theta, res.policy, res.reliability, learner.theta):
         _mutate(t)
     _mutate(res.diagnostics)
-    assert _same_state(learner.state, before)
+    assert _same_state(learner.state.to_arrays(), before)
     assert torch.equal(hist.theta, hist_theta) and torch.equal(hist.policy, hist_policy)
     assert "added by the caller" not in hist.diagnostics
     learner.save(tmp_path / "s.npz")  # what is saved is the learner's own state
-    assert _same_state(IncrementalLearner.load(tmp_path / "s.npz", mdp).state, before)
+    assert _same_state(IncrementalLearner.load(tmp_path / "s.npz", mdp).state.to_arrays(), before)
     # and the next session is the same as an untouched learner's
     twin = make_learner(method, mdp, seed=2, **_kwargs(method, mdp))
     twin.session(stream[0])
@@ -258,7 +260,7 @@ def saved(tmp_path_factory, mdp, stream):
         learner.session(s)
     path = tmp_path_factory.mktemp("saved") / "state.npz"
     learner.save(path)
-    return path, path.read_bytes(), {k: v.clone() for k, v in learner.state.items()}
+    return path, path.read_bytes(), {k: v.clone() for k, v in learner.state.to_arrays().items()}
 
 
 def _load_outcome(path, mdp, state):
@@ -268,7 +270,7 @@ def _load_outcome(path, mdp, state):
         back = RIMEO.load(path, mdp)
     except LearnerStateError:
         return "error"
-    assert _same_state(back.state, state), "a corrupt file loaded a different state"
+    assert _same_state(back.state.to_arrays(), state), "a corrupt file loaded a different state"
     return "ok"
 
 
@@ -369,8 +371,8 @@ def test_inconsistent_files_are_refused(tmp_path, mdp, saved, header_change, arr
 def test_version_1_files_still_load(tmp_path, mdp, saved):
     path, _, state = saved
     v1 = _rewrite(path, tmp_path / "v1.npz", version=1)
-    assert _same_state(RIMEO.load(v1, mdp).state, state)
-    assert STATE_VERSION == 2
+    assert _same_state(RIMEO.load(v1, mdp).state.to_arrays(), state)
+    assert STATE_VERSION == 3
 
 
 def test_load_path_errors(tmp_path, mdp, saved):
@@ -457,8 +459,8 @@ KILL_SCRIPT = textwrap.dedent("""
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         orphans += sum(n.endswith(".tmp") for n in os.listdir(d))
-        s = IncrementalLearner.load(ckpt, mdp).state
-        same = [all(torch.equal(s[x], ref.state[x]) for x in s) for ref in (a, b)]
+        s = IncrementalLearner.load(ckpt, mdp).state.to_arrays()
+        same = [all(torch.equal(s[x], ref.state.to_arrays()[x]) for x in s) for ref in (a, b)]
         assert any(same), "the checkpoint holds neither the old nor the new state"
         assert load_trajectories(traj) in (data[0], data[1])
         a.save(ckpt); save_trajectories(traj, data[0])  # the next save cleans up

@@ -68,15 +68,15 @@ def test_session_result_shapes_and_plain_input(mdp, noisy_stream, method):
     for i, data in enumerate(noisy_stream):
         res = learner.session(data)
         if i == 0:
-            shapes = {k: tuple(v.shape) for k, v in learner.state.items()}
+            shapes = {k: tuple(v.shape) for k, v in learner.state.to_arrays().items()}
         else:  # fixed-size state after the first session
-            assert {k: tuple(v.shape) for k, v in learner.state.items()} == shapes
+            assert {k: tuple(v.shape) for k, v in learner.state.to_arrays().items()} == shapes
     S, A, K = mdp.num_states, mdp.num_actions, mdp.num_reward_features
     assert res.theta.shape == (K,) and res.policy.shape == (S, A)
     assert torch.allclose(res.policy.sum(-1), torch.ones(S, dtype=D))
     assert (res.policy[~mdp.allowed] == 0).all()
     assert np.isfinite(res.log_likelihood) and res.log_likelihood < 0
-    assert int(learner.state["num_trajectories"]) == 2 * len(noisy_stream)
+    assert int(learner.state.num_trajectories) == 2 * len(noisy_stream)
     if method == "robust-oracle":
         assert torch.equal(res.reliability, onion.true_reliability(0.3))
     else:
@@ -97,8 +97,8 @@ def test_save_resume_is_exact(tmp_path, mdp, noisy_stream, method):
     part.save(path)
     resumed = IncrementalLearner.load(path, mdp)
     assert type(resumed) is METHODS[method]
-    assert resumed.state.keys() == part.state.keys()
-    assert all(torch.equal(resumed.state[k], part.state[k]) for k in part.state)
+    got, want = resumed.state.to_arrays(), part.state.to_arrays()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
     for s, want in zip(noisy_stream[2:], ref[2:]):
         got = resumed.session(s)
         assert torch.equal(got.theta, want.theta)
@@ -117,7 +117,7 @@ def test_i2rl_matches_empirical_feature_expectations(mdp, noisy_stream):
         res = learner.session(s)
     every = [t for s in noisy_stream for t in s]
     want = empirical_feature_expectations(learner.planning_mdp(), every)
-    assert torch.allclose(learner.state["feature_expectations"], want, atol=1e-12)
+    assert torch.allclose(learner.state.feature_expectations, want, atol=1e-12)
     assert res.diagnostics["irl_converged"]
 
 
@@ -130,7 +130,7 @@ def test_mlirl_objective_and_gradient(mdp, noisy_stream, horizon):
     for s in noisy_stream[:2]:
         res = learner.session(s)
     pm = learner.planning_mdp()
-    counts = learner.state["counts"]
+    counts = learner.state.counts
     H = 3 if horizon is None else 1
     assert counts.shape == (H, mdp.num_states, mdp.num_actions)
     assert float(counts.sum()) == 2 * 2 * 3
@@ -272,8 +272,8 @@ def test_oracle_beats_noise_blind_i2rl():
             i2rl.session(s)
             ro = oracle.session(s)
         mu = empirical_feature_expectations(i2rl.planning_mdp(), truth)
-        err_i2rl.append(float((i2rl.state["feature_expectations"] - mu).abs().sum()))
-        err_oracle.append(float((oracle.state["feature_expectations"] - mu).abs().sum()))
+        err_i2rl.append(float((i2rl.state.feature_expectations - mu).abs().sum()))
+        err_oracle.append(float((oracle.state.feature_expectations - mu).abs().sum()))
         assert err_oracle[-1] < err_i2rl[-1], seed
         assert learned_behavior_accuracy(ro.policy, expert, m) == 1.0
     # (about 0.22 vs 2.0; a nearly noise-free model, reliability (1, 0.999), gets 0.95:

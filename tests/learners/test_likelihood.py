@@ -30,7 +30,6 @@ from conftest import make_random_mdp, random_theta
 from rimeo_ppl import NoisyTrajectory, Trajectory
 from rimeo_ppl.errors import LearnerOptionError, UnknownOptionError
 from rimeo_ppl.inference.em import (
-    EMStatistics,
     e_step,
     expected_reliability_log_likelihood,
 )
@@ -275,7 +274,7 @@ def test_oracle_converges_to_a_stationary_point_in_theta_and_scale(mdp, data):
     res = learner.session(data)
     pm = learner.planning_mdp()
     assert torch.equal(res.reliability, TRUTH)
-    assert torch.equal(learner.state["reliability"], TRUTH)
+    assert torch.equal(learner.state.reliability, TRUTH)
     s1 = res.diagnostics["confidence_scale"]
 
     def f(theta, s):
@@ -345,7 +344,7 @@ def test_save_load_mid_stream_is_exact(tmp_path, mdp, stream, method, options, m
     resumed = IncrementalLearner.load(path, mdp)
     assert type(resumed) is METHODS[method]
     assert resumed.options == part.options
-    assert _equal_states(resumed.state, part.state)
+    assert _equal_states(resumed.state.to_arrays(), part.state.to_arrays())
     for s, w in zip(stream[mid:], want[mid:]):
         got = resumed.session(s)
         assert torch.equal(got.theta, w.theta)
@@ -354,7 +353,7 @@ def test_save_load_mid_stream_is_exact(tmp_path, mdp, stream, method, options, m
         assert got.log_likelihood == w.log_likelihood
         assert got.diagnostics["em_log_likelihood"] == w.diagnostics["em_log_likelihood"]
         assert got.diagnostics["confidence_scale"] == w.diagnostics["confidence_scale"]
-    assert _equal_states(resumed.state, full.state)
+    assert _equal_states(resumed.state.to_arrays(), full.state.to_arrays())
     full.check_state(resumed.state)
 
 
@@ -433,17 +432,17 @@ def test_maxent_observation_step_keeps_the_constraint_table(mdp, stream):
     for s in stream[:2]:
         res, res_ref = ln.session(s), ref.session(s)
         scored += sum(int(t.scored.sum()) for t in s)
-        keys, counts = ln.state["constraint_keys"], ln.state["constraint_counts"]
+        keys, counts = ln.state.constraint.keys, ln.state.constraint.counts
         assert keys.numel() > 0 and bool((keys[1:] > keys[:-1]).all())
         assert int(keys.max()) < mdp.num_pairs ** 2
         # every scored step counted once (not once per EM iteration)
         assert float(counts.sum()) == scored
-        assert torch.all(ln.state["constraint_conf_sums"] > 0)
+        assert torch.all(ln.state.constraint.conf_sums > 0)
         assert torch.all((res.reliability > 0) & (res.reliability < 1))
         assert torch.isfinite(res.theta).all() and np.isfinite(res.log_likelihood)
     assert not torch.allclose(res.reliability, res_ref.reliability, atol=1e-6)
     # the likelihood step leaves the (unused) table empty
-    assert ref.state["constraint_keys"].numel() == 0
+    assert ref.state.constraint.keys.numel() == 0
     ln.check_state(ln.state)
 
 
@@ -454,26 +453,25 @@ def test_second_session_blends_with_weight_rho(mdp, stream, kappa):
     E-step under session 1's (theta, P*, s)."""
     ln = RobustMLIRL(mdp, em_iterations=1, step_exponent=kappa)
     ln.session(stream[0])
-    before = dict(ln.state)
+    before = ln.state
     res = ln.session(stream[1])
     pm = ln.planning_mdp()
-    hmm = ln.pair_hmm(soft_policy(pm, before["theta"]), before["reliability"], before)
+    hmm = ln.pair_hmm(soft_policy(pm, before.theta), before.reliability, before)
     batch = ln.validate(stream[1])
     s2 = e_step(hmm, batch, pair_obs_features(mdp), 3, confidences=True)
     n1, n2 = len(stream[0]), len(stream[1])
     rho = (n2 / (n1 + n2)) ** kappa
-    for key, name in (("counts", "counts"), ("em_agree", "agree"),
-                      ("em_disagree", "disagree"), ("conf_quadratic", "conf_quadratic"),
-                      ("conf_linear", "conf_linear"), ("conf_square", "conf_square"),
-                      ("conf_steps", "conf_steps")):
-        want = (1 - rho) * before[key] + rho * getattr(s2, name)
-        torch.testing.assert_close(ln.state[key], want, rtol=0, atol=1e-13, msg=key)
+    for name in ("counts", "agree", "disagree", "conf_quadratic", "conf_linear",
+                 "conf_square", "conf_steps"):
+        want = (1 - rho) * getattr(before.em, name) + rho * getattr(s2, name)
+        torch.testing.assert_close(getattr(ln.state.em, name), want, rtol=0, atol=1e-13,
+                                   msg=name)
     # a valid state: counts per trajectory sum to the (weighted) mean length
     mean1 = sum(len(t) for t in stream[0]) / n1
     mean2 = sum(len(t) for t in stream[1]) / n2
-    assert float(ln.state["counts"].sum()) == pytest.approx((1 - rho) * mean1 + rho * mean2,
+    assert float(ln.state.em.counts.sum()) == pytest.approx((1 - rho) * mean1 + rho * mean2,
                                                            rel=1e-12)
-    assert int(ln.state["num_trajectories"]) == n1 + n2
+    assert ln.state.num_trajectories == n1 + n2
     assert torch.all((res.reliability >= CLIP) & (res.reliability <= 1 - CLIP))
     ln.check_state(ln.state)
 
@@ -496,13 +494,13 @@ def test_step_exponent_below_one_gives_a_different_valid_result(mdp, stream):
 
 def test_infinite_horizon_pools_counts(mdp, stream):
     ln = RobustMLIRL(mdp, horizon="mdp")
-    assert ln.state["counts"].shape == (1, mdp.num_states, mdp.num_actions)
+    assert ln.state.em.counts.shape == (1, mdp.num_states, mdp.num_actions)
     for s in stream:
         res = ln.session(s)
     assert ln.planning_mdp() is mdp
-    assert ln.state["counts"].shape == (1, mdp.num_states, mdp.num_actions)
+    assert ln.state.em.counts.shape == (1, mdp.num_states, mdp.num_actions)
     total = sum(len(t) for s in stream for t in s) / sum(len(s) for s in stream)
-    assert float(ln.state["counts"].sum()) == pytest.approx(total, rel=1e-12)
+    assert float(ln.state.em.counts.sum()) == pytest.approx(total, rel=1e-12)
     assert res.policy.shape == (mdp.num_states, mdp.num_actions)
     assert torch.isfinite(res.theta).all() and np.isfinite(res.log_likelihood)
     ln.check_state(ln.state)
@@ -514,11 +512,9 @@ def m_step_residuals(ln) -> tuple[float, float]:
     (with a fixed scale: the P* step uses the scale before its own update):
     ``(KKT residual of P*, sup-norm gradient of the theta M-step objective)``, the first
     relative to the P* objective's gradient at p = 1/2 (its scale)."""
-    st, opts = ln.state, ln.options
+    st, opts = ln.state.to_arrays(), ln.options
     pm = ln.planning_mdp()
-    stats = EMStatistics(st["counts"], st["em_agree"], st["em_disagree"],
-                         st["conf_quadratic"], st["conf_linear"], st["conf_square"],
-                         st["conf_steps"], torch.zeros((), dtype=D))
+    stats = ln.state.em
     psi = pair_obs_features(ln.mdp)
     n = float(st["num_trajectories"])
     kw = dict(num_trajectories=n, normalized=opts["normalized"],
@@ -534,7 +530,7 @@ def m_step_residuals(ln) -> tuple[float, float]:
     upper, lower = p >= 1 - 10 * CLIP, p <= 10 * CLIP
     viol = torch.where(upper, (-g).clamp_min(0), torch.where(lower, g.clamp_min(0), g.abs()))
     scale = sup(grad_p(torch.full_like(p, 0.5)))
-    (gt,) = gradients(lambda th: mlirl_log_likelihood(pm, th, st["counts"])
+    (gt,) = gradients(lambda th: mlirl_log_likelihood(pm, th, stats.counts)
                       - 0.5 * opts["l2"] / n * (th @ th), st["theta"])
     return float(viol.max()) / scale, sup(gt)
 
@@ -552,7 +548,7 @@ def test_every_session_ends_with_exact_m_steps(mdp, stream, options):
     for s in stream:
         ln.session(s)
         kkt, theta_grad = m_step_residuals(ln)
-        assert kkt < 1e-5, (kkt, ln.state["reliability"])
+        assert kkt < 1e-5, (kkt, ln.state.reliability)
         assert theta_grad < 1e-6
 
 
@@ -586,10 +582,8 @@ def test_m_step_ascends_from_init_reliability_at_the_bound(mdp, data):
     ln = RobustMLIRL(mdp, init_reliability=0.9999, prior_strength=0.0, learn_scale=False,
                      em_iterations=1)
     ln.session(data)
-    st = ln.state
-    stats = EMStatistics(st["counts"], st["em_agree"], st["em_disagree"],
-                         st["conf_quadratic"], st["conf_linear"], st["conf_square"],
-                         st["conf_steps"], torch.zeros((), dtype=D))
+    st = ln.state.to_arrays()
+    stats = ln.state.em
     psi = pair_obs_features(mdp)
 
     def q(p):

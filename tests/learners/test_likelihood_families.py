@@ -131,7 +131,8 @@ def test_user_family_end_to_end_saves_and_resumes_exactly(mdp, data, tmp_path):
     again = IncrementalLearner.load(path, mdp, obs_model=model)
     a, b = learner.session(data[0][10:]), again.session(data[0][10:])
     assert torch.equal(a.theta, b.theta)
-    assert all(torch.equal(learner.state[k], again.state[k]) for k in learner.state)
+    got, want = learner.state.to_arrays(), again.state.to_arrays()
+    assert all(torch.equal(got[k], want[k]) for k in got)
 
 
 @pytest.mark.parametrize("name", ["asymmetric", "asymmetric-calibrated", "eq6-kernel"])
@@ -147,7 +148,8 @@ def test_built_in_families_resume_exactly(mdp, data, tmp_path, name):
         assert torch.equal(a.theta, b.theta)
     learner.save(path)
     loaded = IncrementalLearner.load(path, mdp)
-    assert all(torch.equal(learner.state[k], loaded.state[k]) for k in learner.state)
+    got, want = learner.state.to_arrays(), loaded.state.to_arrays()
+    assert all(torch.equal(got[k], want[k]) for k in got)
 
 
 def test_options_are_checked(mdp):
@@ -197,8 +199,8 @@ def test_all_steps_labelled_is_supervised_counting(mdp, data):
     false_alarm = (po * (1 - pg)).sum(0) / (1 - pg).sum(0)
     want = torch.cat([hit, false_alarm]).clamp(RobustMLIRL.CLIP, 1 - RobustMLIRL.CLIP)
     assert torch.allclose(fitted.parameter_vector(), want, rtol=0, atol=1e-12)
-    assert torch.equal(learner.state["obs_parameters"], fitted.parameter_vector())
-    assert float(learner.state["labelled_steps"]) == o.numel()
+    assert torch.equal(learner.state.obs_parameters, fitted.parameter_vector())
+    assert float(learner.state.labelled_steps) == o.numel()
 
 
 @pytest.mark.parametrize("name", ["eq6", "asymmetric"])
@@ -271,7 +273,7 @@ def test_calibrate_checks_its_data(mdp, data):
     from rimeo_ppl.data import DataValidationError
 
     learner = make_learner("rimeo-ml", mdp, obs_model="asymmetric")
-    before = {k: v.clone() for k, v in learner.state.items()}
+    before = {k: v.clone() for k, v in learner.state.to_arrays().items()}
     with pytest.raises(DataValidationError) as e:
         learner.calibrate(data[0][:3], data[1][:2])
     assert e.value.field == "truth"
@@ -279,4 +281,4 @@ def test_calibrate_checks_its_data(mdp, data):
     with pytest.raises(DataValidationError) as e:
         learner.calibrate(data[0][:2], short)
     assert e.value.field == "truth[1]"
-    assert all(torch.equal(before[k], learner.state[k]) for k in before)
+    assert all(torch.equal(before[k], learner.state.to_arrays()[k]) for k in before)

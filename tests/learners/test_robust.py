@@ -41,7 +41,9 @@ def stream():
     return [onion.simulate(2, 3, 0.3, g)[0] for _ in range(5)]
 
 
-def _same_state(a: dict, b: dict) -> bool:
+def _same_state(a, b) -> bool:
+    """Two states (or their named arrays) hold the same arrays."""
+    a, b = (x if isinstance(x, dict) else x.to_arrays() for x in (a, b))
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -61,15 +63,15 @@ def test_session_result_and_fixed_state_size(mdp, stream, method):
     for i, data in enumerate(stream):
         res = learner.session(data)
         steps += sum(len(t) for t in data)
-        fixed = {k: tuple(v.shape) for k, v in learner.state.items() if k not in table}
+        fixed = {k: tuple(v.shape) for k, v in learner.state.to_arrays().items() if k not in table}
         if i == 0:
             shapes = fixed
         else:  # the sufficient statistic does not grow with the number of sessions
             assert fixed == shapes
         # RIMEO's (o, g-hat) table is bounded by the data, never [P, P]
         for k in table:
-            if k in learner.state:
-                assert learner.state[k].shape[0] <= min(steps, mdp.num_pairs ** 2)
+            if k in learner.state.to_arrays():
+                assert learner.state.to_arrays()[k].shape[0] <= min(steps, mdp.num_pairs ** 2)
     S, A, K, M = mdp.num_states, mdp.num_actions, mdp.num_reward_features, mdp.num_obs_features
     assert res.session == len(stream) == learner.num_sessions
     assert res.theta.shape == (K,) and res.policy.shape == (S, A)
@@ -78,7 +80,7 @@ def test_session_result_and_fixed_state_size(mdp, stream, method):
     assert (res.policy[~mdp.allowed] == 0).all()
     assert np.isfinite(res.log_likelihood) and res.log_likelihood < 0
     assert res.seconds > 0
-    assert int(learner.state["num_trajectories"]) == 2 * len(stream)
+    assert int(learner.state.num_trajectories) == 2 * len(stream)
 
 
 @pytest.mark.parametrize("confidence_scale", [None, 0.5])
@@ -91,13 +93,13 @@ def test_eq9_eq10_composition(mdp, stream, confidence_scale):
     learner = RIMEO(mdp, seed=0, confidence_scale=confidence_scale)
     expected, n = torch.zeros(mdp.num_reward_features, dtype=D), 0
     for data in stream[:3]:
-        prev = dict(learner.state)
-        first = int(prev["num_sessions"]) == 0
+        prev = learner.state
+        first = prev.num_sessions == 0
         policy_prev = None if first else learner.planning_policy(prev)
         res = learner.session(data)
         pmdp = learner.planning_mdp()
         if first:
-            policy_prev = soft_policy(pmdp, prev["theta"])
+            policy_prev = soft_policy(pmdp, prev.theta)
         obs = FeatureNoise(pmdp.obs_features, res.reliability.clamp(RIMEO.CLIP, 1 - RIMEO.CLIP))
         if confidence_scale is not None:  # evidence log N(log c; log k(o, g; P*), s^2)
             obs = ConfidenceEvidence(obs, confidence_scale)
@@ -105,13 +107,13 @@ def test_eq9_eq10_composition(mdp, stream, confidence_scale):
         phi_i = post.feature_expectations().mean
         expected = (n * expected + len(data) * phi_i) / (n + len(data))
         n += len(data)
-        assert torch.allclose(learner.state["feature_expectations"], expected, atol=1e-10)
+        assert torch.allclose(learner.state.feature_expectations, expected, atol=1e-10)
 
 
 def test_bad_input_leaves_state_unchanged(mdp, stream):
     learner = RIMEO(mdp)
     learner.session(stream[0])
-    before = {k: v.clone() for k, v in learner.state.items()}
+    before = {k: v.clone() for k, v in learner.state.to_arrays().items()}
     S = mdp.num_states
     bad_sessions = {
         "empty": [],
@@ -123,7 +125,7 @@ def test_bad_input_leaves_state_unchanged(mdp, stream):
         with pytest.raises((DataValidationError, MDPValidationError)) as err:
             learner.session(data)
         assert "trajectories" in str(err.value), name
-        assert _same_state(learner.state, before), name
+        assert _same_state(learner.state.to_arrays(), before), name
     assert learner.num_sessions == 1 and len(learner.history) == 1
     # NaN is a missing score (TEAM convention), not an error; out-of-range scores are
     assert not NoisyTrajectory([0], [0], [float("nan")]).has_confidence
@@ -153,7 +155,7 @@ def test_save_resume_is_exact(tmp_path, mdp, stream, cls):
     part.save(path)
     resumed = IncrementalLearner.load(path, mdp)
     assert type(resumed) is cls
-    assert _same_state(resumed.state, part.state)
+    assert _same_state(resumed.state.to_arrays(), part.state)
     for s, want in zip(stream[2:], ref[2:]):
         got = resumed.session(s)
         assert torch.equal(got.theta, want.theta)
@@ -234,10 +236,10 @@ def test_sessions_without_scores(mdp, stream, method):
     assert torch.isfinite(res.theta).all() and np.isfinite(res.log_likelihood)
     if method == "rimeo":
         torch.testing.assert_close(res.reliability, torch.full_like(res.reliability, 0.9))
-        assert learner.state["constraint_keys"].numel() == 0
-    assert float(learner.state["conf_counts"].sum()) == 0
+        assert learner.state.constraint.keys.numel() == 0
+    assert float(learner.state.conf.counts.sum()) == 0
     res = learner.session(unscored(stream[1], 1))  # one score per trajectory
-    assert float(learner.state["conf_counts"].sum()) == len(stream[1])
+    assert float(learner.state.conf.counts.sum()) == len(stream[1])
     assert torch.isfinite(res.reliability).all()
 
 
