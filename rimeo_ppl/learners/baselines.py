@@ -469,14 +469,21 @@ def _pair_matrix() -> opt.Check:
     return check
 
 
-def _consumed() -> opt.Check:
+def _model_option() -> opt.Check:
     def check(value, name, mdp):
-        if value is not None:  # pragma: no cover - popped by __init__ before the checks
-            raise LearnerOptionError(name, "internal: should have been consumed", value=value)
-        return None
+        if value is None or isinstance(value, dict):  # the saved description of a model
+            return value
+        raise LearnerOptionError(name, "expected an ObservationModel", value=type(value).__name__)
 
-    check.doc = "ObservationModel (stored as obs_matrix)"
+    check.doc = "ObservationModel (saved as its description; pass it again to load)"
     return check
+
+
+def describe_model(model: ObservationModel) -> dict:
+    """What a file keeps of a model instance: its class and, if it has one, its own
+    ``describe()``."""
+    described = model.describe() if hasattr(model, "describe") else {}
+    return {"class": type(model).__name__, **described}
 
 
 class KnownObservationMixin:
@@ -488,26 +495,36 @@ class KnownObservationMixin:
     _known_options: ClassVar[dict[str, Any]] = {"reliability": None, "obs_model": None,
                                                 "obs_matrix": None}
     _option_checks = {"reliability": opt.optional(_reliability_vector()),
-                      "obs_model": _consumed(), "obs_matrix": opt.optional(_pair_matrix())}
+                      "obs_model": _model_option(), "obs_matrix": opt.optional(_pair_matrix())}
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         model = options.pop("obs_model", None)
+        self._known = None
+        if isinstance(model, dict):
+            raise LearnerOptionError("obs_model", "a model instance cannot be rebuilt from "
+                                     "its saved description: pass the same obs_model=... (to "
+                                     "load: IncrementalLearner.load(path, mdp, obs_model=...))",
+                                     value=model.get("class"))
         if model is not None:
             if not isinstance(model, ObservationModel):
                 raise LearnerOptionError("obs_model", "expected an ObservationModel",
                                          value=type(model).__name__)
-            if options.get("reliability") is not None or options.get("obs_matrix") is not None:
+            implied = (model.reliability.detach().tolist() if isinstance(model, FeatureNoise)
+                       else None)  # a file saves a FeatureNoise's reliability too
+            if options.get("reliability") not in (None, implied) or options.get(
+                    "obs_matrix") is not None:
                 raise LearnerOptionError("obs_model", "give one of obs_model, reliability, "
                                          "obs_matrix")
-            options["obs_matrix"] = model.log_matrix(mdp).exp().detach().tolist()
-            if isinstance(model, FeatureNoise):
-                options["reliability"] = model.reliability.detach().tolist()
-        if options.get("reliability") is None and options.get("obs_matrix") is None:
+            options["reliability"] = implied
+            self._known = model  # used as it is: log_prob per observed step
+        if options.get("reliability") is None and options.get("obs_matrix") is None \
+                and model is None:
             raise LearnerOptionError("reliability", "the oracle needs the true observation "
                                      "model: pass reliability=P(psi) [M] or obs_model=...")
         super().__init__(mdp, seed=seed, **options)
-        self._known = None
-        if self.options["obs_matrix"] is not None:
+        if model is not None:
+            self.options["obs_model"] = describe_model(model)
+        elif self.options["obs_matrix"] is not None:
             self._known = KnownObservation(torch.as_tensor(self.options["obs_matrix"],
                                                            dtype=mdp.dtype))
             self._known.log_prob(mdp, torch.zeros(1, dtype=torch.long))  # checks the shape
@@ -526,7 +543,7 @@ class KnownObservationMixin:
         return super().observation_model(reliability, evidence=evidence)
 
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
-                 state: dict, generator: torch.Generator):
+                 state, generator: torch.Generator):
         new_state, out = super()._session(batch, trajectories, state, generator)
         if self.options["reliability"] is None:
             out["reliability"] = None
@@ -543,11 +560,11 @@ class RobustI2RL(KnownObservationMixin, RobustIncrementalLearner):
       :class:`~rimeo_ppl.models.observation.FeatureNoise` (clipped to
       ``[CLIP, 1 - CLIP]`` for inference like RIMEO's estimate; the reported reliability
       is the given one, so its KL to the truth is 0); or
-    * ``obs_model``: any generative :class:`~rimeo_ppl.models.observation.ObservationModel`;
-      it is stored as its ``[P, P]`` matrix (option ``obs_matrix``, so that save/load
-      restore it exactly) and used as a
-      :class:`~rimeo_ppl.models.observation.KnownObservation`.  The reported reliability
-      is ``None`` unless the model is a ``FeatureNoise``.
+    * ``obs_model``: any :class:`~rimeo_ppl.models.observation.ObservationModel`, used as it
+      is (its ``log_prob`` of each observed step; never a ``[P, P]`` matrix); a file keeps
+      its description (pass the same instance to ``load``).  The reported reliability
+      is ``None`` unless the model is a ``FeatureNoise``; or
+    * ``obs_matrix``: a ``[P, P]`` confusion matrix over the valid pairs.
 
     Confidence scores are not needed (``requires_noisy = False``).  Other options as
     :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`.

@@ -206,6 +206,8 @@ class RobustMLIRL(RobustIncrementalLearner):
     def family_path(self) -> bool:
         """Whether sessions learn a :class:`LearnableObservation` (any family, or
         calibrated scores) rather than the Eq. 6 reliabilities with kernel scores."""
+        if self.__dict__.get("_known") is not None:  # an oracle's fixed model
+            return False
         legacy = (self.__dict__.get("_given") is None
                   and self.options.get("obs_model") in (None, "eq6")
                   and self.confidence_model in ("kernel", "none"))

@@ -19,6 +19,7 @@ from rimeo_ppl.inference.em import EMStatistics
 from rimeo_ppl.inference.ohat import ConfidenceStats, ConstraintTable
 from rimeo_ppl.learners import METHODS, IncrementalLearner, make_learner
 from rimeo_ppl.learners.saving import STATE_VERSION
+from rimeo_ppl.models.observation import FeatureNoise, KnownObservation
 
 D = torch.float64
 DATA = Path(__file__).parent / "data"
@@ -163,3 +164,27 @@ def test_state_arrays_round_trip_and_a_fresh_state_is_valid(mdp, data, method):
     learner.check_state(again)
     with pytest.raises(LearnerStateError, match="missing"):
         state.from_arrays({k: v for k, v in state.to_arrays().items() if k != "theta"})
+
+
+class _NoDenseNoise(FeatureNoise):
+    """A feature-noise model that refuses to be turned into a [P, P] matrix."""
+
+    def log_matrix(self, mdp):
+        raise AssertionError("the oracle densified its observation model")
+
+
+@pytest.mark.parametrize("method", ["robust-oracle", "rimeo-ml-oracle"])
+def test_oracles_use_the_model_instance_and_load_takes_it_back(tmp_path, mdp, data, method):
+    model = _NoDenseNoise(mdp.obs_features, torch.tensor([0.8, 0.7, 0.9], dtype=D))
+    learner = make_learner(method, mdp, seed=2, obs_model=model)
+    assert learner.options["obs_model"]["class"] == "_NoDenseNoise"
+    assert learner.options["obs_matrix"] is None
+    learner.session(data[0])
+    learner.save(tmp_path / "o.npz")
+    with pytest.raises(LearnerStateError, match="pass the same obs_model"):
+        IncrementalLearner.load(tmp_path / "o.npz", mdp)
+    other = KnownObservation(torch.eye(mdp.num_pairs, dtype=D))
+    with pytest.raises(LearnerStateError, match="obs_model"):
+        IncrementalLearner.load(tmp_path / "o.npz", mdp, obs_model=other)
+    back = IncrementalLearner.load(tmp_path / "o.npz", mdp, obs_model=model)
+    assert torch.equal(back.session(data[1]).theta, learner.session(data[1]).theta)
