@@ -29,16 +29,11 @@ from ..data import (
     observed_batch,
     trajectory_list,
 )
-from ..errors import (
-    LearnerOptionError,
-    LearnerStateError,
-    MDPValidationError,
-    NoConfidenceWarning,
-    UnknownOptionError,
-)
-from ..mdp import TabularMDP, check_horizon, mdp_type_error
+from ..errors import LearnerStateError, MDPValidationError, NoConfidenceWarning, UnknownOptionError
+from ..mdp import TabularMDP, mdp_type_error
 from ..threads import run_with_threads
 from . import saving
+from .horizon import PlanningHorizon, check_horizon_code
 from .options import SHARED_CHECKS, Check, check_seed
 from .saving import STATE_VERSION
 from .state import LearnerState
@@ -85,7 +80,7 @@ def _copy(x):
     return x
 
 
-class IncrementalLearner:
+class IncrementalLearner(PlanningHorizon):
     """Base class: validation, the state swap, timing, save/load.
 
     Subclasses set ``method`` (the CLI key), implement :meth:`initial_state` and
@@ -115,9 +110,7 @@ class IncrementalLearner:
         return super().__new__(cls)
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
-        if not isinstance(mdp, TabularMDP):
-            raise mdp_type_error(mdp)
-        self.mdp = mdp
+        self.mdp = mdp  # checked by __new__
         self.seed = check_seed(seed)
         self._planning_cache: dict[int, TabularMDP] = {}
         self.options = self._check_options(options)
@@ -164,71 +157,6 @@ class IncrementalLearner:
                  state: LearnerState, generator: torch.Generator
                  ) -> tuple[LearnerState, dict[str, Any]]:
         raise NotImplementedError
-
-    # ------------------------------------------------------------ planning horizon
-    @staticmethod
-    def horizon_code(option) -> int:
-        """The state's ``horizon`` entry for a ``horizon`` option: -1 = the MDP's own,
-        0 = the demonstration length, not fixed yet, ``H > 0`` = that horizon."""
-        if not (option is None or (isinstance(option, str) and option == "mdp")
-                or (isinstance(option, (int, np.integer)) and not isinstance(option, bool)
-                    and option > 0)):
-            raise LearnerOptionError("horizon", "expected None, 'mdp' or a positive int",
-                                     value=option)
-        return -1 if option == "mdp" else (0 if option is None else int(option))
-
-    def planning_mdp(self, state: LearnerState | None = None) -> TabularMDP:
-        """The MDP in which the reward is fitted: the finite-horizon version of ``mdp`` with
-        the demonstration horizon, or ``mdp`` itself (``horizon="mdp"``); see
-        :mod:`rimeo_ppl.learners.robust` for why."""
-        h = (self.state if state is None else state).horizon
-        if h < 0 or (h == 0 and self.mdp.horizon is not None) or h == self.mdp.horizon:
-            return self.mdp
-        if h == 0:
-            raise MDPValidationError("horizon", "not fixed yet: run a session first")
-        if h not in self._planning_cache:
-            self._planning_cache[h] = self.mdp.with_horizon(h)
-        return self._planning_cache[h]
-
-    def planning_policy(self, state: LearnerState | None = None) -> torch.Tensor:
-        """The soft-optimal policy of ``state.theta`` in the planning MDP, every step
-        (``[H, S, A]`` for a demonstration horizon, ``[S, A]`` for an infinite one)."""
-        from ..planning import soft_policy
-
-        state = self.state if state is None else state
-        return soft_policy(self.planning_mdp(state), state.theta)
-
-    def policy(self, state: LearnerState | None = None) -> torch.Tensor:
-        """The learned policy, shaped as the learner's MDP: ``[S, A]`` when ``mdp.horizon``
-        is None (the first step of the planning policy), else ``[H, S, A]`` (the same
-        rule as :attr:`SessionResult.policy`; see :meth:`planning_policy`)."""
-        return self.reported_policy(self.planning_policy(state))
-
-    def reported_policy(self, policy: torch.Tensor) -> torch.Tensor:
-        """``policy`` in the reported shape: its first step ``[S, A]`` for an
-        infinite-horizon MDP, all of it for a finite one."""
-        if self.mdp.horizon is None and policy.dim() == 3:
-            return policy[0]
-        return policy
-
-    def fix_horizon(self, batch: ObservedBatch, state: LearnerState
-                    ) -> tuple[LearnerState, TabularMDP]:
-        """The state with the demonstration horizon fixed (on the first session) and the
-        planning MDP; raises for trajectories longer than it (before any state change)."""
-        if state.horizon == 0:
-            L = int(batch.lengths.max())
-            if self.mdp.horizon is None:
-                check_horizon(L, "trajectories", num_states=self.mdp.num_states,
-                              num_actions=self.mdp.num_actions)
-            state = replace(state, horizon=-1 if self.mdp.horizon is not None else L)
-        mdp = self.planning_mdp(state)
-        if mdp.horizon is not None and int(batch.lengths.max()) > mdp.horizon:
-            n = int(batch.lengths.argmax())
-            raise DataValidationError(
-                f"trajectories[{n}]", f"longer than the learner's demonstration horizon "
-                f"{mdp.horizon} (fixed by the first session; pass horizon=... to the learner)",
-                value=int(batch.lengths[n]))
-        return state, mdp
 
     # ------------------------------------------------------------ session API
     @property
@@ -317,7 +245,7 @@ class IncrementalLearner:
         if type(state) is not type(ref):
             raise LearnerStateError(f"a {type(state).__name__}, expected a "
                                     f"{type(ref).__name__}", field="state")
-        self._check_horizon_entry(state)
+        check_horizon_code(state, self.mdp, self.options.get("horizon"))
         state.check(self.mdp)
         if state.num_sessions == 0:
             mine, initial = state.to_arrays(), ref.to_arrays()
@@ -326,30 +254,6 @@ class IncrementalLearner:
                         value, initial[name]):
                     raise LearnerStateError(f"num_sessions=0 but state/{name} differs from "
                                             "the initial state", field=f"state/{name}")
-
-    def _check_horizon_entry(self, state: LearnerState) -> None:
-        code, n = state.horizon, state.num_sessions
-        opt = self.options.get("horizon")
-        expected = self.horizon_code(opt)
-        if expected == 0:  # fixed by the first session
-            if n == 0:
-                ok = code == 0
-            elif self.mdp.horizon is not None:
-                ok = code == -1
-            else:
-                ok = code > 0
-        else:
-            ok = code == expected
-        if ok and code > 0:
-            try:
-                check_horizon(code, num_states=self.mdp.num_states,
-                              num_actions=self.mdp.num_actions)
-            except MDPValidationError:
-                ok = False
-        if not ok:
-            raise LearnerStateError(f"state/horizon={code} does not fit the option "
-                                    f"horizon={opt!r} with num_sessions={n} and this MDP "
-                                    f"(horizon {self.mdp.horizon})", field="state/horizon")
 
     # ------------------------------------------------------------ persistence
     def save(self, path: str | os.PathLike) -> None:
