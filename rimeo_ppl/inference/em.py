@@ -38,6 +38,7 @@ from .posterior import posterior_statistics
 from .statistic import check_array
 
 __all__ = ["EMStatistics", "confidence_scale_m_step", "e_step", "e_step_and_map_pairs",
+           "expected_counts",
            "expected_reliability_log_likelihood", "reliability_m_step"]
 
 
@@ -113,15 +114,19 @@ def e_step_and_map_pairs(hmm: PairHMM, batch: ObservedBatch, psi: torch.Tensor,
     return _e_step(hmm, batch, psi, num_steps, confidences, map_pairs=True)
 
 
+def expected_counts(post, num_steps: int) -> torch.Tensor:
+    """``E[n_t(s, a)]`` ``[num_steps, S, A]`` of a posterior (1 row: pooled over time)."""
+    counts = post.expected_counts(None if num_steps == 1 else num_steps)
+    return counts.sum(0, keepdim=True) if num_steps == 1 else counts
+
+
 def _e_step(hmm, batch, psi, num_steps, confidences, *, map_pairs):
     mdp = hmm.mdp
     S, A, M = mdp.num_states, mdp.num_actions, psi.shape[1]
     dtype = psi.dtype
 
     def statistics(post):
-        counts = post.expected_counts(None if num_steps == 1 else num_steps)
-        if num_steps == 1:
-            counts = counts.sum(0, keepdim=True)
+        counts = expected_counts(post, num_steps)
         agreement = expected_agreement_counts(post.pair_marginals, post.batch, psi)
         if confidences:
             Q, b = confidence_moments(post.pair_marginals, post.batch, psi)

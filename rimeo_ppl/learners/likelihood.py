@@ -50,6 +50,7 @@ from ..inference.em import (
     confidence_scale_m_step,
     e_step,
     e_step_and_map_pairs,
+    expected_counts,
     reliability_m_step,
 )
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
@@ -424,10 +425,7 @@ class RobustMLIRL(RobustIncrementalLearner):
             hmm = pair_hmm(mdp, soft_policy(mdp, theta), model)
 
             def statistics(post, model=model):
-                counts = post.expected_counts(None if rows == 1 else rows)
-                if rows == 1:
-                    counts = counts.sum(0, keepdim=True)
-                return torch.cat([counts.reshape(-1), model.statistics(
+                return torch.cat([expected_counts(post, rows).reshape(-1), model.statistics(
                     self.mdp, post.pair_marginals, post.batch)])[None]
 
             out = posterior_statistics(hmm, batch, {"em": statistics})
