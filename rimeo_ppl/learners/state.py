@@ -89,6 +89,9 @@ class LearnerState:
                                     field="state")
         for name, value in arrays.items():
             check_array(f"state/{name}", value, tuple(value.shape), dtype=ref[name].dtype)
+        return self._build(arrays)
+
+    def _build(self, arrays: dict[str, torch.Tensor]) -> LearnerState:
         values = {}
         for f in fields(self):
             v = getattr(self, f.name)
@@ -111,7 +114,7 @@ class LearnerState:
 
     def detached(self) -> LearnerState:
         """A copy that shares no tensor with this state (or with autograd)."""
-        return self.from_arrays({k: v.detach().clone() for k, v in self.to_arrays().items()})
+        return self._build({k: v.detach().clone() for k, v in self.to_arrays().items()})
 
     def check(self, mdp: TabularMDP) -> None:
         """Raise :class:`LearnerStateError` unless every field fits ``mdp``: counts
