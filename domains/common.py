@@ -1,4 +1,4 @@
-"""Domain-independent helpers shared by the paper's domains: the simulated perception.
+"""Domain-independent helpers shared by the paper's domains' simulators.
 
 The learner never sees the expert's ground-truth pairs ``g = (s, a)``; it sees observed
 pairs ``o`` with a confidence score ``c(o)`` (the paper's Fig. 2).  The domains simulate
@@ -14,19 +14,20 @@ pair against the true one (again what the authors' code does): it is 1 for perfe
 perception and shrinks with every unreliable feature, whether or not that feature was
 actually flipped.  This is what "a confidence score consistent with the noise" means here.
 
-The library's :class:`rimeo_ppl.models.observation.FeatureNoise` is that model, and the
-simulation samples from it; this module only adds what a *simulator* needs (confidences,
-per-domain reliability vectors, an identifiability check).
+The library's :class:`rimeo_ppl.models.observation.FeatureNoise` is that model, and
+:func:`rimeo_ppl.models.perception.sample_observations` (re-exported here) samples from it
+for :meth:`rimeo_ppl.problem.TabularProblem.simulate`; this module only adds what the
+PyBullet simulators need (an identifiability check, policy checks, step records).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
-from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP
+from rimeo_ppl.mdp import MDPValidationError, TabularMDP
 from rimeo_ppl.models.observation import pair_obs_features
 from rimeo_ppl.models.perception import sample_observations
 
@@ -35,39 +36,8 @@ __all__ = [
     "save_recording",
     "trajectories_from_steps",
     "check_identifiable",
-    "reliability_vector",
     "sample_observations",
 ]
-
-
-def reliability_vector(feature_names: Sequence[str], noisy_features: Sequence[str],
-                       noise: float | Mapping[str, float]) -> torch.Tensor:
-    """``[M]`` vector of ``P(psi_j) = 1 - flip probability``.
-
-    ``noise`` is a float (the flip probability of every feature in ``noisy_features``; the
-    others are perceived perfectly) or a dict ``{feature_name: flip probability}`` (any
-    feature of ``feature_names``; unnamed features get 0).
-    """
-    names = list(feature_names)
-    flips = torch.zeros(len(names), dtype=DTYPE)
-    if isinstance(noise, Mapping):
-        items = dict(noise)
-    else:
-        try:
-            q = float(noise)
-        except (TypeError, ValueError) as exc:
-            raise MDPValidationError("noise", "expected a float or a dict {feature: flip "
-                                     "probability}", value=noise) from exc
-        items = {n: q for n in noisy_features}
-    for name, q in items.items():
-        if name not in names:
-            raise MDPValidationError("noise", f"unknown observation feature (known: {names})",
-                                     value=name)
-        q = float(q)
-        if not (0.0 <= q <= 1.0):
-            raise MDPValidationError("noise", "flip probability must lie in [0, 1]", name, q)
-        flips[names.index(name)] = q
-    return 1.0 - flips
 
 
 def check_identifiable(mdp: TabularMDP) -> None:

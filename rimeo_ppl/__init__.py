@@ -46,10 +46,12 @@ from .planning import (
     soft_bellman,
     soft_policy,
 )
+from .problem import TabularProblem
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "TabularProblem",
     "RIFOM",
     "RIMEO",
     "BayesianRIMEO",

@@ -9,12 +9,11 @@
 * :func:`to_imitation` / :func:`from_imitation` convert trajectories to and from
   ``imitation.data.types.Trajectory``.
 
-Both MDP converters return a :class:`TabularProblem`: the :class:`~rimeo_ppl.mdp.TabularMDP`
-(reward features ``phi`` and binary observation features ``psi``), the environment's
-expected reward ``r(s, a)``, its expert (an optimal policy under that reward) and a
-simulated noisy perception (Eq. 6 on ``psi``, :meth:`TabularProblem.simulate`).  A
-problem has the interface of the paper's domain modules, so the experiment runner takes it
-as ``ExperimentSpec(domain=problem, ...)``.
+Both MDP converters return a :class:`~rimeo_ppl.problem.TabularProblem` (the core problem
+type, re-exported here): the :class:`~rimeo_ppl.mdp.TabularMDP` (reward features ``phi``
+and binary observation features ``psi``), the environment's expected reward ``r(s, a)``,
+its expert (an optimal policy under that reward) and a simulated noisy perception (Eq. 6
+on ``psi``), so the experiment runner takes it as ``ExperimentSpec(domain=problem, ...)``.
 
 Features (the choices; all documented per argument):
 
@@ -36,10 +35,8 @@ transition stays there with reward 0), or are ignored (``terminal="ignore"``).
 from __future__ import annotations
 
 import importlib
-import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -63,11 +60,7 @@ from .mdp import (
     _check_finite,
     _dense,
 )
-from .metrics import Misperception, misperception
-from .models.perception import sample_observations
-from .seeding import Seed, as_generator
-
-log = logging.getLogger(__name__)
+from .problem import SimulationInfo, TabularProblem
 
 __all__ = [
     "GYMNASIUM_IDS",
@@ -94,208 +87,6 @@ def binary_codes(n: int) -> torch.Tensor:
     bits = max(1, math.ceil(math.log2(n))) if n > 1 else 1
     idx = torch.arange(n)
     return ((idx[:, None] >> torch.arange(bits)) & 1).to(DTYPE)
-
-
-class TabularProblem:
-    """A converted environment: the MDP, its reward, its expert and a simulated perception.
-
-    Methods mirror a domain module (``mdp()``, ``expert_policy()``,
-    ``true_reliability(noise)``, ``simulate(...)``, ``true_theta()``), so that
-    :class:`rimeo_ppl.experiments.ExperimentSpec` accepts a problem as its ``domain``.
-
-    Args:
-        name: a label (used in experiment outputs).
-        mdp: the :class:`TabularMDP` (with observation features).
-        reward: ``[S, A]`` expected environment reward ``r(s, a)``.
-        theta: true weights of ``mdp``'s reward features when ``r = phi @ theta`` exactly
-            (e.g. ``reward_features="reward"``), else ``None``.
-        noisy_features: names of the observation features that a float ``noise`` perturbs
-            in :meth:`true_reliability` (default: all).
-    """
-
-    def __init__(self, name: str, mdp: TabularMDP, reward: torch.Tensor,
-                 theta: torch.Tensor | None = None,
-                 noisy_features: Sequence[str] | None = None):
-        if mdp.obs_features is None:
-            raise MDPValidationError("obs_features", "a problem needs observation features")
-        reward = torch.as_tensor(reward, dtype=DTYPE)
-        if tuple(reward.shape) != (mdp.num_states, mdp.num_actions):
-            raise MDPValidationError("reward", f"expected [{mdp.num_states}, "
-                                     f"{mdp.num_actions}]", value=tuple(reward.shape))
-        self.name = str(name)
-        self._mdp = mdp
-        self.reward = reward
-        self._theta = theta
-        names = list(mdp.obs_feature_names)
-        self.noisy_features = tuple(names if noisy_features is None else noisy_features)
-        unknown = [f for f in self.noisy_features if f not in names]
-        if unknown:
-            raise MDPValidationError("noisy_features", f"unknown features (known: {names})",
-                                     value=unknown)
-        self._expert: torch.Tensor | None = None
-
-    def __repr__(self) -> str:
-        m = self._mdp
-        return (f"TabularProblem({self.name!r}: S={m.num_states}, A={m.num_actions}, "
-                f"K={m.num_reward_features}, M={m.num_obs_features}, "
-                f"horizon={m.horizon}, discount={m.discount})")
-
-    def __reduce__(self):  # picklable for the runner's worker processes
-        return (TabularProblem, (self.name, self._mdp, self.reward, self._theta,
-                                 self.noisy_features))
-
-    def mdp(self) -> TabularMDP:
-        return self._mdp
-
-    @property
-    def absorbing_states(self) -> torch.Tensor:
-        """``[S]`` bool: the states that every allowed action leaves with probability 0
-        (terminal states made absorbing, FrozenLake's holes and goal).  No action matters
-        there, so :func:`~rimeo_ppl.metrics.learned_behavior_accuracy` leaves them out when
-        given the problem."""
-        if getattr(self, "_absorbing", None) is None:
-            m = self._mdp
-            stay = m.dense_transitions().diagonal(dim1=0, dim2=2).T  # [S, A]: T[s, a, s]
-            self._absorbing = ((stay >= 1.0 - 1e-9) | ~m.allowed).all(-1)
-        return self._absorbing.clone()
-
-    def true_theta(self) -> torch.Tensor | None:
-        return self._theta
-
-    def reward_mdp(self) -> TabularMDP:
-        """The same dynamics with the single reward feature ``r(s, a)`` (weight 1)."""
-        m = self._mdp
-        return TabularMDP(m.transitions, self.reward[..., None], m.initial, m.discount,
-                          m.horizon, allowed=m.allowed, state_names=m.state_names,
-                          action_names=m.action_names, reward_feature_names=["reward"])
-
-    def expert_policy(self) -> torch.Tensor:
-        """A deterministic optimal policy under the environment's reward (cached)."""
-        if self._expert is None:
-            from .planning import optimal_policy
-
-            self._expert = optimal_policy(self.reward_mdp(), torch.ones(1, dtype=DTYPE))
-        return self._expert
-
-    def true_reliability(self, noise: float | Mapping[str, float] = 0.2) -> torch.Tensor:
-        """``[M]`` ``P(psi_j) = 1 - flip probability``: a float puts that flip probability on
-        :attr:`noisy_features`; a dict ``{feature: flip probability}`` sets features by
-        name (others perceived perfectly)."""
-        names = list(self._mdp.obs_feature_names)
-        items = dict(noise) if isinstance(noise, Mapping) else {
-            f: float(noise) for f in self.noisy_features}
-        flips = torch.zeros(len(names), dtype=DTYPE)
-        for f, q in items.items():
-            if f not in names:
-                raise MDPValidationError("noise", f"unknown observation feature (known: "
-                                         f"{names})", value=f)
-            if not 0.0 <= float(q) <= 1.0:
-                raise MDPValidationError("noise", "flip probability must lie in [0, 1]", f,
-                                         float(q))
-            flips[names.index(f)] = float(q)
-        return 1.0 - flips
-
-    def simulate(self, num_trajectories: int, length: int,
-                 noise: float | Mapping[str, float] | None = None, seed: Seed = None,
-                 policy: torch.Tensor | None = None, *, wrong_steps: float | None = None,
-                 return_info: bool = False):
-        """Simulated demonstrations ``(noisy, truth)``: the expert (or ``policy``) rolled out
-        from the initial distribution, each pair perceived through the Eq. 6 observation
-        model with :meth:`true_reliability` ``(noise)``; the confidence is the Eq. 6
-        kernel value (:func:`rimeo_ppl.models.perception.sample_observations`).  A seeded
-        ``torch.Generator`` is advanced (a stream of sessions); an int seeds one call.
-
-        ``noise`` (default 0.2) is a flip probability *per observation feature*: with the
-        binary psi of a converted environment (state bits and a one-hot action) 0.1
-        misperceives about half of the steps.  ``wrong_steps`` instead targets the expected
-        fraction of misperceived steps (the flip rate on :attr:`noisy_features` is solved
-        for on the rolled-out pairs).  The fractions drawn are logged (INFO) and, with
-        ``return_info=True``, returned as a third element: a :class:`SimulationInfo`.
-        """
-        m = self._mdp
-        length = _positive_count(length, "length")
-        if m.horizon is not None and length > m.horizon:
-            raise MDPValidationError("length", f"longer than the horizon {m.horizon} of "
-                                     f"problem {self.name!r} (simulate at most {m.horizon} "
-                                     "steps)", value=length)
-        if wrong_steps is not None and noise is not None:
-            raise MDPValidationError("noise", "give noise (a flip rate per feature) or "
-                                     "wrong_steps (a fraction of steps), not both",
-                                     value=noise)
-        gen = as_generator(seed)
-        pol = self.expert_policy() if policy is None else torch.as_tensor(policy, dtype=DTYPE)
-        truth = m.rollout(pol, num_trajectories, length, seed=gen)
-        if wrong_steps is not None:
-            noise = self.flip_rate_for(wrong_steps, truth)
-        noise = 0.2 if noise is None else noise
-        reliability = self.true_reliability(noise)
-        noisy = sample_observations(m, truth, reliability, gen)
-        drawn = misperception(m, noisy, truth)
-        log.info("%s: simulated noise %s: %s", self.name, _noise_label(noise), drawn)
-        if not return_info:
-            return noisy, truth
-        return noisy, truth, SimulationInfo(**vars(drawn), noise=noise,
-                                            reliability=reliability)
-
-    def expected_wrong_steps(self, noise: float | Mapping[str, float],
-                             truth: Sequence[Trajectory]) -> float:
-        """The expected fraction of misperceived steps on the true pairs of ``truth`` at
-        flip rate ``noise``: the mean of ``1 - P(o = g | g)`` (Eq. 6, normalized)."""
-        from .data import observed_batch
-        from .models.observation import FeatureNoise
-
-        m = self._mdp
-        batch = observed_batch(m, truth, field="truth")
-        g, counts = batch.pairs[batch.mask].unique(return_counts=True)
-        model = FeatureNoise(None, self.true_reliability(noise))
-        log_stay = model.log_prob(m, g).gather(-1, g[:, None]).squeeze(-1)
-        return float((counts * (1.0 - log_stay.exp())).sum() / counts.sum())
-
-    def flip_rate_for(self, wrong_steps: float, truth: Sequence[Trajectory]) -> float:
-        """The flip rate on :attr:`noisy_features` at which the expected fraction of
-        misperceived steps of ``truth`` is ``wrong_steps`` (bisection on ``[0, 0.5]``)."""
-        target = float(wrong_steps) if isinstance(wrong_steps, (int, float)) and not \
-            isinstance(wrong_steps, bool) else float("nan")
-        top = self.expected_wrong_steps(0.5, truth)
-        if not 0.0 <= target <= top:
-            raise MDPValidationError("wrong_steps", f"expected a fraction of misperceived "
-                                     f"steps in [0, {top:.3f}] (at flip rate 0.5 on "
-                                     f"{len(self.noisy_features)} features every "
-                                     "observation is a guess)", value=wrong_steps)
-        lo, hi = 0.0, 0.5
-        while hi - lo > 1e-12:
-            mid = 0.5 * (lo + hi)
-            if self.expected_wrong_steps(mid, truth) < target:
-                lo = mid
-            else:
-                hi = mid
-        return 0.5 * (lo + hi)
-
-
-@dataclass(frozen=True)
-class SimulationInfo(Misperception):
-    """What :meth:`TabularProblem.simulate` drew (``return_info=True``): the
-    :class:`~rimeo_ppl.metrics.Misperception` of the drawn data, plus
-
-    Attributes:
-        noise: the flip rate (per feature, or by feature name) used.
-        reliability: ``[M]`` the true ``P(psi_j)``.
-    """
-
-    noise: float | Mapping[str, float]
-    reliability: torch.Tensor
-
-
-def _noise_label(noise) -> str:
-    if isinstance(noise, Mapping):
-        return "{" + ", ".join(f"{k}: {float(v):.3g}" for k, v in noise.items()) + "}"
-    return f"{float(noise):.3g} per feature"
-
-
-def _positive_count(x, field: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
-        raise MDPValidationError(field, "expected a positive int", value=x)
-    return int(x)
 
 
 # ---------------------------------------------------------------------- features

@@ -43,7 +43,7 @@ def test_absorbing_states_are_the_holes_and_the_goal(lake):
 
 
 def test_simulate_reports_the_noise_it_drew(lake, caplog):
-    with caplog.at_level(logging.INFO, logger="rimeo_ppl.interop"):
+    with caplog.at_level(logging.INFO, logger="rimeo_ppl.problem"):
         noisy, truth, info = lake.simulate(6, 15, noise=0.1, seed=0, return_info=True)
     assert isinstance(info, SimulationInfo) and info.steps == 90
     m = misperception(lake.mdp(), noisy, truth)

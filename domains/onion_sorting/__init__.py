@@ -1,5 +1,7 @@
 """Onion sorting domain (tabular part): see :mod:`rimeo_ppl.domains.onion_sorting.mdp`."""
 
+from rimeo_ppl.problem import HOOK_NAMES
+
 from .mdp import (
     ACTIONS,
     IDENTITY_OBS_FEATURES,
@@ -9,7 +11,9 @@ from .mdp import (
     REWARD_FEATURES,
     expert_policy,
     factored,
+    labelled,
     mdp,
+    problem,
     simulate,
     true_reliability,
     true_theta,
@@ -24,7 +28,10 @@ __all__ = [
     "REWARD_FEATURES",
     "expert_policy",
     "factored",
+    "labelled",
     "mdp",
+    "problem",
+    "recorded_labelled",
     "recorded_reliability",
     "recorded_sessions",
     "simulate",
@@ -34,11 +41,11 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    """Lazy exports: ``recorded_sessions``, ``recorded_reliability`` (:mod:`.recorded`;
-    they record with PyBullet only when called), so that importing the tabular domain
-    does not import pybullet."""
-    if name in ("recorded_sessions", "recorded_reliability"):
-        from . import recorded
-
-        return getattr(recorded, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    """Lazy exports: the problem's hooks (:data:`.mdp.HOOKS`: ``recorded_sessions``,
+    ``recorded_reliability``, ``recorded_labelled`` of :mod:`.recorded`, which record with
+    PyBullet only when called, so that importing the tabular domain does not import
+    pybullet)."""
+    hook = problem().hook(name) if name in HOOK_NAMES else None
+    if hook is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return hook

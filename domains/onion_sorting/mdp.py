@@ -25,8 +25,9 @@ where it was.
 The state set is everything reachable from an onion on the conveyor (any prediction, the
 hand anywhere): 19 states, 29 valid state-action pairs.
 
-Public API: :func:`mdp`, :func:`factored`, :func:`true_theta`, :func:`expert_policy`,
-:func:`true_reliability`, :func:`simulate`.
+Public API: :func:`problem` (the domain as a :class:`~rimeo_ppl.problem.TabularProblem`),
+:func:`mdp`, :func:`factored`, and the problem's methods as functions (:func:`true_theta`,
+:func:`expert_policy`, :func:`true_reliability`, :func:`simulate`, :func:`labelled`).
 """
 
 from __future__ import annotations
@@ -36,17 +37,17 @@ from collections.abc import Mapping
 
 import torch
 
-from rimeo_ppl.data import NoisyTrajectory, Trajectory
-from rimeo_ppl.mdp import FactoredMDP, TabularMDP, factored_mdp
-from rimeo_ppl.planning import optimal_policy
-from rimeo_ppl.seeding import Seed, as_generator
+from rimeo_ppl.mdp import DTYPE, FactoredMDP, TabularMDP, factored_mdp
+from rimeo_ppl.problem import TabularProblem
+from rimeo_ppl.seeding import Seed
 
-from ..common import check_identifiable, reliability_vector, sample_observations
+from ..common import check_identifiable
 
 __all__ = [
     "ACTIONS",
     "DISCOUNT",
     "EE_LOCATIONS",
+    "HOOKS",
     "IDENTITY_OBS_FEATURES",
     "NOISY_FEATURES",
     "OBS_FEATURES",
@@ -58,7 +59,9 @@ __all__ = [
     "TRUE_THETA",
     "expert_policy",
     "factored",
+    "labelled",
     "mdp",
+    "problem",
     "simulate",
     "true_reliability",
     "true_theta",
@@ -216,46 +219,42 @@ def mdp() -> TabularMDP:
     return factored().mdp
 
 
-def true_theta() -> torch.Tensor:
-    """The expert's true reward weights ``[K = 11]`` (the authors' code)."""
-    return torch.tensor(TRUE_THETA, dtype=mdp().dtype)
+#: The domain's hooks on its problem (resolved when first used: no pybullet at import).
+RECORDED_HOOKS = ("recorded_sessions", "recorded_reliability", "recorded_labelled")
+HOOKS = {"evaluate:sorting": f"{__package__}.sim:evaluate_sorting",
+          **{h: f"{__package__}.recorded:{h}" for h in RECORDED_HOOKS}}
 
 
 @functools.lru_cache(maxsize=1)
-def _expert_policy() -> torch.Tensor:
-    return optimal_policy(mdp(), true_theta())
+def problem() -> TabularProblem:
+    """The onion-sorting :class:`~rimeo_ppl.problem.TabularProblem` (cached): :func:`mdp`, the
+    authors' true reward, flip rate 0.3 on :data:`NOISY_FEATURES` (the paper's Fig. 3 left)
+    and :data:`HOOKS` (the sorting evaluation, the recorded PyBullet data)."""
+    return TabularProblem("onion_sorting", mdp(), theta=torch.tensor(TRUE_THETA, dtype=DTYPE),
+                          noisy_features=NOISY_FEATURES, noise=0.3, hooks=HOOKS)
+
+
+def true_theta() -> torch.Tensor:
+    """The expert's true reward weights ``[K = 11]`` (the authors' code)."""
+    return problem().true_theta()
 
 
 def expert_policy() -> torch.Tensor:
     """The deterministic optimal policy ``[S, A]`` under :func:`true_theta` (one-hot)."""
-    return _expert_policy().clone()
+    return problem().expert_policy()
 
 
 def true_reliability(noise: float | Mapping[str, float] = 0.3) -> torch.Tensor:
-    """``[M]`` probabilities ``P(psi_j)`` that each observation feature is seen correctly.
-
-    A float puts that flip probability on :data:`NOISY_FEATURES` (the paper's Fig. 3 left:
-    BlemishedOnion, OnionToBin, OnionToTable) and perfect perception on the others; a dict
-    ``{feature_name: flip probability}`` sets any features explicitly (others: 0).
-    """
-    return reliability_vector(OBS_FEATURES, NOISY_FEATURES, noise)
+    """``[M]`` ``P(psi_j)`` (:meth:`~rimeo_ppl.problem.TabularProblem.true_reliability`)."""
+    return problem().true_reliability(noise)
 
 
 def simulate(num_trajectories: int, length: int, noise: float | Mapping[str, float] = 0.3,
-             seed: Seed = None, policy: torch.Tensor | None = None
-             ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
-    """Simulated demonstrations: ``(noisy observations, ground truth)``.
+             seed: Seed = None, policy: torch.Tensor | None = None):
+    """Simulated ``(noisy, truth)`` (:meth:`~rimeo_ppl.problem.TabularProblem.simulate`)."""
+    return problem().simulate(num_trajectories, length, noise, seed, policy)
 
-    The ground truth is rolled out from ``policy`` (default: :func:`expert_policy`) from
-    the uniform initial distribution; each pair is then perceived through the Eq. 6
-    observation model with :func:`true_reliability` ``(noise)`` and carries the Eq. 6
-    kernel value as its confidence (see :mod:`rimeo_ppl.domains.common`).  ``seed``:
-    ``int | torch.Generator | None`` (:mod:`rimeo_ppl.seeding`; a generator is advanced, a
-    stream of sessions).
-    """
-    m = mdp()
-    pol = expert_policy() if policy is None else policy
-    gen = as_generator(seed)  # one stream for the rollout and the perception
-    truth = m.rollout(pol, num_trajectories, length, seed=gen)
-    noisy = sample_observations(m, truth, true_reliability(noise), gen)
-    return noisy, truth
+
+def labelled(count: int, seed: int, **options):
+    """Labelled ``(noisy, truth)`` (:meth:`~rimeo_ppl.problem.TabularProblem.labelled`)."""
+    return problem().labelled(count, seed, **options)

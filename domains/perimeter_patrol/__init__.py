@@ -1,5 +1,7 @@
 """Perimeter patrol domain (tabular part): see :mod:`rimeo_ppl.domains.perimeter_patrol.mdp`."""
 
+from rimeo_ppl.problem import HOOK_NAMES
+
 from .mdp import (
     ACTIONS,
     GRID,
@@ -14,7 +16,9 @@ from .mdp import (
     expert_policy,
     factored,
     is_open,
+    labelled,
     mdp,
+    problem,
     simulate,
     state_pose,
     true_reliability,
@@ -34,9 +38,12 @@ __all__ = [
     "cell_position",
     "expert_policy",
     "factored",
+    "labelled",
     "figures",
     "is_open",
     "mdp",
+    "problem",
+    "recorded_labelled",
     "recorded_reliability",
     "recorded_sessions",
     "simulate",
@@ -47,15 +54,11 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    """Lazy exports: ``recorded_sessions``, ``recorded_reliability`` (:mod:`.recorded`;
-    they record with PyBullet only when called), so that importing the tabular domain
-    does not import pybullet; ``figures`` (:mod:`.plots`)."""
-    if name in ("recorded_sessions", "recorded_reliability"):
-        from . import recorded
-
-        return getattr(recorded, name)
-    if name == "figures":  # the experiments' figure hook (imports matplotlib when used)
-        from .plots import figures
-
-        return figures
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    """Lazy exports: the problem's hooks (:data:`.mdp.HOOKS`: ``recorded_sessions``,
+    ``recorded_reliability``, ``recorded_labelled`` of :mod:`.recorded`, which record with
+    PyBullet only when called, so that importing the tabular domain does not import pybullet
+    and ``figures`` of :mod:`.plots`, the experiments' figure hook)."""
+    hook = problem().hook(name) if name in HOOK_NAMES else None
+    if hook is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return hook

@@ -13,16 +13,15 @@ order, into ``sessions`` sessions of ``trajectories`` segments each:
 * segments have between 1 and ``length`` steps; surplus segments of the last batch are
   discarded.
 
-Recordings are cached on disk like the onion domain's
-(:func:`rimeo_ppl.domains.onion_sorting.recorded.cached_recording`: JSON Lines under ``RIMEO_CACHE``
-or ``~/.cache/rimeo_ppl/recorded``, atomic writes), keyed by (domain, number of segments,
-length, seed, batch, recording version = a digest of the simulator's, the perception's and
-the MDP's source files).
+Recordings go through the on-disk cache of :mod:`rimeo_ppl.domains.recording`, keyed by
+(domain, number of segments, length, seed, batch, recording version = a digest of the
+simulator's, the perception's and the MDP's source files).
 
 :func:`recorded_reliability`: the recording's per-feature agreement rates between the
-observed and the true pairs
-(:func:`rimeo_ppl.domains.onion_sorting.recorded.empirical_reliability`),
-the runner's reference ``P(psi)`` for ``data="recorded"``.
+observed and the true pairs (:func:`~rimeo_ppl.domains.recording.empirical_reliability`),
+the runner's reference ``P(psi)`` for ``data="recorded"``; :func:`recorded_labelled`: a
+labelled calibration recording (``TabularProblem.labelled(..., data="recorded")`` gives it
+a seed disjoint from the runs').
 """
 
 from __future__ import annotations
@@ -35,17 +34,17 @@ import torch
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
 from rimeo_ppl.mdp import MDPValidationError
 
-from ..onion_sorting.recorded import (
+from ..recording import (
     EntryShape,
-    _check_sizes,
     cached_recording,
+    check_sizes,
     chunk_sessions,
     empirical_reliability,
     source_digest,
 )
 
-__all__ = ["BATCH_SEED_STRIDE", "recorded_demonstrations", "recorded_reliability",
-           "recorded_sessions", "recording_version"]
+__all__ = ["BATCH_SEED_STRIDE", "recorded_demonstrations", "recorded_labelled",
+           "recorded_reliability", "recorded_sessions", "recording_version"]
 
 _HERE = Path(__file__).resolve().parent
 #: Batch ``k`` is recorded under ``seed + BATCH_SEED_STRIDE * k``.
@@ -66,7 +65,7 @@ def recorded_demonstrations(num_segments: int, length: int, seed: int = 0, *,
     """``(noisy, truth)``: the first ``num_segments`` in-view segments of patrols of
     ``length`` steps, recorded in batches (module docstring) through the on-disk cache."""
     batch = max(8, 4 * num_segments) if batch is None else batch
-    _check_sizes(num_segments=num_segments, length=length, seed=seed, batch=batch)
+    check_sizes(num_segments=num_segments, length=length, seed=seed, batch=batch)
     key = (f"perimeter_patrol-n{num_segments}-len{length}-seed{seed}-b{batch}"
            f"-{recording_version()}")
 
@@ -94,7 +93,7 @@ def recorded_sessions(sessions: int, trajectories: int, length: int, seed: int =
     """``sessions`` sessions of ``trajectories`` in-view segments each (at most ``length``
     steps) from recorded PyBullet patrols (the runner's ``data="recorded"`` hook; module
     docstring).  Deterministic under ``seed`` and cached on disk."""
-    _check_sizes(sessions=sessions, trajectories=trajectories, length=length, seed=seed)
+    check_sizes(sessions=sessions, trajectories=trajectories, length=length, seed=seed)
     noisy, _ = recorded_demonstrations(sessions * trajectories, length, seed, batch=batch,
                                        cache=cache)
     return chunk_sessions(noisy, sessions, trajectories)
@@ -107,7 +106,16 @@ def recorded_reliability(sessions: int, trajectories: int, length: int, seed: in
     (the same cache entry)."""
     from .mdp import mdp
 
-    _check_sizes(sessions=sessions, trajectories=trajectories, length=length, seed=seed)
+    check_sizes(sessions=sessions, trajectories=trajectories, length=length, seed=seed)
     noisy, truth = recorded_demonstrations(sessions * trajectories, length, seed, batch=batch,
                                            cache=cache)
     return empirical_reliability(mdp(), noisy, truth)
+
+
+def recorded_labelled(count: int, seed: int, length: int = 5, *, batch: int | None = None,
+                      cache: bool | str | os.PathLike = True
+                      ) -> tuple[list[NoisyTrajectory], list[Trajectory]]:
+    """A labelled calibration recording ``(noisy, truth)``: ``count`` in-view segments of
+    at most ``length`` steps under ``seed`` (the ``"recorded_labelled"`` hook of the
+    domain's problem, which passes a labelled seed), matching step by step."""
+    return recorded_demonstrations(count, length, seed, batch=batch, cache=cache)

@@ -1,7 +1,7 @@
 """Your own problem as an experiment: ``rimeo experiment gym:FrozenLake-v1`` and
 ``rimeo experiment --problem module:attribute``.
 
-:func:`load_problem` resolves a reference to a :class:`~rimeo_ppl.interop.TabularProblem`;
+:func:`load_problem` resolves a reference to a :class:`~rimeo_ppl.problem.TabularProblem`;
 :func:`problem_experiment` makes the :class:`~rimeo_ppl.experiments.ExperimentSpec` that
 runs it like a named experiment (the same files, figures, sweeps and executors).
 """
@@ -35,7 +35,7 @@ PROBLEM_DEFAULTS: dict[str, Any] = {
 
 def load_problem(ref: str, *, discount: float | None = None,
                  make_kwargs: Mapping[str, Any] | None = None):
-    """The :class:`~rimeo_ppl.interop.TabularProblem` of a reference.
+    """The :class:`~rimeo_ppl.problem.TabularProblem` of a reference.
 
     Args:
         ref: ``"gym:ID"`` (a discrete gymnasium environment through
@@ -51,7 +51,8 @@ def load_problem(ref: str, *, discount: float | None = None,
     Raises:
         MDPValidationError: ``field="problem"``, naming the reference and what was wrong.
     """
-    from ..interop import TabularProblem, from_gymnasium
+    from ..interop import from_gymnasium
+    from ..problem import TabularProblem
 
     if not isinstance(ref, str) or ":" not in ref:
         raise MDPValidationError("problem", "expected 'gym:ENV_ID' or 'module:attribute'",
@@ -97,7 +98,7 @@ def load_problem(ref: str, *, discount: float | None = None,
             pass
         obj = obj()
     if not isinstance(obj, TabularProblem):
-        raise MDPValidationError("problem", "expected a TabularProblem (rimeo_ppl.interop) "
+        raise MDPValidationError("problem", "expected a TabularProblem (rimeo_ppl.problem) "
                                  "or a function returning one", value=type(obj).__name__)
     return obj
 

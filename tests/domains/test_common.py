@@ -1,5 +1,6 @@
-"""Tests for domains/common.py: the domains' Eq. 6 kernel and reliability helpers (the
-observation sampler: tests/models/test_perception.py)."""
+"""Tests for domains/common.py: the domains' Eq. 6 kernel and identifiability check (the
+observation sampler: tests/models/test_perception.py; reliability vectors:
+tests/test_problem.py)."""
 
 import pytest
 import torch
@@ -7,7 +8,7 @@ from eq6_reference import brute_obs_matrix
 
 from rimeo_ppl import MDPValidationError
 from rimeo_ppl.domains import onion_sorting
-from rimeo_ppl.domains.common import check_identifiable, reliability_vector
+from rimeo_ppl.domains.common import check_identifiable
 from rimeo_ppl.models.observation import FeatureNoise
 
 
@@ -18,20 +19,6 @@ def test_simulation_uses_the_library_feature_noise_model():
     lib = FeatureNoise(reliability=p).log_matrix(m).exp()
     brute = torch.as_tensor(brute_obs_matrix(m, p, normalized=False))
     torch.testing.assert_close(lib, brute / brute.sum(-1, keepdim=True))
-
-
-def test_reliability_vector_and_errors():
-    names = ["x", "y", "z"]
-    torch.testing.assert_close(reliability_vector(names, ["x", "z"], 0.25),
-                               torch.tensor([0.75, 1.0, 0.75], dtype=torch.float64))
-    torch.testing.assert_close(reliability_vector(names, ["x"], {"y": 0.5}),
-                               torch.tensor([1.0, 0.5, 1.0], dtype=torch.float64))
-    with pytest.raises(MDPValidationError, match="unknown observation feature"):
-        reliability_vector(names, ["x"], {"w": 0.1})
-    with pytest.raises(MDPValidationError, match="flip probability"):
-        reliability_vector(names, ["x"], 1.5)
-    with pytest.raises(MDPValidationError, match="float or a dict"):
-        reliability_vector(names, ["x"], "lots")
 
 
 def test_check_identifiable_detects_shared_feature_vectors():

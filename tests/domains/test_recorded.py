@@ -10,7 +10,9 @@ from rimeo_ppl.domains.onion_sorting import recorded as onion_rec
 from rimeo_ppl.domains.onion_sorting import sim as onion_sim
 from rimeo_ppl.domains.perimeter_patrol import recorded as patrol_rec
 from rimeo_ppl.domains.perimeter_patrol import sim as patrol_sim
+from rimeo_ppl.domains.recording import empirical_reliability
 from rimeo_ppl.mdp import MDPValidationError
+from rimeo_ppl.problem import labelled_seed
 
 
 def _same(a, b) -> bool:
@@ -111,32 +113,6 @@ def test_bad_sizes(fn, args, tmp_path):
         fn(*args[:3], seed=args[3], cache=tmp_path)
 
 
-def test_chunk_sessions_needs_enough():
-    with pytest.raises(MDPValidationError, match="need 6"):
-        onion_rec.chunk_sessions([], 3, 2)
-
-
-def test_cache_dir_default(monkeypatch, tmp_path):
-    monkeypatch.delenv("RIMEO_CACHE", raising=False)
-    assert onion_rec.cache_dir().parts[-3:] == (".cache", "rimeo_ppl", "recorded")
-    monkeypatch.setenv("RIMEO_CACHE", str(tmp_path))
-    assert onion_rec.cache_dir() == tmp_path
-    assert onion_rec.cache_dir(tmp_path / "x") == tmp_path / "x"
-
-
-def test_empirical_reliability_brute_force():
-    m = onion.mdp()
-    psi = m.obs_features
-    noisy = [NoisyTrajectory([0, 5, 7], [0, 1, 2], [1.0, 0.5, 0.5])]
-    truth = [onion_rec.Trajectory([0, 6, 7], [0, 1, 3])]
-    expect = torch.stack([(psi[0, 0] == psi[0, 0]), (psi[5, 1] == psi[6, 1]),
-                          (psi[7, 2] == psi[7, 3])]).to(torch.float64).mean(0)
-    got = onion_rec.empirical_reliability(m, noisy, truth)
-    assert torch.equal(got, expect)
-    with pytest.raises(MDPValidationError, match="step by step"):
-        onion_rec.empirical_reliability(m, noisy, [onion_rec.Trajectory([0], [0])])
-
-
 @pytest.mark.parametrize("dom, length", [(onion, 3), (patrol, 5)])
 def test_recorded_reliability_of_the_recording(dom, length, tmp_path):
     rec = onion_rec if dom is onion else patrol_rec
@@ -145,4 +121,23 @@ def test_recorded_reliability_of_the_recording(dom, length, tmp_path):
     assert p.shape == (m.num_obs_features,) and p.dtype == torch.float64
     assert ((p >= 0) & (p <= 1)).all()
     noisy, truth = rec.recorded_demonstrations(4, length, 0, cache=tmp_path)
-    assert torch.equal(p, onion_rec.empirical_reliability(m, noisy, truth))
+    assert torch.equal(p, empirical_reliability(m, noisy, truth))
+
+
+@pytest.mark.parametrize("dom, rec, length", [(onion, onion_rec, 3), (patrol, patrol_rec, 5)])
+def test_labelled_calibration_recording(dom, rec, length, tmp_path, monkeypatch):
+    monkeypatch.setenv("RIMEO_CACHE", str(tmp_path))
+    assert dom.recorded_labelled is rec.recorded_labelled  # the problem's hook
+    noisy, truth = dom.labelled(2, 0, data="recorded")
+    assert len(noisy) == len(truth) == 2 and all(isinstance(t, NoisyTrajectory) for t in noisy)
+    assert [len(t) for t in noisy] == [len(t) for t in truth]  # step by step
+    assert all(1 <= len(t) <= length for t in truth)
+    validate_trajectories(dom.mdp(), truth)
+    # a recording of its own, under the labelled seed: never a run's recording
+    seed = labelled_seed(0)
+    entries = [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")]
+    assert len(entries) == 1 and f"-seed{seed}-" in entries[0]
+    again, _ = rec.recorded_demonstrations(2, length, seed, cache=False)
+    assert _same(noisy, again)
+    run = _flat(dom.recorded_sessions(1, 2, length, seed=0, cache=tmp_path))
+    assert not _same(noisy, run)

@@ -1,11 +1,15 @@
-"""The recording cache shared by concurrent workers: writers of one key, publish races."""
+"""The recording cache (domains/recording.py) shared by concurrent workers: writers of one
+key, publish races; its helpers (cache folder, session chunks, empirical reliability)."""
 
 import json
 import multiprocessing as mp
 import time
 
+import torch
+
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
-from rimeo_ppl.domains.onion_sorting import recorded as rec
+from rimeo_ppl.domains import onion_sorting
+from rimeo_ppl.domains import recording as rec
 
 
 def _data(tag: int):
@@ -226,3 +230,29 @@ def test_cache_false_records_and_checks(tmp_path):
         _states(_recording(3))
     with pytest.raises(MDPValidationError, match="key"):
         rec.cached_recording("../k", Recorder(), cache=tmp_path)
+
+
+def test_chunk_sessions_needs_enough():
+    with pytest.raises(MDPValidationError, match="need 6"):
+        rec.chunk_sessions([], 3, 2)
+
+
+def test_cache_dir_default(monkeypatch, tmp_path):
+    monkeypatch.delenv("RIMEO_CACHE", raising=False)
+    assert rec.cache_dir().parts[-3:] == (".cache", "rimeo_ppl", "recorded")
+    monkeypatch.setenv("RIMEO_CACHE", str(tmp_path))
+    assert rec.cache_dir() == tmp_path
+    assert rec.cache_dir(tmp_path / "x") == tmp_path / "x"
+
+
+def test_empirical_reliability_brute_force():
+    m = onion_sorting.mdp()
+    psi = m.obs_features
+    noisy = [NoisyTrajectory([0, 5, 7], [0, 1, 2], [1.0, 0.5, 0.5])]
+    truth = [Trajectory([0, 6, 7], [0, 1, 3])]
+    expect = torch.stack([(psi[0, 0] == psi[0, 0]), (psi[5, 1] == psi[6, 1]),
+                          (psi[7, 2] == psi[7, 3])]).to(torch.float64).mean(0)
+    got = rec.empirical_reliability(m, noisy, truth)
+    assert torch.equal(got, expect)
+    with pytest.raises(MDPValidationError, match="step by step"):
+        rec.empirical_reliability(m, noisy, [Trajectory([0], [0])])
