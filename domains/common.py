@@ -1,23 +1,9 @@
 """Domain-independent helpers shared by the paper's domains' simulators.
 
-The learner never sees the expert's ground-truth pairs ``g = (s, a)``; it sees observed
-pairs ``o`` with a confidence score ``c(o)`` (the paper's Fig. 2).  The domains simulate
-that perception with the paper's feature-factored observation model (Eq. 6)::
-
-    k(o, g) = prod_j  p_j ** [psi_j(o) == psi_j(g)]  *  (1 - p_j) ** [psi_j(o) != psi_j(g)]
-    P(o | g) = k(o, g) / sum_{o' valid} k(o', g)
-
-over the *valid* pairs ``mdp.valid_pairs`` (normalized, as the authors' code does), with
-``p_j = P(psi_j)`` the probability that observation feature ``j`` is perceived correctly.
-The confidence attached to an observation is the kernel value ``k(o, g)`` of the observed
-pair against the true one (again what the authors' code does): it is 1 for perfect
-perception and shrinks with every unreliable feature, whether or not that feature was
-actually flipped.  This is what "a confidence score consistent with the noise" means here.
-
-The library's :class:`rimeo_ppl.models.observation.FeatureNoise` is that model, and
-:func:`rimeo_ppl.models.perception.sample_observations` (re-exported here) samples from it
-for :meth:`rimeo_ppl.problem.TabularProblem.simulate`; this module only adds what the
-PyBullet simulators need (an identifiability check, policy checks, step records).
+The simulated Eq. 6 perception is :meth:`rimeo_ppl.problem.TabularProblem.simulate` (its
+sampler :func:`rimeo_ppl.models.perception.sample_observations` is re-exported here; the
+choices: ``domains/README.md``, "Simulated perception"); this module adds what the PyBullet
+simulators need: an identifiability check, policy checks and step records.
 """
 
 from __future__ import annotations

@@ -133,7 +133,7 @@ class TabularProblem:
         if unknown:
             raise MDPValidationError("noisy_features", f"unknown features (known: {names})",
                                      value=unknown)
-        self.true_reliability(noise)  # checked once here
+        reliability_vector(names, self.noisy_features, noise)  # checked once here
         self.noise = noise
         self.hooks = dict(hooks or {})
         for key, ref in self.hooks.items():

@@ -2,28 +2,10 @@
 
 A human (the expert) sorts onions on a conveyor: claim (attend to) a new onion, pick it
 up, bring it to the eye and inspect it, then drop a blemished one in the bin and put an
-unblemished one back on the conveyor.  The paper's version: 5 actions, no batch-claiming
-("list") variant.  Every choice and every departure from the paper and the authors' code
-is documented in ``domains/README.md``.
-
-State factors:
-
-* ``onion``: where the attended onion is: ``conveyor`` (not yet handled), ``eye``
-  (held in the inspection region), ``bin``, ``home`` (held in the hover region, just
-  picked), ``placed`` (put back on the conveyor after sorting);
-* ``prediction``: ``bad`` (blemished), ``good``, ``unknown``;
-* ``ee``: where the hand / end effector is: ``conveyor``, ``eye``, ``bin``, ``home``.
-
-Dynamics (every action reaches its intended outcome with probability 0.95 and leaves the
-state unchanged with 0.05): ``Pick`` -> onion and hand at ``home``, prediction kept;
-``Inspect`` -> onion and hand at ``eye``, an unknown prediction becomes bad or good with
-probability 1/2 each; ``PlaceInBin`` -> onion in the bin, hand at the bin;
-``PlaceOnConveyor`` -> onion ``placed``, hand at the conveyor (both reset the prediction
-to unknown); ``ClaimNewOnion`` -> a new onion on the conveyor, prediction unknown, hand
-where it was.
-
-The state set is everything reachable from an onion on the conveyor (any prediction, the
-hand anywhere): 19 states, 29 valid state-action pairs.
+unblemished one back on the conveyor.  State factors ``onion`` (where the attended onion
+is), ``prediction`` (bad, good, unknown) and ``ee`` (where the hand is): 19 states, 29
+valid pairs.  The model, every choice and every departure from the paper and the authors'
+code: ``domains/README.md``, "Onion sorting".
 
 Public API: :func:`problem` (the domain as a :class:`~rimeo_ppl.problem.TabularProblem`),
 :func:`mdp`, :func:`factored`, and the problem's methods as functions (:func:`true_theta`,

@@ -1,20 +1,12 @@
 """Perimeter patrol (the paper's Section 6, second domain): the patroller's tabular MDP.
 
-A patroller robot moves through a U-shaped hallway (the map of the authors' code,
-17 rows x 9 columns); a learner robot must infer its preferences from noisy observations
-to slip past it.  Every choice and departure from the paper and the authors' code is
-documented in ``domains/README.md``.
-
-Geometry (kept as data for the simulator): :data:`GRID` (``1`` = open), :data:`OPEN_CELLS`
-(the 31 open ``(row, col)`` cells: rows 0 and 16 for columns 1-8, column 1 for rows
-1-15), :func:`cell_position` (cell index -> ``(row, col)``) and :func:`state_pose`
-(state index -> ``(row, col, heading)``).  Headings follow the authors' code:
-0 east (column + 1), 1 north (row - 1), 2 west (column - 1), 3 south (row + 1);
-``TurnLeft`` is ``heading + 1 mod 4``, ``TurnRight`` ``heading - 1 mod 4``.
-
-States ``(row, col, heading)``: 31 cells x 4 headings = 124.  Actions ``MoveForward``,
-``TurnLeft``, ``TurnRight``, ``Stop``, all allowed everywhere (496 pairs): the intended
-outcome with probability 0.95, else stay; moving into a wall (and ``Stop``) stays put.
+A patroller robot moves through a U-shaped hallway (the map of the authors' code, 17 rows
+x 9 columns, 31 open cells); a learner robot must infer its preferences from noisy
+observations to slip past it.  States ``(row, col, heading)`` (124), actions
+``MoveForward``, ``TurnLeft``, ``TurnRight``, ``Stop`` (496 pairs).  Geometry is kept as
+data for the simulator (:data:`GRID`, :data:`OPEN_CELLS`, :func:`cell_position`,
+:func:`state_pose`); headings 0 east, 1 north, 2 west, 3 south.  The model and every
+choice: ``domains/README.md``, "Perimeter patrol".
 
 Public API: :func:`problem` (the domain as a :class:`~rimeo_ppl.problem.TabularProblem`),
 :func:`mdp`, :func:`factored`, and the problem's methods as functions (:func:`true_theta`,

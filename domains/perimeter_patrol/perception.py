@@ -1,51 +1,6 @@
 """The learner's perception of the patroller: a fixed range sensor with a field of view.
 
-Geometry (shared with :mod:`.sim`): metres, one map cell is ``CELL`` = 1 m; cell
-``(row, col)`` has its centre at ``x = col, y = -row`` (row 0 is the top row, so north,
-``row - 1``, is ``+y``); heading ``h`` has yaw ``h * pi / 2`` (0 east = +x, 1 north = +y,
-2 west, 3 south), so ``TurnLeft`` (``h + 1``) is a counter-clockwise quarter turn.
-Walls are the closed cells of the map (boxes ``WALL_HEIGHT`` high) and a border around it.
-
-Sensor (:class:`Observer`)
---------------------------
-The learner watches from a fixed vantage point: by default from the east end of the top
-row (cell ``(0, 8)``, 0.35 m east of its centre, 0.15 m above the floor) looking west, a
-90-degree horizontal cone, 8 m range.  It sees the top row (columns 1-8: the patroller's
-turnaround in columns 4-5 and the top-left corner); the long hallway and the bottom row
-are hidden behind the walls.  The patroller is **in view** at a time step when at least
-one of ``SAMPLE_POINTS`` on its body (centre and four corners of its chassis, 0.1 m
-high) is inside the cone and range and the ray from the sensor to it (``p.rayTestBatch``)
-first hits the patroller (not a wall).  With the default sensor this is exactly the top
-row: from cell ``(1, 1)`` on the hallway the whole body is behind the walls (partial views,
-``0 < f < 1``, only arise for other sensor placements).
-
-Pose estimate (:func:`sense`): the patroller's centre and yaw with Gaussian noise, isotropic
-position noise of std ``sigma_pos = (pos_sigma0 + pos_sigma_per_m * d) / sqrt(f)`` and yaw
-noise ``sigma_yaw = heading_sigma0 + heading_sigma_per_m * d`` (``d`` the range, ``f`` the
-fraction of sample points seen: partial occlusion makes the estimate worse).  The noise is
-drawn at every step (seen or not) so that the noise stream does not depend on visibility.
-
-Discretization (:func:`state_log_posterior`): the estimate's noise model gives a posterior
-over the patroller's cell (the Gaussian mass of each *open* cell's square, log-space,
-renormalized over the open cells) and heading (wrapped-normal mass of each 90-degree
-sector), i.e. a distribution ``q_t`` over the 124 MDP states.
-
-Action and pair (:func:`pair_posterior`): the action is classified from two consecutive
-pose estimates with the tabular dynamics and a uniform action prior::
-
-    P(s, a | z_t, z_t+1)  propto  q_t(s) * sum_s' T(s' | s, a) q_t+1(s')
-
-normalized over the MDP's **valid** pairs; the reported pair is its arg max (so it is always
-a valid pair: an estimate in a wall or an impossible transition is mapped to the most
-probable valid pair) and its **confidence** is that posterior probability, in (0, 1].  A
-failed MoveForward (5%: the patroller stays) is, correctly by the evidence, reported as Stop.
-
-Measured (``demonstration_steps(40, 20, seed=0)``, expert policy, default sensor; the
-``patrol_record`` benchmark): 14.6% of the 800 steps observed (117 pairs in 17 in-view
-segments); pair accuracy 0.735, state 0.855, action 0.786 (a failed MoveForward reads
-as Stop; heading noise confuses turns at the far end); mean confidence 0.618, so the
-scores are somewhat under-confident (the uniform action and state priors).  With
-:data:`HALLWAY_OBSERVER`: 32.9% observed, pair accuracy 0.829.
+Design notes: ``domains/README.md``, "Perimeter patrol: the learner's sensor".
 """
 
 from __future__ import annotations

@@ -2,72 +2,7 @@
 learner watches it from a vantage point with a limited field of view, then tries to
 slip past it.
 
-Scene
------
-Headless PyBullet (``p.DIRECT``), kinematic (no physics steps: bodies are placed with
-``resetBasePositionAndOrientation``).  Metres; the map of :mod:`.mdp` (17 x 9 cells of
-1 m, cell ``(row, col)`` centred at ``x = col, y = -row``, see :mod:`.perception`): a
-floor, one box per closed cell plus a border around the map (``WALL_HEIGHT`` = 0.6 m).
-
-* **Patroller** (red): ``husky/husky.urdf`` at half scale (0.5 x 0.34 x 0.2 m, forward
-  +x), yaw ``heading * pi / 2``.  :meth:`PatrolScene.execute` acts out one MDP action:
-  ``MoveForward`` drives to the next cell's centre, ``TurnLeft`` / ``TurnRight`` rotate a
-  quarter turn, over ``SUBSTEPS`` interpolated poses; ``Stop`` stays.  The outcome has the
-  MDP's probabilities from a seeded generator: the intended one with ``SUCCESS`` (0.95),
-  else the patroller hesitates (a third of the way and back) and stays; into a wall it
-  stays.  Each step ends on the target cell centre / heading plus a small execution jitter
-  (``JITTER_POS`` m, ``JITTER_YAW`` rad; not accumulated).  The MDP state is read back from
-  the body's pose (nearest cell and heading) and checked against ``T(. | s, a)``.
-* **Learner** (green): ``r2d2.urdf`` at half scale, used by :func:`evaluate_breach`; it
-  moves one cell per step (its moves always succeed), parked outside the map otherwise.
-* **Sensor**: :class:`.perception.Observer` (default: at the east end of the top row,
-  looking west; the learner's start S).
-
-Demonstrations (:func:`demonstration_steps`, :func:`record_demonstrations`)
---------------------------------------------------------------------------
-Each trajectory starts from the MDP's initial distribution (uniform) and follows the
-policy (default :func:`.mdp.expert_policy`); the sensor reads the patroller's pose before
-the first and after every step, and pair ``t`` is perceived from readings ``t`` and
-``t + 1`` (:class:`.perception.PatrolPerceiver`).
-
-**Out of view.**  Pair ``t`` is *observed* only if the patroller is in view at both
-``t`` and ``t + 1``.  Unobserved steps are **dropped** and each trajectory is split into
-its maximal runs of consecutive observed steps (in-view segments, as in I2RL under
-occlusion): :func:`record_demonstrations` returns one :class:`NoisyTrajectory` per
-segment, with the ground-truth segment at the same index of the truth list (same length,
-same steps).  So ``len(noisy)`` is usually not ``num_trajectories``: a trajectory may
-give several segments or none.  :func:`demonstration_steps` keeps every step (with its
-``in_view`` flag) for anyone who wants another treatment.
-
-Breach (:func:`evaluate_breach`)
---------------------------------
-The learner starts at S = ``(0, 8)`` (the east end of the top row, its vantage point)
-and must reach G = ``(16, 1)`` (the far end of the long hallway: along the top row
-and down the hallway, 23 moves).  (The east end of the bottom row is not reachable
-undetected: the corridor is one cell wide and the patroller walks up and down between the
-columns-4-5 turnarounds of both rows, so it would have to be passed.)  The patroller
-**sees** the learner if they share a cell, or the learner is in one of the ``sight`` = 2
-cells straight ahead of it with open cells in between, or they swap cells in one step.
-The learner knows the patroller's state at the start (as if it had just localized it) and
-the predicted policy; it predicts the patroller's state distribution ``b_t`` with the
-tabular dynamics (:func:`predict_patroller`), the detection risk of each cell
-``r_t(x) = sum_s b_t(s) D(s, x)`` and plans once (:func:`plan_breach`): a time-expanded
-dynamic programme over ``(cell, t)`` with moves to a neighbouring cell or waiting, minimizing
-the summed risk (a union bound on P(seen)); it takes the earliest arrival at G whose risk
-is at most ``threshold`` (0.2).  Without such a plan within ``horizon`` steps it stays at S
-(a timeout unless it is seen there).  The plan is run open loop in the simulation against
-the true patroller (expert policy, seeded per trial; the same patroller runs for every
-predicted policy under one seed: common random numbers) and detection is checked on the
-poses read back from PyBullet.  The patroller starts uniformly among the states from which
-it does not see S.
-
-Measured (``evaluate_breach(., trials=20, seed=0)``, the ``patrol_breach`` benchmark):
-with the expert's policy as the prediction 20/20 successes (mean 51 steps, mostly waiting
-for the patroller to pass and then following it down the hallway); with a uniform-random
-prediction 0/20 (16 timeouts: no plan under the threshold, 4 detections).  A threshold
-of 0.05 gives 0.55 for the expert's prediction (more timeouts: the union bound is
-conservative and the open-loop prediction spreads with the patroller's 5% stays), 0.1
-gives 0.75.  Recording runs at about 1500 simulated steps per second on one core.
+Design notes: ``domains/README.md``, "Perimeter patrol in PyBullet".
 """
 
 from __future__ import annotations
