@@ -26,8 +26,8 @@ from .seeding import Seed, as_generator
 
 log = logging.getLogger(__name__)
 
-__all__ = ["HOOK_NAMES", "LABELLED_SEED_BASE", "SimulationInfo", "TabularProblem",
-           "labelled_seed", "reliability_vector", "session_seed"]
+__all__ = ["HOOK_NAMES", "LABELLED_SEED_BASE", "MAX_RUN_SEED", "SimulationInfo",
+           "TabularProblem", "labelled_seed", "reliability_vector", "session_seed"]
 
 #: Labelled seeds lie at or above this: above every seed a run records under.
 LABELLED_SEED_BASE = 2**62
