@@ -52,14 +52,15 @@ def ground_truth_ceiling(experiment: str, noise: float, runs: int) -> np.ndarray
 
 def band(values: np.ndarray) -> tuple[float, float]:
     """Mean and 95% Student-t half-width."""
-    from rimeo_ppl.experiments.runner import mean_ci
+    from rimeo_ppl.experiments.summary import mean_ci
 
     mean, half = mean_ci(np.asarray(values, dtype=np.float64)[:, None])
     return float(mean[0]), float(half[0])
 
 
 def summarize(sweep: Path, ceilings: dict[float, np.ndarray]) -> list[dict]:
-    from rimeo_ppl.experiments.sweep import final_values, read_sweep_csv
+    from rimeo_ppl.experiments.results import read_sweep_csv
+    from rimeo_ppl.experiments.summary import final_values
 
     _, cols = read_sweep_csv(sweep / "results.csv")
     rows = []

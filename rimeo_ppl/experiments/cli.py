@@ -1,5 +1,5 @@
-"""``rimeo experiment NAME ...``, ``rimeo sweep NAME --grid ...`` and ``rimeo plot
-RESULTS_DIR`` (also ``python -m rimeo_ppl``).
+"""The subcommands of ``rimeo`` (also ``python -m rimeo_ppl``): their flags and checks,
+then a call into the rooms (``docs/experiments.md``).
 
 Every flag has help text and shows its default; values are checked by argparse (noise in
 [0, 0.5], positive sizes, non-negative seeds, known methods, learner options by name and
@@ -17,11 +17,14 @@ import math
 import os
 from pathlib import Path
 
-from . import EXPERIMENTS, experiment, format_summary, run_experiment
 from .executors import EXECUTORS
+from .schedule import run_experiment
+from .spec import EXPERIMENTS, check_labelled, check_learners, experiment, learner_options
+from .summary import format_summary
 
-__all__ = ["add_experiment_parser", "add_plot_parser", "add_sweep_parser", "check_out",
-           "grid_arg", "learner_options", "output_error", "parse_option"]
+__all__ = ["add_demo_parser", "add_experiment_parser", "add_plot_parser",
+           "add_report_parser", "add_sweep_parser", "check_out", "grid_arg", "output_error",
+           "parse_option"]
 
 #: Largest synthetic flip probability: above 0.5 a feature is more often wrong than right,
 #: and "reliability" would be read as its complement.
@@ -41,37 +44,26 @@ def _methods(text: str) -> tuple[str, ...]:
     return methods
 
 
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return v
+def _number(kind, ok, expected: str, must: str):
+    """An argparse type: ``kind(text)`` with ``ok(value)``, else "expected ..." / "must
+    be ..." naming the text."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"must be {must}, got {text}")
+        return v
+    return parse
 
 
-def seed_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}"
-                                         ) from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {text}")
-    return v
-
-
-def noise_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, {MAX_NOISE}], got "
-                                         f"{text!r}") from None
-    if not math.isfinite(v) or not 0.0 <= v <= MAX_NOISE:
-        raise argparse.ArgumentTypeError(f"must be a flip probability in [0, {MAX_NOISE}], "
-                                         f"got {text}")
-    return v
+positive_int = _number(int, lambda v: v > 0, "a positive integer", "a positive integer")
+seed_int = _number(int, lambda v: v >= 0, "a non-negative integer", "a non-negative integer")
+noise_float = _number(float, lambda v: math.isfinite(v) and 0.0 <= v <= MAX_NOISE,
+                      f"a number in [0, {MAX_NOISE}]", f"a flip probability in [0, {MAX_NOISE}]")
+_unit_float = _number(float, lambda v: 0.0 <= v < 1.0, "a number in [0, 1)",
+                      "a discount in [0, 1)")
 
 
 def parse_option(text: str) -> tuple[str | None, str, object]:
@@ -107,19 +99,21 @@ def _add_run_arguments(p, what: str) -> None:
                    help="comma-separated method keys, or 'all' (default per experiment: "
                         + "; ".join(f"{n} {','.join(s.methods)}"
                                     for n, s in EXPERIMENTS.items()) + ")")
-    p.add_argument("--runs", type=positive_int, default=None,
-                   help=f"independent runs{what} ({_by_experiment('runs')})")
-    p.add_argument("--sessions", type=positive_int, default=None,
-                   help=f"sessions per run ({_by_experiment('sessions')})")
-    p.add_argument("--trajectories", type=positive_int, default=None,
-                   help=f"trajectories per session ({_by_experiment('trajectories')})")
-    p.add_argument("--length", type=positive_int, default=None,
-                   help=f"steps per trajectory ({_by_experiment('length')})")
+    for flag, kind, text in (("runs", positive_int, f"independent runs{what}"),
+                             ("sessions", positive_int, "sessions per run"),
+                             ("trajectories", positive_int, "trajectories per session"),
+                             ("length", positive_int, "steps per trajectory")):
+        p.add_argument(f"--{flag}", type=kind, default=None,
+                       help=f"{text} ({_by_experiment(flag)})")
     p.add_argument("--noise", type=noise_float, default=None,
                    help=f"flip probability of the noisy observation features, in [0, "
                         f"{MAX_NOISE}] ({_by_experiment('noise')})")
     p.add_argument("--seed", type=seed_int, default=None,
                    help=f"base seed >= 0; run r uses seed + r ({_by_experiment('seed')})")
+    p.add_argument("--labelled", type=seed_int, default=None, metavar="K",
+                   help="labelled trajectories (observed and true pairs, on a seed disjoint "
+                        "from the runs' data) given to each learner's calibrate before its "
+                        "first session; only learners with calibrate take them (default: 0)")
     p.add_argument("--option", type=parse_option, action="append", default=[],
                    metavar="[METHOD:]KEY=VALUE",
                    help="a learner option (repeatable), VALUE as JSON; KEY=VALUE goes to "
@@ -146,22 +140,6 @@ def _add_run_arguments(p, what: str) -> None:
                    help="no progress bar (default: shown)")
 
 
-def add_experiment_parser(sub) -> None:
-    p = sub.add_parser(
-        "experiment", help="run a named experiment (the paper's figures) or your own problem",
-        description="Run a named experiment, or your own problem (gym:ENV_ID, or --problem "
-                    "module:attribute; the size flags then default as --problem says): "
-                    "every method on the same data streams, then "
-                    "results.csv, runs.npz, results.json and the figures in --out. Each "
-                    "run's shard is kept in --out/runs/ as it finishes: the same command "
-                    "again resumes an interrupted experiment.")
-    _add_problem_arguments(p)
-    _add_run_arguments(p, "")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default: runs/NAME)")
-    p.set_defaults(func=_cmd_experiment, parser=p)
-
-
 def experiment_name(text: str) -> str:
     """A named experiment or ``gym:ENV_ID``."""
     from .problems import GYM_PREFIX
@@ -182,7 +160,7 @@ def _make_kwarg(text: str) -> tuple[str, object]:
 
 def _add_problem_arguments(p) -> None:
     """The positional NAME and the flags of a user's problem (``experiment``, ``sweep``)."""
-    from .problems import PROBLEM_DEFAULTS
+    from .problems import PROBLEM_DEFAULTS as D
 
     p.add_argument("name", nargs="?", type=experiment_name, default=None,
                    metavar="NAME|gym:ENV_ID",
@@ -192,12 +170,9 @@ def _add_problem_arguments(p) -> None:
     p.add_argument("--problem", default=None, metavar="MODULE:ATTRIBUTE",
                    help="your own problem instead of NAME: a TabularProblem "
                         "(rimeo_ppl.interop), or a function returning one; sizes "
-                        f"default to {PROBLEM_DEFAULTS['runs']} runs, "
-                        f"{PROBLEM_DEFAULTS['sessions']} sessions of "
-                        f"{PROBLEM_DEFAULTS['trajectories']} trajectories of "
-                        f"{PROBLEM_DEFAULTS['length']} steps, noise "
-                        f"{PROBLEM_DEFAULTS['noise']}, methods "
-                        f"{','.join(PROBLEM_DEFAULTS['methods'])} (default: none)")
+                        f"default to {D['runs']} runs, {D['sessions']} sessions of "
+                        f"{D['trajectories']} trajectories of {D['length']} steps, noise "
+                        f"{D['noise']}, methods {','.join(D['methods'])} (default: none)")
     p.add_argument("--discount", type=_unit_float, default=None,
                    help="with gym:ENV_ID: the MDP's discount in [0, 1) (default: 0.95)")
     p.add_argument("--make", type=_make_kwarg, action="append", default=[],
@@ -206,14 +181,102 @@ def _add_problem_arguments(p) -> None:
                         "(repeatable; e.g. map_name=8x8, is_slippery=false) (default: none)")
 
 
-def _unit_float(text: str) -> float:
+def add_experiment_parser(sub) -> None:
+    p = sub.add_parser(
+        "experiment", help="run a named experiment (the paper's figures) or your own problem",
+        description="Run a named experiment, or your own problem (gym:ENV_ID, or --problem "
+                    "module:attribute; the size flags then default as --problem says): "
+                    "every method on the same data streams, then "
+                    "results.csv, runs.npz, results.json and the figures in --out. Each "
+                    "run's shard is kept in --out/runs/ as it finishes: the same command "
+                    "again resumes an interrupted experiment.")
+    _add_problem_arguments(p)
+    _add_run_arguments(p, "")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: runs/NAME)")
+    p.set_defaults(func=_cmd_experiment, parser=p)
+
+
+def grid_arg(text: str) -> tuple[str, tuple]:
+    """``--grid KEY=V1,V2,...`` (:func:`.grid.parse_grid` with the flags' checks)."""
+    from .grid import parse_grid
+
+    validators = {"noise": noise_float, "seed": seed_int, "sessions": positive_int,
+                  "trajectories": positive_int, "length": positive_int,
+                  "labelled": seed_int}
     try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be a discount in [0, 1), got {text}")
-    return v
+        return parse_grid(text, validators)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_sweep_parser(sub) -> None:
+    from .grid import GRID_FIELDS
+
+    p = sub.add_parser(
+        "sweep", help="run a named experiment over a grid of parameters and options",
+        description="Run a named experiment at every point of a Cartesian grid over "
+                    "experiment parameters and learner options: one folder per cell under "
+                    "--out/cells/, a merged tidy table --out/results.csv (with a column per "
+                    "grid key) and figures of each final metric against each parameter "
+                    "(95% bands). Resumable as a whole: the same command again skips "
+                    "every finished run.")
+    _add_problem_arguments(p)
+    p.add_argument("--grid", type=grid_arg, action="append", required=True,
+                   metavar="KEY=V1,V2,...",
+                   help=f"a grid axis (repeatable; cells are the Cartesian product): KEY "
+                        f"one of {', '.join(GRID_FIELDS)}, or option.KEY (every selected "
+                        f"method with that learner option) or option.METHOD:KEY; values "
+                        f"comma-separated, as JSON (default: none, at least one needed)")
+    _add_run_arguments(p, " per cell")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: runs/sweep-NAME)")
+    p.set_defaults(func=_cmd_sweep, parser=p)
+
+
+def add_plot_parser(sub) -> None:
+    p = sub.add_parser(
+        "plot", help="redraw an experiment's figures from its results.csv and runs.npz",
+        description="Redraw every figure of a results folder (lba, kl, reliability and, "
+                    "where they apply, sorting and patrol) from results.csv and runs.npz; "
+                    "of a sweep folder, the metric-vs-parameter figures from its "
+                    "results.csv.")
+    p.add_argument("results_dir", metavar="RESULTS_DIR",
+                   help="a folder written by `rimeo experiment` or `rimeo sweep`")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="where to write the figures (default: RESULTS_DIR)")
+    p.set_defaults(func=_cmd_plot, parser=p)
+
+
+def add_demo_parser(sub) -> None:
+    p = sub.add_parser("demo", help="run the main job on built-in defaults",
+                       description="onion-sim (Fig. 3 left) at a size that finishes in "
+                                   "about a minute")
+    p.add_argument("--out", default="runs/demo", metavar="DIR",
+                   help="output folder (default: runs/demo)")
+    p.add_argument("--jobs", type=positive_int, default=2,
+                   help="worker processes (default: 2)")
+    p.set_defaults(func=_cmd_demo, parser=p)
+
+
+def add_report_parser(sub) -> None:
+    p = sub.add_parser("report", help="write a results report from experiment result files",
+                       description="Tables and figures of every results.json found under "
+                                   "--runs-dir, beside the paper's numbers.")
+    p.add_argument("--runs-dir", default="runs", metavar="DIR",
+                   help="searched at any depth for results.json (default: runs)")
+    p.add_argument("--out", default=None, metavar="FILE|-",
+                   help="the markdown report; figures go to figures/ beside it; '-' "
+                        "prints it (default: RUNS_DIR/results.md, next to the runs)")
+    p.set_defaults(func=_cmd_report, parser=p)
+
+
+# ---------------------------------------------------------------------- checks
+def _options(args, methods) -> dict[str, dict]:
+    try:
+        return learner_options(methods, args.option)
+    except ValueError as exc:
+        args.parser.error(str(exc))
 
 
 def _problem_spec(args):
@@ -240,138 +303,38 @@ def _problem_spec(args):
         args.parser.error(str(exc))
     except (RimeoError, TypeError, ValueError) as exc:
         args.parser.error(f"{name or '--problem ' + ref}: {exc}")
-    methods = args.methods
+    options = _options(args, args.methods or problem_experiment(problem).methods)
     try:
         return problem_experiment(
-            problem, methods=methods, runs=args.runs, sessions=args.sessions,
+            problem, methods=args.methods, runs=args.runs, sessions=args.sessions,
             trajectories=args.trajectories, length=args.length, noise=args.noise,
-            seed=args.seed, method_options=learner_options(
-                methods or problem_experiment(problem).methods, args.option, args.parser))
+            seed=args.seed, labelled=args.labelled, method_options=options)
     except RimeoError as exc:
         args.parser.error(f"--length: {exc}")
 
 
-def grid_arg(text: str) -> tuple[str, tuple]:
-    """``--grid KEY=V1,V2,...`` (:func:`.sweep.parse_grid` with the flags' checks)."""
-    from .sweep import parse_grid
-
-    validators = {"noise": noise_float, "seed": seed_int, "sessions": positive_int,
-                  "trajectories": positive_int, "length": positive_int}
-    try:
-        return parse_grid(text, validators)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def add_sweep_parser(sub) -> None:
-    from .sweep import GRID_FIELDS
-
-    p = sub.add_parser(
-        "sweep", help="run a named experiment over a grid of parameters and options",
-        description="Run a named experiment at every point of a Cartesian grid over "
-                    "experiment parameters and learner options: one folder per cell under "
-                    "--out/cells/, a merged tidy table --out/results.csv (with a column per "
-                    "grid key) and figures of each final metric against each parameter "
-                    "(95% bands). Resumable as a whole: the same command again skips "
-                    "every finished run.")
-    _add_problem_arguments(p)
-    p.add_argument("--grid", type=grid_arg, action="append", required=True,
-                   metavar="KEY=V1,V2,...",
-                   help=f"a grid axis (repeatable; cells are the Cartesian product): KEY "
-                        f"one of {', '.join(GRID_FIELDS)}, or option.KEY (every selected "
-                        f"method with that learner option) or option.METHOD:KEY; values "
-                        f"comma-separated, as JSON (default: none, at least one needed)")
-    _add_run_arguments(p, " per cell")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default: runs/sweep-NAME)")
-    p.set_defaults(func=_cmd_sweep, parser=p)
-
-
-def learner_options(methods, options, parser=None) -> dict[str, dict]:
-    """Per-method learner options from parsed ``--option`` values, checked by name against
-    each method's options (``parser.error`` or ``ValueError`` on an unknown one)."""
-    from ..learners import METHODS
-
-    def fail(msg):
-        if parser is not None:
-            parser.error(msg)
-        raise ValueError(msg)
-
-    per: dict[str, dict] = {m: {} for m in methods}
-    for method, key, value in options:
-        targets = [method] if method else list(methods)
-        if method and method not in methods:
-            fail(f"--option {method}:{key}: {method!r} is not among the selected methods "
-                 f"({', '.join(methods)})")
-        has = [m for m in targets if key in METHODS[m]._options]
-        if not has:
-            known = sorted({k for m in targets for k in METHODS[m]._options})
-            fail(f"--option {key}: not an option of {', '.join(targets)} (known: "
-                 f"{', '.join(known)})")
-        for m in has:
-            try:
-                per[m][key] = _like(METHODS[m]._options[key], value)
-            except TypeError as exc:
-                fail(f"--option {key}={json.dumps(value)} for {m}: {exc}")
-    return {m: o for m, o in per.items() if o}
-
-
-def _like(default, value):
-    """``value`` in the type of an option's ``default`` (int -> float and list -> tuple
-    allowed; a ``None`` default accepts anything the learner takes)."""
-    if default is None or value is None:
-        return value
-    kind = type(default)
-    if kind is bool:
-        ok = isinstance(value, bool)
-    elif kind is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    elif kind is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif kind in (tuple, list):
-        ok = isinstance(value, (list, tuple)) and len(value) == len(default)
-        value = kind(value) if ok else value
-    else:
-        ok = isinstance(value, kind)
-    if not ok:
-        raise TypeError(f"expects a {kind.__name__} like {json.dumps(default)}")
-    return value
-
-
-def _check_learners(spec, parser, where: str = "") -> None:
-    """Build each learner once with its options: the learners' own checks, before any run."""
-    from ..learners import make_learner
-    from . import runner
-    from .runner import _load_domain
-
-    mdp = _load_domain(spec.domain).mdp()
-    for m in spec.methods:
-        opts = {"horizon": spec.length, **spec.learner_options,
-                **spec.method_options.get(m, {})}
-        if m in runner.ORACLES:  # given the true P(psi)
-            opts.setdefault("reliability", _load_domain(spec.domain).true_reliability(
-                spec.noise))
-        try:
-            make_learner(m, mdp, seed=0, **opts)
-        except (TypeError, ValueError) as exc:
-            parser.error(f"--option for {m}{where}: {exc}")
-
-
 def _base_spec(args):
+    """The spec of the command's flags, checked (``parser.error`` naming the flag)."""
     spec = _problem_spec(args)
-    if spec is not None:
-        if args.address is not None and args.executor != "ray":
-            args.parser.error("--address applies to --executor ray only")
-        return spec
-    methods = args.methods or EXPERIMENTS[args.name].methods
-    spec = experiment(args.name, methods=args.methods, runs=args.runs, sessions=args.sessions,
-                      trajectories=args.trajectories, length=args.length, noise=args.noise,
-                      seed=args.seed,
-                      method_options=learner_options(methods, args.option, args.parser))
+    if spec is None:
+        spec = experiment(args.name, methods=args.methods, runs=args.runs,
+                          sessions=args.sessions, trajectories=args.trajectories,
+                          length=args.length, noise=args.noise, seed=args.seed,
+                          labelled=args.labelled, method_options=_options(
+                              args, args.methods or EXPERIMENTS[args.name].methods))
     if args.address is not None and args.executor != "ray":
         args.parser.error("--address applies to --executor ray only")
     return spec
+
+
+def _check(args, spec, where: str = "", learners: bool = True) -> None:
+    """The spec's learners (their options) and labelled steps, before any run."""
+    try:
+        check_labelled(spec)
+        if learners:
+            check_learners(spec, where)
+    except ValueError as exc:
+        args.parser.error(str(exc))
 
 
 def output_error(args, exc) -> None:
@@ -427,10 +390,10 @@ def _executing(args, run):
         args.parser.exit(130, f"\nrimeo {args.command}: {exc}\n")
 
 
+# ---------------------------------------------------------------------- commands
 def _cmd_experiment(args) -> int:
     spec = _base_spec(args)
-    if args.option:
-        _check_learners(spec, args.parser)
+    _check(args, spec, learners=bool(args.option))
     out = args.out or f"runs/{spec.name}"
     check_out(args, out)  # after the arguments' checks (which create nothing), before work
     results = _executing(args, lambda: run_experiment(
@@ -443,7 +406,8 @@ def _cmd_experiment(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from .sweep import grid_cells, run_sweep
+    from .grid import grid_cells
+    from .sweep import run_sweep
 
     spec = _base_spec(args)
     try:
@@ -451,7 +415,7 @@ def _cmd_sweep(args) -> int:
     except ValueError as exc:
         args.parser.error(f"--grid: {exc}")
     for cell in cells:  # every cell's learners, before any run
-        _check_learners(cell.spec, args.parser, f" ({cell.label})")
+        _check(args, cell.spec, f" ({cell.label})")
     out = args.out or f"runs/sweep-{spec.name}"
     check_out(args, out)
     res = _executing(args, lambda: run_sweep(
@@ -471,35 +435,50 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
-def add_plot_parser(sub) -> None:
-    p = sub.add_parser(
-        "plot", help="redraw an experiment's figures from its results.csv and runs.npz",
-        description="Redraw every figure of a results folder (lba, kl, reliability and, "
-                    "where they apply, sorting and patrol) from results.csv and runs.npz; "
-                    "of a sweep folder, the metric-vs-parameter figures from its "
-                    "results.csv.")
-    p.add_argument("results_dir", metavar="RESULTS_DIR",
-                   help="a folder written by `rimeo experiment` or `rimeo sweep`")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="where to write the figures (default: RESULTS_DIR)")
-    p.set_defaults(func=_cmd_plot, parser=p)
-
-
 def _cmd_plot(args) -> int:
-    from .plots import ResultsFileError, plot_dir
+    from .plots import plot_dir, plot_sweep
+    from .results import ResultsFileError
 
     if not Path(args.results_dir).is_dir():
         args.parser.error(f"{args.results_dir}: not a folder")
     if args.out is not None:
         check_out(args, args.out)
+    sweep = (Path(args.results_dir) / "sweep.json").exists()
     try:
-        if (Path(args.results_dir) / "sweep.json").exists():
-            from .sweep import plot_sweep
-
-            written = plot_sweep(args.results_dir, args.out)
-        else:
-            written = plot_dir(args.results_dir, args.out)
+        written = (plot_sweep if sweep else plot_dir)(args.results_dir, args.out)
     except ResultsFileError as exc:
         args.parser.exit(1, f"rimeo plot: error: {exc}\n")
     print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from . import run_demo
+    from .schedule import Interrupted, OutputFolderError, RunsFailedError
+
+    check_out(args, args.out)
+    try:
+        return run_demo(out=args.out, jobs=args.jobs)
+    except OutputFolderError as exc:
+        output_error(args, exc)
+    except RunsFailedError as exc:
+        args.parser.exit(1, f"rimeo demo: error: {exc}\n")
+    except Interrupted as exc:
+        args.parser.exit(130, f"\nrimeo demo: {exc}\n")
+
+
+def _cmd_report(args) -> int:
+    from .report import ReportError, render_report, write_report
+
+    if args.out != "-":  # the report's own path: --out, or next to the runs
+        check_out(args, Path(args.runs_dir) / "results.md" if args.out is None else args.out,
+                  file=True)
+    try:
+        if args.out == "-":
+            print(render_report(args.runs_dir))
+            return 0
+        path = write_report(args.runs_dir, args.out)
+    except ReportError as exc:
+        args.parser.exit(1, f"rimeo report: error: {exc}\n")
+    print(f"wrote {path}")
     return 0

@@ -1,35 +1,13 @@
 """Executors: where the runner's tasks run (``--executor local|ray``).
 
 An :class:`Executor` runs picklable tasks ``fn(*args)`` and hands back each one's
-:class:`Outcome` as it finishes, in any order.  That is the whole interface the runner
-uses (:mod:`.schedule` does the shards, the retries and the progress), so another engine
-(Dask, a Slurm array, ...) needs only these four methods:
-
-* ``slots``: how many tasks it runs at once (the runner keeps that many submitted, so
-  a cap such as ``--jobs 1`` on a larger Ray cluster holds);
-* ``submit(key, fn, args)``: start ``fn(*args)``; ``key`` names the task in its outcome;
-* ``next_outcome()``: block until a submitted task finishes, return its :class:`Outcome`
-  (a task's exception, or a crashed worker, is an outcome with ``error`` set, never a
-  raise);
-* ``close(cancel=False)``: release the workers (``cancel``: drop queued and running tasks,
-  as after Ctrl-C).
-
-Implementations:
-
-* :class:`InlineExecutor` (``local``, one job): in the caller's process, one task at a
-  time, the caller's thread settings untouched;
-* :class:`ProcessExecutor` (``local``, ``jobs > 1``): worker processes (spawned, one torch
-  thread each, Ctrl-C left to the caller's process);
-* :class:`RayExecutor` (``ray``): Ray tasks of one CPU each, on a local Ray instance or a
-  cluster (``address="auto"`` or ``HOST:PORT``); needs the ``ray`` extra.
-
-Tasks are wrapped by :func:`guarded`, which returns the result or the error's type,
-message and traceback as text, so that an exception that does not pickle still reports.
+:class:`Outcome` as it finishes, in any order: ``slots``, ``submit(key, fn, args)``,
+``next_outcome()`` and ``close(cancel=False)`` are the whole interface
+(``docs/experiments.md``; :mod:`.schedule` does the shards, the retries and the progress).
 """
 
 from __future__ import annotations
 
-import os
 import pickle
 import signal
 import time
@@ -329,11 +307,3 @@ def make_executor(name: str = "local", *, jobs: int | None = None,
         return RayExecutor(address, num_cpus=jobs if address is None else None,
                            max_in_flight=jobs)
     raise ValueError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)}")
-
-
-def cpu_count() -> int:
-    """CPUs this process may use."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1

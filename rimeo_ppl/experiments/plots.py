@@ -1,144 +1,53 @@
-"""Figures of an experiment, drawn from its files (``rimeo plot RESULTS_DIR``).
+"""Figures of an experiment or a sweep, drawn from its files alone (``rimeo plot DIR``;
+the figures are listed in ``docs/experiments.md``).
 
-:func:`plot_dir` reads ``results.csv`` (the tidy table) and ``runs.npz`` (per-run
-arrays) of a results folder and writes:
-
-* ``lba.png`` and ``kl.png``: per-session mean with its 95% confidence band over runs, one
-  line per method; LBA bands clipped to [0, 1]; KL on a symmetric-log axis whose linear
-  part near 0 holds the robust oracle (given the true ``P(psi)``, its KL is ~0) while
-  the learners' curves sit on the log part, with ticks labelled 1, 2, 5 per decade;
-  bands clipped at 0;
-* ``reliability.png``: learned ``P*`` (final session) vs the reference ``P(psi)`` per
-  observation feature, mean with 95% intervals over runs;
-* ``sorting.png`` (onion-sorting): precision and recall of each policy with the pooled
-  TP / FP / TN / FN counts as a table;
-* a domain's own figures: the ``figures(arrays, out, name)`` hook of the experiment's
-  domain module (perimeter patrol: ``patrol.png``, each method's learned reward and
-  greedy policy on the hallway grid, beside the expert's).
-
-Titles state "mean ± 95% CI over n runs"; legends sit outside the data.  Every method has
-one colour and one (open) marker in every figure and sweep (:data:`METHOD_COLORS`,
-:data:`METHOD_MARKERS`); bands are transparent with thin edges, under every line.  Matplotlib is
-used through its object API with an Agg canvas (never pyplot: a notebook's backend is
-left alone).
+Every method has one colour and one (open) marker in every figure and sweep
+(:data:`METHOD_COLORS`, :data:`METHOD_MARKERS`); bands are transparent with thin edges,
+under every line.  Matplotlib is used through its object API with an Agg canvas (never
+pyplot: a notebook's backend is left alone).
 """
 
 from __future__ import annotations
 
-import csv
+import importlib
 import json
 import math
 import os
+import re
+import zlib
 from collections import defaultdict
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from ..data import atomic_write
-from ..errors import RimeoError
-from .runner import CSV_COLUMNS, mean_ci
+from .results import load_results, read_sweep_csv
+from .summary import final_values, mean_ci
 
 __all__ = [
     "BAND_ALPHA",
     "METHOD_COLORS",
     "METHOD_MARKERS",
-    "ResultsFileError",
     "draw_band",
-    "load_results",
     "method_color",
     "method_marker",
     "plot_dir",
     "plot_reliability",
     "plot_sessions",
     "plot_sorting",
-    "read_results_csv",
-    "rows_from_tidy",
+    "plot_sweep",
     "session_band",
     "session_figures",
+    "sweep_bands",
+    "sweep_figures",
     "symlog_axis",
 ]
 
 LEVEL = "95% CI"
 
 
-class ResultsFileError(RimeoError, ValueError):
-    """A results file is missing, corrupt or not of this format (names the file)."""
-
-
 # ---------------------------------------------------------------------- reading
-def rows_from_tidy(rows) -> dict[str, np.ndarray]:
-    """Columns of tidy rows ``(experiment, method, run, session, metric, value)``;
-    ``session`` is NaN for evaluations of the final policy."""
-    rows = list(rows)
-    return {
-        "experiment": np.array([r[0] for r in rows], dtype=str),
-        "method": np.array([r[1] for r in rows], dtype=str),
-        "run": np.array([int(r[2]) for r in rows], dtype=np.int64),
-        "session": np.array([np.nan if r[3] is None else float(r[3]) for r in rows]),
-        "metric": np.array([r[4] for r in rows], dtype=str),
-        "value": np.array([float(r[5]) for r in rows]),
-    }
-
-
-def read_results_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The columns of a ``results.csv`` (raises :class:`ResultsFileError` naming the file
-    and line on a malformed one)."""
-    path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            if header is None or tuple(header) != CSV_COLUMNS:
-                raise ResultsFileError(f"{path}: expected the header {','.join(CSV_COLUMNS)}"
-                                       f" (got {header})")
-            rows = []
-            for lineno, rec in enumerate(reader, start=2):
-                try:
-                    e, m, r, s, metric, v = rec
-                    rows.append((e, m, int(r), None if s == "" else int(s), metric, float(v)))
-                except ValueError as exc:
-                    raise ResultsFileError(f"{path} line {lineno}: malformed row {rec} "
-                                           f"({exc})") from None
-    except FileNotFoundError:
-        raise ResultsFileError(f"{path}: not found") from None
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        raise ResultsFileError(f"{path}: unreadable ({exc})") from None
-    return rows_from_tidy(rows)
-
-
-def load_results(results_dir: str | os.PathLike) -> tuple[dict, dict, dict]:
-    """``(table, arrays, config)`` of a results folder: the columns of ``results.csv``, the
-    arrays of ``runs.npz`` (empty if absent) and the experiment's config."""
-    d = Path(results_dir)
-    table = read_results_csv(d / "results.csv")
-    if not len(table["experiment"]):
-        raise ResultsFileError(f"{d / 'results.csv'}: no rows (only the header): nothing "
-                               "to plot")
-    arrays: dict[str, np.ndarray] = {}
-    config: dict = {}
-    npz = d / "runs.npz"
-    if not npz.is_file():
-        raise ResultsFileError(f"{npz}: missing (an incomplete results folder: rerun the "
-                               "experiment's command to finish it)")
-    if npz.exists():
-        import zipfile
-
-        try:
-            with np.load(npz, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-            config = json.loads(str(arrays.pop("config", "{}")))
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-            raise ResultsFileError(f"{npz}: unreadable ({exc})") from None
-    if not config and (d / "results.json").exists():
-        try:
-            config = json.loads((d / "results.json").read_text()).get("config", {})
-        except (OSError, ValueError) as exc:
-            raise ResultsFileError(f"{d / 'results.json'}: unreadable ({exc})") from None
-    if not config.get("name") and len(table["experiment"]):
-        config["name"] = str(table["experiment"][0])
-    return table, arrays, config
-
-
 def _series(table: dict, method: str, metric: str) -> np.ndarray:
     """``[runs, sessions]`` values of one method's per-session metric (NaN if missing)."""
     sel = (table["method"] == method) & (table["metric"] == metric) & ~np.isnan(
@@ -225,8 +134,6 @@ def method_color(method: str) -> str:
     colour chosen by their name (stable across figures and processes)."""
     if method in METHOD_COLORS:
         return METHOD_COLORS[method]
-    import zlib
-
     return _SPARE[zlib.crc32(method.encode()) % len(_SPARE)]
 
 
@@ -414,11 +321,131 @@ def _domain_figures(domain):
     or one given as an object rather than an importable module path)."""
     if not isinstance(domain, str) or not domain:
         return None
-    import importlib
-
     try:
         module = importlib.import_module(domain)
     except ImportError:
         return None
     hook = getattr(module, "figures", None)
     return hook if callable(hook) else None
+
+
+# ---------------------------------------------------------------------- sweeps
+def _numeric(texts: Sequence[str]) -> list[float] | None:
+    try:
+        vals = [json.loads(t) for t in texts]
+    except ValueError:
+        return None
+    if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+        return [float(v) for v in vals]
+    return None
+
+
+#: Final-policy metrics drawn against each parameter (when present).
+SWEEP_METRICS = (("lba", "final LBA"), ("kl", "final KL(P || P*)"),
+                 ("breach_success_rate", "breach success rate"))
+
+
+def sweep_bands(cols: dict, keys: Sequence[str], key: str, metric: str) -> list[dict]:
+    """The points of ``final_<metric>_vs_<key>.png``: per combination of the other keys'
+    values (``others``), method and value of ``key`` (``x_text``; ``x`` numeric when
+    every value is a number, else its position), the mean and 95% band (``lo``, ``hi``;
+    :func:`.plots.session_band`) over runs of the final value, and ``n`` runs."""
+    xs_text = list(dict.fromkeys(cols[key].tolist()))
+    numeric = _numeric(xs_text)
+    order = np.argsort(numeric, kind="stable") if numeric is not None \
+        else np.arange(len(xs_text))
+    xs_text = [xs_text[i] for i in order]
+    xs = [numeric[i] for i in order] if numeric is not None else list(range(len(xs_text)))
+    others = [k for k in keys if k != key]
+    combos = list(dict.fromkeys(zip(*(cols[k].tolist() for k in others)))) if others \
+        else [()]
+    points = []
+    for combo in combos:
+        base = np.ones(len(cols["run"]), dtype=bool)
+        for k, v in zip(others, combo):
+            base &= cols[k] == v
+        for m in _methods(cols):
+            for x, xt in zip(xs, xs_text):
+                v = final_values(cols, base & (cols[key] == xt) & (cols["method"] == m),
+                                 metric)
+                if not v.size:
+                    continue
+                mu, lo, hi = session_band(v[:, None], metric)
+                points.append({"others": dict(zip(others, combo)), "method": m,
+                               "x_text": xt, "x": x, "mean": float(mu[0]),
+                               "lo": float(lo[0]), "hi": float(hi[0]), "n": int(v.size)})
+    return points
+
+
+def sweep_figures(sweep_dir: str | os.PathLike) -> dict[str, object]:
+    """``{file name: Figure}`` of a sweep folder (:func:`plot_sweep` writes them): one
+    panel per combination of the other keys, every panel on the same y-range."""
+    keys, cols = read_sweep_csv(Path(sweep_dir) / "results.csv")
+    name = str(cols["experiment"][0]) if len(cols["experiment"]) else ""
+    figures = {}
+    for key in keys:
+        for metric, label in SWEEP_METRICS:
+            if not (cols["metric"] == metric).any():
+                continue
+            points = sweep_bands(cols, keys, key, metric)
+            combos = list(dict.fromkeys(tuple(p["others"].items()) for p in points))
+            ncols = min(len(combos), 3)
+            nrows = math.ceil(len(combos) / ncols)
+            fig = _figure(width=3.6 * ncols + 1.8, height=3.0 * nrows + 0.8)
+            fig.set_layout_engine("constrained")
+            axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+            methods = list(dict.fromkeys(p["method"] for p in points))
+            means = [np.array([p["mean"] for p in points if p["method"] == m])
+                     for m in methods]
+            for ax, combo in zip(axes, combos):
+                mine = [p for p in points if tuple(p["others"].items()) == combo]
+                for i, m in enumerate(methods):
+                    line = [p for p in mine if p["method"] == m]
+                    if not line:
+                        continue
+                    draw_band(ax, [p["x"] for p in line], [p["mean"] for p in line],
+                              [p["lo"] for p in line], [p["hi"] for p in line], m, i,
+                              len(methods))
+                if not isinstance(mine[0]["x"], float):  # categorical values
+                    ticks = list(dict.fromkeys((p["x"], p["x_text"]) for p in mine))
+                    ax.set_xticks([t for t, _ in ticks])
+                    ax.set_xticklabels([t for _, t in ticks], rotation=30, ha="right",
+                                       fontsize=7)
+                else:  # ticks at the swept values
+                    ax.set_xticks(sorted({p["x"] for p in mine}))
+                ax.set_xlabel(key)
+                ax.set_ylabel(label)
+                if combo:
+                    ax.set_title(", ".join(f"{k}={v}" for k, v in combo), fontsize=8)
+                ax.grid(alpha=0.3)
+            # one y-range for every panel (from every panel's data)
+            lows = [p["lo"] for p in points if math.isfinite(p["lo"])]
+            highs = [p["hi"] for p in points if math.isfinite(p["hi"])]
+            for ax in axes[:len(combos)]:
+                if metric in ("lba", "breach_success_rate"):  # zoomed on the data
+                    ax.set_ylim(max(-0.02, min(lows, default=0.0) - 0.05), 1.02)
+                elif metric == "kl":  # as kl.png: the oracle's ~0 stays visible
+                    symlog_axis(ax, kl_linthresh(means), max(max(highs, default=0.0),
+                                                             1e-12) * 1.3)
+                elif lows and highs:
+                    pad = 0.05 * (max(highs) - min(lows) or 1.0)
+                    ax.set_ylim(min(lows) - pad, max(highs) + pad)
+            for ax in axes[len(combos):]:
+                ax.set_visible(False)
+            _legend_outside(axes[ncols - 1])
+            n = max(p["n"] for p in points)
+            fig.suptitle(f"{name}: {label} vs {key}\nmean ± 95% CI over {n} run"
+                         f"{'s' if n != 1 else ''} per point", fontsize=10)
+            safe = re.sub(r"[^A-Za-z0-9._=+\-]", "_", key)
+            figures[f"final_{metric}_vs_{safe}.png"] = fig
+    return figures
+
+
+def plot_sweep(sweep_dir: str | os.PathLike, dest: str | os.PathLike | None = None
+               ) -> list[Path]:
+    """``final_<metric>_vs_<key>.png`` of a sweep folder (module docstring), from its
+    ``results.csv`` alone (:func:`sweep_bands`); returns the paths written."""
+    out = Path(sweep_dir if dest is None else dest)
+    figures = sweep_figures(sweep_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return [_save(fig, out / fname) for fname, fig in figures.items()]

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from ..errors import MDPValidationError
-from .runner import ExperimentSpec
+from .spec import ExperimentSpec
 
 __all__ = ["GYM_PREFIX", "PROBLEM_DEFAULTS", "load_problem", "problem_experiment",
            "problem_label"]

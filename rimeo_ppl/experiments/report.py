@@ -22,12 +22,13 @@ import re
 from pathlib import Path
 
 from ..data import atomic_write
-from .runner import summarize
+from ..errors import RimeoError
+from .summary import summarize
 
 __all__ = ["PAPER", "ReportError", "find_results", "render_report", "write_report"]
 
 
-class ReportError(ValueError):
+class ReportError(RimeoError, ValueError):
     """No result files, or a result file that cannot be read (named in the message)."""
 
 #: The paper's headline figures (CoRL 2022, Section 6; ``../shared/reference``).
@@ -58,6 +59,8 @@ def _experiment_section(name: str, results: dict, fig_dir: Path | None, src: Pat
     lines = [f"## {name}" + (f" (`{label}`)" if label else ""), "",
              f"{cfg['runs']} runs x {cfg['sessions']} sessions x {cfg['trajectories']} "
              f"trajectories of length {cfg['length']}, " + (
+                 f"{cfg['labelled']} labelled trajectories given to calibrate first, "
+                 if cfg.get("labelled") else "") + (
                  "data: PyBullet recordings (the simulated perception's own errors)."
                  if cfg.get("data") == "recorded" else
                  f"data: the domain's Eq. 6 noise {cfg.get('noise')}."), ""]

@@ -1,62 +1,30 @@
-"""Resumable execution of experiments: shards, executors, retries, one progress bar.
-
-:func:`execute` runs the runs of one or more experiments (*cells*: a plain experiment is
-one cell, a sweep has one per grid point) on an :class:`.executors.Executor`:
-
-1. every cell's output folder is created and checked for writability, and its finished
-   shards are read, *before* any run starts (a folder that cannot be written fails at
-   once, not after the first two-minute run; shards of another configuration in it are
-   refused, naming the difference);
-2. the missing runs (:func:`.runner.run_one`, one task each) go to the executor; as each
-   finishes, the caller's process writes its shard ``OUT/runs/run-NNNNN.npz`` atomically
-   (so workers need no shared file system);
-3. a failed run is tried again ``retries`` times (default once), then reported while the
-   other runs go on; :class:`RunsFailedError` lists the failures at the end (an
-   ``ImportError``, such as a missing extra, would fail every run alike: it stops the
-   execution at once and is raised as it is);
-4. Ctrl-C (or any exception) cancels what is running; the finished shards stay, and the
-   same command resumes from them (:class:`Interrupted`).
-
-A shard is one ``.npz`` (no pickle): the run's arrays under ``a/NAME`` and a JSON
-``meta`` member (format, run, config and its :func:`.runner.config_key`, the per-session
-metrics, the evaluations, the run's seconds).  JSON round-trips Python floats exactly, so
-a merge of shards equals the merge of the in-memory results bit for bit; only the measured
-times (``seconds`` per session, ``wall_seconds``) differ from one execution to another.
-"""
+"""Resumable execution of experiments: shards, executors, retries, one progress bar
+(the steps, the shard format and the failure rules: ``docs/experiments.md``)."""
 
 from __future__ import annotations
 
 import json
 import logging
 import os
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..data import atomic_write, read_npz
 from ..errors import RimeoError
 from .executors import Executor, make_executor
-from .runner import ExperimentSpec, RunResult, config_key, run_one
+from .runner import RunResult, merge, run_one, write_results
+from .spec import Cell, ExperimentSpec, config_key
 
-__all__ = [
-    "SHARD_FORMAT",
-    "Cell",
-    "Failure",
-    "Interrupted",
-    "OutputFolderError",
-    "RunsFailedError",
-    "ShardError",
-    "ShardMismatchError",
-    "execute",
-    "finished_shards",
-    "load_shard",
-    "prepare_output",
-    "save_shard",
-    "shard_path",
-]
+__all__ = ["SHARD_FORMAT", "Cell", "ExecuteOptions", "Failure", "Interrupted",
+           "OutputFolderError", "RunsFailedError", "ShardError", "ShardMismatchError",
+           "execute", "finished_shards", "load_shard", "prepare_output", "run_experiment",
+           "save_shard", "shard_path"]
 
 log = logging.getLogger("rimeo_ppl.experiments")
 
@@ -70,6 +38,10 @@ class OutputFolderError(RimeoError, OSError):
 
 class ShardMismatchError(RimeoError, ValueError):
     """The output folder holds shards of another configuration (names what differs)."""
+
+
+class ShardError(RimeoError, ValueError):
+    """A shard that cannot be read (it is then run again)."""
 
 
 @dataclass
@@ -104,20 +76,6 @@ class Interrupted(KeyboardInterrupt):
         where = ", ".join(str(Path(f) / SHARDS) for f in folders) or "memory (no --out)"
         super().__init__(f"interrupted: {finished} of {total} runs finished and kept in "
                          f"{where}; run the same command again to resume")
-
-
-@dataclass
-class Cell:
-    """One experiment of an execution: its spec, its output folder (``None``: results in
-    memory only, no shards) and a label for messages."""
-
-    spec: ExperimentSpec
-    out: Path | None = None
-    label: str = ""
-    params: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        self.label = self.label or self.spec.name
 
 
 # ---------------------------------------------------------------------- shards
@@ -159,12 +117,8 @@ def save_shard(out: str | os.PathLike, result: RunResult) -> Path:
     return path
 
 
-class ShardError(RimeoError, ValueError):
-    """A shard that cannot be read (it is then run again)."""
-
-
 def load_shard(path: str | os.PathLike) -> RunResult:
-    """The :class:`RunResult` of a shard (:class:`ShardError` if unreadable)."""
+    """The :class:`.runner.RunResult` of a shard (:class:`ShardError` if unreadable)."""
     path = Path(path)
     try:
         members = read_npz(path)  # pickle-free, every member checked
@@ -195,7 +149,6 @@ def finished_shards(out: str | os.PathLike, spec: ExperimentSpec, *,
     config = spec.config()
     key = config_key(config)
     done: dict[int, RunResult] = {}
-    folder = Path(out) / SHARDS
     for run in range(spec.runs):
         path = shard_path(out, run)
         if not path.exists():
@@ -213,14 +166,101 @@ def finished_shards(out: str | os.PathLike, spec: ExperimentSpec, *,
             continue
         if config_key(res.config or {}) != key:
             raise ShardMismatchError(
-                f"{folder} holds runs of another configuration than this {spec.name} "
-                f"({_differences(res.config or {}, config)}): choose another --out, or "
-                f"pass --fresh to discard them")
+                f"{Path(out) / SHARDS} holds runs of another configuration than this "
+                f"{spec.name} ({_differences(res.config or {}, config)}): choose another "
+                f"--out, or pass --fresh to discard them")
         done[run] = res
     return done
 
 
 # ---------------------------------------------------------------------- execution
+@dataclass
+class ExecuteOptions:
+    """How :func:`execute` runs its tasks (its keyword arguments, less the executor's)."""
+
+    retries: int = 1
+    progress: bool = True
+    fresh: bool = False
+    desc: str | None = None
+    on_cell_done: Callable[[int, list[RunResult]], None] | None = None
+    task: Callable[[ExperimentSpec, int], RunResult] = run_one
+
+
+@dataclass
+class _Execution:
+    """One execution's state: the cells, their finished runs, the runs to do, the tries
+    and failures so far."""
+
+    cells: Sequence[Cell]
+    done: list[dict[int, RunResult]]
+    options: ExecuteOptions
+    todo: deque = field(default_factory=deque)
+    tries: dict = field(default_factory=dict)
+    failures: list[Failure] = field(default_factory=list)
+    completed: set = field(default_factory=set)
+    count: int = 0
+
+    @property
+    def total(self) -> int:
+        return sum(c.spec.runs for c in self.cells)
+
+    def cell_ready(self, ci: int) -> None:
+        """Call ``on_cell_done`` once, as soon as cell ``ci`` is complete."""
+        runs = self.cells[ci].spec.runs
+        if ci not in self.completed and len(self.done[ci]) == runs:
+            self.completed.add(ci)
+            if self.options.on_cell_done is not None:
+                self.options.on_cell_done(ci, [self.done[ci][r] for r in range(runs)])
+
+    def kept(self) -> int:
+        """Finished runs: the shards on disk (one may have landed just before an
+        interrupt), or the results in memory for a cell without a folder."""
+        return sum(len(d) if c.out is None else
+                   sum(shard_path(c.out, r).exists() for r in range(c.spec.runs))
+                   for c, d in zip(self.cells, self.done))
+
+    def record(self, outcome, bar) -> None:
+        """Keep a finished task's result, or retry it, or record its failure."""
+        ci, r = outcome.key
+        cell = self.cells[ci]
+        if outcome.ok:
+            if cell.out is not None:
+                save_shard(cell.out, outcome.value)
+            self.done[ci][r] = outcome.value
+            self.count += 1
+            bar.update(1)
+            log.info("%s: run %d/%d done (%.2f s)", cell.label, self.count, self.total,
+                     outcome.value.seconds)
+            self.cell_ready(ci)
+        elif outcome.fatal:  # every run would fail so: stop now, with the error itself
+            log.error("%s run %d failed: %s\n%s", cell.label, r, outcome.error,
+                      outcome.traceback)
+            raise outcome.exception if outcome.exception is not None else RuntimeError(
+                f"{cell.label} run {r}: {outcome.error}\n{outcome.traceback}")
+        elif self.tries[ci, r] <= self.options.retries:
+            log.warning("%s run %d failed (%s); trying again", cell.label, r, outcome.error)
+            self.todo.appendleft((ci, r))
+        else:
+            log.error("%s run %d failed after %d tries: %s\n%s", cell.label, r,
+                      self.tries[ci, r], outcome.error, outcome.traceback)
+            self.failures.append(Failure(cell.label, r, outcome.error, outcome.traceback,
+                                         self.tries[ci, r]))
+            bar.set_postfix_str(f"{len(self.failures)} failed")
+
+    def run(self, executor: Executor, bar) -> None:
+        """Keep ``executor.slots`` tasks submitted until every run is done or failed."""
+        in_flight = 0
+        while self.todo or in_flight:
+            while self.todo and in_flight < executor.slots:
+                ci, r = self.todo.popleft()
+                self.tries[ci, r] = self.tries.get((ci, r), 0) + 1
+                executor.submit((ci, r), self.options.task, (self.cells[ci].spec, r))
+                in_flight += 1
+            outcome = executor.next_outcome()
+            in_flight -= 1
+            self.record(outcome, bar)
+
+
 class _NoBar:
     def update(self, n: int = 1) -> None:
         pass
@@ -241,12 +281,9 @@ def _progress_bar(total: int, initial: int, desc: str, progress: bool):
 
 
 def execute(cells: Sequence[Cell], executor: str | Executor = "local", *,
-            jobs: int | None = None, address: str | None = None, retries: int = 1,
-            progress: bool = True, fresh: bool = False, desc: str | None = None,
-            on_cell_done: Callable[[int, list[RunResult]], None] | None = None,
-            task: Callable[[ExperimentSpec, int], RunResult] = run_one
+            jobs: int | None = None, address: str | None = None, **options
             ) -> list[list[RunResult]]:
-    """Run every missing run of every cell (module docstring); returns each cell's
+    """Run every missing run of every cell (``docs/experiments.md``); returns each cell's
     results in run order.
 
     Args:
@@ -254,106 +291,52 @@ def execute(cells: Sequence[Cell], executor: str | Executor = "local", *,
             at the end) or an object with the :class:`.executors.Executor` interface (the
             caller's: closed here only when interrupted).
         jobs, address: for an executor made here (:func:`.executors.make_executor`).
-        retries: further tries of a failed run before it is reported.
-        on_cell_done: called with ``(cell index, results)`` as soon as a cell is complete
-            (a sweep writes the cell's folder then).
-        task: the unit of work (default :func:`.runner.run_one`).
+        options: the fields of :class:`ExecuteOptions`: ``retries`` (further tries of a
+            failed run before it is reported), ``progress``, ``fresh`` (discard the
+            shards), ``desc``, ``on_cell_done`` (called with ``(cell index, results)`` as
+            soon as a cell is complete: a sweep writes the cell's folder then) and
+            ``task`` (the unit of work, default :func:`.runner.run_one`).
     """
-    if retries < 0:
-        raise ValueError(f"retries must be >= 0, got {retries}")
-    # 1. every folder, before any run
-    done: list[dict[int, RunResult]] = []
-    for cell in cells:
-        if cell.out is None:
-            done.append({})
-            continue
-        prepare_output(cell.out)
-        done.append(finished_shards(cell.out, cell.spec, fresh=fresh))
-    total = sum(c.spec.runs for c in cells)
-    finished = sum(len(d) for d in done)
-    todo = deque((ci, r) for ci, c in enumerate(cells) for r in range(c.spec.runs)
-                 if r not in done[ci])
+    opts = ExecuteOptions(**options)
+    if opts.retries < 0:
+        raise ValueError(f"retries must be >= 0, got {opts.retries}")
+    done = []
+    for cell in cells:  # every folder, before any run
+        if cell.out is not None:
+            prepare_output(cell.out)
+        done.append({} if cell.out is None else
+                    finished_shards(cell.out, cell.spec, fresh=opts.fresh))
+    ex = _Execution(cells, done, opts)
+    ex.todo.extend((ci, r) for ci, c in enumerate(cells) for r in range(c.spec.runs)
+                   if r not in done[ci])
+    ex.count = finished = sum(len(d) for d in done)
     if finished:
-        log.info("resuming: %d of %d runs already finished (shards)", finished, total)
-    completed = [False] * len(cells)
-
-    def cell_ready(ci: int) -> None:
-        if not completed[ci] and len(done[ci]) == cells[ci].spec.runs:
-            completed[ci] = True
-            if on_cell_done is not None:
-                on_cell_done(ci, [done[ci][r] for r in range(cells[ci].spec.runs)])
-
+        log.info("resuming: %d of %d runs already finished (shards)", finished, ex.total)
     for ci in range(len(cells)):
-        cell_ready(ci)
-    if todo:
-        _run_tasks(cells, todo, done, executor, jobs=jobs, address=address,
-                   retries=retries, progress=progress, total=total, finished=finished,
-                   desc=desc or (cells[0].label if len(cells) == 1 else "sweep"),
-                   cell_ready=cell_ready, task=task)
+        ex.cell_ready(ci)
+    if ex.todo:
+        _run(ex, executor, jobs, address)
     return [[d[r] for r in sorted(d)] for d in done]
 
 
-def _kept(cells: Sequence[Cell], done: list[dict]) -> int:
-    """Finished runs: the shards on disk (one may have landed just before an interrupt),
-    or the results in memory for a cell without a folder."""
-    return sum(len(d) if c.out is None else
-               sum(shard_path(c.out, r).exists() for r in range(c.spec.runs))
-               for c, d in zip(cells, done))
-
-
-def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress, total,
-               finished, desc, cell_ready, task) -> None:
+def _run(ex: _Execution, executor: str | Executor, jobs: int | None, address: str | None
+         ) -> None:
+    """``ex.run`` on the executor (made here for a name), closing it as the interface
+    says and turning Ctrl-C into :class:`Interrupted`."""
     owned = isinstance(executor, str)
     if owned:
-        n = len(todo)
         if executor == "local":
-            jobs = min(jobs or 1, n)
+            jobs = min(jobs or 1, len(ex.todo))
         executor = make_executor(executor, jobs=jobs, address=address)
-    bar = _progress_bar(total, finished, desc, progress)
-    tries: dict[tuple[int, int], int] = {}
-    failures: list[Failure] = []
-    in_flight = 0
-    count = finished
+    desc = ex.options.desc or (ex.cells[0].label if len(ex.cells) == 1 else "sweep")
+    bar = _progress_bar(ex.total, ex.count, desc, ex.options.progress)
     try:
-        while todo or in_flight:
-            while todo and in_flight < executor.slots:
-                ci, r = todo.popleft()
-                tries[ci, r] = tries.get((ci, r), 0) + 1
-                executor.submit((ci, r), task, (cells[ci].spec, r))
-                in_flight += 1
-            out = executor.next_outcome()
-            in_flight -= 1
-            ci, r = out.key
-            cell = cells[ci]
-            if out.ok:
-                res = out.value
-                if cell.out is not None:
-                    save_shard(cell.out, res)
-                done[ci][r] = res
-                count += 1
-                bar.update(1)
-                log.info("%s: run %d/%d done (%.2f s)", cell.label, count, total,
-                         res.seconds)
-                cell_ready(ci)
-            elif out.fatal:  # every run would fail so: stop now, with the error itself
-                log.error("%s run %d failed: %s\n%s", cell.label, r, out.error,
-                          out.traceback)
-                raise out.exception if out.exception is not None else RuntimeError(
-                    f"{cell.label} run {r}: {out.error}\n{out.traceback}")
-            elif tries[ci, r] <= retries:
-                log.warning("%s run %d failed (%s); trying again", cell.label, r, out.error)
-                todo.appendleft((ci, r))
-            else:
-                log.error("%s run %d failed after %d tries: %s\n%s", cell.label, r,
-                          tries[ci, r], out.error, out.traceback)
-                failures.append(Failure(cell.label, r, out.error, out.traceback,
-                                        tries[ci, r]))
-                bar.set_postfix_str(f"{len(failures)} failed")
+        ex.run(executor, bar)
     except KeyboardInterrupt:
         executor.close(cancel=True)
         owned = False
-        raise Interrupted(_kept(cells, done), total,
-                          [c.out for c in cells if c.out is not None]) from None
+        raise Interrupted(ex.kept(), ex.total,
+                          [c.out for c in ex.cells if c.out is not None]) from None
     except BaseException:
         executor.close(cancel=True)
         owned = False
@@ -362,5 +345,38 @@ def _run_tasks(cells, todo, done, executor, *, jobs, address, retries, progress,
         if owned:
             executor.close()
         bar.close()
-    if failures:
-        raise RunsFailedError(failures, count, total)
+    if ex.failures:
+        raise RunsFailedError(ex.failures, ex.count, ex.total)
+
+
+def run_experiment(spec: ExperimentSpec, out: str | os.PathLike | None = None, *,
+                   jobs: int | None = None, progress: bool = True, plots: bool = True,
+                   executor: str | Any = "local", address: str | None = None,
+                   retries: int = 1, fresh: bool = False) -> dict[str, Any]:
+    """Run ``spec`` and, with ``out``, write its files and figures; returns the results
+    dict (``results.json``).
+
+    With ``out``, the folder is created and checked for writability before any run
+    starts; each run's shard is written to ``out/runs/`` as soon as it finishes, and a
+    rerun skips the runs whose shards are there (``fresh=True`` discards them), so an
+    interrupted experiment resumes where it stopped.
+
+    Args:
+        jobs: worker processes for ``executor="local"`` (default 1: in this process), or
+            the cap on tasks in flight for ``"ray"``.
+        executor: ``"local"``, ``"ray"`` or an :class:`.executors.Executor`.
+        address: the Ray cluster (``"auto"``, ``"HOST:PORT"``; default: a local instance).
+        retries: times a failed run is tried again before it is reported (the other runs
+            go on; :class:`RunsFailedError` at the end).
+    """
+    t0 = time.perf_counter()
+    log.info("%s: %d runs x %d sessions x %d trajectories of length %d, methods %s",
+             spec.name, spec.runs, spec.sessions, spec.trajectories, spec.length,
+             ",".join(spec.methods))
+    per_run = execute([Cell(spec, None if out is None else Path(out))], executor, jobs=jobs,
+                      address=address, retries=retries, progress=progress, fresh=fresh)[0]
+    merged = merge(per_run, spec, wall_seconds=time.perf_counter() - t0)
+    results = merged.to_dict()
+    if out is not None:
+        write_results(spec, merged.runs, out, results=results, plots=plots)
+    return results

@@ -16,10 +16,10 @@ from rimeo_ppl.experiments.plots import (
     METHOD_COLORS,
     METHOD_MARKERS,
     _save,
-    rows_from_tidy,
     session_figures,
+    sweep_figures,
 )
-from rimeo_ppl.experiments.sweep import sweep_figures
+from rimeo_ppl.experiments.results import rows_from_tidy
 from rimeo_ppl.learners import METHODS
 
 

@@ -4,15 +4,13 @@ import numpy as np
 import pytest
 
 from rimeo_ppl.experiments.plots import (
-    ResultsFileError,
     kl_linthresh,
     plot_reliability,
     plot_sorting,
-    read_results_csv,
-    rows_from_tidy,
     session_band,
 )
-from rimeo_ppl.experiments.runner import mean_ci
+from rimeo_ppl.experiments.results import ResultsFileError, read_results_csv, rows_from_tidy
+from rimeo_ppl.experiments.summary import mean_ci
 
 
 def test_mean_ci_is_the_student_t_interval():

@@ -8,7 +8,7 @@ import pytest
 
 from rimeo_ppl.cli import main
 from rimeo_ppl.experiments import EXPERIMENTS, experiment, format_summary, run_experiment
-from rimeo_ppl.experiments.runner import sorting_table
+from rimeo_ppl.experiments.summary import sorting_table
 
 TINY_SORTING = {"collections": 1, "onions_per_collection": 2, "blemished": 1}
 

@@ -149,7 +149,7 @@ def test_caller_threads_are_left_alone_and_progress_is_logged(caplog):
 
 def test_run_one_is_the_unit_of_work():
     from rimeo_ppl.experiments import run_one
-    from rimeo_ppl.experiments.runner import collect_results
+    from rimeo_ppl.experiments.results import collect_results
 
     spec = experiment("onion-sim", runs=3, sessions=2, methods=("rimeo",))
     parts = [run_one(spec, r) for r in (2, 0, 1)]  # any order, e.g. from shards
@@ -235,3 +235,79 @@ def test_cli_plot_redraws_from_the_files(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["plot", str(tmp_path / "res")])
     assert e.value.code == 1 and "results.csv" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- labelled steps
+def test_cli_labelled_steps_reach_calibrate_and_key_the_runs(tmp_path, capsys):
+    """``--labelled 2`` end to end: the learner is calibrated on 2 trajectories of a seed
+    no run's data uses (replayed here), the count is in the files and the summary, and
+    unlabelled runs are refused in the same folder."""
+    import numpy as np
+    import torch
+
+    import rimeo_ppl.domains.onion_sorting as onion
+    from rimeo_ppl.learners import make_learner
+
+    out = tmp_path / "lab"
+    argv = ["experiment", "onion-sim", "--runs", "2", "--sessions", "2", "--methods",
+            "rimeo-ml", "--out", str(out), "--no-progress"]
+    assert main(argv + ["--labelled", "2"]) == 0
+    assert "2 labelled" in capsys.readouterr().out
+    assert json.loads((out / "results.json").read_text())["config"]["labelled"] == 2
+    z = np.load(out / "runs.npz")
+    assert json.loads(str(z["config"]))["labelled"] == 2
+    spec = experiment("onion-sim", sessions=2)
+    run = 1
+    noisy, truth = onion.simulate(2, spec.length, spec.noise, torch.Generator().manual_seed(
+        10_007 * run + 5_003))[:2]
+    gen = torch.Generator().manual_seed(10_007 * run + 17)
+    stream = [onion.simulate(spec.trajectories, spec.length, spec.noise, gen)[0]
+              for _ in range(spec.sessions)]
+    for calibrated in (True, False):
+        learner = make_learner("rimeo-ml", onion.mdp(), seed=run, horizon=spec.length)
+        if calibrated:
+            learner.calibrate(noisy, truth)
+        thetas = [learner.session(data).theta.numpy() for data in stream]
+        same = all(np.array_equal(a, b) for a, b in zip(z["rimeo-ml.theta"][run], thetas))
+        assert same is calibrated  # the labels moved the result, and exactly so
+    with pytest.raises(SystemExit) as e:  # no labels: another configuration
+        main(argv)
+    assert e.value.code == 2 and "labelled" in capsys.readouterr().err
+
+
+def test_labelled_steps_come_from_the_domains_hook():
+    import rimeo_ppl.domains.onion_sorting as onion
+    from rimeo_ppl.experiments import ExperimentSpec, run_one
+
+    class Domain:  # the onion domain, with its own labelled steps
+        name = "onion-with-labels"
+        calls = []
+
+        def __getattr__(self, key):
+            return getattr(onion, key)
+
+        def labelled(self, count, seed):
+            self.calls.append((count, seed))
+            return onion.simulate(count, 3, 0.3, seed + 999)[:2]
+
+    spec = ExperimentSpec("hook", Domain(), ("rimeo-ml",), runs=1, sessions=1,
+                          trajectories=2, length=3, seed=4, labelled=3)
+    res = run_one(spec, 0)
+    assert Domain.calls == [(3, 4)] and res.config["labelled"] == 3
+
+
+def test_learners_without_calibrate_are_refused_before_any_run(tmp_path, capsys):
+    from rimeo_ppl.errors import LearnerOptionError
+    from rimeo_ppl.experiments import run_one
+
+    with pytest.raises(SystemExit) as e:
+        main(["experiment", "onion-sim", "--methods", "rimeo,rimeo-ml", "--labelled", "2",
+              "--out", str(tmp_path / "x"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "rimeo " in err and "labelled" in err and "calibrate" in err
+    assert not (tmp_path / "x").exists()  # refused before the output folder was made
+    spec = experiment("onion-sim", runs=1, sessions=1, methods=("mlirl",), labelled=1)
+    with pytest.raises(LearnerOptionError, match="mlirl.*calibrate"):
+        run_one(spec, 0)
+    with pytest.raises(LearnerOptionError, match="labelled"):
+        run_one(experiment("onion-sim", methods=("rimeo-ml",), labelled=-1), 0)

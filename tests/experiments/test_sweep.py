@@ -11,16 +11,10 @@ from scipy import stats
 
 from rimeo_ppl.cli import main
 from rimeo_ppl.experiments import experiment
-from rimeo_ppl.experiments.sweep import (
-    cell_folder,
-    grid_cells,
-    parse_grid,
-    plot_sweep,
-    read_sweep_csv,
-    run_sweep,
-    split_values,
-    sweep_bands,
-)
+from rimeo_ppl.experiments.grid import cell_folder, grid_cells, parse_grid, split_values
+from rimeo_ppl.experiments.plots import plot_sweep, sweep_bands
+from rimeo_ppl.experiments.results import read_sweep_csv
+from rimeo_ppl.experiments.sweep import run_sweep
 
 BASE = {"runs": 2, "sessions": 2, "methods": ("rimeo", "mlirl")}
 GRID = [("noise", (0.1, 0.3)), ("option.confidence_scale", (0.25, 0.5))]
