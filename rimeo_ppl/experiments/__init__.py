@@ -10,7 +10,8 @@ from .plots import plot_dir
 from .problems import load_problem, problem_experiment
 from .runner import ExperimentResult, RunResult, merge, run_one, write_results
 from .schedule import run_experiment
-from .spec import EXPERIMENTS, ExperimentSpec, experiment
+from .spec import EXPERIMENTS as _NAMED
+from .spec import ExperimentSpec, experiment
 from .summary import format_summary, summarize
 from .sweep import run_sweep
 
@@ -32,6 +33,10 @@ __all__ = [
     "summarize",
     "write_results",
 ]
+
+#: The named experiments, ``{name: ExperimentSpec}``: the paper's settings (the figure of
+#: each is noted in :mod:`rimeo_ppl.experiments.spec`).
+EXPERIMENTS = _NAMED
 
 
 def run_demo(out: str = "runs/demo", jobs: int = 2) -> int:

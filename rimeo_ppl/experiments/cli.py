@@ -328,9 +328,12 @@ def _base_spec(args):
 
 
 def _check(args, spec, where: str = "", learners: bool = True) -> None:
-    """The spec's learners (their options) and labelled steps, before any run."""
+    """The spec's labelled steps and learners (their options), before any run."""
     try:
         check_labelled(spec)
+    except ValueError as exc:
+        args.parser.error(f"{exc}{where}")
+    try:
         if learners:
             check_learners(spec, where)
     except ValueError as exc:
@@ -454,17 +457,9 @@ def _cmd_plot(args) -> int:
 
 def _cmd_demo(args) -> int:
     from . import run_demo
-    from .schedule import Interrupted, OutputFolderError, RunsFailedError
 
     check_out(args, args.out)
-    try:
-        return run_demo(out=args.out, jobs=args.jobs)
-    except OutputFolderError as exc:
-        output_error(args, exc)
-    except RunsFailedError as exc:
-        args.parser.exit(1, f"rimeo demo: error: {exc}\n")
-    except Interrupted as exc:
-        args.parser.exit(130, f"\nrimeo demo: {exc}\n")
+    return _executing(args, lambda: run_demo(out=args.out, jobs=args.jobs))
 
 
 def _cmd_report(args) -> int:

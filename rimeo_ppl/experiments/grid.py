@@ -19,7 +19,7 @@ __all__ = ["CELLS", "GRID_FIELDS", "cell_folder", "grid_cells", "parse_grid", "s
            "value_text"]
 
 #: Experiment parameters a grid may vary (an ``option.KEY`` varies a learner option).
-GRID_FIELDS = ("noise", "seed", "sessions", "trajectories", "length")
+GRID_FIELDS = ("noise", "seed", "sessions", "trajectories", "length", "labelled")
 OPTION = "option."
 #: The sweep folder's subfolder of cells.
 CELLS = "cells"

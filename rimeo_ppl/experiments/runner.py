@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .plots import plot_dir
-from .results import EXPERT, SESSION_METRICS, collect_results, run_arrays, tidy_rows, write_files
+from .results import EXPERT, SESSION_METRICS, collect_results, write_files
 from .spec import (
     EVALUATIONS,
     ExperimentSpec,
@@ -191,14 +191,6 @@ class ExperimentResult:
     def to_dict(self) -> dict[str, Any]:
         """The nested results dict (``results.json``; :func:`.results.collect_results`)."""
         return collect_results(self.spec, self.runs, self.wall_seconds)
-
-    def tidy_rows(self) -> list[tuple]:
-        """The rows of ``results.csv`` (:func:`.results.tidy_rows`)."""
-        return tidy_rows(self.to_dict())
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The arrays of ``runs.npz`` (:func:`.results.run_arrays`)."""
-        return run_arrays(self.spec, self.runs)
 
     def write(self, out: str | os.PathLike, *, plots: bool = True) -> list[Path]:
         """Write the experiment's files and figures (:func:`write_results`)."""

@@ -239,14 +239,15 @@ def _named(name: str, domain: str, methods: str, length: int, **kw) -> Experimen
 
 _SIM = "rimeo,rifom,rimeo-bayes,rimeo-ml,mlirl"
 _REC = "rimeo,rifom,rimeo-ml,mlirl,airl"
-#: The paper's settings: 20 sessions of 2 trajectories each.  onion-sim is Fig. 3 (left):
-#: noise 0.3 on BlemishedOnion, OnionToBin, OnionToTable; patrol-sim Fig. 4 (middle): noise
-#: 0.3 on MoveForward and TurnRight.  The ``recorded`` ones are PyBullet demonstrations
-#: (cached on disk; each run records its own data under seed + run, hence fewer runs;
-#: ``noise`` only sets the reference P(psi) of the KL column): onion-pybullet is Fig. 3
-#: (middle), patrol-pybullet Fig. 4 (right) on in-view segments of at most 5 steps, with the
-#: breach success rate of each final policy (evaluate_breach, 20 trials); onion-sorting is
-#: Fig. 3 (right): 6 collections of 4 onions (2 blemished) sorted by each final policy.
+#: The paper's settings, each 20 sessions of 2 trajectories.  onion-sim is Fig. 3 left
+#: (noise 0.3 on BlemishedOnion, OnionToBin, OnionToTable) and patrol-sim Fig. 4 middle
+#: (noise 0.3 on MoveForward and TurnRight).  The recorded ones use PyBullet
+#: demonstrations, cached on disk; each run records its own data under seed + run, hence
+#: fewer runs, and the noise only sets the reference P(psi) of the KL column.
+#: onion-pybullet is Fig. 3 middle; patrol-pybullet is Fig. 4 right, on in-view segments
+#: of at most 5 steps, with the breach success rate of each final policy (evaluate_breach,
+#: 20 trials); onion-sorting is Fig. 3 right, 6 collections of 4 onions (2 blemished)
+#: sorted by each final policy.
 EXPERIMENTS: dict[str, ExperimentSpec] = {
     "onion-sim": _named("onion-sim", "onion_sorting", _SIM, 3, runs=50, noise=0.3),
     "patrol-sim": _named("patrol-sim", "perimeter_patrol", _SIM, 5, runs=50, noise=0.3),

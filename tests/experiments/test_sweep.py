@@ -132,3 +132,16 @@ def test_cli_sweep_rejects_bad_grids_before_running(args, message, capsys):
         main(["sweep", "onion-sim", "--methods", "rimeo", *args])
     assert e.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_sweep_over_labelled_steps(tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert main(["sweep", "onion-sim", "--grid", "labelled=0,2", "--methods", "rimeo-ml",
+                 "--runs", "1", "--sessions", "1", "--out", str(out), "--no-progress"]) == 0
+    cfg = {c: json.loads((out / "cells" / c / "results.json").read_text())["config"]
+           for c in ("labelled=0", "labelled=2")}
+    assert "labelled" not in cfg["labelled=0"] and cfg["labelled=2"]["labelled"] == 2
+    with pytest.raises(SystemExit) as e:  # rimeo takes no labelled steps
+        main(["sweep", "onion-sim", "--grid", "labelled=0,2", "--methods", "rimeo",
+              "--out", str(tmp_path / "no")])
+    assert e.value.code == 2 and "labelled=2" in capsys.readouterr().err
