@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import RimeoError
+from .spec import ExperimentError
 
 __all__ = [
     "EXECUTORS",
@@ -129,7 +130,7 @@ class InlineExecutor(Executor):
 
     def next_outcome(self):
         if not self._queue:
-            raise RuntimeError("no task submitted")
+            raise ExecutorError("no task submitted")
         key, fn, args = self._queue.popleft()
         return _outcome(key, guarded(fn, args))
 
@@ -156,7 +157,7 @@ class ProcessExecutor(Executor):
 
     def __init__(self, jobs: int):
         if jobs < 1:
-            raise ValueError(f"jobs must be >= 1, got {jobs}")
+            raise ExperimentError(f"jobs must be >= 1, got {jobs}")
         self.slots = jobs
         self._pool = None
         self._futures: dict = {}
@@ -181,7 +182,7 @@ class ProcessExecutor(Executor):
         from concurrent.futures import FIRST_COMPLETED, wait
 
         if not self._futures:
-            raise RuntimeError("no task submitted")
+            raise ExecutorError("no task submitted")
         done, _ = wait(list(self._futures), return_when=FIRST_COMPLETED)
         fut = next(iter(done))
         key = self._futures.pop(fut)
@@ -267,7 +268,7 @@ class RayExecutor(Executor):
 
     def next_outcome(self):
         if not self._refs:
-            raise RuntimeError("no task submitted")
+            raise ExecutorError("no task submitted")
         ready, _ = self._ray.wait(list(self._refs), num_returns=1)
         ref = ready[0]
         key = self._refs.pop(ref)
@@ -300,10 +301,10 @@ def make_executor(name: str = "local", *, jobs: int | None = None,
     instance started here)."""
     if name == "local":
         if address is not None:
-            raise ValueError("--address applies to --executor ray only")
+            raise ExperimentError("--address applies to --executor ray only")
         jobs = 1 if jobs is None else jobs
         return InlineExecutor() if jobs == 1 else ProcessExecutor(jobs)
     if name == "ray":
         return RayExecutor(address, num_cpus=jobs if address is None else None,
                            max_in_flight=jobs)
-    raise ValueError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)}")
+    raise ExperimentError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)}")

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from .spec import Cell, ExperimentSpec, learner_options
+from .spec import Cell, ExperimentError, ExperimentSpec, learner_options
 
 __all__ = ["CELLS", "GRID_FIELDS", "cell_folder", "grid_cells", "parse_grid", "split_values",
            "value_text"]
@@ -58,24 +58,24 @@ def parse_grid(text: str, validators: dict | None = None) -> tuple[str, tuple]:
     ``option.METHOD:KEY`` (values read as JSON, else as plain strings).  Raises
     ``ValueError`` naming the problem."""
     if "=" not in text:
-        raise ValueError(f"expected KEY=V1,V2,..., got {text!r}")
+        raise ExperimentError(f"expected KEY=V1,V2,..., got {text!r}")
     key, raw = (s.strip() for s in text.split("=", 1))
     values = split_values(raw)
     if not raw or any(v == "" for v in values):
-        raise ValueError(f"{key}: empty value in {raw!r}")
+        raise ExperimentError(f"{key}: empty value in {raw!r}")
     if key.startswith(OPTION):
         method, _, name = key[len(OPTION):].rpartition(":")
         if not name.isidentifier():
-            raise ValueError(f"{key}: not an option name: {name!r}")
+            raise ExperimentError(f"{key}: not an option name: {name!r}")
         parsed = tuple(_json_or_text(v) for v in values)
     elif key in GRID_FIELDS:
         check = (validators or {}).get(key, _json_or_text)
         parsed = tuple(check(v) for v in values)
     else:
-        raise ValueError(f"cannot sweep {key!r}: choose from {', '.join(GRID_FIELDS)} or "
+        raise ExperimentError(f"cannot sweep {key!r}: choose from {', '.join(GRID_FIELDS)} or "
                          f"option.KEY / option.METHOD:KEY")
     if len({json.dumps(v, sort_keys=True) for v in parsed}) != len(parsed):
-        raise ValueError(f"{key}: repeated value in {raw!r}")
+        raise ExperimentError(f"{key}: repeated value in {raw!r}")
     return key, parsed
 
 
@@ -94,12 +94,12 @@ def cell_folder(params: dict) -> str:
 def _check_grid(grid: list) -> list[str]:
     keys = [k for k, _ in grid]
     if not grid:
-        raise ValueError("an empty grid: give at least one KEY=V1,V2,...")
+        raise ExperimentError("an empty grid: give at least one KEY=V1,V2,...")
     for k, vals in grid:
         if isinstance(vals, (str, bytes)) or len(vals) == 0:
-            raise ValueError(f"{k}: an empty value list (the sweep would have no cells)")
+            raise ExperimentError(f"{k}: an empty value list (the sweep would have no cells)")
     if len(set(keys)) != len(keys):
-        raise ValueError(f"a grid key appears twice: {keys}")
+        raise ExperimentError(f"a grid key appears twice: {keys}")
     return keys
 
 
@@ -127,7 +127,7 @@ def grid_cells(base: ExperimentSpec, grid: Sequence[tuple[str, Sequence]],
         spec = replace(base, **fields, method_options=merged)
         folder = cell_folder(params)
         if folder in folders:
-            raise ValueError(f"cells {folders[folder]} and {params} share the folder "
+            raise ExperimentError(f"cells {folders[folder]} and {params} share the folder "
                              f"{folder!r}")
         folders[folder] = params
         label = ",".join(f"{k}={value_text(v)}" for k, v in params.items()) or base.name

@@ -23,6 +23,7 @@ from .plots import plot_dir
 from .results import EXPERT, SESSION_METRICS, collect_results, write_files
 from .spec import (
     EVALUATIONS,
+    ExperimentError,
     ExperimentSpec,
     check_labelled,
     config_key,
@@ -94,7 +95,7 @@ def _data_stream(spec: ExperimentSpec, dom, run: int, ground_truth: bool = False
             p_true = dom.recorded_reliability(spec.sessions, spec.trajectories, spec.length,
                                               seed=spec.seed + run)
     else:
-        raise ValueError(f"unknown data source {spec.data!r}")
+        raise ExperimentError(f"unknown data source {spec.data!r}")
     return stream, p_true
 
 
@@ -144,7 +145,7 @@ def run_one(spec: ExperimentSpec, run: int) -> RunResult:
 
     t0 = time.perf_counter()
     if spec.evaluate is not None and spec.evaluate not in EVALUATIONS:
-        raise ValueError(f"unknown evaluation {spec.evaluate!r}")
+        raise ExperimentError(f"unknown evaluation {spec.evaluate!r}")
     check_labelled(spec)
     warm_up()  # one-time costs paid before sessions are timed
     dom = _load_domain(spec.domain)
@@ -219,19 +220,19 @@ def merge(results, spec: ExperimentSpec | None = None, *,
     per_run = sorted(results, key=lambda r: r.run)
     if spec is None:
         if not per_run or per_run[0].config is None:
-            raise ValueError("merge: pass spec= (the results carry no configuration)")
+            raise ExperimentError("merge: pass spec= (the results carry no configuration)")
         spec = spec_from_config({**per_run[0].config, "runs": len(per_run)})
     key = config_key(spec.config())
     other = [r.run for r in per_run if r.config is not None and config_key(r.config) != key]
     if other:
-        raise ValueError(f"merge: run(s) {other} come from another configuration than "
+        raise ExperimentError(f"merge: run(s) {other} come from another configuration than "
                          f"{spec.name!r}")
     got = [r.run for r in per_run]
     if got != list(range(spec.runs)):
         dup = sorted({r for r in got if got.count(r) > 1})
         missing = sorted(set(range(spec.runs)) - set(got))
         extra = sorted(set(got) - set(range(spec.runs)))
-        raise ValueError(f"merge: {spec.name} has runs 0..{spec.runs - 1}; "
+        raise ExperimentError(f"merge: {spec.name} has runs 0..{spec.runs - 1}; "
                          + "; ".join(f"{what} {v}" for what, v in (
                              ("missing", missing), ("duplicated", dup), ("unknown", extra))
                              if v))

@@ -19,7 +19,7 @@ from ..data import atomic_write, read_npz
 from ..errors import RimeoError
 from .executors import Executor, make_executor
 from .runner import RunResult, merge, run_one, write_results
-from .spec import Cell, ExperimentSpec, config_key
+from .spec import Cell, ExperimentError, ExperimentSpec, config_key
 
 __all__ = ["SHARD_FORMAT", "Cell", "ExecuteOptions", "Failure", "Interrupted",
            "OutputFolderError", "RunsFailedError", "ShardError", "ShardMismatchError",
@@ -235,8 +235,9 @@ class _Execution:
         elif outcome.fatal:  # every run would fail so: stop now, with the error itself
             log.error("%s run %d failed: %s\n%s", cell.label, r, outcome.error,
                       outcome.traceback)
-            raise outcome.exception if outcome.exception is not None else RuntimeError(
-                f"{cell.label} run {r}: {outcome.error}\n{outcome.traceback}")
+            raise outcome.exception if outcome.exception is not None else RunsFailedError(
+                [Failure(cell.label, r, outcome.error, outcome.traceback, self.tries[ci, r])],
+                self.count, self.total)
         elif self.tries[ci, r] <= self.options.retries:
             log.warning("%s run %d failed (%s); trying again", cell.label, r, outcome.error)
             self.todo.appendleft((ci, r))
@@ -299,7 +300,7 @@ def execute(cells: Sequence[Cell], executor: str | Executor = "local", *,
     """
     opts = ExecuteOptions(**options)
     if opts.retries < 0:
-        raise ValueError(f"retries must be >= 0, got {opts.retries}")
+        raise ExperimentError(f"retries must be >= 0, got {opts.retries}")
     done = []
     for cell in cells:  # every folder, before any run
         if cell.out is not None:

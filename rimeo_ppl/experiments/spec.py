@@ -13,10 +13,11 @@ from typing import Any
 
 import torch
 
-from ..errors import LearnerOptionError
+from ..errors import LearnerOptionError, RimeoError
 from ..jsonio import json_ready
 
-__all__ = ["EVALUATIONS", "EXPERIMENTS", "ORACLES", "Cell", "ExperimentSpec", "check_labelled",
+__all__ = ["EVALUATIONS", "EXPERIMENTS", "ORACLES", "Cell", "ExperimentError", "ExperimentSpec",
+           "UnknownExperimentError", "check_labelled",
            "check_learners", "config_key", "experiment", "learner_kwargs", "learner_options",
            "load_domain", "spec_from_config"]
 
@@ -25,6 +26,15 @@ ORACLES = ("robust-oracle", "rimeo-ml-oracle")
 #: ``ExperimentSpec.evaluate`` -> (function in the domain's ``sim`` module, result key).
 EVALUATIONS = {"sorting": ("evaluate_sorting", "sorting"),
                "breach": ("evaluate_breach", "breach")}
+
+
+class ExperimentError(RimeoError, ValueError):
+    """A bad experiment: its spec, grid or options, or runs that do not merge (the
+    message names what is wrong)."""
+
+
+class UnknownExperimentError(ExperimentError, KeyError):
+    """No named experiment of that name."""
 
 
 @dataclass
@@ -133,7 +143,7 @@ def spec_from_config(config: dict) -> ExperimentSpec:
     try:
         load_domain(spec.domain)
     except ImportError as exc:
-        raise ValueError(f"the runs' domain {spec.domain!r} is not an importable module "
+        raise ExperimentError(f"the runs' domain {spec.domain!r} is not an importable module "
                          f"(a domain object): pass spec=") from exc
     return spec
 
@@ -170,7 +180,7 @@ def check_labelled(spec: ExperimentSpec) -> None:
 
 def check_learners(spec: ExperimentSpec, where: str = "") -> None:
     """Build each learner once with its options, before any run: the learners' own
-    checks, as a ``ValueError`` naming the method (and ``where``, a sweep's cell)."""
+    checks, as an :class:`ExperimentError` naming the method (and ``where``, a sweep's cell)."""
     from ..learners import make_learner
 
     dom = load_domain(spec.domain)
@@ -180,30 +190,30 @@ def check_learners(spec: ExperimentSpec, where: str = "") -> None:
             make_learner(m, mdp, seed=0, **learner_kwargs(spec, m, dom.true_reliability(
                 spec.noise)))
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"--option for {m}{where}: {exc}") from None
+            raise ExperimentError(f"--option for {m}{where}: {exc}") from None
 
 
 def learner_options(methods: Sequence[str], options: Sequence[tuple]) -> dict[str, dict]:
     """Per-method learner options from ``(method or None, key, value)`` (``--option``),
-    checked by name and type against each method's options (``ValueError``)."""
+    checked by name and type against each method's options (:class:`ExperimentError`)."""
     from ..learners import METHODS
 
     per: dict[str, dict] = {m: {} for m in methods}
     for method, key, value in options:
         targets = [method] if method else list(methods)
         if method and method not in methods:
-            raise ValueError(f"--option {method}:{key}: {method!r} is not among the "
+            raise ExperimentError(f"--option {method}:{key}: {method!r} is not among the "
                              f"selected methods ({', '.join(methods)})")
         has = [m for m in targets if key in METHODS[m]._options]
         if not has:
             known = sorted({k for m in targets for k in METHODS[m]._options})
-            raise ValueError(f"--option {key}: not an option of {', '.join(targets)} "
+            raise ExperimentError(f"--option {key}: not an option of {', '.join(targets)} "
                              f"(known: {', '.join(known)})")
         for m in has:
             try:
                 per[m][key] = _like(METHODS[m]._options[key], value)
             except TypeError as exc:
-                raise ValueError(f"--option {key}={json.dumps(value)} for {m}: {exc}"
+                raise ExperimentError(f"--option {key}={json.dumps(value)} for {m}: {exc}"
                                  ) from None
     return {m: o for m, o in per.items() if o}
 
@@ -263,5 +273,6 @@ EXPERIMENTS: dict[str, ExperimentSpec] = {
 def experiment(name: str, **overrides) -> ExperimentSpec:
     """The named experiment's spec, with any field overridden (``None`` keeps the default)."""
     if name not in EXPERIMENTS:
-        raise KeyError(f"unknown experiment {name!r}; choose from {sorted(EXPERIMENTS)}")
+        raise UnknownExperimentError(f"unknown experiment {name!r}; choose from "
+                                     f"{sorted(EXPERIMENTS)}")
     return replace(EXPERIMENTS[name], **{k: v for k, v in overrides.items() if v is not None})

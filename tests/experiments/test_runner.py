@@ -273,6 +273,9 @@ def test_cli_labelled_steps_reach_calibrate_and_key_the_runs(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # no labels: another configuration
         main(argv)
     assert e.value.code == 2 and "labelled" in capsys.readouterr().err
+    from rimeo_ppl.experiments.report import render_report
+
+    assert "2 labelled trajectories given to calibrate first" in render_report(tmp_path)
 
 
 def test_labelled_steps_come_from_the_domains_hook():
