@@ -196,7 +196,7 @@ def _read_tidy_csv(path: Path, sweep: bool) -> tuple[list[str], list[tuple]]:
                 try:
                     *head, r, s, metric, v = rec
                     if len(head) != 2 + n:
-                        raise ValueError(f"{len(rec)} columns, expected {len(header)}")
+                        raise ResultsFileError(f"{len(rec)} columns, expected {len(header)}")
                     rows.append((*head, int(r), None if s == "" else int(s), metric,
                                  float(v)))
                 except ValueError as exc:

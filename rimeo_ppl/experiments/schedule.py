@@ -93,7 +93,7 @@ def prepare_output(out: str | os.PathLike, *, shards: bool = True) -> Path:
     probe = where / f".write-check-{os.getpid()}"
     try:
         if out.exists() and not out.is_dir():
-            raise NotADirectoryError(f"{out} is a file")
+            raise OutputFolderError(f"{out} is a file")
         where.mkdir(parents=True, exist_ok=True)
         atomic_write(probe, lambda fh: fh.write(b"ok"))
         probe.unlink()
@@ -124,7 +124,7 @@ def load_shard(path: str | os.PathLike) -> RunResult:
         members = read_npz(path)  # pickle-free, every member checked
         meta = json.loads(str(members.pop("meta")))
         if meta.get("format") != SHARD_FORMAT:
-            raise ValueError(f"shard format {meta.get('format')!r}, expected {SHARD_FORMAT}")
+            raise ShardError(f"shard format {meta.get('format')!r}, expected {SHARD_FORMAT}")
         arrays = {k[2:]: v for k, v in members.items() if k.startswith("a/")}
         return RunResult(int(meta["run"]), meta["metrics"], arrays, meta["evaluations"],
                          float(meta["seconds"]), meta["config"])

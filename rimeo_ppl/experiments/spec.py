@@ -212,9 +212,9 @@ def learner_options(methods: Sequence[str], options: Sequence[tuple]) -> dict[st
         for m in has:
             try:
                 per[m][key] = _like(METHODS[m]._options[key], value)
-            except TypeError as exc:
+            except ExperimentError as exc:
                 raise ExperimentError(f"--option {key}={json.dumps(value)} for {m}: {exc}"
-                                 ) from None
+                                      ) from None
     return {m: o for m, o in per.items() if o}
 
 
@@ -237,7 +237,7 @@ def _like(default, value):
     else:
         ok = isinstance(value, kind)
     if not ok:
-        raise TypeError(f"expects a {kind.__name__} like {json.dumps(default)}")
+        raise ExperimentError(f"expects a {kind.__name__} like {json.dumps(default)}")
     return value
 
 
