@@ -8,7 +8,6 @@ per-run diagnostics go to the ``rimeo_ppl.experiments`` logger.
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
 import time
@@ -63,8 +62,12 @@ class RunResult:
 
 def _evaluate(spec: ExperimentSpec, policy: torch.Tensor, run: int) -> dict:
     """Score a final policy with the domain's simulation (``spec.evaluate``)."""
-    fn_name, key = EVALUATIONS[spec.evaluate]
-    fn = getattr(importlib.import_module(f"{spec.domain_name}.sim"), fn_name)
+    key = EVALUATIONS[spec.evaluate][1]
+    hook = getattr(_problem_of(_load_domain(spec.domain)), "hook", None)
+    fn = hook(f"evaluate:{spec.evaluate}") if hook is not None else None
+    if fn is None:
+        raise ExperimentError(f"domain {spec.domain_name!r} registers no evaluation "
+                              f"{spec.evaluate!r} (hook 'evaluate:{spec.evaluate}')")
     if spec.evaluate == "breach":
         # The learner predicts the patroller by the learned policy's most probable action
         # (lowest index on ties): a soft policy spreads the predicted patrol so widely that
@@ -99,12 +102,21 @@ def _data_stream(spec: ExperimentSpec, dom, run: int, ground_truth: bool = False
     return stream, p_true
 
 
+def _problem_of(dom):
+    """The domain's :class:`~rimeo_ppl.problem.TabularProblem` (a domain module's
+    ``problem()``), or ``dom`` itself."""
+    return dom.problem() if callable(getattr(dom, "problem", None)) else dom
+
+
 def _labelled_steps(spec: ExperimentSpec, dom, run: int) -> tuple[list, list]:
     """``spec.labelled`` labelled trajectories ``(noisy, truth)`` of the run: the domain's
-    ``labelled(count, seed)``, else its ``simulate`` on a seed no run's data stream uses
-    (``10_007 * s + 5_003`` never equals ``10_007 * s' + 17``)."""
+    ``labelled(count, seed, data=spec.data, length=..., noise=...)`` (a recorded experiment's labels come
+    from the domain's labelled recording), else its ``simulate`` on a seed no run's data
+    stream uses (``10_007 * s + 5_003`` never equals ``10_007 * s' + 17``)."""
     if callable(getattr(dom, "labelled", None)):
-        return dom.labelled(spec.labelled, spec.seed + run)
+        length = spec.length if spec.data == "sim" else None
+        return dom.labelled(spec.labelled, spec.seed + run, data=spec.data, length=length,
+                            noise=spec.noise)
     gen = torch.Generator().manual_seed(10_007 * (spec.seed + run) + 5_003)
     noisy, truth = dom.simulate(spec.labelled, spec.length, spec.noise, gen)[:2]
     return noisy, truth

@@ -239,8 +239,8 @@ def test_cli_plot_redraws_from_the_files(tmp_path, capsys):
 
 # ---------------------------------------------------------------------- labelled steps
 def test_cli_labelled_steps_reach_calibrate_and_key_the_runs(tmp_path, capsys):
-    """``--labelled 2`` end to end: the learner is calibrated on 2 trajectories of a seed
-    no run's data uses (replayed here), the count is in the files and the summary, and
+    """``--labelled 2`` end to end: the learner is calibrated on the problem's 2 labelled
+    trajectories (its ``labelled``, on a seed no run's data uses; replayed here), the count is in the files and the summary, and
     unlabelled runs are refused in the same folder."""
     import numpy as np
     import torch
@@ -258,8 +258,8 @@ def test_cli_labelled_steps_reach_calibrate_and_key_the_runs(tmp_path, capsys):
     assert json.loads(str(z["config"]))["labelled"] == 2
     spec = experiment("onion-sim", sessions=2)
     run = 1
-    noisy, truth = onion.simulate(2, spec.length, spec.noise, torch.Generator().manual_seed(
-        10_007 * run + 5_003))[:2]
+    noisy, truth = onion.problem().labelled(2, run, data="sim", length=spec.length,
+                                            noise=spec.noise)
     gen = torch.Generator().manual_seed(10_007 * run + 17)
     stream = [onion.simulate(spec.trajectories, spec.length, spec.noise, gen)[0]
               for _ in range(spec.sessions)]
@@ -289,14 +289,15 @@ def test_labelled_steps_come_from_the_domains_hook():
         def __getattr__(self, key):
             return getattr(onion, key)
 
-        def labelled(self, count, seed):
-            self.calls.append((count, seed))
+        def labelled(self, count, seed, **options):
+            self.calls.append((count, seed, options))
             return onion.simulate(count, 3, 0.3, seed + 999)[:2]
 
     spec = ExperimentSpec("hook", Domain(), ("rimeo-ml",), runs=1, sessions=1,
                           trajectories=2, length=3, seed=4, labelled=3)
     res = run_one(spec, 0)
-    assert Domain.calls == [(3, 4)] and res.config["labelled"] == 3
+    assert Domain.calls == [(3, 4, {"data": "sim", "length": 3, "noise": 0.3})]
+    assert res.config["labelled"] == 3
 
 
 def test_learners_without_calibrate_are_refused_before_any_run(tmp_path, capsys):
