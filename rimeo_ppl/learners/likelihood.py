@@ -245,8 +245,7 @@ class RobustMLIRL(RobustIncrementalLearner):
     def initial_state(self):
         state = self._legacy_initial_state()
         fam = self.family()
-        size = fam.statistics_size(self.mdp)
-        state["labelled_statistics"] = torch.zeros(size, dtype=self.mdp.dtype)
+        state["labelled_statistics"] = fam.zero_statistics(self.mdp)
         state["labelled_steps"] = torch.zeros((), dtype=self.mdp.dtype)
         if not self.family_path:
             return state
@@ -257,7 +256,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         if summary is not None:
             state["reliability"] = summary.detach().clamp(0.0, 1.0).clone()
         return {**state, "obs_parameters": params,
-                "obs_statistics": torch.zeros(size, dtype=self.mdp.dtype)}
+                "obs_statistics": fam.zero_statistics(self.mdp)}
 
     #: State arrays that ``calibrate`` may change before the first session.
     _CALIBRATED = ("labelled_statistics", "labelled_steps", "reliability", "obs_parameters")
@@ -465,20 +464,21 @@ class RobustMLIRL(RobustIncrementalLearner):
         trace, fit = [], None
         for _ in range(opts["em_iterations"]):
             hmm = pair_hmm(mdp, soft_policy(mdp, theta), model)
+            chunks = []  # the family's statistics per chunk (a sparse family's are objects)
 
-            def statistics(post, model=model):
+            def statistics(post, model=model, chunks=chunks):
                 counts = post.expected_counts(None if rows == 1 else rows)
                 if rows == 1:
                     counts = counts.sum(0, keepdim=True)
-                return torch.cat([counts.reshape(-1), model.statistics(
-                    self.mdp, post.pair_marginals, post.batch)])[None]
+                chunks.append(model.statistics(self.mdp, post.pair_marginals, post.batch))
+                return counts.reshape(-1)[None]
 
             out = posterior_statistics(hmm, batch, {"em": statistics})
             flat = out["em"].sum(0) / N
             trace.append(float(out["log_likelihood"].mean()))
-            counts = (1.0 - weight) * past_counts + weight * flat[:rows * S * A].reshape(
-                rows, S, A)
-            obs_stats = (1.0 - weight) * state["obs_statistics"] + weight * flat[rows * S * A:]
+            counts = (1.0 - weight) * past_counts + weight * flat.reshape(rows, S, A)
+            obs_stats = (1.0 - weight) * state["obs_statistics"] + weight * (
+                sum(chunks[1:], chunks[0]) / N)
             fit = mlirl_fit(mdp, counts, init=theta, l2=opts["l2"] / n, tol=opts["tol"],
                             max_iter=opts["max_iter"])
             theta = fit.theta

@@ -9,20 +9,25 @@ with four more parts, all an EM learner needs:
   (:meth:`~LearnableObservation.default_prior`);
 * ``log_prob(mdp, observed, confidence) -> [..., P]`` at ``O(P M)`` per observed step;
 * ``statistics(mdp, pair_marginals, batch) -> [K]``: expected sufficient statistics of a
-  batch, a fixed-size vector that sessions add up or blend linearly (labelled steps are
-  the same statistics with one-hot marginals: :meth:`~LearnableObservation.complete_statistics`);
+  batch, a fixed-size vector (or, for a sparse family, an object that scales, adds with the
+  union of supports and turns into arrays: :class:`PairCounts`) that sessions add up or
+  blend linearly (labelled steps are the same statistics with one-hot marginals:
+  :meth:`~LearnableObservation.complete_statistics`);
 * ``m_step(mdp, statistics, prior) -> model``: the maximizer of the expected complete-data
   log-likelihood plus the log prior.
 
 Families: :class:`Eq6` (the paper's model, :class:`FeatureNoise`, its M-step the one of
 :mod:`rimeo_ppl.inference.em`), :class:`AsymmetricFeatureNoise` (a hit rate and a
-false-alarm rate per feature) and :class:`CalibratedConfidence` (wraps a family: the
+false-alarm rate per feature), :class:`PairConfusion` (a base family's rows plus sparse
+learned corrections, with a Dirichlet prior centred on the base row) and
+:class:`CalibratedConfidence` (wraps a family: the
 confidence score's distribution given that the observed pair is right or wrong).
 """
 
 from __future__ import annotations
 
 from abc import abstractmethod
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
@@ -50,6 +55,8 @@ __all__ = [
     "CalibratedConfidence",
     "Eq6",
     "LearnableObservation",
+    "PairConfusion",
+    "PairCounts",
     "table_log_normalizer",
     "table_log_rows",
 ]
@@ -92,6 +99,23 @@ class LearnableObservation(ObservationModel):
         """The model maximizing the expected complete-data log-likelihood of the summed
         ``statistics`` plus the log ``prior`` (probabilities kept in ``[clip, 1 - clip]``);
         warm-started from ``self`` where numeric."""
+
+    def zero_statistics(self, mdp: TabularMDP) -> Any:
+        """The statistics of no data (what sessions start from)."""
+        return torch.zeros(self.statistics_size(mdp), dtype=DTYPE)
+
+    def check_statistics(self, mdp: TabularMDP, statistics: Any) -> None:
+        """Raise :class:`MDPValidationError` unless ``statistics`` are this family's
+        (a flat finite vector of :meth:`statistics_size`; sparse families override)."""
+        size = self.statistics_size(mdp)
+        if not torch.is_tensor(statistics) or tuple(statistics.shape) != (size,):
+            raise MDPValidationError("obs_statistics", f"expected a tensor [{size}]",
+                                     value=tuple(getattr(statistics, "shape", ())))
+        bad = ~torch.isfinite(statistics)
+        if bad.any():
+            i = int(bad.nonzero()[0, 0])
+            raise MDPValidationError("obs_statistics", "must be finite", i,
+                                     float(statistics[i]))
 
     def default_prior(self, mdp: TabularMDP, strength: float) -> Any:
         """A prior centred on the current parameters worth ``strength`` pseudo-steps
@@ -640,19 +664,333 @@ def _beta_fit(s, init, max_iter: int = 100):
     return out if bool(torch.isfinite(out).all()) else init.clone()
 
 
+# ------------------------------------------------------------------ pair confusion
+@dataclass(frozen=True, eq=False, repr=False)
+class PairCounts:
+    """Sparse expected counts ``n(g, o)`` of (ground truth, observation) cells, the
+    statistics of :class:`PairConfusion`: only cells with a count are stored.
+
+    ``keys`` ``[nnz]``: strictly increasing ``g * P + o``; ``values`` ``[nnz]``.  Scaled
+    (``w * a``) and added (``a + b``: the union of the supports) like the fixed-size
+    statistics, so sessions blend them the same way."""
+
+    keys: torch.Tensor
+    values: torch.Tensor
+    num_pairs: int
+
+    @classmethod
+    def empty(cls, num_pairs: int) -> PairCounts:
+        return cls(torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=DTYPE),
+                   int(num_pairs))
+
+    @property
+    def rows(self) -> torch.Tensor:
+        """``g`` of each cell ``[nnz]``."""
+        return torch.div(self.keys, self.num_pairs, rounding_mode="floor")
+
+    @property
+    def cols(self) -> torch.Tensor:
+        """``o`` of each cell ``[nnz]``."""
+        return self.keys % self.num_pairs
+
+    def row_totals(self) -> torch.Tensor:
+        """``n(g) = sum_o n(g, o)`` ``[P]``."""
+        return self.values.new_zeros(self.num_pairs).index_add(0, self.rows, self.values)
+
+    def __mul__(self, weight) -> PairCounts:
+        if not isinstance(weight, (int, float)) and not (
+                torch.is_tensor(weight) and weight.numel() == 1):
+            return NotImplemented
+        return PairCounts(self.keys, self.values * weight, self.num_pairs)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, divisor) -> PairCounts:
+        return PairCounts(self.keys, self.values / divisor, self.num_pairs)
+
+    def __add__(self, other) -> PairCounts:
+        if isinstance(other, (int, float)) and other == 0:  # sum() starts at 0
+            return self
+        if not isinstance(other, PairCounts) or other.num_pairs != self.num_pairs:
+            return NotImplemented
+        keys, inverse = torch.unique(torch.cat([self.keys, other.keys]), return_inverse=True)
+        values = torch.cat([self.values, other.values])
+        values = values.new_zeros(keys.shape).index_add(0, inverse, values)
+        keep = values != 0
+        return PairCounts(keys[keep], values[keep], self.num_pairs)
+
+    __radd__ = __add__
+
+    def detach(self) -> PairCounts:
+        return PairCounts(self.keys, self.values.detach(), self.num_pairs)
+
+    def clone(self) -> PairCounts:
+        return PairCounts(self.keys.clone(), self.values.clone(), self.num_pairs)
+
+    def to_arrays(self) -> dict[str, torch.Tensor]:
+        return {"keys": self.keys, "values": self.values,
+                "num_pairs": torch.tensor(self.num_pairs)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, torch.Tensor]) -> PairCounts:
+        return cls(torch.as_tensor(arrays["keys"]).long().reshape(-1),
+                   torch.as_tensor(arrays["values"], dtype=DTYPE).reshape(-1),
+                   int(arrays["num_pairs"]))
+
+    def __repr__(self) -> str:
+        return f"PairCounts(P={self.num_pairs}, cells={int(self.keys.numel())}, " \
+            f"total={float(self.values.sum()):.4g})"
+
+    def check(self, mdp: TabularMDP, name: str = "obs_statistics") -> None:
+        """Raise :class:`MDPValidationError` unless these are counts of ``mdp``'s pairs."""
+        P = mdp.num_pairs
+        if self.num_pairs != P:
+            raise MDPValidationError(f"{name}.num_pairs", f"expected {P}", value=self.num_pairs)
+        k, v = self.keys, self.values
+        if k.dim() != 1 or v.shape != k.shape or k.dtype != torch.long:
+            raise MDPValidationError(name, "expected 1-D int64 keys and values of one length",
+                                     value=(tuple(k.shape), tuple(v.shape)))
+        if k.numel() and (int(k.min()) < 0 or int(k.max()) >= P * P
+                          or bool((k[1:] <= k[:-1]).any())):
+            raise MDPValidationError(f"{name}.keys", f"must be strictly increasing in "
+                                     f"[0, {P * P})")
+        bad = ~torch.isfinite(v) | (v < 0)
+        if bad.any():
+            i = int(bad.nonzero()[0, 0])
+            raise MDPValidationError(f"{name}.values", "must be finite and non-negative", i,
+                                     float(v[i]))
+
+
+class PairConfusion(LearnableObservation):
+    """``P(o | g) = lambda_g b_g(o) + c_g(o)`` over the valid pairs: a fixed, normalized
+    base model's row ``b_g`` (:class:`Eq6` or :class:`AsymmetricFeatureNoise`) plus sparse
+    learned corrections ``c_g(o) >= 0`` (``lambda_g + sum_o c_g(o) = 1``), stored only on
+    the cells ``(g, o)`` that had expected counts.
+
+    Prior: ``Dirichlet(1 + alpha b_g)`` on each row (centred on the base row, ``alpha``
+    pseudo-counts).  Statistics: :class:`PairCounts` ``n(g, o)``.  M-step in closed form,
+    the Dirichlet posterior mean blended with the base: ``P(o | g) = (alpha b_g(o) +
+    n(g, o)) / (alpha + n(g))``, i.e. ``lambda_g = alpha / (alpha + n(g))`` (at least
+    ``clip``, so no observation the base allows becomes impossible).  ``log_prob`` costs
+    the base's ``O(P M)`` plus ``O(P + nnz)`` per distinct observed pair; nothing is
+    ``P x P``.
+
+    Args:
+        base: a generative :class:`LearnableObservation` (its parameters stay fixed).
+        row_weight: ``lambda`` ``[P]`` in ``(0, 1]`` (``None``: 1, the base itself).
+        cells: the corrections ``c`` as :class:`PairCounts` (``None``: none).
+    """
+
+    family = "confusion"
+
+    def __init__(self, base: LearnableObservation, row_weight=None,
+                 cells: PairCounts | None = None):
+        if not isinstance(base, LearnableObservation) or isinstance(
+                base, (PairConfusion, CalibratedConfidence)):
+            raise MDPValidationError("base", "expected an Eq6 or AsymmetricFeatureNoise "
+                                     "(a LearnableObservation of o given g)",
+                                     value=type(base).__name__)
+        if not base.generative:
+            raise MDPValidationError("base", "the Dirichlet prior is centred on the base "
+                                     "row: it must be normalized (normalized=True)")
+        self.base = base
+        self.row_weight = None if row_weight is None else as_tensor(row_weight, "row_weight")
+        if self.row_weight is not None:
+            lam = self.row_weight.detach()
+            if lam.dim() != 1 or not bool(((lam > 0) & (lam <= 1)).all()):
+                raise MDPValidationError("row_weight", "expected [P] in (0, 1]",
+                                         value=tuple(lam.shape))
+            cells = PairCounts.empty(lam.shape[0]) if cells is None else cells
+        elif cells is not None and cells.keys.numel():
+            raise MDPValidationError("cells", "corrections need row_weight")
+        self.cells = cells
+        self._cols: tuple | None = None
+
+    # ---------------------------------------------------------------- likelihood
+    def _check(self, mdp: TabularMDP) -> None:
+        if self.row_weight is not None and self.row_weight.shape[0] != mdp.num_pairs:
+            raise MDPValidationError("row_weight", f"expected [{mdp.num_pairs}]",
+                                     value=tuple(self.row_weight.shape))
+
+    def _columns(self):
+        """The corrections grouped by observation (CSC): ``col_ptr [P + 1]``, their rows
+        ``g`` and ``log c``; built once."""
+        if self._cols is None:
+            c = self.cells
+            o, g = c.cols, c.rows
+            order = torch.argsort(o * c.num_pairs + g)
+            ptr = torch.cat([o.new_zeros(1), torch.bincount(o, minlength=c.num_pairs)
+                             .cumsum(0)])
+            self._cols = (ptr, g[order], _safe_log(c.values[order]))
+        return self._cols
+
+    def _rows(self, mdp: TabularMDP, uniq: torch.Tensor) -> torch.Tensor:
+        """``log P(o | g)`` ``[U, P]`` for distinct observed pairs ``uniq`` ``[U]``."""
+        out = self.base.log_prob(mdp, uniq)
+        if self.row_weight is None:
+            return out
+        out = out + torch.log(self.row_weight)
+        ptr, g, logc = self._columns()
+        count = ptr[uniq + 1] - ptr[uniq]
+        row = torch.repeat_interleave(torch.arange(uniq.numel()), count)
+        first = torch.repeat_interleave(ptr[uniq] - (count.cumsum(0) - count), count)
+        cell = first + torch.arange(int(count.sum()))
+        col = g[cell]
+        return out.index_put((row, col), torch.logaddexp(out[row, col], logc[cell]))
+
+    def log_prob(self, mdp, observed, confidence=None):
+        self._check(mdp)
+        uniq, inverse = torch.unique(_check_observed(mdp, observed), return_inverse=True)
+        rows = self._rows(mdp, uniq)
+        return rows[inverse.reshape(-1)].reshape(*inverse.shape, mdp.num_pairs)
+
+    def sample(self, mdp, ground_truth, seed=None):
+        from ..seeding import as_generator
+
+        self._check(mdp)
+        g = _check_observed(mdp, ground_truth).reshape(-1)
+        gen = as_generator(seed)
+        u = torch.rand(g.numel(), generator=gen, dtype=DTYPE)
+        o = self.base.sample(mdp, g, gen)
+        if self.row_weight is None or not self.cells.keys.numel():
+            return o
+        c = self.cells  # a correction where u >= lambda_g: the cell of row g by inverse CDF
+        cum = c.values.cumsum(0)
+        before = torch.cat([cum.new_zeros(1), cum])[torch.searchsorted(
+            c.keys, g * c.num_pairs)]
+        lam = self.row_weight.detach()[g]
+        target = before + (u - lam).clamp_min(0.0)
+        pick = torch.searchsorted(cum, target, right=True).clamp_max(cum.numel() - 1)
+        corrected = (u >= lam) & (c.rows[pick] == g)
+        return torch.where(corrected, c.cols[pick], o)
+
+    @property
+    def generative(self):
+        return True
+
+    # ---------------------------------------------------------------- parameters
+    def parameters(self):
+        out = dict(self.base.parameters())
+        if self.row_weight is not None:
+            out.update(row_weight=self.row_weight, cell_keys=self.cells.keys,
+                       cell_values=self.cells.values)
+        return out
+
+    def parameter_vector(self):
+        """The base's parameters, ``P``, then ``lambda`` ``[P]``, the cells' keys and their
+        values (the length follows the support; ``P = 0``: the base alone)."""
+        base = self.base.parameter_vector()
+        if self.row_weight is None:
+            return torch.cat([base, base.new_zeros(1)])
+        c = self.cells
+        return torch.cat([base, base.new_tensor([float(c.num_pairs)]), self.row_weight,
+                          c.keys.to(DTYPE), c.values])
+
+    def with_parameter_vector(self, vector):
+        v = torch.as_tensor(vector, dtype=DTYPE)
+        K = self.base.parameter_vector().numel()
+        base, P = self.base.with_parameter_vector(v[:K]), int(v[K])
+        if P == 0:
+            return PairConfusion(base)
+        rest = v[K + 1 + P:]
+        nnz = rest.numel() // 2
+        return PairConfusion(base, v[K + 1:K + 1 + P],
+                             PairCounts(rest[:nnz].round().long(), rest[nnz:], P))
+
+    def reliability_summary(self):
+        return None
+
+    # ---------------------------------------------------------------- EM
+    def statistics_size(self, mdp):
+        """At most ``P^2`` cells (the statistics are sparse: :class:`PairCounts`)."""
+        return mdp.num_pairs ** 2
+
+    def zero_statistics(self, mdp):
+        return PairCounts.empty(mdp.num_pairs)
+
+    def check_statistics(self, mdp, statistics):
+        if not isinstance(statistics, PairCounts):
+            raise MDPValidationError("obs_statistics", "expected PairCounts",
+                                     value=type(statistics).__name__)
+        statistics.check(mdp)
+
+    def statistics(self, mdp, pair_marginals, batch):
+        """``n(g, o) = sum_t [o_t = o] P(g_t = g | xi_o)`` on the real steps, summed per
+        distinct observed pair first (``O(N T P + U P)``)."""
+        P = mdp.num_pairs
+        mask = batch.mask
+        uniq, inverse = torch.unique(batch.pairs[mask], return_inverse=True)
+        acc = pair_marginals.new_zeros(uniq.numel(), P).index_add_(
+            0, inverse, pair_marginals[mask])
+        u, g = acc.nonzero(as_tuple=True)
+        keys = g * P + uniq[u]
+        order = torch.argsort(keys)
+        return PairCounts(keys[order], acc[u, g][order], P)
+
+    def default_prior(self, mdp, strength):
+        """``alpha = strength`` pseudo-counts per row, spread as the base row."""
+        return torch.tensor(float(strength), dtype=DTYPE)
+
+    def _at(self, mdp, counts: PairCounts, model) -> tuple[torch.Tensor, torch.Tensor]:
+        """``log P(o | g)`` of ``model`` and ``log b_g(o)`` at the cells of ``counts``."""
+        uniq, inverse = torch.unique(counts.cols, return_inverse=True)
+        g = counts.rows
+        return (model._rows(mdp, uniq)[inverse, g],
+                self.base.log_prob(mdp, uniq)[inverse, g])
+
+    def expected_log_likelihood(self, mdp, statistics, prior=None):
+        """``sum n(g, o) log P(o | g) + alpha sum_g sum_o b_g(o) log(P(o | g) / b_g(o))``
+        (the log Dirichlet prior up to a constant: ``-alpha sum_g KL(b_g || P(. | g))``),
+        in ``O(P + nnz)`` besides the rows of the distinct observations."""
+        self._check(mdp)
+        log_p, _ = self._at(mdp, statistics, self)
+        out = _dot0(statistics.values, log_p)
+        if prior is None or self.row_weight is None:
+            return out
+        lam = self.row_weight
+        c = self.cells
+        log_theta, log_b = self._at(mdp, c, self)
+        b = torch.exp(log_b)
+        gain = torch.where(b > 0, b * (log_theta - log_b - torch.log(lam[c.rows])), 0.0)
+        return out + prior * (torch.log(lam).sum() + gain.sum())
+
+    def m_step(self, mdp, statistics, prior=None, *, clip=1e-4):
+        self._check(mdp)
+        a = 0.0 if prior is None else float(prior)
+        n = statistics.row_totals()
+        lam = torch.where(a + n > 0, a / (a + n).clamp_min(1e-300), 1.0).clamp(clip, 1.0)
+        share = torch.where(n > 0, (1.0 - lam) / n.clamp_min(1e-300), 0.0)
+        cells = PairCounts(statistics.keys, statistics.values * share[statistics.rows],
+                           mdp.num_pairs)
+        return PairConfusion(self.base, lam, cells)
+
+    def describe(self):
+        return {"class": "confusion", "base": self.base.describe()}
+
+    def __repr__(self):
+        nnz = 0 if self.cells is None else int(self.cells.keys.numel())
+        return f"PairConfusion({self.base!r}, cells={nnz})"
+
+
 #: ``obs_model=`` names of the learners -> family class.
 FAMILIES: dict[str, type[LearnableObservation]] = {
-    "eq6": Eq6, "asymmetric": AsymmetricFeatureNoise}
+    "eq6": Eq6, "asymmetric": AsymmetricFeatureNoise, "confusion": PairConfusion}
 
 
 def family_from_name(name: str, mdp: TabularMDP, init: torch.Tensor,
                      normalized: bool, normalizer: str = "exact") -> LearnableObservation:
     """The named family at its initial parameters (``init`` the initial ``P*`` ``[M]``:
-    Eq. 6's reliability, or the asymmetric hit rate with false alarm ``1 - init``)."""
+    Eq. 6's reliability, or the asymmetric hit rate with false alarm ``1 - init``; the
+    pair confusion family starts at its Eq. 6 base)."""
     psi = pair_obs_features(mdp)
     if name == "eq6":
         return Eq6(psi, init, normalized, normalizer)
     if name == "asymmetric":
         return AsymmetricFeatureNoise(psi, init, 1.0 - init, normalized)
+    if name == "confusion":
+        if not normalized:
+            raise MDPValidationError("normalized", "the pair confusion family needs a "
+                                     "normalized base row", value=normalized)
+        return PairConfusion(Eq6(psi, init, True, normalizer))
     raise MDPValidationError("obs_model", f"unknown family; choose from {sorted(FAMILIES)}",
                              value=name)
