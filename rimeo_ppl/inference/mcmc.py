@@ -35,6 +35,7 @@ from torch.distributions import Distribution
 from ..data import ObservedBatch
 from ..errors import MCMCDiagnosticsWarning
 from ..mdp import MDPValidationError, TabularMDP
+from ..models.families import LearnableObservation
 from ..models.pair_hmm import PairHMM, pair_hmm
 from ..models.program import (
     DenseChain,
@@ -297,7 +298,8 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
              seed: Seed = 0, enumerate: bool = True, draws_per_sample: int = 1,
              obs_model_factory=None, normalized: bool = True,
              target_accept_prob: float = 0.8, max_tree_depth: int = 10,
-             jit_compile: bool = False, progress_bar: bool = False) -> MCMCResult:
+             jit_compile: bool = False, progress_bar: bool = False,
+             obs_model: LearnableObservation | None = None) -> MCMCResult:
     """NUTS over the continuous latents of the RIMEO program, then ground-truth draws.
 
     Args:
@@ -313,6 +315,10 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
             ``DiscreteHMM`` program; same target density.
         draws_per_sample: ``infer_discrete`` ground-truth draws per posterior sample.
         obs_model_factory, normalized: as in :func:`~rimeo_ppl.models.program.rimeo_model`.
+        obs_model: a :class:`~rimeo_ppl.models.families.LearnableObservation` whose
+            ``parameter_vector()`` NUTS samples (``reliability``: their prior, e.g. Beta
+            priors on an asymmetric model's hit and false-alarm rates; sampled as the site
+            ``"reliability"``); for families with few parameters.
         target_accept_prob, max_tree_depth, jit_compile, progress_bar: NUTS settings.
     """
     t0 = time.perf_counter()
@@ -325,7 +331,7 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
     if not isinstance(theta, Distribution):
         theta = mdp.check_theta(theta)
         policy = soft_policy(mdp, theta).detach()
-    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized)
+    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized, obs_model)
     rel_latent = isinstance(spec.reliability, Distribution)
     theta_latent = isinstance(spec.theta, Distribution)
     if not (rel_latent or theta_latent):
@@ -333,7 +339,8 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
                                  "latent for NUTS (use draw_ground_truth for the ground truth)")
     model = rimeo_model if enumerate else rimeo_marginal_model
     model_kwargs = dict(theta=spec.theta, reliability=spec.reliability, policy=policy,
-                        obs_model_factory=obs_model_factory, normalized=normalized)
+                        obs_model_factory=obs_model_factory, normalized=normalized,
+                        obs_model=obs_model)
     chains: list[dict[str, torch.Tensor]] = []
     divergences, accept, divergent = [], [], []
     t_mcmc = time.perf_counter()

@@ -52,6 +52,7 @@ from ..inference.em import (
     e_step_and_map_pairs,
     reliability_m_step,
 )
+from ..inference.evidence import log_evidence
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
@@ -498,6 +499,14 @@ class RobustMLIRL(RobustIncrementalLearner):
         return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
                            "reliability": None if summary is None else rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
+
+    def score(self, trajectories: Sequence[Trajectory]) -> float:
+        """Held-out marginal log-likelihood per observed step of ``trajectories`` under the
+        current theta and observation model (:func:`~rimeo_ppl.inference.evidence.log_evidence`)."""
+        batch = self.validate(trajectory_list(trajectories))
+        model = self.current_model() if self.family_path else self.observation_model(
+            evidence=False)
+        return float(log_evidence(self.planning_mdp(), self.planning_policy(), model, batch))
 
     # ------------------------------------------------------------ labelled steps
     def calibrate(self, noisy: Sequence[Trajectory], truth: Sequence[Trajectory]

@@ -65,6 +65,7 @@ from ..data import NoisyTrajectory, ObservedBatch, Trajectory, observed_batch
 from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor, mdp_type_error
 from ..planning import soft_policy
 from ..seeding import Seed, pyro_random_state
+from .families import LearnableObservation
 from .observation import FeatureNoise, ObservationModel
 from .pair_hmm import PairHMM, emission_log_probs, pair_hmm
 
@@ -132,53 +133,92 @@ class _Spec:
 
 
 def _resolve(mdp: TabularMDP, reliability, theta, policy, obs_model_factory,
-             normalized: bool) -> _Spec:
+             normalized: bool, obs_model: LearnableObservation | None = None) -> _Spec:
+    """Check a program's arguments once: the observation model (a factory of its
+    parameters), the value or prior of those parameters, and theta (with ``policy``)."""
     if not isinstance(mdp, TabularMDP):
         raise mdp_type_error(mdp)
+    factory, size, unit = _observation_factory(mdp, obs_model_factory, normalized, obs_model)
+    if reliability is None:
+        reliability = _default_parameters(size, obs_model)
+    return _Spec(_check_parameters(reliability, size, unit), _check_theta(mdp, theta, policy),
+                 policy, factory)
+
+
+def _observation_factory(mdp: TabularMDP, obs_model_factory, normalized: bool,
+                         obs_model) -> tuple[ObsModelFactory, int | None, bool]:
+    """``(parameters -> ObservationModel, their number or None if unknown, whether they
+    lie in [0, 1])``: Eq. 6 on ``mdp.obs_features`` by default, a family's
+    ``with_parameter_vector``, or the user's factory."""
+    if obs_model is not None:
+        if not isinstance(obs_model, LearnableObservation):
+            raise MDPValidationError("obs_model", "expected a LearnableObservation",
+                                     value=type(obs_model).__name__)
+        if obs_model_factory is not None or normalized is not True:
+            raise MDPValidationError("obs_model", "give obs_model alone (not with "
+                                     "obs_model_factory or normalized)")
+        vector = obs_model.parameter_vector().detach()
+        unit = bool(((vector >= 0) & (vector <= 1)).all())
+        return obs_model.with_parameter_vector, int(vector.numel()), unit
     if obs_model_factory is None:
-        M = mdp.num_obs_features
         psi = mdp.obs_features
 
         def factory(p):
             return FeatureNoise(psi, p, normalized=normalized)
-    else:
-        if not callable(obs_model_factory):
-            raise MDPValidationError("obs_model_factory", "expected a callable "
-                                     "reliability -> ObservationModel",
-                                     value=type(obs_model_factory).__name__)
-        if normalized is not True:
-            raise MDPValidationError("normalized", "applies to the default FeatureNoise "
-                                     "factory only; configure obs_model_factory instead",
-                                     value=normalized)
-        M = None
-        factory = obs_model_factory
 
-    if reliability is None:
-        if M is None:
-            raise MDPValidationError("reliability", "pass a prior or a value when using a "
-                                     "custom obs_model_factory")
-        reliability = default_reliability_prior(M)
+        return factory, mdp.num_obs_features, True
+    if not callable(obs_model_factory):
+        raise MDPValidationError("obs_model_factory", "expected a callable "
+                                 "reliability -> ObservationModel",
+                                 value=type(obs_model_factory).__name__)
+    if normalized is not True:
+        raise MDPValidationError("normalized", "applies to the default FeatureNoise "
+                                 "factory only; configure obs_model_factory instead",
+                                 value=normalized)
+    return obs_model_factory, None, True
+
+
+def _default_parameters(size: int | None, obs_model):
+    """The default ``reliability``: a family's own parameters (fixed), else the prior
+    :func:`default_reliability_prior` of Eq. 6."""
+    if obs_model is not None:
+        return obs_model.parameter_vector().detach()
+    if size is None:
+        raise MDPValidationError("reliability", "pass a prior or a value when using a "
+                                 "custom obs_model_factory")
+    return default_reliability_prior(size)
+
+
+def _check_parameters(reliability, size: int | None, unit: bool):
+    """A prior with event shape ``[size]`` (support in ``[0, 1]`` when ``unit``), or a
+    fixed vector ``[size]`` (in ``[0, 1]`` when ``unit``)."""
+    want = "K" if size is None else size
     if isinstance(reliability, Distribution):
         if reliability.batch_shape != torch.Size() or len(reliability.event_shape) != 1 or (
-                M is not None and reliability.event_shape[0] != M):
+                size is not None and reliability.event_shape[0] != size):
             raise MDPValidationError(
                 "reliability", f"a prior must have batch_shape () and event_shape "
-                f"[{'M' if M is None else M}] (e.g. Beta(2, 1).expand([M]).to_event(1))",
+                f"[{want}] (e.g. Beta(2, 1).expand([{want}]).to_event(1))",
                 value=(tuple(reliability.batch_shape), tuple(reliability.event_shape)))
-        if not _bounds_in_unit_interval(reliability.support):
-            raise MDPValidationError("reliability", "a prior must have support in [0, 1]^M "
-                                     "(Beta, Uniform(0, 1), ...)", value=reliability.support)
-    else:
-        p = as_tensor(reliability, "reliability")
-        if p.dim() != 1 or (M is not None and p.shape[0] != M):
-            raise MDPValidationError("reliability", f"a fixed value must have shape "
-                                     f"[{'M' if M is None else M}]", value=tuple(p.shape))
-        bad = ~torch.isfinite(p) | (p < 0) | (p > 1)
-        if bad.any():
-            j = int(bad.nonzero()[0, 0])
-            raise MDPValidationError("reliability", "must lie in [0, 1]", j, float(p[j]))
-        reliability = p
+        if unit and not _bounds_in_unit_interval(reliability.support):
+            raise MDPValidationError("reliability", f"a prior must have support in "
+                                     f"[0, 1]^{want} (Beta, Uniform(0, 1), ...)",
+                                     value=reliability.support)
+        return reliability
+    p = as_tensor(reliability, "reliability")
+    if p.dim() != 1 or (size is not None and p.shape[0] != size):
+        raise MDPValidationError("reliability", f"a fixed value must have shape [{want}]",
+                                 value=tuple(p.shape))
+    bad = ~torch.isfinite(p) | (((p < 0) | (p > 1)) if unit else False)
+    if bad.any():
+        j = int(bad.nonzero()[0, 0])
+        raise MDPValidationError("reliability", "must lie in [0, 1]" if unit else
+                                 "must be finite", j, float(p[j]))
+    return p
 
+
+def _check_theta(mdp: TabularMDP, theta, policy):
+    """A prior over ``[K]`` (then no precomputed ``policy``) or a fixed ``[K]``."""
     K = mdp.num_reward_features
     if isinstance(theta, Distribution):
         if theta.batch_shape != torch.Size() or tuple(theta.event_shape) != (K,):
@@ -189,14 +229,14 @@ def _resolve(mdp: TabularMDP, reliability, theta, policy, obs_model_factory,
         if policy is not None:
             raise MDPValidationError("policy", "a precomputed policy needs a fixed theta, "
                                      "not a prior")
-    else:
-        if theta is None:
-            raise MDPValidationError("theta", "is required: a tensor [K] (fixed reward "
-                                     "weights) or a prior distribution over [K]")
-        theta = mdp.check_theta(theta)
-        if theta.dim() != 1:
-            raise MDPValidationError("theta", f"expected shape [{K}]", value=tuple(theta.shape))
-    return _Spec(reliability, theta, policy, factory)
+        return theta
+    if theta is None:
+        raise MDPValidationError("theta", "is required: a tensor [K] (fixed reward "
+                                 "weights) or a prior distribution over [K]")
+    theta = mdp.check_theta(theta)
+    if theta.dim() != 1:
+        raise MDPValidationError("theta", f"expected shape [{K}]", value=tuple(theta.shape))
+    return theta
 
 
 def resolve_observed(mdp: TabularMDP, trajectories) -> ObservedBatch:
@@ -319,7 +359,8 @@ def rimeo_model(mdp: TabularMDP, trajectories=None, *, theta, reliability=None,
                 policy: torch.Tensor | None = None,
                 obs_model_factory: ObsModelFactory | None = None, normalized: bool = True,
                 num_trajectories: int | None = None,
-                length: int | Sequence[int] | None = None) -> None:
+                length: int | Sequence[int] | None = None,
+                obs_model: LearnableObservation | None = None) -> None:
     """The RIMEO program with explicit (enumerable) ground truth ``g_t``.
 
     Conditioned on data (``trajectories`` given) it is the likelihood
@@ -348,12 +389,16 @@ def rimeo_model(mdp: TabularMDP, trajectories=None, *, theta, reliability=None,
             :mod:`rimeo_ppl.models.observation`); ``False`` only for conditioning.
         num_trajectories, length: size of the forward run (``length``: an int or one
             length per trajectory); only with ``trajectories=None``.
+        obs_model: any :class:`~rimeo_ppl.models.families.LearnableObservation` (instead
+            of the factory): ``reliability`` is then the value or prior of its
+            ``parameter_vector()`` (default: the model's own parameters, fixed), and the
+            model is ``obs_model.with_parameter_vector(reliability)``.
 
     Sites: ``reliability``, ``theta`` (when latent), ``g_t`` (pair index of the ground
     truth at step ``t``), ``o_t`` (observed pair index; observed when conditioned).  Use
     ``max_plate_nesting=1``.
     """
-    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized)
+    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized, obs_model)
     if trajectories is not None:
         if num_trajectories is not None or length is not None:
             raise MDPValidationError("num_trajectories/length", "only for a forward run "
@@ -390,7 +435,8 @@ def discrete_hmm(chain: DenseChain, mask: torch.Tensor) -> tuple[dist.DiscreteHM
 def rimeo_marginal_model(mdp: TabularMDP, trajectories, *, theta, reliability=None,
                          policy: torch.Tensor | None = None,
                          obs_model_factory: ObsModelFactory | None = None,
-                         normalized: bool = True) -> None:
+                         normalized: bool = True,
+                         obs_model: LearnableObservation | None = None) -> None:
     """The RIMEO program with the ground truth marginalized by ``DiscreteHMM``.
 
     Same arguments and continuous sites as :func:`rimeo_model` (conditioned only); the
@@ -398,7 +444,7 @@ def rimeo_marginal_model(mdp: TabularMDP, trajectories, *, theta, reliability=No
     kernel) inside ``pyro.plate("demonstrations", N)``.  No discrete latent sites, so
     NUTS runs on it without enumeration.
     """
-    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized)
+    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized, obs_model)
     if trajectories is None:
         raise MDPValidationError("trajectories", "rimeo_marginal_model needs observations; use "
                                  "rimeo_model or prior_predictive to run forward")
@@ -436,7 +482,8 @@ class PriorPredictive:
 def prior_predictive(mdp: TabularMDP, num_trajectories: int, length: int | Sequence[int], *,
                      theta, reliability=None, policy: torch.Tensor | None = None,
                      obs_model_factory: ObsModelFactory | None = None,
-                     seed: Seed = None) -> PriorPredictive:
+                     seed: Seed = None,
+                     obs_model: LearnableObservation | None = None) -> PriorPredictive:
     """Run :func:`rimeo_model` forward: latents from their priors (or fixed), then
     ``num_trajectories`` ground-truth trajectories and their noisy observations.
 
@@ -446,9 +493,9 @@ def prior_predictive(mdp: TabularMDP, num_trajectories: int, length: int | Seque
     simulation does.
     """
     kwargs = dict(theta=theta, reliability=reliability, policy=policy,
-                  obs_model_factory=obs_model_factory)
+                  obs_model_factory=obs_model_factory, obs_model=obs_model)
     # Validate before tracing (errors raised inside poutine.trace are re-wrapped).
-    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, True)
+    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, True, obs_model)
     mask = _forward_mask(mdp, num_trajectories, length)
     with pyro_random_state(seed):
         tr = poutine.trace(rimeo_model).get_trace(mdp, None, num_trajectories=num_trajectories,
