@@ -57,6 +57,7 @@ __all__ = [
     "LearnableObservation",
     "PairConfusion",
     "PairCounts",
+    "ScoredStatistics",
     "table_log_normalizer",
     "table_log_rows",
 ]
@@ -580,14 +581,24 @@ class CalibratedConfidence(LearnableObservation):
     def statistics_size(self, mdp):
         return self.base.statistics_size(mdp) + 6
 
+    def zero_statistics(self, mdp):
+        return _joined(self.base.zero_statistics(mdp), torch.zeros(6, dtype=DTYPE))
+
+    def check_statistics(self, mdp, statistics):
+        base, own = _parts(statistics)
+        self.base.check_statistics(mdp, base)
+        if own.shape != (6,) or not bool(torch.isfinite(own).all()):
+            raise MDPValidationError("obs_statistics", "expected 6 finite score moments",
+                                     value=tuple(own.shape))
+
     def statistics(self, mdp, pair_marginals, batch):
         have = batch.has_confidence
         w = pair_marginals.gather(-1, batch.pairs.unsqueeze(-1)).squeeze(-1)[have]
         c = batch.confidence[have].clamp(SCORE_EPS, 1 - SCORE_EPS)
         lc, l1c = torch.log(c), torch.log1p(-c)
         own = [w.sum(), w @ lc, w @ l1c, (1 - w).sum(), (1 - w) @ lc, (1 - w) @ l1c]
-        return torch.cat([self.base.statistics(mdp, pair_marginals, batch),
-                          torch.stack(own).to(DTYPE)])
+        return _joined(self.base.statistics(mdp, pair_marginals, batch),
+                       torch.stack(own).to(DTYPE))
 
     def default_prior(self, mdp, strength):
         a = self.beta.detach()
@@ -600,19 +611,19 @@ class CalibratedConfidence(LearnableObservation):
         return (self.base.default_prior(mdp, strength), torch.stack(moments))
 
     def _own(self, statistics, prior):
-        s = statistics[-6:]
+        s = _parts(statistics)[1]
         return s if prior is None else s + prior[1]
 
     def expected_log_likelihood(self, mdp, statistics, prior=None):
-        base = self.base.expected_log_likelihood(mdp, statistics[:-6],
+        base = self.base.expected_log_likelihood(mdp, _parts(statistics)[0],
                                                  None if prior is None else prior[0])
         s = self._own(statistics, prior)
         return base + _beta_objective(s[:3], self.beta[:2]) + _beta_objective(s[3:],
                                                                               self.beta[2:])
 
     def m_step(self, mdp, statistics, prior=None, *, clip=1e-4):
-        base = self.base.m_step(mdp, statistics[:-6], None if prior is None else prior[0],
-                                clip=clip)
+        base = self.base.m_step(mdp, _parts(statistics)[0],
+                                None if prior is None else prior[0], clip=clip)
         s = self._own(statistics, prior)
         right = _beta_fit(s[:3], self.beta[:2])
         wrong = _beta_fit(s[3:], self.beta[2:])
@@ -629,6 +640,61 @@ class CalibratedConfidence(LearnableObservation):
     def describe(self):
         return {"class": "calibrated", "base": self.base.describe(),
                 "beta": [float(x) for x in self.beta.tolist()]}
+
+
+@dataclass(frozen=True, eq=False)
+class ScoredStatistics:
+    """:class:`CalibratedConfidence`'s statistics over a sparse base family: the base's
+    (:class:`PairCounts`) and the six score moments ``own`` ``[6]``."""
+
+    base: PairCounts
+    own: torch.Tensor
+
+    def __mul__(self, weight):
+        return ScoredStatistics(self.base * weight, self.own * weight)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, divisor):
+        return ScoredStatistics(self.base / divisor, self.own / divisor)
+
+    def __add__(self, other):
+        if isinstance(other, (int, float)) and other == 0:
+            return self
+        if not isinstance(other, ScoredStatistics):
+            return NotImplemented
+        return ScoredStatistics(self.base + other.base, self.own + other.own)
+
+    __radd__ = __add__
+
+    def detach(self):
+        return ScoredStatistics(self.base.detach(), self.own.detach())
+
+    def clone(self):
+        return ScoredStatistics(self.base.clone(), self.own.clone())
+
+    def to_arrays(self):
+        return {**{f"base_{k}": v for k, v in self.base.to_arrays().items()}, "own": self.own}
+
+    @classmethod
+    def from_arrays(cls, arrays):
+        base = {k[5:]: v for k, v in arrays.items() if k.startswith("base_")}
+        return cls(PairCounts.from_arrays(base), torch.as_tensor(arrays["own"], dtype=DTYPE))
+
+
+def _joined(base, own: torch.Tensor):
+    """A flat vector for a fixed-size base, else :class:`ScoredStatistics`."""
+    return torch.cat([base, own]) if torch.is_tensor(base) else ScoredStatistics(base, own)
+
+
+def _parts(statistics):
+    """``(base statistics, score moments [6])`` of :class:`CalibratedConfidence`."""
+    if isinstance(statistics, ScoredStatistics):
+        return statistics.base, statistics.own
+    if not torch.is_tensor(statistics) or statistics.dim() != 1 or statistics.numel() < 6:
+        raise MDPValidationError("obs_statistics", "expected the calibrated family's "
+                                 "statistics", value=type(statistics).__name__)
+    return statistics[:-6], statistics[-6:]
 
 
 def _beta_log_density(c, a, b):
