@@ -539,8 +539,10 @@ class CalibratedConfidence(LearnableObservation):
                                      value=type(base).__name__)
         if isinstance(base, CalibratedConfidence):
             raise MDPValidationError("base", "already calibrated")
-        ab = as_tensor([*right, *wrong], "right, wrong").reshape(-1)
-        if ab.shape != (4,) or not bool(((ab > 0) & torch.isfinite(ab)).all()):
+        parts = [as_tensor(x, "right, wrong").reshape(-1) for x in (right, wrong)]
+        ab = torch.cat(parts)  # (differentiable in tensor arguments: NUTS, autograd)
+        if ab.shape != (4,) or not bool(((ab.detach() > 0) & torch.isfinite(ab.detach()))
+                                        .all()):
             raise MDPValidationError("right, wrong", "expected two pairs of positive Beta "
                                      "parameters", value=ab.tolist())
         self.base, self.beta = base, ab
