@@ -847,12 +847,16 @@ class PairConfusion(LearnableObservation):
         base: a generative :class:`LearnableObservation` (its parameters stay fixed).
         row_weight: ``lambda`` ``[P]`` in ``(0, 1]`` (``None``: 1, the base itself).
         cells: the corrections ``c`` as :class:`PairCounts` (``None``: none).
+        min_count: a batch's cells with a smaller expected count are not stored (the
+            posterior's far tail; it moves ``P(o | g)`` by at most ``min_count / (alpha +
+            n(g))``), so the statistics grow with the posterior's support, not ``P`` per
+            observed pair.
     """
 
     family = "confusion"
 
     def __init__(self, base: LearnableObservation, row_weight=None,
-                 cells: PairCounts | None = None):
+                 cells: PairCounts | None = None, min_count: float = 1e-10):
         if not isinstance(base, LearnableObservation) or isinstance(
                 base, (PairConfusion, CalibratedConfidence)):
             raise MDPValidationError("base", "expected an Eq6 or AsymmetricFeatureNoise "
@@ -872,6 +876,9 @@ class PairConfusion(LearnableObservation):
         elif cells is not None and cells.keys.numel():
             raise MDPValidationError("cells", "corrections need row_weight")
         self.cells = cells
+        self.min_count = float(min_count)
+        if not self.min_count >= 0:
+            raise MDPValidationError("min_count", "must be non-negative", value=min_count)
         self._cols: tuple | None = None
 
     # ---------------------------------------------------------------- likelihood
@@ -959,11 +966,12 @@ class PairConfusion(LearnableObservation):
         K = self.base.parameter_vector().numel()
         base, P = self.base.with_parameter_vector(v[:K]), int(v[K])
         if P == 0:
-            return PairConfusion(base)
+            return PairConfusion(base, min_count=self.min_count)
         rest = v[K + 1 + P:]
         nnz = rest.numel() // 2
         return PairConfusion(base, v[K + 1:K + 1 + P],
-                             PairCounts(rest[:nnz].round().long(), rest[nnz:], P))
+                             PairCounts(rest[:nnz].round().long(), rest[nnz:], P),
+                             self.min_count)
 
     def reliability_summary(self):
         return None
@@ -984,13 +992,14 @@ class PairConfusion(LearnableObservation):
 
     def statistics(self, mdp, pair_marginals, batch):
         """``n(g, o) = sum_t [o_t = o] P(g_t = g | xi_o)`` on the real steps, summed per
-        distinct observed pair first (``O(N T P + U P)``)."""
+        distinct observed pair first (``O(N T P + U P)``); cells under ``min_count``
+        dropped."""
         P = mdp.num_pairs
         mask = batch.mask
         uniq, inverse = torch.unique(batch.pairs[mask], return_inverse=True)
         acc = pair_marginals.new_zeros(uniq.numel(), P).index_add_(
             0, inverse, pair_marginals[mask])
-        u, g = acc.nonzero(as_tuple=True)
+        u, g = (acc > self.min_count).nonzero(as_tuple=True)
         keys = g * P + uniq[u]
         order = torch.argsort(keys)
         return PairCounts(keys[order], acc[u, g][order], P)
@@ -1030,10 +1039,11 @@ class PairConfusion(LearnableObservation):
         share = torch.where(n > 0, (1.0 - lam) / n.clamp_min(1e-300), 0.0)
         cells = PairCounts(statistics.keys, statistics.values * share[statistics.rows],
                            mdp.num_pairs)
-        return PairConfusion(self.base, lam, cells)
+        return PairConfusion(self.base, lam, cells, self.min_count)
 
     def describe(self):
-        return {"class": "confusion", "base": self.base.describe()}
+        return {"class": "confusion", "base": self.base.describe(),
+                "min_count": self.min_count}
 
     def __repr__(self):
         nnz = 0 if self.cells is None else int(self.cells.keys.numel())

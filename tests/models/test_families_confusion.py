@@ -75,7 +75,8 @@ def _fitted(mdp, scale=3.0, strength=4.0, seed=2):
 # ---------------------------------------------------------------- statistics
 def test_statistics_count_each_cell(mdp):
     batch, w = _data(mdp)
-    model = PairConfusion(Eq6(pair_obs_features(mdp), torch.tensor(REL, dtype=D)))
+    model = PairConfusion(Eq6(pair_obs_features(mdp), torch.tensor(REL, dtype=D)),
+                          min_count=0.0)
     got = model.statistics(mdp, w, batch)
     P = mdp.num_pairs
     want = np.zeros((P, P))
@@ -84,6 +85,10 @@ def test_statistics_count_each_cell(mdp):
     assert np.allclose(_dense_counts(got), want, rtol=0, atol=TOL)
     assert bool((got.keys[1:] > got.keys[:-1]).all()) and bool((got.values > 0).all())
     model.check_statistics(mdp, got)
+    # min_count: the cells under it are left out, the others kept exactly
+    cut = float(np.quantile(want[want > 0], 0.3))
+    kept = PairConfusion(model.base, min_count=cut).statistics(mdp, w, batch)
+    assert np.array_equal(_dense_counts(kept), np.where(want > cut, _dense_counts(got), 0.0))
     # labelled steps: one-hot marginals, so each cell counts its (truth, observation) steps
     truth = batch.pairs.flip(0)
     labelled = model.complete_statistics(mdp, batch, truth)
