@@ -19,6 +19,9 @@ program is for MDPs with a few hundred pairs at most (the exact posterior of
 :mod:`rimeo_ppl.inference` has no such limit).  Observations condition the program
 through per-step factors ``log P(o_t (, c_t) | g)`` of the observation model, so any
 model (the raw Eq. 6 kernel, or the confidences as evidence) conditions it the same way.
+Any learnable family (:mod:`rimeo_ppl.models.families`: Eq. 6, asymmetric, pair
+confusion, calibrated scores) is passed as ``obs_model=``; ``reliability`` is then the
+value or the prior (a sample site, for NUTS) of its parameter vector.
 
 Two likelihoods of the same program:
 
