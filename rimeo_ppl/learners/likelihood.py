@@ -52,6 +52,7 @@ from ..inference.em import (
     e_step_and_map_pairs,
     reliability_m_step,
 )
+from ..inference.evidence import log_evidence
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
@@ -245,8 +246,7 @@ class RobustMLIRL(RobustIncrementalLearner):
     def initial_state(self):
         state = self._legacy_initial_state()
         fam = self.family()
-        size = fam.statistics_size(self.mdp)
-        state["labelled_statistics"] = torch.zeros(size, dtype=self.mdp.dtype)
+        state["labelled_statistics"] = fam.zero_statistics(self.mdp)
         state["labelled_steps"] = torch.zeros((), dtype=self.mdp.dtype)
         if not self.family_path:
             return state
@@ -257,7 +257,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         if summary is not None:
             state["reliability"] = summary.detach().clamp(0.0, 1.0).clone()
         return {**state, "obs_parameters": params,
-                "obs_statistics": torch.zeros(size, dtype=self.mdp.dtype)}
+                "obs_statistics": fam.zero_statistics(self.mdp)}
 
     #: State arrays that ``calibrate`` may change before the first session.
     _CALIBRATED = ("labelled_statistics", "labelled_steps", "reliability", "obs_parameters")
@@ -465,20 +465,21 @@ class RobustMLIRL(RobustIncrementalLearner):
         trace, fit = [], None
         for _ in range(opts["em_iterations"]):
             hmm = pair_hmm(mdp, soft_policy(mdp, theta), model)
+            chunks = []  # the family's statistics per chunk (a sparse family's are objects)
 
-            def statistics(post, model=model):
+            def statistics(post, model=model, chunks=chunks):
                 counts = post.expected_counts(None if rows == 1 else rows)
                 if rows == 1:
                     counts = counts.sum(0, keepdim=True)
-                return torch.cat([counts.reshape(-1), model.statistics(
-                    self.mdp, post.pair_marginals, post.batch)])[None]
+                chunks.append(model.statistics(self.mdp, post.pair_marginals, post.batch))
+                return counts.reshape(-1)[None]
 
             out = posterior_statistics(hmm, batch, {"em": statistics})
             flat = out["em"].sum(0) / N
             trace.append(float(out["log_likelihood"].mean()))
-            counts = (1.0 - weight) * past_counts + weight * flat[:rows * S * A].reshape(
-                rows, S, A)
-            obs_stats = (1.0 - weight) * state["obs_statistics"] + weight * flat[rows * S * A:]
+            counts = (1.0 - weight) * past_counts + weight * flat.reshape(rows, S, A)
+            obs_stats = (1.0 - weight) * state["obs_statistics"] + weight * (
+                sum(chunks[1:], chunks[0]) / N)
             fit = mlirl_fit(mdp, counts, init=theta, l2=opts["l2"] / n, tol=opts["tol"],
                             max_iter=opts["max_iter"])
             theta = fit.theta
@@ -498,6 +499,14 @@ class RobustMLIRL(RobustIncrementalLearner):
         return new_state, {"theta": theta, "policy": policy[0] if policy.dim() == 3 else policy,
                            "reliability": None if summary is None else rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
+
+    def score(self, trajectories: Sequence[Trajectory]) -> float:
+        """Held-out marginal log-likelihood per observed step of ``trajectories`` under the
+        current theta and observation model (:func:`~rimeo_ppl.inference.evidence.log_evidence`)."""
+        batch = self.validate(trajectory_list(trajectories))
+        model = self.current_model() if self.family_path else self.observation_model(
+            evidence=False)
+        return float(log_evidence(self.planning_mdp(), self.planning_policy(), model, batch))
 
     # ------------------------------------------------------------ labelled steps
     def calibrate(self, noisy: Sequence[Trajectory], truth: Sequence[Trajectory]
