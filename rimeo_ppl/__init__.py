@@ -8,6 +8,7 @@ from .data import (
     NoisyTrajectory,
     Trajectory,
     load_trajectories,
+    rollout,
     save_trajectories,
     validate_trajectories,
 )
@@ -35,7 +36,7 @@ from .learners import (  # noqa: E402
     SessionResult,
     make_learner,
 )
-from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp, rollout
+from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp
 from .planning import (
     ConvergenceError,
     SoftSolution,

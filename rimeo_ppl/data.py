@@ -21,12 +21,28 @@ import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from .errors import CorruptFileError, DataValidationError, MDPValidationError
-from .mdp import DTYPE, TabularMDP, mdp_type_error
+from .seeding import as_generator
+from .validate import (
+    DTYPE,
+    INDEX_LIMIT,
+    check_mdp,
+    check_policy_values,
+    check_shape,
+    dense,
+    distribution,
+    positive_int,
+    prob_tol,
+    real_array,
+)
+
+if TYPE_CHECKING:
+    from .mdp import TabularMDP
 
 __all__ = [
     "DataValidationError",
@@ -37,44 +53,17 @@ __all__ = [
     "load_trajectories",
     "observed_batch",
     "read_npz",
+    "rollout",
     "save_trajectories",
     "trajectory_list",
     "validate_trajectories",
 ]
 
 
-#: Indices must fit an int64 comfortably (a float of 1e19 is not an index).
-_INDEX_LIMIT = 2**62
-
-
 def _numeric_tensor(x, field: str) -> torch.Tensor:
     """A dense CPU tensor of real numbers from a list, array or tensor (a copy)."""
-    if torch.is_tensor(x):
-        t = x.detach()
-        if t.layout != torch.strided:
-            t = t.to_dense()
-        if t.is_complex():
-            raise DataValidationError(field, "expected real numbers", value=str(t.dtype))
-        return t.cpu().clone()
-    try:
-        arr = np.asarray(x)
-    except Exception as exc:  # ragged nested lists, objects numpy cannot convert
-        raise DataValidationError(field, f"expected a numeric sequence ({exc})") from exc
-    if arr.dtype == object and arr.size and all(
-            isinstance(v, int) and not isinstance(v, bool) for v in arr.flat):
-        big = next(v for v in arr.flat if abs(v) >= _INDEX_LIMIT)
-        raise DataValidationError(field, "index out of the int64 range", value=big)
-    if arr.dtype.kind not in "biuf":
-        raise DataValidationError(field, f"expected a numeric sequence: non-numeric values "
-                                  f"of dtype {arr.dtype}")
-    if arr.dtype.byteorder not in "=|":
-        arr = arr.astype(arr.dtype.newbyteorder("="))
-    if arr.dtype.kind == "u" and arr.dtype.itemsize == 8:
-        if arr.size and int(arr.max()) >= _INDEX_LIMIT:
-            raise DataValidationError(field, "index out of the int64 range",
-                                      value=int(arr.max()))
-        arr = arr.astype(np.int64)
-    return torch.as_tensor(arr).clone()
+    t = real_array(x.detach() if torch.is_tensor(x) else x, field, error=DataValidationError)
+    return (t.to_dense() if t.is_sparse else t).clone()
 
 
 def _long_vector(x, field: str) -> torch.Tensor:
@@ -89,9 +78,9 @@ def _long_vector(x, field: str) -> torch.Tensor:
         if bad.any():
             i = int(bad.nonzero()[0, 0])
             raise DataValidationError(field, "expected integer indices", i, float(t64[i]))
-        big = t64.abs() >= _INDEX_LIMIT
+        big = t64.abs() >= INDEX_LIMIT
     else:
-        big = (t.abs() >= _INDEX_LIMIT) if t.dtype == torch.int64 else torch.zeros_like(
+        big = (t.abs() >= INDEX_LIMIT) if t.dtype == torch.int64 else torch.zeros_like(
             t, dtype=torch.bool)
     if big.any():
         i = int(big.nonzero()[0, 0])
@@ -208,8 +197,7 @@ def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     Raises a :class:`DataValidationError` naming the trajectory and step.  Observed pairs
     of a NoisyTrajectory may be disallowed pairs only if ``allow_disallowed`` is set.
     """
-    if not isinstance(mdp, TabularMDP):
-        raise mdp_type_error(mdp)
+    check_mdp(mdp)
     trajectories = trajectory_list(trajectories, field)
     if len(trajectories) == 0:
         raise DataValidationError(field, "empty: a session needs at least one trajectory")
@@ -293,8 +281,7 @@ def observed_batch(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     trajectory and step for an index out of range or a pair that is not a valid pair of
     the MDP, and for trajectories longer than a finite horizon.
     """
-    if not isinstance(mdp, TabularMDP):
-        raise mdp_type_error(mdp)
+    check_mdp(mdp)
     trajectories = trajectory_list(trajectories, field)
     if not trajectories:
         raise DataValidationError(field, "empty: need at least one trajectory")
@@ -337,6 +324,81 @@ def observed_batch(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     pairs = torch.zeros(N, T, dtype=torch.long).masked_scatter_(mask, idx)
     confidence = torch.full((N, T), float("nan"), dtype=DTYPE).masked_scatter_(mask, conf)
     return ObservedBatch(pairs, mask, lengths, confidence)
+
+
+# ---------------------------------------------------------------------- rollouts
+#: The most steps ``rollout`` draws in one call (``num_trajectories * length``).
+MAX_ROLLOUT_STEPS = 2**28
+
+
+def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length: int,
+            seed=None, initial=None) -> list[Trajectory]:
+    """Sample ``num_trajectories`` ground-truth trajectories of ``length`` pairs.
+
+    ``policy`` is ``[S, A]`` (stationary) or ``[H, S, A]`` (time-indexed, ``H >= length``),
+    checked by :func:`~rimeo_ppl.validate.check_policy_values`; ``initial`` (default
+    ``mdp.initial``) a distribution ``[S]``.  ``seed``: ``int | torch.Generator | None``
+    (see :mod:`rimeo_ppl.seeding`; a generator is advanced).  Vectorized over
+    trajectories; deterministic for a seed.  Also ``mdp.rollout(policy, ...)``.
+    """
+    check_mdp(mdp)
+    N = positive_int(num_trajectories, "num_trajectories")
+    length = positive_int(length, "length")
+    if N * length > MAX_ROLLOUT_STEPS:
+        raise MDPValidationError("num_trajectories", f"num_trajectories * length must be at "
+                                 f"most {MAX_ROLLOUT_STEPS:,}", value=(N, length))
+    generator = as_generator(seed)
+    pol = _rollout_policy(mdp, policy, length)
+    p0 = mdp.initial if initial is None else distribution(initial, "initial", mdp.num_states)
+    S, A = mdp.num_states, mdp.num_actions
+    T = mdp.dense_transitions() if not mdp.is_sparse else None
+    if T is None:
+        # Sparse MDP: sample the next state from the selected CSR rows only, padded to the
+        # largest row (never an [N, S] or [N, S, A] dense array).
+        crow = mdp._T_csr.crow_indices()
+        col = mdp._T_csr.col_indices()
+        val = mdp._T_csr.values()
+        width = max(int((crow[1:] - crow[:-1]).max()), 1)
+        offs = torch.arange(width)
+    states = torch.empty(N, length, dtype=torch.long)
+    actions = torch.empty(N, length, dtype=torch.long)
+    s = torch.multinomial(p0.expand(N, S), 1, generator=generator).squeeze(1)
+    for t in range(length):
+        pi_t = pol if pol.dim() == 2 else pol[t]
+        a = torch.multinomial(pi_t[s], 1, generator=generator).squeeze(1)
+        states[:, t], actions[:, t] = s, a
+        if t + 1 < length:
+            if T is not None:
+                s = torch.multinomial(T[s, a], 1, generator=generator).squeeze(1)
+            else:
+                rows = s * A + a
+                start, stop = crow[rows], crow[rows + 1]
+                pos = start[:, None] + offs  # [N, width]
+                inside = pos < stop[:, None]
+                pos = torch.where(inside, pos, 0)
+                probs = torch.where(inside, val[pos], 0.0)
+                k = torch.multinomial(probs, 1, generator=generator).squeeze(1)
+                s = col[pos[torch.arange(N), k]]
+    return [Trajectory(states[i], actions[i]) for i in range(N)]
+
+
+def _rollout_policy(mdp: TabularMDP, policy, length: int) -> torch.Tensor:
+    """The checked policy of :func:`rollout`: ``[S, A]`` or its first ``length`` steps."""
+    tol = prob_tol(policy)
+    pol = dense(policy, "policy", mdp.dtype)
+    S, A = mdp.num_states, mdp.num_actions
+    if pol.dim() == 2:
+        check_shape(pol, "policy", (S, A))
+    elif pol.dim() == 3:
+        if pol.shape[1:] != (S, A) or pol.shape[0] < length:
+            raise MDPValidationError("policy", f"expected [H>={length}, {S}, {A}]",
+                                     value=tuple(pol.shape))
+        pol = pol[:length]
+    else:
+        raise MDPValidationError("policy", "expected [S, A] or [H, S, A]",
+                                 value=tuple(pol.shape))
+    check_policy_values(mdp, pol, "policy", tol)
+    return pol
 
 
 # ---------------------------------------------------------------------- files

@@ -23,218 +23,54 @@ from typing import Any
 import numpy as np
 import torch
 
+from .data import rollout
 from .errors import MDPValidationError
+from .validate import (
+    DTYPE,
+    MAX_HORIZON,
+    PROB_TOL,
+    RENORMALIZE_ABOVE,
+    MDPBase,
+    as_tensor,
+    bool_mask,
+    check_finite,
+    check_horizon,
+    check_mdp,
+    check_policy_values,
+    dense,
+    distribution,
+    mdp_type_error,
+    positive_int,
+    prob_tol,
+    real_scalar,
+    stochastic_rows,
+)
 
-DTYPE = torch.float64
-#: Tolerance on the sums of probability vectors (transition rows, initial distribution,
-#: policies): ``|sum - 1| <= PROB_TOL``; rows within it are renormalized.  1e-6 accepts
-#: probabilities computed or stored in single precision (or printed with 7 digits) in
-#: every dtype alike; inputs of half precision get ``4 * eps`` of their dtype.
-PROB_TOL = 1e-6
-#: Rows whose sum is within this of 1 are kept bit for bit (not renormalized), so that
-#: exactly normalized inputs keep their fingerprint.
-_RENORMALIZE_ABOVE = 1e-12
-#: The largest finite horizon: planning materializes ``[H, S, A]`` tensors, so both ``H``
-#: and ``H * S * A`` are capped (MAX_POLICY_ELEMENTS float64 values are 2 GiB).
-MAX_HORIZON = 1_000_000
-MAX_POLICY_ELEMENTS = 2**28
+# Names that modules not yet moved to rimeo_ppl.validate still import from here (issue 18).
+_check_finite, _dense, _positive_int, _real_scalar = check_finite, dense, positive_int, \
+    real_scalar
 
 __all__ = [
     "DTYPE",
     "FactoredMDP",
+    "MAX_HORIZON",
     "MDPValidationError",
+    "PROB_TOL",
     "TabularMDP",
     "as_tensor",
     "check_horizon",
+    "check_mdp",
     "check_policy_values",
     "factored_mdp",
-    "rollout",
+    "mdp_type_error",
 ]
-
-
-def as_tensor(x: Any, field: str, dtype: torch.dtype = DTYPE) -> torch.Tensor:
-    """Convert numpy arrays, lists or tensors to a CPU tensor of ``dtype`` (no copy if
-    possible).
-
-    Sparse COO tensors stay sparse (coalesced); CSR/CSC/BSR/BSC tensors become COO.
-    Raises :class:`MDPValidationError` naming ``field`` for ragged, non-numeric (strings,
-    ``None``, objects), complex or hybrid-sparse input.
-    """
-    if torch.is_tensor(x):
-        if x.is_complex():
-            raise MDPValidationError(field, "complex values are not supported",
-                                     value=str(x.dtype))
-        if x.layout != torch.strided:
-            x = _sparse_coo(x, field)
-            return x.to(dtype) if x.dtype != dtype else x
-        if x.device.type != "cpu":
-            x = x.cpu()
-        return x.to(dtype)
-    if _is_scipy_sparse(x):
-        raise MDPValidationError(field, "scipy sparse matrices are not supported: pass a "
-                                 "dense array or a torch sparse COO tensor",
-                                 value=type(x).__name__)
-    try:
-        arr = np.asarray(x)
-    except Exception as exc:
-        raise MDPValidationError(field, f"ragged or non-numeric array ({exc})") from exc
-    if arr.dtype.kind not in "biuf":
-        raise MDPValidationError(field, "ragged or non-numeric array", value=str(arr.dtype))
-    if arr.dtype.byteorder not in "=|":
-        arr = arr.astype(arr.dtype.newbyteorder("="))
-    if arr.dtype.kind == "u" and arr.dtype.itemsize == 8:
-        arr = arr.astype(np.float64)  # torch has no uint64 conversion for every op
-    return torch.as_tensor(arr).to(dtype)
-
-
-def _is_scipy_sparse(x: Any) -> bool:
-    return (type(x).__module__ or "").startswith("scipy.sparse")
-
-
-def _sparse_coo(x: torch.Tensor, field: str) -> torch.Tensor:
-    """A coalesced COO version of a sparse tensor of any layout (every dimension sparse)."""
-    if x.layout != torch.sparse_coo:
-        try:
-            x = x.to_sparse_coo()
-        except Exception as exc:
-            raise MDPValidationError(field, f"cannot convert this sparse layout to COO "
-                                     f"({exc})", value=str(x.layout)) from exc
-    if x.sparse_dim() != x.dim():
-        raise MDPValidationError(field, "hybrid sparse tensors (dense value dimensions) "
-                                 "are not supported: every dimension must be sparse "
-                                 "(e.g. t.to_dense().to_sparse())",
-                                 value=(x.sparse_dim(), x.dim()))
-    if x.device.type != "cpu":
-        x = x.cpu()
-    return x.coalesce()
-
-
-def _dense(x: Any, field: str, dtype: torch.dtype = DTYPE) -> torch.Tensor:
-    """``as_tensor`` made dense, detached and owned (a copy of the caller's data)."""
-    t = as_tensor(x, field, dtype)
-    if t.is_sparse:
-        t = t.to_dense()
-    return t.detach().clone().contiguous()
-
-
-def _input_eps(x: Any) -> float:
-    """Machine epsilon of the floating-point dtype of ``x`` (that of float64 otherwise)."""
-    if torch.is_tensor(x):
-        return float(torch.finfo(x.dtype).eps) if x.is_floating_point() else 2.0**-52
-    dt = getattr(x, "dtype", None)
-    if dt is not None and isinstance(dt, np.dtype) and dt.kind == "f":
-        return float(np.finfo(dt).eps)
-    return 2.0**-52
-
-
-def _prob_tol(*inputs: Any) -> float:
-    """``PROB_TOL``, or ``4 eps`` of the lowest-precision input if that is larger."""
-    return max(PROB_TOL, 4 * max(_input_eps(x) for x in inputs))
-
-
-def _check_finite(t: torch.Tensor, field: str) -> None:
-    vals = t.coalesce().values() if t.is_sparse else t
-    bad = ~torch.isfinite(vals)
-    if bad.any():
-        if t.is_sparse:
-            pos = int(bad.nonzero()[0, 0])
-            idx = tuple(int(i) for i in t.coalesce().indices()[:, pos])
-        else:
-            idx = tuple(int(i) for i in bad.nonzero()[0])
-        raise MDPValidationError(field, "must be finite", idx, float(vals[bad][0]))
-
-
-def mdp_type_error(x: Any, field: str = "mdp") -> MDPValidationError:
-    """The error for an ``mdp`` that is not a :class:`TabularMDP`, with a hint for what a
-    user passes by mistake: a converted problem or a domain module (``.mdp()``), or the
-    ``mdp`` method itself."""
-    import inspect
-
-    what = x.__name__ if inspect.ismodule(x) else type(x).__name__
-    hint = ""
-    if callable(getattr(x, "mdp", None)):
-        hint = f"; a {'module' if inspect.ismodule(x) else type(x).__name__}'s MDP is its .mdp()"
-    elif inspect.ismethod(x) and x.__name__ == "mdp":
-        hint = "; call the method: .mdp()"
-    return MDPValidationError(field, "expected a TabularMDP" + hint, value=what)
-
-
-def _check_shape(t: torch.Tensor, field: str, shape: tuple) -> None:
-    if tuple(t.shape) != tuple(shape):
-        raise MDPValidationError(field, f"expected shape {tuple(shape)}", value=tuple(t.shape))
-
-
-def _real_scalar(x: Any, field: str) -> float:
-    """A real number (int, float, numpy or 0-d tensor scalar); not a bool or a string."""
-    if isinstance(x, (bool, np.bool_)):
-        raise MDPValidationError(field, "must be a number, not a bool", value=x)
-    if torch.is_tensor(x) or isinstance(x, np.ndarray):
-        if x.ndim != 0 or x.dtype in (torch.bool, np.bool_) or (
-                torch.is_tensor(x) and x.is_complex()) or (
-                isinstance(x, np.ndarray) and x.dtype.kind not in "iuf"):
-            raise MDPValidationError(field, "must be a real number", value=x)
-        return float(x)
-    if not isinstance(x, (int, float, np.integer, np.floating)):
-        raise MDPValidationError(field, "must be a number", value=x)
-    return float(x)
-
-
-def check_horizon(horizon: Any, field: str = "horizon", *, num_states: int = 1,
-                  num_actions: int = 1) -> int:
-    """A finite horizon: a positive int of at most ``MAX_HORIZON`` whose ``[H, S, A]``
-    policy has at most ``MAX_POLICY_ELEMENTS`` entries; raises MDPValidationError."""
-    if isinstance(horizon, (bool, np.bool_)) or not isinstance(horizon, (int, np.integer)) \
-            or horizon <= 0:
-        raise MDPValidationError(field, "must be a positive int or None", value=horizon)
-    h = int(horizon)
-    if h > MAX_HORIZON:
-        raise MDPValidationError(field, f"at most {MAX_HORIZON:,} steps (finite-horizon "
-                                 "planning is a loop over the steps)", value=horizon)
-    if h * num_states * num_actions > MAX_POLICY_ELEMENTS:
-        raise MDPValidationError(
-            field, f"a [{h}, {num_states}, {num_actions}] policy would have more than "
-            f"{MAX_POLICY_ELEMENTS:,} entries (2 GiB): use a shorter horizon or "
-            "horizon=None", value=horizon)
-    return h
-
-
-def _bool_mask(x: Any, field: str, shape: tuple) -> torch.Tensor:
-    """A boolean ``[S, A]`` mask from bools or 0/1 numbers (list, array or tensor)."""
-    if torch.is_tensor(x):
-        t = x.detach()
-        if t.layout != torch.strided:
-            t = _sparse_coo(t, field).to_dense()
-        if t.is_complex():
-            raise MDPValidationError(field, "must be boolean (0/1)", value=str(t.dtype))
-        t = t.cpu()
-    else:
-        try:
-            arr = np.asarray(x)
-        except Exception as exc:
-            raise MDPValidationError(field, f"ragged or non-numeric array ({exc})") from exc
-        if arr.dtype.kind not in "biuf":
-            raise MDPValidationError(field, "must be boolean (0/1): ragged or non-numeric "
-                                     "array", value=str(arr.dtype))
-        if arr.dtype.byteorder not in "=|":
-            arr = arr.astype(arr.dtype.newbyteorder("="))
-        if arr.dtype.kind == "u" and arr.dtype.itemsize == 8:
-            arr = arr.astype(np.float64)
-        t = torch.as_tensor(arr)
-    _check_shape(t, field, shape)
-    if t.dtype != torch.bool:
-        nonbin = ~((t == 0) | (t == 1))
-        if nonbin.any():
-            idx = tuple(int(i) for i in nonbin.nonzero()[0])
-            raise MDPValidationError(field, "must be boolean (0/1)", idx, t[idx].item())
-        t = t != 0
-    return t.clone().contiguous()
 
 
 def _renormalize_rows(T: torch.Tensor, row_sums: torch.Tensor,
                       allowed: torch.Tensor) -> torch.Tensor:
     """Divide the rows of allowed actions whose sum is off by more than round-off by their
     sum (already checked to be within the tolerance); other rows are kept bit for bit."""
-    fix = allowed & ((row_sums - 1).abs() > _RENORMALIZE_ABOVE)
+    fix = allowed & ((row_sums - 1).abs() > RENORMALIZE_ABOVE)
     if not fix.any():
         return T
     div = torch.where(fix, row_sums, torch.ones_like(row_sums))
@@ -244,7 +80,78 @@ def _renormalize_rows(T: torch.Tensor, row_sums: torch.Tensor,
     return T / div[..., None]
 
 
-class TabularMDP:
+def _transitions(transitions, allowed, tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The checked, renormalized ``[S, A, S]`` transitions (an owned copy) and the
+    ``[S, A]`` mask of allowed actions."""
+    T = as_tensor(transitions, "transitions")
+    if T.dim() != 3:
+        raise MDPValidationError("transitions", "expected 3 dimensions [S, A, S]",
+                                 value=tuple(T.shape))
+    S, A, S2 = T.shape
+    if S != S2 or S == 0 or A == 0:
+        raise MDPValidationError("transitions", "expected shape [S, A, S] with S, A > 0",
+                                 value=tuple(T.shape))
+    # An owned copy: later changes to the caller's array must not bypass validation.
+    T = T.detach().coalesce().clone() if T.is_sparse else T.detach().clone().contiguous()
+    check_finite(T, "transitions")
+    allowed_t = (torch.ones(S, A, dtype=torch.bool) if allowed is None
+                 else bool_mask(allowed, "allowed", (S, A)))
+    no_action = ~allowed_t.any(dim=1)
+    if no_action.any():
+        s = int(no_action.nonzero()[0, 0])
+        raise MDPValidationError("allowed", "every state needs at least one allowed action",
+                                 s, allowed_t[s].tolist())
+    vals = T.values() if T.is_sparse else T
+    if (vals < 0).any():
+        pos = int((vals.reshape(-1) < 0).nonzero()[0, 0])
+        idx = (tuple(int(i) for i in T.indices()[:, pos]) if T.is_sparse
+               else tuple(int(i) for i in np.unravel_index(pos, T.shape)))
+        raise MDPValidationError("transitions", "must be non-negative", idx,
+                                 float(vals.reshape(-1)[pos]))
+    row_sums = stochastic_rows(T, "transitions", "row of an allowed action", tol, allowed_t)
+    return _renormalize_rows(T, row_sums, allowed_t), allowed_t
+
+
+def _features(x, field: str, S: int, A: int, letter: str, binary: bool = False):
+    """Feature maps ``[S, A, K]`` (an owned float64 copy): finite, ``K >= 1``, 0/1 if
+    ``binary``."""
+    f = dense(x, field)
+    if f.dim() != 3 or tuple(f.shape[:2]) != (S, A):
+        raise MDPValidationError(field, f"expected shape [{S}, {A}, {letter}]",
+                                 value=tuple(f.shape))
+    if f.shape[2] == 0:
+        what = "observation feature" if binary else "reward feature"
+        extra = ", or obs_features=None" if binary else ""
+        raise MDPValidationError(field, f"need at least one {what} ({letter} >= 1){extra}",
+                                 value=tuple(f.shape))
+    if not binary:
+        check_finite(f, field)
+        return f
+    nonbin = (f != 0) & (f != 1)  # NaN included
+    if nonbin.any():
+        idx = tuple(int(i) for i in nonbin.nonzero()[0])
+        raise MDPValidationError(field, "must be binary (0 or 1)", idx, float(f[idx]))
+    return f
+
+
+def _discount_horizon(discount, horizon, S: int, A: int) -> tuple[float, int | None]:
+    """``gamma`` in ``[0, 1]`` and ``None`` (needs ``gamma < 1``) or a checked horizon."""
+    try:
+        gamma = real_scalar(discount, "discount")
+    except MDPValidationError as exc:
+        raise MDPValidationError("discount", "must be a number in [0, 1]",
+                                 value=discount) from exc
+    if not (0.0 <= gamma <= 1.0) or not np.isfinite(gamma):
+        raise MDPValidationError("discount", "must lie in [0, 1]", value=discount)
+    if horizon is not None:
+        return gamma, check_horizon(horizon, num_states=S, num_actions=A)
+    if gamma >= 1.0:
+        raise MDPValidationError("discount", "an infinite horizon (horizon=None) needs "
+                                 "discount < 1", value=discount)
+    return gamma, None
+
+
+class TabularMDP(MDPBase):
     """A finite MDP with reward features and (optionally) observation features.
 
     Args:
@@ -288,101 +195,17 @@ class TabularMDP:
         reward_feature_names: Sequence[str] | None = None,
         obs_feature_names: Sequence[str] | None = None,
     ):
-        tol = _prob_tol(transitions, initial)
-        T = as_tensor(transitions, "transitions")
-        if T.dim() != 3:
-            raise MDPValidationError("transitions", "expected 3 dimensions [S, A, S]",
-                                     value=tuple(T.shape))
-        S, A, S2 = T.shape
-        if S != S2 or S == 0 or A == 0:
-            raise MDPValidationError("transitions", "expected shape [S, A, S] with S, A > 0",
-                                     value=tuple(T.shape))
-        # An owned copy: later changes to the caller's array must not bypass validation.
-        T = T.detach().coalesce().clone() if T.is_sparse else T.detach().clone().contiguous()
-        _check_finite(T, "transitions")
-
-        allowed_t = (torch.ones(S, A, dtype=torch.bool) if allowed is None
-                     else _bool_mask(allowed, "allowed", (S, A)))
-        no_action = ~allowed_t.any(dim=1)
-        if no_action.any():
-            s = int(no_action.nonzero()[0, 0])
-            raise MDPValidationError("allowed", "every state needs at least one allowed action",
-                                     s, allowed_t[s].tolist())
-
-        # Transition rows: non-negative, sum to one for allowed actions.
-        if T.is_sparse:
-            vals = T.values()
-            if (vals < 0).any():
-                pos = int((vals < 0).nonzero()[0, 0])
-                idx = tuple(int(i) for i in T.indices()[:, pos])
-                raise MDPValidationError("transitions", "must be non-negative", idx,
-                                         float(vals[pos]))
-            row_sums = torch.sparse.sum(T, dim=2).to_dense() if T._nnz() else \
-                torch.zeros(S, A, dtype=DTYPE)
-        else:
-            neg = T < 0
-            if neg.any():
-                idx = tuple(int(i) for i in neg.nonzero()[0])
-                raise MDPValidationError("transitions", "must be non-negative", idx,
-                                         float(T[idx]))
-            row_sums = T.sum(dim=2)
-        bad_rows = allowed_t & ((row_sums - 1).abs() > tol)
-        if bad_rows.any():
-            s, a = (int(i) for i in bad_rows.nonzero()[0])
-            raise MDPValidationError("transitions", "row of an allowed action must sum to 1",
-                                     (s, a), float(row_sums[s, a]))
-        T = _renormalize_rows(T, row_sums, allowed_t)
-
-        phi = _dense(reward_features, "reward_features")
-        if phi.dim() != 3 or tuple(phi.shape[:2]) != (S, A):
-            raise MDPValidationError("reward_features", f"expected shape [{S}, {A}, K]",
-                                     value=tuple(phi.shape))
-        if phi.shape[2] == 0:
-            raise MDPValidationError("reward_features", "need at least one reward feature "
-                                     "(K >= 1)", value=tuple(phi.shape))
-        _check_finite(phi, "reward_features")
-
-        p0 = _dense(initial, "initial")
-        _check_shape(p0, "initial", (S,))
-        _check_finite(p0, "initial")
-        if (p0 < 0).any():
-            s = int((p0 < 0).nonzero()[0, 0])
-            raise MDPValidationError("initial", "must be non-negative", s, float(p0[s]))
-        total = float(p0.sum())
-        if abs(total - 1) > tol:
-            raise MDPValidationError("initial", "must sum to 1", value=total)
-        if abs(total - 1) > _RENORMALIZE_ABOVE:
-            p0 = p0 / total
-
-        try:
-            gamma = _real_scalar(discount, "discount")
-        except MDPValidationError as exc:
-            raise MDPValidationError("discount", "must be a number in [0, 1]",
-                                     value=discount) from exc
-        if not (0.0 <= gamma <= 1.0) or not np.isfinite(gamma):
-            raise MDPValidationError("discount", "must lie in [0, 1]", value=discount)
-        if horizon is not None:
-            horizon = check_horizon(horizon, num_states=S, num_actions=A)
-        elif gamma >= 1.0:
-            raise MDPValidationError("discount", "an infinite horizon (horizon=None) needs "
-                                     "discount < 1", value=discount)
-
-        psi = None
-        if obs_features is not None:
-            psi = _dense(obs_features, "obs_features")
-            if psi.dim() != 3 or tuple(psi.shape[:2]) != (S, A):
-                raise MDPValidationError("obs_features", f"expected shape [{S}, {A}, M]",
-                                         value=tuple(psi.shape))
-            if psi.shape[2] == 0:
-                raise MDPValidationError("obs_features", "need at least one observation "
-                                         "feature (M >= 1), or obs_features=None",
-                                         value=tuple(psi.shape))
-            nonbin = (psi != 0) & (psi != 1)
-            if nonbin.any():
-                idx = tuple(int(i) for i in nonbin.nonzero()[0])
-                raise MDPValidationError("obs_features", "must be binary (0 or 1)", idx,
-                                         float(psi[idx]))
-
+        tol = prob_tol(transitions, initial)
+        T, allowed_t = _transitions(transitions, allowed, tol)
+        S, A = allowed_t.shape
+        phi = _features(reward_features, "reward_features", S, A, "K")
+        p0 = distribution(initial, "initial", S, tol)
+        gamma, horizon = _discount_horizon(discount, horizon, S, A)
+        psi = None if obs_features is None else _features(obs_features, "obs_features", S, A,
+                                                          "M", binary=True)
+        if psi is None and obs_feature_names is not None:
+            raise MDPValidationError("obs_feature_names", "given without obs_features",
+                                     value=obs_feature_names)
         self.transitions = T
         self.reward_features = phi
         self.initial = p0
@@ -394,9 +217,6 @@ class TabularMDP:
         self.action_names = _names(action_names, A, "action_names", "a")
         self.reward_feature_names = _names(reward_feature_names, phi.shape[2],
                                            "reward_feature_names", "phi")
-        if psi is None and obs_feature_names is not None:
-            raise MDPValidationError("obs_feature_names", "given without obs_features",
-                                     value=obs_feature_names)
         self.obs_feature_names = (
             _names(obs_feature_names, psi.shape[2], "obs_feature_names", "psi")
             if psi is not None else []
@@ -587,7 +407,7 @@ class TabularMDP:
 
     def rollout(self, policy: torch.Tensor, num_trajectories: int, length: int,
                 seed=None, initial=None):
-        """Sample ground-truth trajectories; see :func:`rollout`."""
+        """Sample ground-truth trajectories; see :func:`rimeo_ppl.data.rollout`."""
         return rollout(self, policy, num_trajectories, length, seed, initial)
 
 
@@ -602,131 +422,6 @@ def _names(names, n: int, field: str, prefix: str) -> list[str]:
     if len(names) != n:
         raise MDPValidationError(field, f"expected {n} names", value=len(names))
     return names
-
-
-# ---------------------------------------------------------------------- rollouts
-def check_policy_values(mdp: TabularMDP, policy: torch.Tensor, field: str = "policy",
-                        tol: float | None = None) -> None:
-    """Check the values of a policy ``[..., S, A]`` (shapes are the caller's business):
-    finite, non-negative, exactly 0 on disallowed actions, and summing to 1 over the
-    actions of every state within ``tol`` (default ``PROB_TOL``).  Raises an
-    MDPValidationError naming the first bad entry."""
-    tol = PROB_TOL if tol is None else tol
-    with torch.no_grad():
-        p = policy.detach()
-
-        def first(mask):
-            return tuple(int(i) for i in mask.nonzero()[0])
-
-        bad = ~torch.isfinite(p)
-        if bad.any():
-            i = first(bad)
-            raise MDPValidationError(field, "must be finite", i, float(p[i]))
-        bad = p < 0
-        if bad.any():
-            i = first(bad)
-            raise MDPValidationError(field, "probabilities must be non-negative", i, float(p[i]))
-        bad = (p != 0) & ~mdp.allowed
-        if bad.any():
-            i = first(bad)
-            raise MDPValidationError(field, "disallowed actions must have probability 0", i,
-                                     float(p[i]))
-        sums = p.sum(-1)
-        bad = (sums - 1).abs() > tol
-        if bad.any():
-            i = first(bad)
-            raise MDPValidationError(field, "must sum to 1 over the actions of each state",
-                                     i, float(sums[i]))
-
-
-def _positive_int(x: Any, field: str) -> int:
-    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x <= 0:
-        raise MDPValidationError(field, "must be a positive int", value=x)
-    return int(x)
-
-
-#: The most steps ``rollout`` draws in one call (``num_trajectories * length``).
-MAX_ROLLOUT_STEPS = 2**28
-
-
-def rollout(mdp: TabularMDP, policy: torch.Tensor, num_trajectories: int, length: int,
-            seed=None, initial=None):
-    """Sample ``num_trajectories`` trajectories of ``length`` pairs under ``policy``.
-
-    ``policy`` is ``[S, A]`` (stationary) or ``[H, S, A]`` (time-indexed, ``H >= length``),
-    checked by :func:`check_policy_values`; ``initial`` (default ``mdp.initial``) a
-    distribution ``[S]``.  ``seed``: ``int | torch.Generator | None`` (see
-    :mod:`rimeo_ppl.seeding`; a generator is advanced).  Vectorized over trajectories;
-    deterministic for a seed.
-    Returns a list of :class:`rimeo_ppl.data.Trajectory`.
-    """
-    from .data import Trajectory
-    from .seeding import as_generator
-
-    if not isinstance(mdp, TabularMDP):
-        raise mdp_type_error(mdp)
-    N = _positive_int(num_trajectories, "num_trajectories")
-    length = _positive_int(length, "length")
-    if N * length > MAX_ROLLOUT_STEPS:
-        raise MDPValidationError("num_trajectories", f"num_trajectories * length must be at "
-                                 f"most {MAX_ROLLOUT_STEPS:,}", value=(N, length))
-    generator = as_generator(seed)
-    tol = _prob_tol(policy) if torch.is_tensor(policy) or isinstance(policy, np.ndarray) \
-        else PROB_TOL
-    pol = _dense(policy, "policy", mdp.dtype)
-    S, A = mdp.num_states, mdp.num_actions
-    if pol.dim() == 2:
-        _check_shape(pol, "policy", (S, A))
-    elif pol.dim() == 3:
-        if pol.shape[1:] != (S, A) or pol.shape[0] < length:
-            raise MDPValidationError("policy", f"expected [H>={length}, {S}, {A}]",
-                                     value=tuple(pol.shape))
-        pol = pol[:length]
-    else:
-        raise MDPValidationError("policy", "expected [S, A] or [H, S, A]",
-                                 value=tuple(pol.shape))
-    check_policy_values(mdp, pol, "policy", tol)
-    if initial is None:
-        p0 = mdp.initial
-    else:
-        p0 = _dense(initial, "initial", mdp.dtype)
-        _check_shape(p0, "initial", (S,))
-        _check_finite(p0, "initial")
-        if (p0 < 0).any():
-            s = int((p0 < 0).nonzero()[0, 0])
-            raise MDPValidationError("initial", "must be non-negative", s, float(p0[s]))
-        if abs(float(p0.sum()) - 1) > _prob_tol(initial):
-            raise MDPValidationError("initial", "must sum to 1", value=float(p0.sum()))
-    T = mdp.dense_transitions() if not mdp.is_sparse else None
-    if T is None:
-        # Sparse MDP: sample the next state from the selected CSR rows only, padded to the
-        # largest row (never an [N, S] or [N, S, A] dense array).
-        crow = mdp._T_csr.crow_indices()
-        col = mdp._T_csr.col_indices()
-        val = mdp._T_csr.values()
-        width = max(int((crow[1:] - crow[:-1]).max()), 1)
-        offs = torch.arange(width)
-    states = torch.empty(N, length, dtype=torch.long)
-    actions = torch.empty(N, length, dtype=torch.long)
-    s = torch.multinomial(p0.expand(N, S), 1, generator=generator).squeeze(1)
-    for t in range(length):
-        pi_t = pol if pol.dim() == 2 else pol[t]
-        a = torch.multinomial(pi_t[s], 1, generator=generator).squeeze(1)
-        states[:, t], actions[:, t] = s, a
-        if t + 1 < length:
-            if T is not None:
-                nxt = T[s, a]
-                s = torch.multinomial(nxt, 1, generator=generator).squeeze(1)
-            else:
-                rows = s * A + a
-                start, stop = crow[rows], crow[rows + 1]
-                pos = start[:, None] + offs  # [N, width]
-                inside = pos < stop[:, None]
-                pos = torch.where(inside, pos, 0)
-                probs = torch.where(inside, val[pos], 0.0)
-                k = torch.multinomial(probs, 1, generator=generator).squeeze(1)
-                s = col[pos[torch.arange(N), k]]
-    return [Trajectory(states[i], actions[i]) for i in range(N)]
 
 
 # ---------------------------------------------------------------------- factored

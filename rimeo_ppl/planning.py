@@ -19,17 +19,16 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .errors import ConvergenceError, ConvergenceWarning
-from .mdp import (
-    PROB_TOL,
-    MDPValidationError,
-    TabularMDP,
-    _input_eps,
-    _positive_int,
-    _real_scalar,
+from .errors import ConvergenceError, ConvergenceWarning, MDPValidationError
+from .mdp import TabularMDP
+from .validate import (
     as_tensor,
+    check_finite,
+    check_mdp,
     check_policy_values,
-    mdp_type_error,
+    positive_int,
+    positive_number,
+    prob_tol,
 )
 
 __all__ = [
@@ -90,11 +89,6 @@ class SoftSolution:
     v: torch.Tensor
     log_partition: torch.Tensor
     iterations: int
-
-
-def _check_mdp(mdp) -> None:
-    if not isinstance(mdp, TabularMDP):
-        raise mdp_type_error(mdp)
 
 
 def _masked(q: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
@@ -223,43 +217,55 @@ def soft_bellman(mdp: TabularMDP, theta, *, init_policy: torch.Tensor | None = N
             values overflowing, bad ``init_policy``, ``tol`` or ``max_iter``.
         ConvergenceError: the infinite-horizon iteration did not converge.
     """
-    _check_mdp(mdp)
+    check_mdp(mdp)
     theta = mdp.check_theta(theta)
-    tol = _real_scalar(tol, "tol")
-    if not (tol > 0 and np.isfinite(tol)):
-        raise MDPValidationError("tol", "must be a positive finite number", value=tol)
-    max_iter = _positive_int(max_iter, "max_iter")
+    tol = positive_number(tol, "tol")
+    max_iter = positive_int(max_iter, "max_iter")
     r = mdp.rewards(theta)  # [..., S, A], finite
-    allowed = mdp.allowed
-    gamma = mdp.discount
     if mdp.horizon is not None:
-        H = mdp.horizon
-        V = torch.zeros(r.shape[:-1], dtype=r.dtype)
-        qs, vs = [], []
-        for t in range(H):
-            Q = r if t == 0 else r + gamma * mdp._expected_next(V)
-            Q = _masked(Q, allowed)
-            V = torch.logsumexp(Q, dim=-1)
-            qs.append(Q)
-            vs.append(V)
-        _check_values_finite(V, theta)  # an overflow at any step propagates to V_0
-        q = torch.stack(qs[::-1], dim=-3)
-        v = torch.stack(vs[::-1], dim=-2)
-        log_pi = q - v.unsqueeze(-1)
-        log_pi = log_pi.masked_fill(~allowed, float("-inf"))
-        logZ = (v[..., 0, :] * mdp.initial).sum(-1)
-        return SoftSolution(log_pi.exp(), log_pi, q, v, logZ, 0)
+        return _soft_backward(mdp, r, theta)
+    init = None if init_policy is None else _init_policy(mdp, init_policy, r)
+    return _soft_policy_iteration(mdp, r, theta, init, tol, max_iter)
 
+
+def _soft_backward(mdp: TabularMDP, r: torch.Tensor, theta: torch.Tensor) -> SoftSolution:
+    """The finite-horizon soft recursion of :func:`soft_bellman` (``V_H = 0``)."""
+    allowed, gamma = mdp.allowed, mdp.discount
+    V = torch.zeros(r.shape[:-1], dtype=r.dtype)
+    qs, vs = [], []
+    for t in range(mdp.horizon):
+        Q = r if t == 0 else r + gamma * mdp._expected_next(V)
+        Q = _masked(Q, allowed)
+        V = torch.logsumexp(Q, dim=-1)
+        qs.append(Q)
+        vs.append(V)
+    _check_values_finite(V, theta)  # an overflow at any step propagates to V_0
+    q = torch.stack(qs[::-1], dim=-3)
+    v = torch.stack(vs[::-1], dim=-2)
+    log_pi = (q - v.unsqueeze(-1)).masked_fill(~allowed, float("-inf"))
+    logZ = (v[..., 0, :] * mdp.initial).sum(-1)
+    return SoftSolution(log_pi.exp(), log_pi, q, v, logZ, 0)
+
+
+def _init_policy(mdp: TabularMDP, init_policy, r: torch.Tensor) -> torch.Tensor:
+    """The checked warm start of soft policy iteration, expanded like ``r``."""
+    init, _ = _check_policy(mdp, init_policy, "init_policy", horizon_shapes=False)
+    if init.shape[-2:] != r.shape[-2:] or init.dim() > r.dim() or (
+            init.dim() == r.dim() and init.shape != r.shape):
+        raise MDPValidationError("init_policy", f"expected {list(r.shape)} or "
+                                 f"{list(r.shape[-2:])}", value=tuple(init.shape))
+    pi = init.detach().expand_as(r).clone()
+    return pi / pi.sum(-1, keepdim=True)
+
+
+def _soft_policy_iteration(mdp: TabularMDP, r: torch.Tensor, theta: torch.Tensor,
+                           pi: torch.Tensor | None, tol: float, max_iter: int
+                           ) -> SoftSolution:
+    """The infinite-horizon fixed point of :func:`soft_bellman`: soft policy iteration
+    from ``pi`` (uniform if None), then one implicit-function step for the gradient."""
+    allowed, gamma = mdp.allowed, mdp.discount
     r_d = r.detach()
-    if init_policy is not None:
-        init = _policy_tensor(mdp, init_policy, "init_policy")
-        if init.shape[-2:] != r_d.shape[-2:] or init.dim() > r_d.dim() or (
-                init.dim() == r_d.dim() and init.shape != r_d.shape):
-            raise MDPValidationError("init_policy", f"expected {list(r_d.shape)} or "
-                                     f"{list(r_d.shape[-2:])}", value=tuple(init.shape))
-        pi = init.detach().expand_as(r_d).clone()
-        pi = pi / pi.sum(-1, keepdim=True)
-    else:
+    if pi is None:
         pi = allowed.to(r.dtype).expand_as(r_d) / allowed.sum(-1, keepdim=True)
     log_pi = torch.where(allowed, pi.clamp_min(1e-300).log(), float("-inf"))
     it = 0
@@ -340,12 +346,9 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
     ``[H, S, A]``.  Infinite horizon: exact policy iteration (policy evaluation by linear
     solve), ``[S, A]``.
     """
-    _check_mdp(mdp)
+    check_mdp(mdp)
     theta = mdp.check_theta(theta)
-    tie_tol = _real_scalar(tie_tol, "tie_tol")
-    if not (tie_tol >= 0 and np.isfinite(tie_tol)):
-        raise MDPValidationError("tie_tol", "must be a non-negative finite number",
-                                 value=tie_tol)
+    tie_tol = positive_number(tie_tol, "tie_tol", allow_zero=True)
     r = mdp.rewards(theta).detach()
     allowed = mdp.allowed
     gamma = mdp.discount
@@ -383,42 +386,27 @@ def optimal_policy(mdp: TabularMDP, theta, *, tie_tol: float = 1e-10) -> torch.T
     raise ConvergenceError(f"policy iteration did not converge in {MAX_POLICY_ITERATIONS}")
 
 
-def _policy_tensor(mdp: TabularMDP, policy, field: str = "policy",
-                   check_values: bool = True) -> torch.Tensor:
-    """``policy`` as a float64 tensor (autograd kept) with checked values: finite,
-    non-negative, 0 on disallowed actions, rows summing to 1 (``PROB_TOL``, or ``4 eps``
-    of a half-precision input)."""
-    tol = max(PROB_TOL, 4 * _input_eps(policy))
+def _check_policy(mdp: TabularMDP, policy, field: str = "policy",
+                  horizon_shapes: bool = True) -> tuple[torch.Tensor, bool]:
+    """``policy`` as a float64 tensor (autograd kept), checked: its shape, and its values
+    (:func:`~rimeo_ppl.validate.check_policy_values`), and the shapes the horizon allows
+    if ``horizon_shapes``; also returns whether it is time-indexed."""
     pol = as_tensor(policy, field, mdp.dtype)
-    if pol.is_sparse:
-        pol = pol.to_dense()
+    pol = pol.to_dense() if pol.is_sparse else pol
     S, A = mdp.num_states, mdp.num_actions
     if pol.dim() < 2 or pol.shape[-2:] != (S, A):
         raise MDPValidationError(field, f"expected trailing dimensions [{S}, {A}]",
                                  value=tuple(pol.shape))
-    if check_values:
-        check_policy_values(mdp, pol, field, tol)
-    return pol
-
-
-def _check_policy(mdp: TabularMDP, policy, field: str = "policy"
-                  ) -> tuple[torch.Tensor, bool]:
-    """Validate a policy (shape and values, :func:`_policy_tensor`); returns it as float64
-    and whether it is time-indexed."""
-    pol = _policy_tensor(mdp, policy, field, check_values=False)
     if mdp.horizon is None:
-        if pol.dim() not in (2, 3):
-            raise MDPValidationError(field, "infinite horizon: expected [S, A] or "
-                                     "[B, S, A]", value=tuple(pol.shape))
-        timed = False
-    elif pol.dim() == 2:
-        timed = False
-    elif pol.dim() in (3, 4) and pol.shape[-3] == mdp.horizon:
-        timed = True
+        timed, ok = False, pol.dim() in (2, 3)
+        expected = "infinite horizon: expected [S, A] or [B, S, A]"
     else:
-        raise MDPValidationError(field, f"finite horizon: expected [S, A], [H={mdp.horizon}"
-                                 ", S, A] or [B, H, S, A]", value=tuple(pol.shape))
-    check_policy_values(mdp, pol, field, max(PROB_TOL, 4 * _input_eps(policy)))
+        timed = pol.dim() in (3, 4) and pol.shape[-3] == mdp.horizon
+        ok = timed or pol.dim() == 2
+        expected = f"finite horizon: expected [S, A], [H={mdp.horizon}, S, A] or [B, H, S, A]"
+    if horizon_shapes and not ok:
+        raise MDPValidationError(field, expected, value=tuple(pol.shape))
+    check_policy_values(mdp, pol, field, prob_tol(policy))
     return pol, timed
 
 
@@ -433,7 +421,7 @@ def occupancy(mdp: TabularMDP, policy) -> torch.Tensor:
     0 on disallowed actions and normalized (MDPValidationError naming the entry); any
     float dtype is accepted and computed in float64.
     """
-    _check_mdp(mdp)
+    check_mdp(mdp)
     pol, timed = _check_policy(mdp, policy)
     return _occupancy(mdp, pol, timed)
 
@@ -460,7 +448,6 @@ def _occupancy(mdp: TabularMDP, pol: torch.Tensor, timed: bool) -> torch.Tensor:
 
 def feature_expectations(mdp: TabularMDP, policy) -> torch.Tensor:
     """``mu = sum_{s,a} rho(s, a) phi(s, a)``: the expected discounted feature count."""
-    _check_mdp(mdp)
     rho = occupancy(mdp, policy)
     return torch.einsum("...sa,sak->...k", rho, mdp.reward_features)
 
@@ -478,7 +465,7 @@ def policy_values(mdp: TabularMDP, policy, reward: torch.Tensor) -> torch.Tensor
     Infinite horizon: exact linear solve; finite horizon: backward evaluation (for a
     stationary or time-indexed policy); returns ``V_0``, shape ``[S]``.
     """
-    _check_mdp(mdp)
+    check_mdp(mdp)
     pol, timed = _check_policy(mdp, policy)
     r = as_tensor(reward, "reward", mdp.dtype)
     if r.is_sparse:
@@ -487,10 +474,7 @@ def policy_values(mdp: TabularMDP, policy, reward: torch.Tensor) -> torch.Tensor
         raise MDPValidationError("reward", f"expected shape [{mdp.num_states}, "
                                  f"{mdp.num_actions}]", value=tuple(r.shape))
     r = r.masked_fill(~mdp.allowed, 0.0)
-    with torch.no_grad():
-        finite = bool(torch.isfinite(r).all())
-    if not finite:
-        raise MDPValidationError("reward", "must be finite on allowed actions")
+    check_finite(r, "reward")  # on allowed actions
     if mdp.horizon is None:
         return _solve_flow(mdp, pol, (pol * r).sum(-1), transpose=False)
     V = torch.zeros(pol.shape[:-3] + (mdp.num_states,) if timed else
@@ -509,7 +493,7 @@ def trajectory_feature_scale(mdp: TabularMDP, lengths) -> torch.Tensor:
     average is compared with the infinite-horizon expectation (whose total mass is
     ``1 / (1 - gamma)``), as the normalized constraint of Lemma 2 does.
     """
-    _check_mdp(mdp)
+    check_mdp(mdp)
     if isinstance(lengths, (bool, np.bool_)) or getattr(lengths, "dtype", None) in (
             torch.bool, np.bool_):
         raise MDPValidationError("lengths", "expected positive integer lengths, not bools")

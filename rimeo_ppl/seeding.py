@@ -16,31 +16,18 @@ import secrets
 import threading
 from contextlib import contextmanager
 
-import numpy as np
 import torch
+
+from .validate import check_seed
 
 __all__ = ["Seed", "as_generator", "draw_seed", "pyro_random_state"]
 
 Seed = int | torch.Generator | None
 
 
-def _check(seed) -> None:
-    if seed is None or isinstance(seed, torch.Generator):
-        return
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
-        from .mdp import MDPValidationError
-
-        raise MDPValidationError("seed", "expected an int, a torch.Generator or None",
-                                 value=seed)
-    if seed < 0 or seed >= 2**64:
-        from .mdp import MDPValidationError
-
-        raise MDPValidationError("seed", "must be in [0, 2**64)", value=int(seed))
-
-
 def as_generator(seed: Seed = None) -> torch.Generator:
     """A ``torch.Generator`` for ``seed`` (module docs)."""
-    _check(seed)
+    check_seed(seed)
     if isinstance(seed, torch.Generator):
         return seed
     value = secrets.randbits(63) if seed is None else int(seed)
@@ -49,7 +36,7 @@ def as_generator(seed: Seed = None) -> torch.Generator:
 
 def draw_seed(seed: Seed = None) -> int:
     """An ``int`` seed derived from ``seed`` (for libraries with their own generators)."""
-    _check(seed)
+    check_seed(seed)
     if seed is None:
         return secrets.randbits(63)
     if isinstance(seed, torch.Generator):

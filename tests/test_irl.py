@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from rimeo_ppl.data import DataValidationError, Trajectory
+from rimeo_ppl.data import DataValidationError, Trajectory, rollout
 from rimeo_ppl.errors import (
     ConvergenceError,
     ConvergenceWarning,
@@ -25,7 +25,7 @@ from rimeo_ppl.irl import (
     empirical_feature_expectations,
     maxent_irl,
 )
-from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP, rollout
+from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP
 from rimeo_ppl.planning import (
     feature_expectations,
     optimal_policy,

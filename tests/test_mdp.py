@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP, factored_mdp, rollout
+from rimeo_ppl.data import rollout
+from rimeo_ppl.mdp import DTYPE, MDPValidationError, TabularMDP, factored_mdp
 from rimeo_ppl.planning import occupancy, soft_policy
 
 

@@ -23,14 +23,9 @@ from dataclasses import dataclass
 import torch
 
 from ..data import ObservedBatch
-from ..mdp import (
-    MDPValidationError,
-    TabularMDP,
-    _prob_tol,
-    as_tensor,
-    check_policy_values,
-    mdp_type_error,
-)
+from ..errors import MDPValidationError
+from ..mdp import TabularMDP
+from ..validate import as_tensor, check_mdp, check_policy_values, prob_tol, real_array
 from .observation import ObservationModel
 
 __all__ = ["PairHMM", "PairTransitions", "emission_log_probs", "pair_hmm"]
@@ -183,15 +178,12 @@ def pair_hmm(mdp: TabularMDP, policy: torch.Tensor, obs_model: ObservationModel)
     The policy is checked (MDPValidationError naming the entry): finite, non-negative,
     exactly 0 on disallowed actions, rows summing to 1 within ``PROB_TOL``.
     ``O(nnz(T) + H P)``; differentiable in the policy and the observation model."""
-    if not isinstance(mdp, TabularMDP):
-        raise mdp_type_error(mdp)
+    check_mdp(mdp)
     S, A = mdp.num_states, mdp.num_actions
-    pol = policy if torch.is_tensor(policy) else as_tensor(policy, "policy", mdp.dtype)
-    if pol.is_sparse:
-        pol = pol.to_dense()
-    if pol.is_complex():
-        raise MDPValidationError("policy", "complex values are not supported",
-                                 value=str(pol.dtype))
+    # a tensor keeps its float dtype (autograd); other input becomes float64
+    pol = real_array(policy, "policy") if torch.is_tensor(policy) else as_tensor(
+        policy, "policy", mdp.dtype)
+    pol = pol.to_dense() if pol.is_sparse else pol
     if not pol.is_floating_point():
         pol = pol.to(mdp.dtype)
     if pol.shape[-2:] != (S, A) or pol.dim() not in (2, 3):
@@ -200,7 +192,7 @@ def pair_hmm(mdp: TabularMDP, policy: torch.Tensor, obs_model: ObservationModel)
     if not isinstance(obs_model, ObservationModel):
         raise MDPValidationError("obs_model", "expected an ObservationModel",
                                  value=type(obs_model).__name__)
-    check_policy_values(mdp, pol, "policy", _prob_tol(pol))
+    check_policy_values(mdp, pol, "policy", prob_tol(pol))
     ps, pa = mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]
     pi_pairs = pol[..., ps, pa]  # [P] or [H, P]
     log_pi = _safe_log(pi_pairs)
