@@ -26,6 +26,7 @@ from .errors import (
     UnattainableTargetError,
     UnknownMethodError,
     UnknownOptionError,
+    UnsupportedError,
 )
 from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
 from .learners import (  # noqa: E402
@@ -73,6 +74,7 @@ __all__ = [
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
+    "UnsupportedError",
     "FactoredMDP",
     "MDPValidationError",
     "MaxEntIRLResult",

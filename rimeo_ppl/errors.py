@@ -19,6 +19,10 @@ not converge), so existing ``except ValueError`` code keeps working.
   (missing, truncated, corrupt, foreign, another version, class or MDP, inconsistent).
 * :class:`ConvergenceError` (``RuntimeError``): an iterative solver did not reach its
   documented tolerance within its cap.
+* :class:`UnsupportedError` (``NotImplementedError``): valid inputs in a combination the
+  library does not implement (autograd through the sparse infinite-horizon solve).
+* :class:`rimeo_ppl.extras.MissingExtraError` (``ImportError``): an optional dependency
+  is not installed.
 
 Warnings derive from :class:`RimeoWarning` (``UserWarning``):
 :class:`ConvergenceWarning` (a result is returned with ``converged=False``),
@@ -52,6 +56,7 @@ __all__ = [
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
+    "UnsupportedError",
 ]
 
 
@@ -165,6 +170,11 @@ class CorruptFileError(RimeoError, ValueError):
 
 class ConvergenceError(RimeoError, RuntimeError):
     """An iterative solver did not reach its documented tolerance within its cap."""
+
+
+class UnsupportedError(RimeoError, NotImplementedError):
+    """Valid inputs in a combination the library does not implement; the message says
+    which and what works instead."""
 
 
 class RimeoWarning(UserWarning):

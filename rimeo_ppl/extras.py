@@ -11,10 +11,12 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
+from .errors import RimeoError
+
 __all__ = ["MissingExtraError", "require"]
 
 
-class MissingExtraError(ImportError):
+class MissingExtraError(RimeoError, ImportError):
     """An optional dependency is not installed; the message names the extra to install."""
 
 

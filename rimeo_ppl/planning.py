@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .errors import ConvergenceError, ConvergenceWarning, MDPValidationError
+from .errors import ConvergenceError, ConvergenceWarning, MDPValidationError, UnsupportedError
 from .mdp import TabularMDP
 from .validate import (
     as_tensor,
@@ -133,8 +133,8 @@ def _solve_flow(mdp: TabularMDP, policy: torch.Tensor, rhs: torch.Tensor,
     import scipy.sparse as sp
 
     if policy.requires_grad or rhs.requires_grad:
-        raise NotImplementedError("autograd through the infinite-horizon solve is only "
-                                  "available for dense MDPs")
+        raise UnsupportedError("autograd through the infinite-horizon solve is only "
+                               "available for dense MDPs")
     batch = policy.shape[:-2]
     pol = policy.reshape(-1, S, mdp.num_actions)
     b = rhs.reshape(-1, S).expand(pol.shape[0], S)

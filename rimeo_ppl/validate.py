@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import MDPValidationError
+from .errors import _UNSET, MDPValidationError
 
 DTYPE = torch.float64
 #: Tolerance on the sums of probability vectors and of the rows of stochastic matrices
@@ -72,7 +72,7 @@ def mdp_type_error(x: Any, field: str = "mdp") -> MDPValidationError:
 
 
 # ---------------------------------------------------------------------- arrays
-def real_array(x: Any, field: str, *, error: type = MDPValidationError,
+def real_array(x: Any, field: str, *, error: type[MDPValidationError] = MDPValidationError,
                expected: str = "") -> torch.Tensor:
     """``x`` (list, numpy array or tensor) as a CPU tensor of its own real dtype (bool,
     int or float; autograd kept); sparse tensors become coalesced COO.
@@ -82,10 +82,9 @@ def real_array(x: Any, field: str, *, error: type = MDPValidationError,
     int64 below :data:`INDEX_LIMIT` and float64 otherwise.  ``expected`` is appended to
     the messages (what the field should hold).
     """
-    def fail(message: str, value: Any = None, *, cause=None):
+    def fail(message: str, value: Any = _UNSET, *, cause=None):
         text = f"{message}; expected {expected}" if expected else message
-        exc = error(field, text) if value is None else error(field, text, value=value)
-        raise exc from cause
+        raise error(field, text, value=value) from cause
 
     if torch.is_tensor(x):
         if x.is_complex():
@@ -157,7 +156,8 @@ def prob_tol(*inputs: Any) -> float:
     return max(PROB_TOL, 4 * max((input_eps(x) for x in inputs), default=0.0))
 
 
-def check_finite(t: torch.Tensor, field: str, *, error: type = MDPValidationError) -> None:
+def check_finite(t: torch.Tensor, field: str, *,
+                 error: type[MDPValidationError] = MDPValidationError) -> None:
     """Every entry (every stored value of a sparse tensor) is finite."""
     with torch.no_grad():
         vals = t.coalesce().values() if t.is_sparse else t.detach()
@@ -290,7 +290,7 @@ def positive_number(x: Any, field: str, *, allow_zero: bool = False) -> float:
 
 
 def positive_int(x: Any, field: str, *, minimum: int = 1,
-                 error: type = MDPValidationError) -> int:
+                 error: type[MDPValidationError] = MDPValidationError) -> int:
     """An int (Python or numpy, not a bool) of at least ``minimum`` (default 1)."""
     if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or x < minimum:
         raise error(field, "must be a positive int" if minimum == 1 else

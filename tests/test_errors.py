@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ast
 import pickle
+from pathlib import Path
 
 import pytest
 
@@ -65,3 +67,146 @@ def test_every_error_and_warning_is_exported_at_the_top_level():
     for cls in classes:
         assert getattr(rimeo_ppl, cls.__name__, None) is cls, cls.__name__
         assert cls.__name__ in rimeo_ppl.__all__ and cls.__name__ in errors.__all__
+
+
+# ---------------------------------------------------------------------- every raise is typed
+ROOT = Path(rimeo_ppl.__file__).parent.parent
+SOURCES = sorted([*(ROOT / "rimeo_ppl").rglob("*.py"), *(ROOT / "domains").rglob("*.py")])
+
+#: Raises that are not a RimeoError by design: a protocol of Python or of a library
+#: demands that exact type.
+_ALLOWED = {
+    "SystemExit",  # `raise SystemExit(main())`: a script's exit status
+    "argparse.ArgumentTypeError",  # argparse's protocol for type= callables (exit 2)
+    "gym.error.ResetNeeded",  # Gymnasium's protocol for environments
+    "out['error']",  # threads.run_with_threads re-raises the worker's exception, whatever it is
+}
+
+#: Files of other branches of issue 18 (experiments, domains) that still raise builtin
+#: exceptions: the lead clears this list after the merge.
+_NOT_YET = {
+    "domains/onion_sorting/mdp.py",
+    "domains/onion_sorting/perception.py",
+    "domains/onion_sorting/primitives.py",
+    "domains/onion_sorting/recorded.py",
+    "domains/onion_sorting/scene.py",
+    "domains/onion_sorting/sim.py",
+    "domains/perimeter_patrol/mdp.py",
+    "domains/perimeter_patrol/perception.py",
+    "domains/perimeter_patrol/sim.py",
+    "rimeo_ppl/experiments/__init__.py",
+    "rimeo_ppl/experiments/cli.py",
+    "rimeo_ppl/experiments/executors.py",
+    "rimeo_ppl/experiments/report.py",
+    "rimeo_ppl/experiments/runner.py",
+    "rimeo_ppl/experiments/schedule.py",
+    "rimeo_ppl/experiments/sweep.py",
+}
+
+
+def _class_bases() -> dict[str, set[str]]:
+    """Class name -> the names of its bases, over the library and the domains."""
+    bases: dict[str, set[str]] = {}
+    for path in SOURCES:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef):
+                bases.setdefault(node.name, set()).update(
+                    ast.unparse(b).rsplit(".", 1)[-1] for b in node.bases)
+    return bases
+
+
+def _derives(name: str, roots: set[str], bases: dict[str, set[str]], seen=()) -> bool:
+    if name in roots:
+        return True
+    if name in seen or name not in bases:
+        return False
+    return any(_derives(b, roots, bases, (*seen, name)) for b in bases[name])
+
+
+def _returns() -> dict[str, str]:
+    """Function name -> its return annotation, over the library and the domains (error
+    factories: ``def mdp_type_error(...) -> MDPValidationError``)."""
+    return {n.name: ast.unparse(n.returns).strip("'\"") for path in SOURCES
+            for n in ast.walk(ast.parse(path.read_text()))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.returns}
+
+
+def _raises(path: Path, returns: dict[str, str]):
+    """``(line, what, verdict)`` per raise statement: verdict ``"ok"``, ``"check"`` (the
+    named class must be a RimeoError) or ``"bad"``."""
+    tree = ast.parse(path.read_text())
+    parents = {c: p for p in ast.walk(tree) for c in ast.iter_child_nodes(p)}
+
+    def enclosing(node, kinds):
+        while node in parents:
+            node = parents[node]
+            if isinstance(node, kinds):
+                yield node
+
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Raise) or node.exc is None:
+            continue  # a bare `raise` re-raises
+        exc = node.exc
+        target = exc.func if isinstance(exc, ast.Call) else exc
+        what = ast.unparse(target)
+        fns = list(enclosing(node, (ast.FunctionDef, ast.AsyncFunctionDef)))
+        fn = fns[0] if fns else None
+        annotated = {a.arg: ast.unparse(a.annotation).removeprefix("type[").removesuffix("]")
+                     for f in fns for a in f.args.args + f.args.kwonlyargs
+                     if a.annotation is not None and ast.unparse(a.annotation).startswith(
+                         "type[")}
+        if isinstance(exc, ast.Name) and any(
+                h.name == exc.id for h in enclosing(node, ast.ExceptHandler)):
+            yield node.lineno, what, "ok"  # re-raise of the caught exception
+        elif what == "NotImplementedError" and fn is not None and len(
+                [s for s in fn.body if not (isinstance(s, ast.Expr) and isinstance(
+                    s.value, ast.Constant))]) == 1:
+            yield node.lineno, what, "ok"  # an interface method the subclasses override
+        elif what == "AttributeError" and fn is not None and fn.name == "__getattr__":
+            yield node.lineno, what, "ok"  # a module's lazy attributes (PEP 562)
+        elif what in _ALLOWED:
+            yield node.lineno, what, "ok"
+        elif isinstance(target, ast.Name) and annotated.get(target.id):
+            # a parameter `error: type[MDPValidationError]` of an enclosing function
+            yield node.lineno, annotated[target.id], "check"
+        elif isinstance(exc, ast.Call) and what in returns:
+            yield node.lineno, returns[what], "check"  # an error factory
+        elif isinstance(target, (ast.Name, ast.Attribute)) and not isinstance(exc, ast.Name):
+            yield node.lineno, what.rsplit(".", 1)[-1], "check"
+        else:
+            yield node.lineno, what, "bad"
+
+
+def _offenders() -> list[str]:
+    bases, returns = _class_bases(), _returns()
+    out = []
+    for path in SOURCES:
+        text = path.read_text()
+        for line, what, verdict in _raises(path, returns):
+            ok = verdict == "ok" or verdict == "check" and (
+                _derives(what, {"RimeoError"}, bases)
+                or _derives(what, {"KeyboardInterrupt"}, bases)  # a control-flow signal
+                or what.startswith("_") and f"except {what}" in text)  # caught in its module
+            if not ok:
+                out.append(f"{path.relative_to(ROOT)}:{line}: {what}")
+    return out
+
+
+def test_every_raise_is_a_rimeo_error():
+    """Every ``raise X(...)`` under rimeo_ppl/ and domains/ raises a RimeoError subclass,
+    read from the source (the exceptions: ``_ALLOWED``, re-raises, interface methods'
+    NotImplementedError, module ``__getattr__``, private signals caught in their module,
+    KeyboardInterrupt subclasses)."""
+    found = _offenders()
+    assert [f for f in found if f.split(":")[0] not in _NOT_YET] == [], \
+        "raise a RimeoError subclass (rimeo_ppl.errors)"
+    assert len(found) > 0 or not _NOT_YET  # the reader reads the raises
+
+
+def test_the_raise_reader_flags_a_builtin_raise(tmp_path):
+    path = tmp_path / "m.py"
+    path.write_text("def f(x):\n    if x:\n        raise ValueError('bad')\n"
+                    "    try:\n        g()\n    except OSError as exc:\n        raise exc\n")
+    assert [v for _, _, v in _raises(path, {})] == ["check", "ok"]
+    assert not _derives("ValueError", {"RimeoError"}, _class_bases())
+    assert _derives("DataValidationError", {"RimeoError"}, _class_bases())

@@ -369,7 +369,8 @@ def _first_impossible_step(alpha, log_alpha_cols, cols, n: int, length: int) -> 
     return int(dead.to(torch.int8).argmax())
 
 
-def _impossible_error(hmm: PairHMM, batch: ObservedBatch, n: int, t: int):
+def _impossible_error(hmm: PairHMM, batch: ObservedBatch, n: int, t: int
+                      ) -> DataValidationError:
     o = int(batch.pairs[n, t])
     s, a = (int(x) for x in hmm.pairs[o])
     return DataValidationError(
