@@ -13,8 +13,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .mdp import MDPValidationError, TabularMDP, _real_scalar, as_tensor, mdp_type_error
+from .data import DataValidationError, observed_batch
+from .errors import MDPValidationError
+from .mdp import TabularMDP
 from .planning import optimal_policy, policy_values
+from .validate import (
+    as_tensor,
+    check_finite,
+    check_mdp,
+    positive_number,
+    probabilities,
+    real_scalar,
+)
 
 __all__ = [
     "Accuracy",
@@ -60,23 +70,6 @@ def _state_selection(states, S: int) -> torch.Tensor:
         raise MDPValidationError("states", f"expected a non-empty selection of state indices "
                                  f"in [0, {S})")
     return idx.to(torch.long)
-
-
-def _check_mdp(mdp) -> None:
-    if not isinstance(mdp, TabularMDP):
-        raise mdp_type_error(mdp)
-
-
-def _check_finite(t: torch.Tensor, field: str) -> None:
-    if not torch.isfinite(t).all():
-        raise MDPValidationError(field, "must be finite")
-
-
-def _nonneg_number(x, field: str) -> float:
-    v = _real_scalar(x, field)
-    if not (v >= 0 and math.isfinite(v)):
-        raise MDPValidationError(field, "must be a non-negative finite number", value=x)
-    return v
 
 
 class Accuracy(float):
@@ -153,16 +146,16 @@ def learned_behavior_accuracy(learned_policy, expert_policy, mdp=None, *, states
         raise MDPValidationError("learned_policy", "expected the same [S, A] as "
                                  "expert_policy (first steps)",
                                  value=(tuple(learned.shape), tuple(expert.shape)))
-    _check_finite(learned, "learned_policy")
-    _check_finite(expert, "expert_policy")
-    tie_tol = _nonneg_number(tie_tol, "tie_tol")
+    check_finite(learned, "learned_policy", locate=False)
+    check_finite(expert, "expert_policy", locate=False)
+    tie_tol = positive_number(tie_tol, "tie_tol", allow_zero=True)
     absorbing = None
     if mdp is not None and not isinstance(mdp, TabularMDP) and callable(
             getattr(mdp, "mdp", None)) and hasattr(mdp, "absorbing_states"):
         absorbing = mdp.absorbing_states
         mdp = mdp.mdp()
     if mdp is not None:
-        _check_mdp(mdp)
+        check_mdp(mdp)
         if tuple(learned.shape) != (mdp.num_states, mdp.num_actions):
             raise MDPValidationError("learned_policy", f"expected [{mdp.num_states}, "
                                      f"{mdp.num_actions}] for this MDP",
@@ -191,28 +184,21 @@ def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
     while an estimate of exactly 0 or 1 against a noisy truth stays finite (about
     ``-log eps`` per feature).  This is the metric of Fig. 3 (left) and Fig. 4 (middle).
     """
-    eps = _real_scalar(eps, "eps")
+    eps = real_scalar(eps, "eps")
     if not 0 < eps < 0.5:
         raise MDPValidationError("eps", "must lie in (0, 0.5)", value=eps)
-    q_raw = as_tensor(p_est, "p_est")
-    q_raw = q_raw.to_dense() if q_raw.is_sparse else q_raw
-    if ((q_raw < 0) | (q_raw > 1) | ~torch.isfinite(q_raw)).any():
-        raise MDPValidationError("p_est", "must lie in [0, 1]")
-    p = as_tensor(p_true, "p_true")
-    p = p.to_dense() if p.is_sparse else p
-    q = q_raw.clamp(eps, 1 - eps)
+    q = probabilities(p_est, "p_est").clamp(eps, 1 - eps)
+    p = probabilities(p_true, "p_true")
     if p.shape != q.shape:
         raise MDPValidationError("p_est", f"expected shape {tuple(p.shape)}",
                                  value=tuple(q.shape))
-    if ((p < 0) | (p > 1) | ~torch.isfinite(p)).any():
-        raise MDPValidationError("p_true", "must lie in [0, 1]")
     t1 = torch.where(p > 0, p * (p.clamp_min(1e-300).log() - q.log()), 0.0)
     t0 = torch.where(p < 1, (1 - p) * ((1 - p).clamp_min(1e-300).log() - (1 - q).log()), 0.0)
     return float((t1 + t0).sum(-1))
 
 
 def _true_reward(mdp: TabularMDP, true_theta) -> torch.Tensor:
-    _check_mdp(mdp)
+    check_mdp(mdp)
     return mdp.rewards(mdp.check_theta(as_tensor(true_theta, "true_theta"))).detach()
 
 
@@ -262,12 +248,12 @@ class LikelihoodTrend:
 
 def log_likelihood_trend(values: Sequence[float], tol: float = 1e-9) -> LikelihoodTrend:
     """The :class:`LikelihoodTrend` of a sequence of finite session log-likelihoods."""
-    tol = _nonneg_number(tol, "tol")
+    tol = positive_number(tol, "tol", allow_zero=True)
     if isinstance(values, (str, bytes)) or values is None:
         raise MDPValidationError("values", "expected a sequence of numbers",
                                  value=type(values).__name__)
     try:
-        vals = tuple(_real_scalar(v, "values") for v in values)
+        vals = tuple(real_scalar(v, "values") for v in values)
     except TypeError as exc:
         raise MDPValidationError("values", "expected a sequence of numbers",
                                  value=type(values).__name__) from exc
@@ -312,9 +298,7 @@ def misperception(mdp: TabularMDP, noisy: Sequence, truth: Sequence) -> Misperce
     misperceived steps and of wrong observation features (``psi`` of the perceived pair
     against ``psi`` of the true pair).  ``noisy[n]`` and ``truth[n]`` must have the same
     length; the MDP needs observation features."""
-    from .data import DataValidationError, observed_batch
-
-    _check_mdp(mdp)
+    check_mdp(mdp)
     if mdp.obs_features is None:
         raise MDPValidationError("mdp", "has no observation features (obs_features)")
     if len(noisy) != len(truth):

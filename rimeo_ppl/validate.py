@@ -156,17 +156,20 @@ def prob_tol(*inputs: Any) -> float:
     return max(PROB_TOL, 4 * max((input_eps(x) for x in inputs), default=0.0))
 
 
-def check_finite(t: torch.Tensor, field: str, *,
+def check_finite(t: torch.Tensor, field: str, *, locate: bool = True,
                  error: type[MDPValidationError] = MDPValidationError) -> None:
-    """Every entry (every stored value of a sparse tensor) is finite."""
+    """Every entry (every stored value of a sparse tensor) is finite; the error names the
+    first bad index and value if ``locate``."""
     with torch.no_grad():
         vals = t.coalesce().values() if t.is_sparse else t.detach()
         bad = ~torch.isfinite(vals)
-        if bad.any():
-            pos = _first(bad)
-            idx = tuple(int(i) for i in t.coalesce().indices()[:, pos[0]]) if t.is_sparse \
-                else pos
-            raise error(field, "must be finite", idx, float(vals[pos]))
+        if not bad.any():
+            return
+        if not locate:
+            raise error(field, "must be finite")
+        pos = _first(bad)
+        idx = tuple(int(i) for i in t.coalesce().indices()[:, pos[0]]) if t.is_sparse else pos
+        raise error(field, "must be finite", idx, float(vals[pos]))
 
 
 def check_shape(t: torch.Tensor, field: str, shape: tuple) -> None:

@@ -1,28 +1,11 @@
 """Exact inference on the pair-HMM: forward filter, backward smoother, FFBS sampling.
 
-Observed trajectories ``xi_o`` and the pair-HMM of ``(mdp, policy, obs_model)``
-(:mod:`rimeo_ppl.models.pair_hmm`) define the posterior over the ground truth
-``P(xi_g | xi_o; theta) = eta P(xi_o | xi_g) P(xi_g; theta)`` (Eqs. 3, 4).  Small pure
-functions, each returning a named result:
-
-* :func:`forward_filter` -- ``P(g_t = p | o_{0:t})`` and the exact ``log P(xi_o)``;
-* :func:`backward_smoother` -- the smoothing marginals ``P(g_t = p | xi_o)``;
-* :func:`ffbs_sample` -- exact joint draws ``xi_g ~ P(xi_g | xi_o)``.
-
-One recursion, with a parameter: its arithmetic.  Messages are first kept in probability
-space, renormalized at every step (a sparse product, a pointwise factor and a sum per
-step).  A bound computed from that pass's own step normalizers says, per trajectory, how
-much likelihood the rounding of tiny entries can have dropped; a trajectory whose bound
-exceeds :data:`EXACT_TOL` is run again with log-space messages (a logsumexp per
-destination over ``T``'s entries: ``O(nnz(T))`` per step).  Every answer is therefore
-exact to rounding, whatever the evidence.  ``docs/DESIGN.md`` ("Exact under any
-evidence") derives the bound.  Cost: ``O(T N (nnz(T) + P))`` per pass plus the emissions.
-An observation sequence impossible under every ground truth raises a
-:class:`~rimeo_ppl.data.DataValidationError` naming the trajectory and the step.
-
-Layout: messages are ``[T, P, N]`` (one column per trajectory); marginals are returned as
-``[N, T, P]``.  Padded steps carry zero marginals; the filter is frozen after a
-trajectory's last step.
+The posterior ``P(xi_g | xi_o; theta)`` (Eqs. 3, 4) under the pair-HMM of
+:mod:`rimeo_ppl.models.pair_hmm`: :func:`forward_filter` (the exact ``log P(xi_o)``),
+:func:`backward_smoother` (the marginals ``P(g_t = p | xi_o)``) and :func:`ffbs_sample`
+(exact draws).  Exact to rounding under any evidence: a probability-space pass, rerun in
+log space where its own bound exceeds :data:`EXACT_TOL`.  The bounds, the costs and the
+``[T, P, N]`` layout: docs/DESIGN.md, "Forward-backward: exactness and bounds".
 """
 
 from __future__ import annotations
@@ -36,6 +19,7 @@ import torch
 from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..models.pair_hmm import PairHMM, PairTransitions, _safe_log, emission_log_probs
 from ..seeding import Seed, as_generator
+from ..validate import positive_int
 
 __all__ = [
     "EXACT_TOL",
@@ -449,8 +433,7 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
     not depend on ``p``): ``O(D N indegree)`` per step for ``D`` draws, with exact
     Gumbel-max draws in log space (an impossible predecessor is never drawn).
     """
-    if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples <= 0:
-        raise DataValidationError("num_samples", "must be a positive int", value=num_samples)
+    positive_int(num_samples, "num_samples", error=DataValidationError)
     if torch.isneginf(filtering.log_likelihood).any():
         n = int(torch.isneginf(filtering.log_likelihood).nonzero()[0, 0])
         raise DataValidationError(f"trajectories[{n + batch.offset}]", "cannot sample the "

@@ -34,7 +34,8 @@ import torch
 import torch.nn.functional as F
 
 from ..data import DataValidationError
-from ..mdp import DTYPE, MDPValidationError, as_tensor
+from ..errors import MDPValidationError
+from ..validate import DTYPE, as_tensor, positive_int, positive_number, probabilities
 
 __all__ = [
     "OBJECTIVES",
@@ -123,7 +124,7 @@ class ObservationConstraints:
 
     def log_kernel(self, reliability) -> torch.Tensor:
         """``log k_c`` (Eq. 6) at ``reliability`` ``[M]``: ``[C]``."""
-        p = _probabilities(reliability, "reliability", self.num_features)
+        p = probabilities(reliability, "reliability", (self.num_features,))
         a = self.agreement.to(DTYPE)
         one, zero = p >= 1, p <= 0
         log_p = torch.log(torch.where(zero, 1.0, p))  # 0 log 0 = 0 ...
@@ -169,17 +170,6 @@ def bernoulli_entropy(p) -> torch.Tensor:
     """``H(Bern(p)) = -p log p - (1 - p) log(1 - p)`` elementwise (``0 log 0 = 0``)."""
     p = as_tensor(p, "p")
     return -(torch.xlogy(p, p) + torch.xlogy(1 - p, 1 - p))
-
-
-def _probabilities(x, field: str, M: int) -> torch.Tensor:
-    p = as_tensor(x, field)
-    if p.shape != (M,):
-        raise MDPValidationError(field, f"expected shape [{M}]", value=tuple(p.shape))
-    bad = ~torch.isfinite(p) | (p < 0) | (p > 1)
-    if bad.any():
-        j = int(bad.nonzero()[0, 0])
-        raise MDPValidationError(field, "must lie in [0, 1]", j, float(p[j]))
-    return p
 
 
 def _logsigmoid(z: torch.Tensor) -> torch.Tensor:
@@ -546,16 +536,13 @@ def maxent_observation_step(constraints: ObservationConstraints, init=None, *,
                                  value=objective)
     M = constraints.num_features
     start = (torch.full((M,), 0.5, dtype=DTYPE) if init is None
-             else _probabilities(init, "init", M).clone())
+             else probabilities(init, "init", (M,)).clone())
     for name, value, low in (("max_iter", max_iter, 1), ("max_rounds", max_rounds, 1),
                              ("max_escapes", max_escapes, 0)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise MDPValidationError(name, f"must be an int >= {low}", value=value)
+        positive_int(value, name, minimum=low)
     for name, value in (("tol", tol), ("inner_tol", inner_tol),
                         ("constraint_tol", constraint_tol)):
-        if isinstance(value, bool) or not isinstance(value, int | float) or not (
-                math.isfinite(value) and value > 0):
-            raise MDPValidationError(name, "must be a positive finite number", value=value)
+        positive_number(value, name)
     opts = dict(objective=objective, tol=tol, inner_tol=inner_tol,
                 constraint_tol=constraint_tol, max_iter=max_iter, max_rounds=max_rounds,
                 max_escapes=max_escapes)

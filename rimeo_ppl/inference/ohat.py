@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import torch
 
 from ..data import DataValidationError, ObservedBatch
-from ..mdp import DTYPE, MDPValidationError
+from ..errors import MDPValidationError
+from ..validate import DTYPE
 
 __all__ = ["ConfidenceStats", "ConstraintTable"]
 

@@ -24,6 +24,7 @@ from ..models.observation import ObservationModel
 from ..models.pair_hmm import PairHMM, pair_hmm
 from ..planning import discounted_feature_counts
 from ..seeding import Seed
+from ..validate import positive_int
 from .forward_backward import (
     FilterResult,
     GroundTruthSamples,
@@ -193,10 +194,7 @@ def posterior_statistics(hmm: PairHMM, batch: ObservedBatch,
                                   value=type(statistics).__name__)
     if "log_likelihood" in statistics:
         raise DataValidationError("statistics", "'log_likelihood' is always computed")
-    if isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or \
-            chunk_elements < 1:
-        raise DataValidationError("chunk_elements", "must be a positive int",
-                                  value=chunk_elements)
+    positive_int(chunk_elements, "chunk_elements", error=DataValidationError)
     out: dict[str, list[torch.Tensor]] = {k: [] for k in ("log_likelihood", *statistics)}
     for rows in batch.chunks(chunk_elements, hmm.num_pairs):
         post = posterior_from_hmm(hmm, batch.select(rows))

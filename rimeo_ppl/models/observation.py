@@ -27,8 +27,18 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..mdp import DTYPE, MDPValidationError, TabularMDP, as_tensor
+from ..errors import MDPValidationError
+from ..mdp import TabularMDP
 from ..seeding import Seed, as_generator
+from ..validate import (
+    DTYPE,
+    RENORMALIZE_ABOVE,
+    as_tensor,
+    dense,
+    prob_tol,
+    probabilities,
+    stochastic_rows,
+)
 
 __all__ = [
     "ConfidenceEvidence",
@@ -751,16 +761,7 @@ def _direct_sum(uniq, log_c, logs):
 
 
 def _check_reliability(reliability, M: int) -> torch.Tensor:
-    p = reliability if torch.is_tensor(reliability) and reliability.dtype == DTYPE \
-        else as_tensor(reliability, "reliability")
-    if p.shape[-1:] != (M,):
-        raise MDPValidationError("reliability", f"expected trailing dimension {M}",
-                                 value=tuple(p.shape))
-    bad = ~torch.isfinite(p.detach()) | (p.detach() < 0) | (p.detach() > 1)
-    if bad.any():
-        j = tuple(int(i) for i in bad.nonzero()[0])
-        raise MDPValidationError("reliability", "must lie in [0, 1]", j, float(p[j]))
-    return p
+    return probabilities(reliability, "reliability", (M,), trailing=True)
 
 
 def _distinct_observed(mdp: TabularMDP, observed):
@@ -933,11 +934,12 @@ class ConfidenceEvidence(ObservationModel):
 
 class KnownObservation(ObservationModel):
     """A fully specified confusion matrix ``[P, P]`` (rows g, columns o), as in Robust IRL
-    with a known observation model (Shahryari & Doshi 2017).  Rows must sum to one.
-    Dense by nature: ``O(P)`` per step, ``O(P^2)`` memory."""
+    with a known observation model (Shahryari & Doshi 2017).  Rows must sum to one
+    within ``PROB_TOL`` (and are renormalized).  Dense by nature: ``O(P)`` per step,
+    ``O(P^2)`` memory."""
 
     def __init__(self, matrix):
-        M = as_tensor(matrix, "matrix")
+        M = dense(matrix, "matrix")
         if M.dim() != 2 or M.shape[0] != M.shape[1]:
             raise MDPValidationError("matrix", "expected a square [P, P] matrix",
                                      value=tuple(M.shape))
@@ -946,12 +948,10 @@ class KnownObservation(ObservationModel):
             idx = tuple(int(i) for i in bad.nonzero()[0])
             raise MDPValidationError("matrix", "entries must be finite and non-negative", idx,
                                      float(M[idx]))
-        rows = M.sum(-1)
-        off = (rows - 1).abs() > 1e-8
-        if off.any():
-            g = int(off.nonzero()[0, 0])
-            raise MDPValidationError("matrix", "rows (ground truth) must sum to 1", g,
-                                     float(rows[g]))
+        rows = stochastic_rows(M, "matrix", "rows (ground truth)", prob_tol(matrix))
+        fix = (rows - 1).abs() > RENORMALIZE_ABOVE
+        if fix.any():
+            M = M / torch.where(fix, rows, torch.ones_like(rows))[:, None]
         self._log_columns = M.log().t().contiguous()  # [o, g]
 
     def _check(self, mdp: TabularMDP) -> None:
