@@ -190,6 +190,19 @@ def trajectory_list(trajectories, field: str = "trajectories") -> list:
                                   value=type(trajectories).__name__) from exc
 
 
+def _trajectories(trajectories, field: str, empty: str | None = None) -> list[Trajectory]:
+    """:func:`trajectory_list`, every element a Trajectory; an empty list is refused
+    when ``empty`` is given (``"empty: {empty} at least one trajectory"``)."""
+    trajectories = trajectory_list(trajectories, field)
+    if empty is not None and not trajectories:
+        raise DataValidationError(field, f"empty: {empty} at least one trajectory")
+    for n, tr in enumerate(trajectories):
+        if not isinstance(tr, Trajectory):
+            raise DataValidationError(f"{field}[{n}]", "expected a Trajectory",
+                                      value=type(tr).__name__)
+    return trajectories
+
+
 def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
                           field: str = "trajectories", allow_disallowed: bool = False) -> None:
     """Check index ranges and allowed actions of every trajectory against ``mdp``.
@@ -198,14 +211,9 @@ def validate_trajectories(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     of a NoisyTrajectory may be disallowed pairs only if ``allow_disallowed`` is set.
     """
     check_mdp(mdp)
-    trajectories = trajectory_list(trajectories, field)
-    if len(trajectories) == 0:
-        raise DataValidationError(field, "empty: a session needs at least one trajectory")
+    trajectories = _trajectories(trajectories, field, "a session needs")
     S, A = mdp.num_states, mdp.num_actions
     for n, tr in enumerate(trajectories):
-        if not isinstance(tr, Trajectory):
-            raise DataValidationError(f"{field}[{n}]", "expected a Trajectory",
-                                      value=type(tr).__name__)
         s, a = tr.states, tr.actions
         bad = (s < 0) | (s >= S)
         if bad.any():
@@ -282,13 +290,7 @@ def observed_batch(mdp: TabularMDP, trajectories: Sequence[Trajectory],
     the MDP, and for trajectories longer than a finite horizon.
     """
     check_mdp(mdp)
-    trajectories = trajectory_list(trajectories, field)
-    if not trajectories:
-        raise DataValidationError(field, "empty: need at least one trajectory")
-    for n, tr in enumerate(trajectories):
-        if not isinstance(tr, Trajectory):
-            raise DataValidationError(f"{field}[{n}]", "expected a Trajectory",
-                                      value=type(tr).__name__)
+    trajectories = _trajectories(trajectories, field, "need")
     lengths = torch.tensor([len(t) for t in trajectories], dtype=torch.long)
     N, T = len(trajectories), int(lengths.max())
     states = torch.cat([t.states for t in trajectories])
@@ -657,11 +659,7 @@ def save_trajectories(path: str | os.PathLike, trajectories: Iterable[Trajectory
     lengths, a count and a checksum.  Writes atomically (:func:`atomic_write`).
     """
     path = _as_path(path)
-    trajs = trajectory_list(trajectories)
-    for n, t in enumerate(trajs):
-        if not isinstance(t, Trajectory):
-            raise DataValidationError(f"trajectories[{n}]", "expected a Trajectory",
-                                      value=type(t).__name__)
+    trajs = _trajectories(trajectories, "trajectories")
     kind = _kind(trajs)
     suffix = path.suffix.lower()
     if suffix == ".jsonl":

@@ -13,6 +13,7 @@ hide the difference.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import itertools
 import warnings
@@ -367,14 +368,12 @@ class TabularMDP(MDPBase):
         return theta
 
     def with_horizon(self, horizon: int | None) -> TabularMDP:
-        """The same MDP with another horizon (validated like the constructor's)."""
-        return TabularMDP(
-            self.transitions, self.reward_features, self.initial, self.discount,
-            horizon=horizon, obs_features=self.obs_features, allowed=self.allowed,
-            state_names=self.state_names, action_names=self.action_names,
-            reward_feature_names=self.reward_feature_names,
-            obs_feature_names=self.obs_feature_names if self.obs_features is not None
-            else None)
+        """The same MDP with another horizon (checked like the constructor's; the other,
+        already checked, arrays are shared: they are read-only)."""
+        other = copy.copy(self)
+        _, other.horizon = _discount_horizon(self.discount, horizon, self.num_states,
+                                             self.num_actions)
+        return other
 
     def fingerprint(self) -> str:
         """A SHA-256 digest of the arrays and constants that define this MDP."""
