@@ -493,21 +493,7 @@ def factored_mdp(
     ``"uniform"`` over the reachable states, ``"start"`` (uniform over ``start``) or a
     function giving an unnormalized weight per state.
     """
-    if not isinstance(factors, Mapping):
-        raise MDPValidationError("factors", "expected a mapping name -> list of values",
-                                 value=type(factors).__name__)
-    names = tuple(factors)
-    if not names:
-        raise MDPValidationError("factors", "need at least one factor")
-    for n, vals in factors.items():
-        if isinstance(vals, (str, bytes)) or not isinstance(vals, Iterable):
-            raise MDPValidationError(f"factors[{n!r}]", "expected a list of values",
-                                     value=vals)
-    if isinstance(actions, (str, bytes)) or not isinstance(actions, Iterable):
-        raise MDPValidationError("actions", "expected a list of action names", value=actions)
-    actions = list(actions)
-    if not actions:
-        raise MDPValidationError("actions", "need at least one action")
+    names, actions = _check_factors(factors, actions)
     allowed = allowed or (lambda s, a: True)
     all_states = [dict(zip(names, vals)) for vals in itertools.product(*factors.values())]
     if valid is not None:
@@ -518,35 +504,8 @@ def factored_mdp(
     for r in roots:
         if any(n not in r for n in names) or key(r) not in valid_keys:
             raise MDPValidationError("start", "not a valid state", value=r)
-
-    # Breadth-first reachability under allowed actions.
-    order: list[tuple] = []
-    seen: set[tuple] = set()
-    frontier = [key(r) for r in roots]
-    succ: dict[tuple, dict[str, list[tuple[float, tuple]]]] = {}
-    while frontier:
-        nxt_frontier = []
-        for k in frontier:
-            if k in seen:
-                continue
-            seen.add(k)
-            order.append(k)
-            st = dict(zip(names, k))
-            succ[k] = {}
-            for a in actions:
-                if not allowed(st, a):
-                    continue
-                outs = []
-                for p, ns in _outcomes(dynamics, st, a, names):
-                    nk = key(ns)
-                    if nk not in valid_keys:
-                        raise MDPValidationError("dynamics", f"action {a!r} from {st} leads "
-                                                 "to an invalid state", value=ns)
-                    outs.append((_real_scalar(p, "dynamics"), nk))
-                    if nk not in seen:
-                        nxt_frontier.append(nk)
-                succ[k][a] = outs
-        frontier = nxt_frontier
+    order, succ = _reachable(names, actions, dynamics, allowed, [key(r) for r in roots],
+                             valid_keys)
     # Canonical order: the product order of the factor values (independent of the BFS).
     position = {key(s): i for i, s in enumerate(all_states)}
     order.sort(key=position.__getitem__)
@@ -568,14 +527,78 @@ def factored_mdp(
     phi = _stack_rows(phi_rows, "reward_features").reshape(S, A, -1)
     psi = (_stack_rows(psi_rows, "obs_features").reshape(S, A, -1)
            if obs_features is not None else None)
+    p0 = _factored_initial(initial, [dict(zip(names, k)) for k in order],
+                           [index[key(r)] for r in roots])
+    state_names = [",".join(f"{n}={v}" for n, v in zip(names, k)) for k in order]
+    mdp = TabularMDP(T, phi, p0, discount, horizon, obs_features=psi, allowed=allow,
+                     state_names=state_names, action_names=actions,
+                     reward_feature_names=reward_feature_names,
+                     obs_feature_names=obs_feature_names)
+    return FactoredMDP(mdp, names, tuple(order), index)
+
+
+def _check_factors(factors, actions) -> tuple[tuple[str, ...], list]:
+    """The factor names and the action list of :func:`factored_mdp`, checked."""
+    if not isinstance(factors, Mapping):
+        raise MDPValidationError("factors", "expected a mapping name -> list of values",
+                                 value=type(factors).__name__)
+    names = tuple(factors)
+    if not names:
+        raise MDPValidationError("factors", "need at least one factor")
+    for n, vals in factors.items():
+        if isinstance(vals, (str, bytes)) or not isinstance(vals, Iterable):
+            raise MDPValidationError(f"factors[{n!r}]", "expected a list of values",
+                                     value=vals)
+    if isinstance(actions, (str, bytes)) or not isinstance(actions, Iterable):
+        raise MDPValidationError("actions", "expected a list of action names", value=actions)
+    actions = list(actions)
+    if not actions:
+        raise MDPValidationError("actions", "need at least one action")
+    return names, actions
+
+
+def _reachable(names, actions, dynamics, allowed, frontier: list[tuple], valid_keys: set
+               ) -> tuple[list[tuple], dict]:
+    """Breadth-first reachability under the allowed actions: the states reached (in BFS
+    order) and their successors ``{state: {action: [(prob, next_state), ...]}}``."""
+    order: list[tuple] = []
+    seen: set[tuple] = set()
+    succ: dict[tuple, dict[str, list[tuple[float, tuple]]]] = {}
+    while frontier:
+        nxt_frontier = []
+        for k in frontier:
+            if k in seen:
+                continue
+            seen.add(k)
+            order.append(k)
+            st = dict(zip(names, k))
+            succ[k] = {}
+            for a in actions:
+                if not allowed(st, a):
+                    continue
+                outs = []
+                for p, ns in _outcomes(dynamics, st, a, names):
+                    nk = tuple(ns[n] for n in names)
+                    if nk not in valid_keys:
+                        raise MDPValidationError("dynamics", f"action {a!r} from {st} leads "
+                                                 "to an invalid state", value=ns)
+                    outs.append((real_scalar(p, "dynamics"), nk))
+                    if nk not in seen:
+                        nxt_frontier.append(nk)
+                succ[k][a] = outs
+        frontier = nxt_frontier
+    return order, succ
+
+
+def _factored_initial(initial, states: list[dict], roots: list[int]) -> np.ndarray:
+    """The initial distribution of :func:`factored_mdp` over ``states`` (normalized)."""
     if initial == "uniform":
-        p0 = np.ones(S)
+        p0 = np.ones(len(states))
     elif initial == "start":
-        p0 = np.zeros(S)
-        for r in roots:
-            p0[index[key(r)]] = 1.0
+        p0 = np.zeros(len(states))
+        p0[roots] = 1.0
     elif callable(initial):
-        p0 = np.array([_real_scalar(initial(dict(zip(names, k))), "initial") for k in order])
+        p0 = np.array([real_scalar(initial(st), "initial") for st in states])
         if not np.all(np.isfinite(p0)) or (p0 < 0).any():
             raise MDPValidationError("initial", "weights must be finite and non-negative",
                                      value=p0[~np.isfinite(p0) | (p0 < 0)][0])
@@ -584,13 +607,7 @@ def factored_mdp(
                                  value=initial)
     if p0.sum() <= 0:
         raise MDPValidationError("initial", "weights sum to zero")
-    p0 = p0 / p0.sum()
-    state_names = [",".join(f"{n}={v}" for n, v in zip(names, k)) for k in order]
-    mdp = TabularMDP(T, phi, p0, discount, horizon, obs_features=psi, allowed=allow,
-                     state_names=state_names, action_names=actions,
-                     reward_feature_names=reward_feature_names,
-                     obs_feature_names=obs_feature_names)
-    return FactoredMDP(mdp, names, tuple(order), index)
+    return p0 / p0.sum()
 
 
 def _outcomes(dynamics, st: dict, a, names) -> list[tuple[Any, dict]]:
