@@ -289,18 +289,19 @@ class TabularMDP(MDPBase):
 
     def expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """``sum_s' T(s' | s, a) V(s')`` for ``V`` ``[..., S]``; returns ``[..., S, A]``."""
-        S = self.num_states
-        if not torch.is_tensor(values) or values.dim() < 1 or values.shape[-1] != S:
-            raise MDPValidationError("values", f"expected a tensor [..., {S}]",
-                                     value=tuple(getattr(values, "shape", ())))
-        if values.is_sparse:
-            values = values.to_dense()
-        if values.dtype != self.dtype:
-            values = values.to(self.dtype)
-        with torch.no_grad():
-            if not bool(torch.isfinite(values).all()):
-                raise MDPValidationError("values", "must be finite")
-        return self._expected_next(values)
+        return self._expected_next(self._operand(values, "values", (self.num_states,)))
+
+    def _operand(self, x, field: str, trailing: tuple) -> torch.Tensor:
+        """A finite tensor ``[..., *trailing]`` of the MDP's dtype (dense)."""
+        if not torch.is_tensor(x) or x.dim() < len(trailing) or \
+                tuple(x.shape[x.dim() - len(trailing):]) != trailing:
+            dims = ", ".join(str(d) for d in trailing)
+            raise MDPValidationError(field, f"expected a tensor [..., {dims}]",
+                                     value=tuple(getattr(x, "shape", ())))
+        x = x.to_dense() if x.is_sparse else x
+        x = x if x.dtype == self.dtype else x.to(self.dtype)
+        check_finite(x, field, locate=False)
+        return x
 
     def _expected_next(self, values: torch.Tensor) -> torch.Tensor:
         """:meth:`expected_next` without the checks (for the planning loops)."""
@@ -315,19 +316,8 @@ class TabularMDP(MDPBase):
 
     def push_forward(self, pair_mass: torch.Tensor) -> torch.Tensor:
         """``sum_{s,a} m(s, a) T(s' | s, a)`` for ``m`` of shape ``[..., S, A]``; ``[..., S]``."""
-        S, A = self.num_states, self.num_actions
-        if not torch.is_tensor(pair_mass) or pair_mass.dim() < 2 or \
-                tuple(pair_mass.shape[-2:]) != (S, A):
-            raise MDPValidationError("pair_mass", f"expected a tensor [..., {S}, {A}]",
-                                     value=tuple(getattr(pair_mass, "shape", ())))
-        if pair_mass.is_sparse:
-            pair_mass = pair_mass.to_dense()
-        if pair_mass.dtype != self.dtype:
-            pair_mass = pair_mass.to(self.dtype)
-        with torch.no_grad():
-            if not bool(torch.isfinite(pair_mass).all()):
-                raise MDPValidationError("pair_mass", "must be finite")
-        return self._push_forward(pair_mass)
+        return self._push_forward(self._operand(pair_mass, "pair_mass",
+                                                (self.num_states, self.num_actions)))
 
     def _push_forward(self, pair_mass: torch.Tensor) -> torch.Tensor:
         """:meth:`push_forward` without the checks (for the planning loops)."""
@@ -344,9 +334,7 @@ class TabularMDP(MDPBase):
         """``r = phi @ theta``: ``[S, A]`` for ``theta [K]``, ``[B, S, A]`` for ``[B, K]``."""
         theta = self.check_theta(theta)
         r = torch.einsum("sak,...k->...sa", self.reward_features, theta)
-        with torch.no_grad():
-            finite = bool(torch.isfinite(r).all())
-        if not finite:
+        if not bool(torch.isfinite(r.detach()).all()):
             raise MDPValidationError(
                 "theta", "the rewards phi @ theta overflow (not finite): scale theta down",
                 value=float(theta.detach().abs().max()))
@@ -361,10 +349,7 @@ class TabularMDP(MDPBase):
         if theta.dim() not in (1, 2) or theta.shape[-1] != K:
             raise MDPValidationError("theta", f"expected shape [{K}] or [B, {K}]",
                                      value=tuple(theta.shape))
-        with torch.no_grad():
-            finite = bool(torch.isfinite(theta).all())
-        if not finite:
-            raise MDPValidationError("theta", "must be finite")
+        check_finite(theta, "theta", locate=False)
         return theta
 
     def with_horizon(self, horizon: int | None) -> TabularMDP:

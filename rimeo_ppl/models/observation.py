@@ -35,6 +35,7 @@ from ..validate import (
     RENORMALIZE_ABOVE,
     as_tensor,
     dense,
+    positive_number,
     prob_tol,
     probabilities,
     stochastic_rows,
@@ -896,9 +897,7 @@ class ConfidenceEvidence(ObservationModel):
         if not isinstance(base, FeatureNoise):
             raise MDPValidationError("base", "expected a FeatureNoise model",
                                      value=type(base).__name__)
-        if not (isinstance(scale, int | float) and math.isfinite(scale) and scale > 0):
-            raise MDPValidationError("scale", "must be a positive finite float", value=scale)
-        self.base, self.scale = base, float(scale)
+        self.base, self.scale = base, positive_number(scale, "scale")
 
     def log_prob(self, mdp, observed, confidence=None):
         # The kernel and normalizer rows once per distinct observed pair, then per step
