@@ -91,11 +91,14 @@ class MDPValidationError(RimeoError, ValueError):
         self.field = field
         self.index = index
         self.value = None if value is _UNSET else value
-        where = f"{field}" if index is None else f"{field}[{_fmt_index(index)}]"
-        text = f"{where}: {message}"
+        text = f"{self._where(field, index)}: {message}"
         if value is not _UNSET:
             text += f" (got {_fmt_value(value)})"
         ValueError.__init__(self, text)
+
+    @staticmethod
+    def _where(field: str, index: Any) -> str:
+        return f"{field}" if index is None else f"{field}[{_fmt_index(index)}]"
 
     def __str__(self) -> str:  # one plain message, also for the KeyError subclass
         return str(self.args[0]) if self.args else ""
@@ -108,17 +111,9 @@ class DataValidationError(MDPValidationError):
     ``index`` is always a time step (the trajectory is part of ``field``).
     """
 
-    def __init__(self, field: str, message: str | None = None, index=None, value=_UNSET):
-        if message is None:  # rebuilt from its full message (pickle, pyro.poutine.trace)
-            MDPValidationError.__init__(self, field)
-            return
-        self.field, self.index = field, index
-        self.value = None if value is _UNSET else value
-        text = field if index is None else f"{field}, step {index}"
-        text += f": {message}"
-        if value is not _UNSET:
-            text += f" (got {_fmt_value(value)})"
-        ValueError.__init__(self, text)
+    @staticmethod
+    def _where(field: str, index: Any) -> str:
+        return field if index is None else f"{field}, step {index}"
 
 
 class LearnerOptionError(MDPValidationError):

@@ -1,4 +1,4 @@
-"""Tabular MDPs: validated containers, factored builders and policy rollouts.
+"""Tabular MDPs: validated containers and factored builders.
 
 A :class:`TabularMDP` holds everything the rest of rimeo_ppl needs about the expert's
 (incomplete) MDP ``<S, A, T>`` plus the feature maps used for the reward
@@ -47,7 +47,7 @@ from .validate import (
     stochastic_rows,
 )
 
-# Names that modules not yet moved to rimeo_ppl.validate still import from here (issue 18).
+# Names other modules still import from here (issue 18: the lead points them to validate).
 _check_finite, _dense, _positive_int, _real_scalar = check_finite, dense, positive_int, \
     real_scalar
 
