@@ -200,9 +200,6 @@ class _Arithmetic:
     def pull(self, ops: PairTransitions, x):
         return ops.pull_log(x) if self.log_space else ops.pull(x)
 
-    def to_prob(self, x):
-        return x.exp() if self.log_space else x
-
 
 _SCALED, _LOG = _Arithmetic(False), _Arithmetic(True)
 
