@@ -1,7 +1,8 @@
 """The library does not import the paper's domains (domains depend on rimeo_ppl, never the
 reverse): every import statement of every module under rimeo_ppl/, at module level or in
 a function, is read from the source.  (The experiments' registry names its domains by
-module path, data it imports at run time: the hook, not a dependency.)"""
+module path, data it imports at run time: the hook, not a dependency.)  And the import
+graph of the library, read the same way, has no cycle."""
 
 import ast
 from pathlib import Path
