@@ -197,9 +197,15 @@ def kl_reliability(p_true, p_est, eps: float = 1e-6) -> float:
     return float((t1 + t0).sum(-1))
 
 
-def _true_reward(mdp: TabularMDP, true_theta) -> torch.Tensor:
+def _evaluation_inputs(mdp: TabularMDP, true_theta, learned_policy, expert_policy):
+    """The true reward ``[S, A]``, the expert's policy (optimal for ``true_theta`` unless
+    given) and the learned one, both stationary ``[S, A]``."""
     check_mdp(mdp)
-    return mdp.rewards(mdp.check_theta(as_tensor(true_theta, "true_theta"))).detach()
+    S, A = mdp.num_states, mdp.num_actions
+    r = mdp.rewards(mdp.check_theta(as_tensor(true_theta, "true_theta"))).detach()
+    expert = (optimal_policy(mdp, true_theta) if expert_policy is None
+              else _policy(expert_policy, "expert_policy", S, A))
+    return r, expert, _policy(learned_policy, "learned_policy", S, A)
 
 
 def inverse_learning_error(mdp: TabularMDP, true_theta, learned_policy,
@@ -209,11 +215,7 @@ def inverse_learning_error(mdp: TabularMDP, true_theta, learned_policy,
     ``pi*`` is the expert's optimal policy (computed from ``true_theta`` unless given);
     ``pi_L`` is the learned policy as given (stochastic policies are evaluated as such).
     """
-    S, A = mdp.num_states, mdp.num_actions
-    r = _true_reward(mdp, true_theta)
-    expert = (optimal_policy(mdp, true_theta) if expert_policy is None
-              else _policy(expert_policy, "expert_policy", S, A))
-    learned = _policy(learned_policy, "learned_policy", S, A)
+    r, expert, learned = _evaluation_inputs(mdp, true_theta, learned_policy, expert_policy)
     v_star = policy_values(mdp, expert, r)
     v_l = policy_values(mdp, learned, r)
     return float((v_star - v_l).abs().sum() / v_star.abs().sum().clamp_min(1e-300))
@@ -223,11 +225,7 @@ def expected_value_difference(mdp: TabularMDP, true_theta, learned_policy,
                               expert_policy=None) -> float:
     """EVD ``= E_{p0}[V^{pi*}] - E_{p0}[V^{pi_L}]`` under the true reward (>= 0 for the
     optimal expert)."""
-    S, A = mdp.num_states, mdp.num_actions
-    r = _true_reward(mdp, true_theta)
-    expert = (optimal_policy(mdp, true_theta) if expert_policy is None
-              else _policy(expert_policy, "expert_policy", S, A))
-    learned = _policy(learned_policy, "learned_policy", S, A)
+    r, expert, learned = _evaluation_inputs(mdp, true_theta, learned_policy, expert_policy)
     return float(mdp.initial @ (policy_values(mdp, expert, r) - policy_values(mdp, learned, r)))
 
 
