@@ -8,6 +8,7 @@ from .data import (
     NoisyTrajectory,
     Trajectory,
     load_trajectories,
+    rollout,
     save_trajectories,
     validate_trajectories,
 )
@@ -25,6 +26,7 @@ from .errors import (
     UnattainableTargetError,
     UnknownMethodError,
     UnknownOptionError,
+    UnsupportedError,
 )
 from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
 from .learners import (  # noqa: E402
@@ -35,7 +37,7 @@ from .learners import (  # noqa: E402
     SessionResult,
     make_learner,
 )
-from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp, rollout
+from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp
 from .planning import (
     ConvergenceError,
     SoftSolution,
@@ -74,6 +76,7 @@ __all__ = [
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
+    "UnsupportedError",
     "FactoredMDP",
     "MDPValidationError",
     "MaxEntIRLResult",

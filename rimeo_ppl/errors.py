@@ -19,6 +19,10 @@ not converge), so existing ``except ValueError`` code keeps working.
   (missing, truncated, corrupt, foreign, another version, class or MDP, inconsistent).
 * :class:`ConvergenceError` (``RuntimeError``): an iterative solver did not reach its
   documented tolerance within its cap.
+* :class:`UnsupportedError` (``NotImplementedError``): valid inputs in a combination the
+  library does not implement (autograd through the sparse infinite-horizon solve).
+* :class:`rimeo_ppl.extras.MissingExtraError` (``ImportError``): an optional dependency
+  is not installed.
 
 Warnings derive from :class:`RimeoWarning` (``UserWarning``):
 :class:`ConvergenceWarning` (a result is returned with ``converged=False``),
@@ -52,6 +56,7 @@ __all__ = [
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
+    "UnsupportedError",
 ]
 
 
@@ -86,11 +91,14 @@ class MDPValidationError(RimeoError, ValueError):
         self.field = field
         self.index = index
         self.value = None if value is _UNSET else value
-        where = f"{field}" if index is None else f"{field}[{_fmt_index(index)}]"
-        text = f"{where}: {message}"
+        text = f"{self._where(field, index)}: {message}"
         if value is not _UNSET:
             text += f" (got {_fmt_value(value)})"
         ValueError.__init__(self, text)
+
+    @staticmethod
+    def _where(field: str, index: Any) -> str:
+        return f"{field}" if index is None else f"{field}[{_fmt_index(index)}]"
 
     def __str__(self) -> str:  # one plain message, also for the KeyError subclass
         return str(self.args[0]) if self.args else ""
@@ -103,17 +111,9 @@ class DataValidationError(MDPValidationError):
     ``index`` is always a time step (the trajectory is part of ``field``).
     """
 
-    def __init__(self, field: str, message: str | None = None, index=None, value=_UNSET):
-        if message is None:  # rebuilt from its full message (pickle, pyro.poutine.trace)
-            MDPValidationError.__init__(self, field)
-            return
-        self.field, self.index = field, index
-        self.value = None if value is _UNSET else value
-        text = field if index is None else f"{field}, step {index}"
-        text += f": {message}"
-        if value is not _UNSET:
-            text += f" (got {_fmt_value(value)})"
-        ValueError.__init__(self, text)
+    @staticmethod
+    def _where(field: str, index: Any) -> str:
+        return field if index is None else f"{field}, step {index}"
 
 
 class LearnerOptionError(MDPValidationError):
@@ -165,6 +165,11 @@ class CorruptFileError(RimeoError, ValueError):
 
 class ConvergenceError(RimeoError, RuntimeError):
     """An iterative solver did not reach its documented tolerance within its cap."""
+
+
+class UnsupportedError(RimeoError, NotImplementedError):
+    """Valid inputs in a combination the library does not implement; the message says
+    which and what works instead."""
 
 
 class RimeoWarning(UserWarning):
