@@ -47,6 +47,7 @@ from rimeo_ppl.data import (
     load_trajectories,
     save_trajectories,
 )
+from rimeo_ppl.errors import CacheError
 from rimeo_ppl.mdp import MDPValidationError, TabularMDP
 
 __all__ = [
@@ -233,7 +234,7 @@ def _publish(entry: Path, noisy: list, truth: list, shape: EntryShape | None = N
                 except OSError:
                     pass
                 shutil.rmtree(aside, ignore_errors=True)
-        raise OSError(f"could not publish the cache entry {entry}")
+        raise CacheError(f"could not publish the cache entry {entry}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

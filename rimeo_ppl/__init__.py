@@ -13,6 +13,7 @@ from .data import (
     validate_trajectories,
 )
 from .errors import (
+    CacheError,
     ConvergenceWarning,
     CorruptFileError,
     DemonstrationHorizonWarning,
@@ -23,6 +24,7 @@ from .errors import (
     RegularizedFitWarning,
     RimeoError,
     RimeoWarning,
+    SimulationError,
     UnattainableTargetError,
     UnknownMethodError,
     UnknownOptionError,
@@ -76,6 +78,8 @@ __all__ = [
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
+    "SimulationError",
+    "CacheError",
     "UnsupportedError",
     "FactoredMDP",
     "MDPValidationError",

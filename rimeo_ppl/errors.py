@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 __all__ = [
+    "CacheError",
     "ConvergenceError",
     "ConvergenceWarning",
     "CorruptFileError",
@@ -53,6 +54,7 @@ __all__ = [
     "RegularizedFitWarning",
     "RimeoError",
     "RimeoWarning",
+    "SimulationError",
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
@@ -165,6 +167,14 @@ class CorruptFileError(RimeoError, ValueError):
 
 class ConvergenceError(RimeoError, RuntimeError):
     """An iterative solver did not reach its documented tolerance within its cap."""
+
+
+class SimulationError(RimeoError, RuntimeError):
+    """A domain simulator left its MDP, or was used out of order (the message says how)."""
+
+
+class CacheError(RimeoError, OSError):
+    """A recording cache entry could not be written or published."""
 
 
 class UnsupportedError(RimeoError, NotImplementedError):

@@ -80,28 +80,9 @@ _ALLOWED = {
     "argparse.ArgumentTypeError",  # argparse's protocol for type= callables (exit 2)
     "gym.error.ResetNeeded",  # Gymnasium's protocol for environments
     "out['error']",  # threads.run_with_threads re-raises the worker's exception, whatever it is
+    "outcome.exception",  # schedule re-raises a failed run's own exception, whatever it is
 }
 
-#: Files of other branches of issue 18 (experiments, domains) that still raise builtin
-#: exceptions: the lead clears this list after the merge.
-_NOT_YET = {
-    "domains/onion_sorting/mdp.py",
-    "domains/onion_sorting/perception.py",
-    "domains/onion_sorting/primitives.py",
-    "domains/onion_sorting/scene.py",
-    "domains/onion_sorting/sim.py",
-    "domains/perimeter_patrol/mdp.py",
-    "domains/perimeter_patrol/perception.py",
-    "domains/perimeter_patrol/sim.py",
-    "domains/recording.py",
-    "rimeo_ppl/experiments/__init__.py",
-    "rimeo_ppl/experiments/cli.py",
-    "rimeo_ppl/experiments/executors.py",
-    "rimeo_ppl/experiments/report.py",
-    "rimeo_ppl/experiments/runner.py",
-    "rimeo_ppl/experiments/schedule.py",
-    "rimeo_ppl/experiments/sweep.py",
-}
 
 
 def _class_bases() -> dict[str, set[str]]:
@@ -198,9 +179,7 @@ def test_every_raise_is_a_rimeo_error():
     NotImplementedError, module ``__getattr__``, private signals caught in their module,
     KeyboardInterrupt subclasses)."""
     found = _offenders()
-    assert [f for f in found if f.split(":")[0] not in _NOT_YET] == [], \
-        "raise a RimeoError subclass (rimeo_ppl.errors)"
-    assert len(found) > 0 or not _NOT_YET  # the reader reads the raises
+    assert found == [], "raise a RimeoError subclass (rimeo_ppl.errors)"
 
 
 def test_the_raise_reader_flags_a_builtin_raise(tmp_path):

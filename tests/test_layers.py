@@ -7,8 +7,6 @@ graph of the library, read the same way, has no cycle."""
 import ast
 from pathlib import Path
 
-import pytest
-
 import rimeo_ppl
 
 PACKAGE = Path(rimeo_ppl.__file__).parent
@@ -148,7 +146,5 @@ def test_the_core_has_no_import_cycle():
     assert cycles == []
 
 
-@pytest.mark.xfail(strict=False, reason="rimeo_ppl.experiments still has import cycles "
-                   "(issue 18: fixed on the experiments branch; flip this after its merge)")
 def test_experiments_have_no_import_cycle():
     assert import_cycles(import_graph(PACKAGE)) == []

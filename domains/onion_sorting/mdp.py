@@ -19,6 +19,7 @@ from collections.abc import Mapping
 
 import torch
 
+from rimeo_ppl.errors import MDPValidationError
 from rimeo_ppl.mdp import DTYPE, FactoredMDP, TabularMDP, factored_mdp
 from rimeo_ppl.problem import TabularProblem
 from rimeo_ppl.seeding import Seed
@@ -138,7 +139,7 @@ def _outcomes(s: dict, a: str) -> list[tuple[float, dict]]:
         return [(1.0, {"onion": "placed", "prediction": "unknown", "ee": "conveyor"})]
     if a == "ClaimNewOnion":
         return [(1.0, {"onion": "conveyor", "prediction": "unknown", "ee": s["ee"]})]
-    raise ValueError(f"unknown action {a!r}")
+    raise MDPValidationError("action", "unknown action", value=a)
 
 
 def _dynamics(s: dict, a: str) -> list[tuple[float, dict]]:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rimeo_ppl.errors import RimeoError, SimulationError
 from rimeo_ppl.mdp import TabularMDP
 
 from .._pybullet import p
@@ -228,7 +229,7 @@ class BlemishClassifier:
                    float(d["bias"]), dict(d.get("info", {})))
 
 
-class ClassifierAssetError(ValueError):
+class ClassifierAssetError(RimeoError, ValueError):
     """The blemish classifier file is missing, unreadable or for another perception version."""
 
 
@@ -419,7 +420,7 @@ class Perceiver:
     def frame_estimate(self, frame: Frame) -> FrameEstimate:
         """Estimates from one frame for the tracked onion and the hand (adds sensor noise)."""
         if self.tracked is None:
-            raise RuntimeError("Perceiver.start() must be called first")
+            raise SimulationError("Perceiver.start() must be called first")
         onion_mask = frame.body == self.tracked
         hand_mask = (frame.body == self.robot_id) & np.isin(frame.link, HAND_LINKS)
         xo = self._point(onion_mask, frame)

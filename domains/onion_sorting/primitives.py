@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rimeo_ppl.errors import MDPValidationError, SimulationError
+
 from .._pybullet import p
 from .arm import FINGER_CLOSED, FINGER_OPEN, SUBSTEPS
 from .geometry import (
@@ -75,7 +77,7 @@ def execute(scene: OnionScene, action: str, force_success: bool = False,
     hand first puts it back on the belt.
     """
     if action not in ACTIONS:
-        raise ValueError(f"unknown action {action!r}")
+        raise MDPValidationError("action", "unknown action", value=action)
     held = scene.held is not None
     possible = {
         "ClaimNewOnion": True,
@@ -85,7 +87,7 @@ def execute(scene: OnionScene, action: str, force_success: bool = False,
     }[action]
     if not possible:
         if not evaluation:
-            raise RuntimeError(f"{action} is not possible in state {scene.state()}")
+            raise SimulationError(f"{action} is not possible in state {scene.state()}")
         return Outcome(action, False, (), scene.render())
     if action == "ClaimNewOnion" and held:
         place_on_conveyor(scene, force_success=True)

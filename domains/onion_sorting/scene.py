@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rimeo_ppl.errors import MDPValidationError, SimulationError
+
 from .._pybullet import p, pybullet_data
 from . import primitives
 from .arm import FINGER_OPEN, PandaArm
@@ -160,7 +162,7 @@ class OnionBodies:
             if o.where in ("bin", "loose") and o is not current:
                 self.park(o)
                 return o
-        raise RuntimeError("no free onion body")
+        raise SimulationError("no free onion body")
 
     def on_belt(self) -> list[Onion]:
         return [o for o in self.onions if o.where == "belt"]
@@ -316,7 +318,7 @@ class OnionScene:
             return self._jitter(BIN_DROP, 0.01)
         if region == "conveyor":
             return np.array([BELT_CENTER_X, PLACE_Y, ONION_Z + 0.04])
-        raise ValueError(region)
+        raise MDPValidationError("region", "unknown region", value=region)
 
     def _jitter(self, pos, scale: float = POSE_JITTER) -> np.ndarray:
         return np.asarray(pos, float) + self.rng.normal(0.0, scale, 3)

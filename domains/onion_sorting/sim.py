@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
+from rimeo_ppl.errors import SimulationError
 from rimeo_ppl.mdp import MDPValidationError
 
 from ..common import check_policy, save_recording, trajectories_from_steps
@@ -93,7 +94,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
                 res = scene.execute(a, force_success=True)
                 perceiver.observe_step(res.key_frames, res.after)
             if scene.state() != fm.states[s0]:
-                raise RuntimeError(f"setup reached {scene.state()}, wanted {fm.states[s0]}")
+                raise SimulationError(f"setup reached {scene.state()}, wanted {fm.states[s0]}")
             steps = []
             s = s0
             for _t in range(length):
@@ -102,7 +103,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
                 step = perceiver.observe_step(res.key_frames, res.after)
                 nxt = scene.state()
                 if nxt not in fm.index or T[s, a, fm.index[nxt]] <= 0:
-                    raise RuntimeError(f"simulation left the MDP: {fm.states[s]} --"
+                    raise SimulationError(f"simulation left the MDP: {fm.states[s]} --"
                                        f"{ACTIONS[a]}--> {nxt}")
                 s_next = fm.index[nxt]
                 steps.append(StepRecord(s, a, s_next, res.success, step))

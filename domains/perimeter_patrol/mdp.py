@@ -20,6 +20,7 @@ from collections.abc import Mapping
 
 import torch
 
+from rimeo_ppl.errors import MDPValidationError
 from rimeo_ppl.mdp import DTYPE, FactoredMDP, TabularMDP, factored_mdp
 from rimeo_ppl.problem import TabularProblem
 from rimeo_ppl.seeding import Seed
@@ -130,7 +131,7 @@ def _outcome(s: dict, a: str) -> dict:
         return {**s, "heading": (s["heading"] - 1) % 4}
     if a == "Stop":
         return dict(s)
-    raise ValueError(f"unknown action {a!r}")
+    raise MDPValidationError("action", "unknown action", value=a)
 
 
 def _dynamics(s: dict, a: str) -> list[tuple[float, dict]]:

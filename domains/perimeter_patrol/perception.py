@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from scipy.special import log_ndtr, logsumexp
 
+from rimeo_ppl.errors import MDPValidationError
 from rimeo_ppl.mdp import TabularMDP
 
 from .._pybullet import p
@@ -129,7 +130,7 @@ def state_log_posterior(reading: PoseReading, rows: np.ndarray, cols: np.ndarray
     cells (the states' cells); heading: the wrapped-normal mass of each 90-degree sector.
     """
     if not reading.visible:
-        raise ValueError("no pose estimate: the patroller was out of view")
+        raise MDPValidationError("reading", "no pose estimate: the patroller was out of view")
     ctr = cell_center(rows, cols)
     est = np.asarray(reading.xy)
     half = CELL / 2

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
-from rimeo_ppl.mdp import MDPValidationError
+from rimeo_ppl.errors import MDPValidationError, SimulationError
 
 from .._pybullet import p, pybullet_data
 from ..common import check_policy, save_recording, trajectories_from_steps
@@ -188,7 +188,7 @@ class PatrolScene:
         r, c = int(round(-y / P.CELL)), int(round(x / P.CELL))
         h = int(round(_wrap(yaw) / (math.pi / 2))) % 4
         if not is_open(r, c):
-            raise RuntimeError(f"patroller off the map at {(x, y)} (cell {(r, c)})")
+            raise SimulationError(f"patroller off the map at {(x, y)} (cell {(r, c)})")
         return self.fm.index[(r, c, h)]
 
     def _interpolate(self, target: tuple[float, float, float], frac: float = 1.0,
@@ -216,7 +216,7 @@ class PatrolScene:
         """
         a = ACTIONS.index(action) if isinstance(action, str) else int(action)
         if not 0 <= a < len(ACTIONS):
-            raise ValueError(f"unknown action {action!r}")
+            raise MDPValidationError("action", "unknown action", value=action)
         u = self.rng.random()  # always drawn: the stream does not depend on the action
         ok = (u < SUCCESS) if success is None else bool(success)
         r, c, h = self.fm.states[self.patroller_state()]
@@ -317,7 +317,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
                 ok = scene.execute(a)
                 s_next = scene.patroller_state()
                 if T[s, a, s_next] <= 0:
-                    raise RuntimeError(f"simulation left the MDP: {fm.states[s]} --"
+                    raise SimulationError(f"simulation left the MDP: {fm.states[s]} --"
                                        f"{ACTIONS[a]}--> {fm.states[s_next]}")
                 nxt = scene.sense(noise)
                 seen = perceiver.observe(reading, nxt)

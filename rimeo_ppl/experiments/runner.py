@@ -110,9 +110,9 @@ def _problem_of(dom):
 
 def _labelled_steps(spec: ExperimentSpec, dom, run: int) -> tuple[list, list]:
     """``spec.labelled`` labelled trajectories ``(noisy, truth)`` of the run: the domain's
-    ``labelled(count, seed, data=spec.data, length=..., noise=...)`` (a recorded experiment's labels come
-    from the domain's labelled recording), else its ``simulate`` on a seed no run's data
-    stream uses (``10_007 * s + 5_003`` never equals ``10_007 * s' + 17``)."""
+    ``labelled(count, seed, data=spec.data, length=..., noise=...)`` (a recorded
+    experiment's labels: the domain's labelled recording), else its ``simulate`` on a
+    seed no run's data stream uses (``10_007 * s + 5_003`` never equals ``10_007 * s' + 17``)."""
     if callable(getattr(dom, "labelled", None)):
         length = spec.length if spec.data == "sim" else None
         return dom.labelled(spec.labelled, spec.seed + run, data=spec.data, length=length,

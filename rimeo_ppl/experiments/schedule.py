@@ -235,7 +235,9 @@ class _Execution:
         elif outcome.fatal:  # every run would fail so: stop now, with the error itself
             log.error("%s run %d failed: %s\n%s", cell.label, r, outcome.error,
                       outcome.traceback)
-            raise outcome.exception if outcome.exception is not None else RunsFailedError(
+            if outcome.exception is not None:
+                raise outcome.exception  # the run's own error, re-raised
+            raise RunsFailedError(
                 [Failure(cell.label, r, outcome.error, outcome.traceback, self.tries[ci, r])],
                 self.count, self.total)
         elif self.tries[ci, r] <= self.options.retries:

@@ -240,8 +240,9 @@ def test_cli_plot_redraws_from_the_files(tmp_path, capsys):
 # ---------------------------------------------------------------------- labelled steps
 def test_cli_labelled_steps_reach_calibrate_and_key_the_runs(tmp_path, capsys):
     """``--labelled 2`` end to end: the learner is calibrated on the problem's 2 labelled
-    trajectories (its ``labelled``, on a seed no run's data uses; replayed here), the count is in the files and the summary, and
-    unlabelled runs are refused in the same folder."""
+    trajectories (its ``labelled``, on a seed no run's data uses; replayed here), the
+    count is in the files and the summary, and unlabelled runs are refused in the same
+    folder."""
     import numpy as np
     import torch
 
