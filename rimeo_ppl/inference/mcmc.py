@@ -48,6 +48,7 @@ from ..models.program import (
 )
 from ..planning import discounted_feature_counts, soft_policy
 from ..seeding import Seed, pyro_random_state
+from ..validate import positive_int
 from .forward_backward import GroundTruthSamples
 from .posterior import FeatureExpectations, log_likelihood
 
@@ -286,13 +287,6 @@ def _summary(chain_samples: dict[str, torch.Tensor],
     return out
 
 
-def _positive_int(x, field: str, allow_zero: bool = False) -> int:
-    if isinstance(x, bool) or not isinstance(x, int) or x < (0 if allow_zero else 1):
-        raise MDPValidationError(field, "must be a " + ("non-negative" if allow_zero
-                                                         else "positive") + " int", value=x)
-    return x
-
-
 def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
              reliability=None, num_samples: int, warmup_steps: int, num_chains: int = 1,
              seed: Seed = 0, enumerate: bool = True, draws_per_sample: int = 1,
@@ -322,10 +316,10 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
         target_accept_prob, max_tree_depth, jit_compile, progress_bar: NUTS settings.
     """
     t0 = time.perf_counter()
-    _positive_int(num_samples, "num_samples")
-    _positive_int(warmup_steps, "warmup_steps", allow_zero=True)
-    _positive_int(num_chains, "num_chains")
-    _positive_int(draws_per_sample, "draws_per_sample")
+    positive_int(num_samples, "num_samples")
+    positive_int(warmup_steps, "warmup_steps", minimum=0)
+    positive_int(num_chains, "num_chains")
+    positive_int(draws_per_sample, "draws_per_sample")
     obs = resolve_observed(mdp, trajectories)
     policy = None
     if not isinstance(theta, Distribution):
