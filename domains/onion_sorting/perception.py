@@ -1,89 +1,6 @@
 """Camera perception for the PyBullet onion-sorting scene: images -> observed (s, a) + score.
 
-The learner watches the demonstrator through one fixed camera (:class:`Camera`, the
-TinyRenderer of PyBullet in ``p.DIRECT`` mode, default 160 x 120 pixels).  It estimates the
-tabular MDP's state factors (:mod:`rimeo_ppl.domains.onion_sorting.mdp`) and the action from image
-data only -- RGB, depth and the segmentation mask -- and attaches a confidence to each
-estimate.  Ground truth never enters the estimates; the simulator logs it beside them.
-
-Pipeline, per rendered frame (:meth:`Perceiver.frame_estimate`)
------------------------------------------------------------------
-1. **Regions.**  The segmentation mask gives the pixels of the attended onion and of the
-   Panda's hand (hand and finger links).  Their pixel centroid and median depth are
-   perturbed by Gaussian sensor noise (defaults: 0.7 pixels, 0.05 m of depth)
-   and back-projected through the camera's inverse projection to a 3-D point (the onion's
-   visible surface is pushed back by its radius along the viewing ray to its centre; the
-   hand's point is shifted by a calibrated offset to the grasp point).  Each location
-   factor's posterior is a soft nearest-region rule over axis-aligned boxes
-   (:data:`ONION_REGIONS`, :data:`EE_REGIONS`)::
-
-       q(r | x) ∝ exp(-dist(x, box_r)^2 / (2 tau^2)),   tau = 0.025 m
-
-   An object with fewer than ``min_pixels`` visible pixels (occluded by the arm, out of
-   view) gets the uniform posterior: a low-confidence guess.
-2. **Blemish.**  On the onion's visible pixels (mask eroded by one pixel to drop the
-   shaded limb), colour statistics relative to the onion's own median luminance --
-   the fraction of dark pixels at two thresholds and the luminance spread -- are pooled
-   (feature-wise maximum) over every view of the attended onion so far, so rotating the
-   onion at the eye (the inspection primitive shows its front, its underside rolled
-   towards the camera and its back) can reveal a blemish that one view misses.  A
-   logistic regression (:class:`BlemishClassifier`, fitted on rendered labelled onions by
-   :mod:`.training` and shipped as ``assets/blemish_classifier.json``) turns them into
-   ``b = P(blemished)``.
-3. **Prediction factor.**  The expert's prediction is ``unknown`` until the onion has been
-   inspected, unless a blemish is plainly visible (then it is ``bad``).  With ``kappa``
-   the (soft) evidence that the learner saw the onion at the eye since it was claimed,
-   ``kappa = max(kappa_floor, max_t q_onion,t(eye))``, and ``v = max(0, 2 b - 1)`` the
-   evidence of a plainly visible blemish::
-
-       q(bad) = kappa b + (1 - kappa) v,  q(good) = kappa (1 - b),
-       q(unknown) = (1 - kappa) (1 - v)
-
-   Once the learner sees the onion placed (in the bin or on the belt: the perceived
-   action's probability of a placement), the prediction is forgotten (``unknown``), as in
-   the MDP.
-
-Action (:meth:`Perceiver.observe_step`), from region changes between frames
----------------------------------------------------------------------------
-Three cues compare the frame before the action, the primitive's key frame (the hand at
-its grasp / release / inspection pose) and the frame after:
-
-* where the attended onion is after the action (``q_after(onion region)``);
-* where the hand went (``q_key(hand region)``);
-* whether the attended onion changed identity (a new onion entered the pick zone: the
-  tracker re-targets to it).
-
-Each action has a prototype (ClaimNewOnion: onion on the conveyor, a new onion, the hand
-where it was; Pick: onion at home, hand at the conveyor; Inspect: onion and hand at the
-eye; PlaceInBin: onion and hand at the bin; PlaceOnConveyor: onion placed, hand at the
-conveyor), and ``q(a) ∝ prod_cues (eps + (1 - eps) P(cue matches a's prototype))``.
-
-Observed pair and its score
----------------------------
-The factor posteriors are multiplied, ``J(s, a) = q_onion q_pred q_ee q_action``, and
-restricted to the MDP's valid pairs.  The observed pair is the arg-max (so an invalid
-combination of per-factor arg-maxes is mapped to the most confident valid pair) and its
-score is its share of the valid mass, ``c = J(s*, a*) / sum_valid J`` in ``(0, 1]``.
-
-Confusion mechanisms (what makes the observation noisy, as in the paper's Fig. 1(b))
-------------------------------------------------------------------------------------
-* hover (home) vs eye: both are in the air in front of the camera and depth noise moves
-  an estimate along the viewing ray, which points from one region towards the other;
-  the demonstrator's poses also vary from visit to visit;
-* blemish not visible: a blemish facing away from the camera is missed on the belt, and
-  one near the fingers or the hand can stay out of view through all three inspection
-  views; the skin's darker root / neck caps, mottling, shading and camera noise (0.02 per
-  colour channel) give false alarms;
-* a known-good onion on the conveyor looks like any unclassified onion (``unknown``);
-* occlusion by the arm (uniform posterior) and failed actions (a slipped grasp leaves the
-  onion where it was, which no action prototype matches).
-
-Measured on rendered data (``sim.perception_report``, 240 steps, uniform policy over
-the allowed actions): accuracy onion location 0.99, prediction 0.94, end effector 0.96,
-action 0.99, pair 0.90 (expert policy: pair 0.88); the blemish classifier alone 0.83 on
-fresh onions (one view on the belt or at home, or the three inspection views); pair
-confidence 0.91 when right, 0.70 when wrong; calibration errors (ECE) 0.03 to 0.12.
-The tests print these numbers.
+Design notes: ``domains/README.md``, "Onion sorting: camera perception".
 """
 
 from __future__ import annotations
@@ -97,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rimeo_ppl.errors import RimeoError, SimulationError
 from rimeo_ppl.mdp import TabularMDP
 
 from .._pybullet import p
@@ -311,7 +229,7 @@ class BlemishClassifier:
                    float(d["bias"]), dict(d.get("info", {})))
 
 
-class ClassifierAssetError(ValueError):
+class ClassifierAssetError(RimeoError, ValueError):
     """The blemish classifier file is missing, unreadable or for another perception version."""
 
 
@@ -502,7 +420,7 @@ class Perceiver:
     def frame_estimate(self, frame: Frame) -> FrameEstimate:
         """Estimates from one frame for the tracked onion and the hand (adds sensor noise)."""
         if self.tracked is None:
-            raise RuntimeError("Perceiver.start() must be called first")
+            raise SimulationError("Perceiver.start() must be called first")
         onion_mask = frame.body == self.tracked
         hand_mask = (frame.body == self.robot_id) & np.isin(frame.link, HAND_LINKS)
         xo = self._point(onion_mask, frame)

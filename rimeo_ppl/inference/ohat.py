@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import torch
 
 from ..data import DataValidationError, ObservedBatch
-from ..errors import LearnerStateError
-from ..mdp import DTYPE, MDPValidationError, TabularMDP
+from ..errors import LearnerStateError, MDPValidationError
+from ..mdp import TabularMDP
+from ..validate import DTYPE
 from .statistic import check_array
 
 __all__ = ["ConfidenceStats", "ConstraintTable"]

@@ -53,6 +53,7 @@ from ..inference.em import (
     expected_counts,
     reliability_m_step,
 )
+from ..inference.evidence import log_evidence
 from ..inference.maxent_step import ObservationConstraints, maxent_observation_step
 from ..inference.ohat import ConstraintTable
 from ..inference.posterior import log_likelihood, posterior_statistics
@@ -248,17 +249,15 @@ class RobustMLIRL(RobustIncrementalLearner):
             del base[name]
         fam, mdp = self.family(), self.mdp
         M, (S, A), dtype = mdp.num_obs_features, (mdp.num_states, mdp.num_actions), mdp.dtype
-        size = fam.statistics_size(mdp)
-        base.update(labelled_statistics=torch.zeros(size, dtype=dtype),
+        base.update(labelled_statistics=fam.zero_statistics(mdp),
                     labelled_steps=torch.zeros((), dtype=dtype))
         counts = torch.zeros(count_rows(mdp, base["horizon"]), S, A, dtype=dtype)
         if self.family_path:
             summary = fam.reliability_summary()
             if summary is not None:
                 base["reliability"] = summary.detach().clamp(0.0, 1.0).clone()
-            return FamilyMLState(**base, counts=counts, obs_statistics=torch.zeros(
-                size, dtype=dtype), obs_parameters=fam.parameter_vector().detach().to(
-                dtype).clone())
+            return FamilyMLState(**base, counts=counts, obs_statistics=fam.zero_statistics(mdp),
+                                 obs_parameters=fam.parameter_vector().detach().to(dtype).clone())
         z = torch.zeros((), dtype=dtype)
         em = EMStatistics(counts, torch.zeros(M, dtype=dtype), torch.zeros(M, dtype=dtype),
                           torch.zeros(2 * M, 2 * M, dtype=dtype),
@@ -283,7 +282,7 @@ class RobustMLIRL(RobustIncrementalLearner):
                     fam.check_statistics(self.mdp, value)
                 except RimeoError as exc:
                     raise LearnerStateError(f"{where}: {exc}", field=where) from None
-            else:
+            elif torch.is_tensor(getattr(ref, name)):
                 check_array(where, value, tuple(getattr(ref, name).shape))
 
     def _prior(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -423,17 +422,18 @@ class RobustMLIRL(RobustIncrementalLearner):
         trace, fit = [], None
         for _ in range(opts["em_iterations"]):
             hmm = pair_hmm(mdp, soft_policy(mdp, theta), model)
+            chunks = []  # the family's statistics per chunk (a sparse family's are objects)
 
-            def statistics(post, model=model):
-                return torch.cat([expected_counts(post, rows).reshape(-1), model.statistics(
-                    self.mdp, post.pair_marginals, post.batch)])[None]
+            def statistics(post, model=model, chunks=chunks):
+                chunks.append(model.statistics(self.mdp, post.pair_marginals, post.batch))
+                return expected_counts(post, rows).reshape(-1)[None]
 
             out = posterior_statistics(hmm, batch, {"em": statistics})
             flat = out["em"].sum(0) / N
             trace.append(float(out["log_likelihood"].mean()))
-            counts = (1.0 - weight) * past_counts + weight * flat[:rows * S * A].reshape(
-                rows, S, A)
-            obs_stats = (1.0 - weight) * state.obs_statistics + weight * flat[rows * S * A:]
+            counts = (1.0 - weight) * past_counts + weight * flat.reshape(rows, S, A)
+            obs_stats = (1.0 - weight) * state.obs_statistics + weight * (
+                sum(chunks[1:], chunks[0]) / N)
             fit = mlirl_fit(mdp, counts, init=theta, l2=opts["l2"] / n, tol=opts["tol"],
                             max_iter=opts["max_iter"])
             theta = fit.theta
@@ -452,6 +452,14 @@ class RobustMLIRL(RobustIncrementalLearner):
         return new_state, {"theta": theta, "policy": self.reported_policy(policy),
                            "reliability": None if summary is None else rel,
                            "log_likelihood": float(ll.mean()), "diagnostics": diagnostics}
+
+    def score(self, trajectories: Sequence[Trajectory]) -> float:
+        """Held-out marginal log-likelihood per observed step of ``trajectories`` under the
+        current theta and observation model (:func:`~rimeo_ppl.inference.evidence.log_evidence`)."""
+        batch = self.validate(trajectory_list(trajectories))
+        model = self.current_model() if self.family_path else self.observation_model(
+            evidence=False)
+        return float(log_evidence(self.planning_mdp(), self.planning_policy(), model, batch))
 
     # ------------------------------------------------------------ labelled steps
     def calibrate(self, noisy: Sequence[Trajectory], truth: Sequence[Trajectory]
