@@ -270,14 +270,25 @@ class RobustMLIRL(RobustIncrementalLearner):
 
     def check_state(self, state) -> None:
         """As for every learner, and the family's statistics (its ``check_statistics``,
-        else their size) and parameters (their size)."""
+        else their size) and parameters (a vector the family accepts)."""
         super().check_state(state)
         ref, fam = self.initial_state(), self.family()
-        for name in ("obs_parameters", "obs_statistics", "labelled_statistics"):
+        if hasattr(ref, "obs_parameters"):
+            value = state.obs_parameters  # a sparse family's grow with the data
+            fixed = torch.is_tensor(ref.obs_statistics)
+            check_array("state/obs_parameters", value, tuple(
+                ref.obs_parameters.shape if fixed else value.shape[:1]) or (-1,))
+            try:
+                fam.with_parameter_vector(value)
+            except (RimeoError, ValueError, RuntimeError, IndexError) as exc:
+                raise LearnerStateError(f"state/obs_parameters: not parameters of "
+                                        f"{type(fam).__name__} ({exc})",
+                                        field="state/obs_parameters") from None
+        for name in ("obs_statistics", "labelled_statistics"):
             if not hasattr(ref, name):
                 continue
             value, where = getattr(state, name), f"state/{name}"
-            if name != "obs_parameters" and hasattr(fam, "check_statistics"):
+            if hasattr(fam, "check_statistics"):
                 try:
                     fam.check_statistics(self.mdp, value)
                 except RimeoError as exc:

@@ -48,11 +48,16 @@ def _same(a, b) -> bool:
         a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
-def test_save_load_mid_run_continues_bit_for_bit(tmp_path, mdp, data, method):
-    full = make_learner(method, mdp, seed=9, **_options(method))
+FAMILIES = [("rimeo-ml", {"obs_model": name, "confidence_model": conf})
+            for name in ("asymmetric", "confusion") for conf in ("none", "calibrated")]
+
+
+@pytest.mark.parametrize("method,options", [(m, _options(m)) for m in sorted(METHODS)]
+                         + FAMILIES)
+def test_save_load_mid_run_continues_bit_for_bit(tmp_path, mdp, data, method, options):
+    full = make_learner(method, mdp, seed=9, **options)
     ref = [full.session(s) for s in data + data[:1]]
-    part = make_learner(method, mdp, seed=9, **_options(method))
+    part = make_learner(method, mdp, seed=9, **options)
     for s in data[:2]:
         part.session(s)
     part.save(tmp_path / "s.npz")
