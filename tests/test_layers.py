@@ -137,7 +137,7 @@ def test_the_cycle_finder_finds_a_cycle_and_the_graph_reads_function_imports():
     graph = import_graph(PACKAGE)
     assert "rimeo_ppl.validate" in graph["rimeo_ppl.mdp"]
     assert "rimeo_ppl.models.pair_hmm" in graph["rimeo_ppl.inference.forward_backward"]
-    assert "rimeo_ppl.planning" in graph["rimeo_ppl.learners.base"]  # a function's import
+    assert "rimeo_ppl.planning" in graph["rimeo_ppl.learners.horizon"]  # a function's import
 
 
 def test_the_core_has_no_import_cycle():
