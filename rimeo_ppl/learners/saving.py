@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,9 +18,6 @@ import torch
 from ..data import _as_path, _digest, atomic_write, read_npz
 from ..errors import CorruptFileError, LearnerStateError, MDPValidationError
 from ..mdp import TabularMDP, mdp_type_error
-
-if TYPE_CHECKING:
-    from .base import IncrementalLearner
 
 __all__ = ["STATE_VERSION", "load", "save"]
 
@@ -32,7 +28,7 @@ _READABLE_VERSIONS = (1, 2, 3)
 _MDP_SHAPES = ("num_states", "num_actions", "num_reward_features", "num_obs_features")
 
 
-def _header(learner: IncrementalLearner) -> dict:
+def _header(learner) -> dict:
     mdp = learner.mdp
     return {"format_version": STATE_VERSION, "class": type(learner).__name__,
             "method": learner.method, "seed": learner.seed,
@@ -41,7 +37,7 @@ def _header(learner: IncrementalLearner) -> dict:
                     "fingerprint": mdp.fingerprint()}}
 
 
-def save(learner: IncrementalLearner, path: str | os.PathLike) -> None:
+def save(learner, path: str | os.PathLike) -> None:
     """Write ``learner``'s state atomically (:func:`rimeo_ppl.data.atomic_write`)."""
     path = _as_path(path)
     arrays = {f"state/{k}": v.detach().cpu().numpy()
@@ -52,7 +48,7 @@ def save(learner: IncrementalLearner, path: str | os.PathLike) -> None:
     atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
-def load(cls, path, mdp: TabularMDP, objects: dict) -> IncrementalLearner:
+def load(cls, path, mdp: TabularMDP, objects: dict):
     """A learner of ``cls`` (or a subclass named by the file) restored from ``path``.
 
     Checks the file (a readable ``.npz`` without pickle, a well-formed header), the
@@ -120,7 +116,7 @@ def _read(path, fail) -> tuple[dict, dict[str, np.ndarray]]:
     return _parse_header(raw, fail), raw
 
 
-def _build(cls, header: dict, mdp: TabularMDP, objects: dict, fail) -> IncrementalLearner:
+def _build(cls, header: dict, mdp: TabularMDP, objects: dict, fail):
     """The learner of the header's class, seed and options, for ``mdp``."""
     target = _resolve_class(cls, header["class"], fail)
     if header["method"] != target.method:
@@ -185,14 +181,13 @@ def _parse_header(raw: dict[str, np.ndarray], fail) -> dict:
 
 def _resolve_class(cls, name: str, fail):
     from . import LEARNER_CLASSES
-    from .base import IncrementalLearner
 
-    if cls is not IncrementalLearner and name == cls.__name__:
+    if cls.method != "base" and name == cls.__name__:  # a concrete learner class
         return cls
     if name not in LEARNER_CLASSES:
         raise fail(f"unknown learner class {name!r}", "header.class")
     target = LEARNER_CLASSES[name]
-    if cls is not IncrementalLearner and not issubclass(target, cls):
+    if not issubclass(target, cls):
         raise fail(f"holds a {name}, not a {cls.__name__}", "header.class")
     return target
 
