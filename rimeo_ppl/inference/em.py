@@ -8,7 +8,7 @@ that likelihood with fixed-size sufficient statistics:
   expected feature agreements and disagreements ``[M]``, and (with confidences as
   evidence) the confidence moments ``Q [2M, 2M]``, ``b [2M]``.
 * M-step of ``theta``: MLIRL on the expected counts
-  (:func:`rimeo_ppl.learners.baselines.mlirl_fit`).
+  (:func:`rimeo_ppl.irl.mlirl_fit`).
 * M-step of ``P*``: :func:`reliability_m_step`, the maximizer of
   :func:`expected_reliability_log_likelihood` (exact for the normalized Eq. 6 model: its
   normalizer ``Z(g)`` enters through the expected visits of each pair).
@@ -24,6 +24,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from ..data import ObservedBatch
+from ..mdp import TabularMDP
 from ..models import observation as _obs
 from ..models.observation import (
     _distinct_vectors,
@@ -34,8 +35,10 @@ from ..models.observation import (
 from ..models.pair_hmm import PairHMM
 from .counts import confidence_moments, expected_agreement_counts
 from .posterior import posterior_statistics
+from .statistic import check_array
 
 __all__ = ["EMStatistics", "confidence_scale_m_step", "e_step", "e_step_and_map_pairs",
+           "expected_counts",
            "expected_reliability_log_likelihood", "reliability_m_step"]
 
 
@@ -68,6 +71,27 @@ class EMStatistics:
         return EMStatistics(*[(1.0 - weight) * getattr(self, f.name)
                               + weight * getattr(new, f.name) for f in fields(self)])
 
+    def check(self, mdp: TabularMDP, prefix: str = "") -> None:
+        """Raise :class:`~rimeo_ppl.errors.LearnerStateError` unless it fits ``mdp`` (any
+        number of count rows: the learner knows how many)."""
+        M, S, A = mdp.num_obs_features, mdp.num_states, mdp.num_actions
+        shapes = {"counts": (self.counts.shape[0] if self.counts.dim() else -1, S, A),
+                  "agree": (M,), "disagree": (M,), "conf_quadratic": (2 * M, 2 * M),
+                  "conf_linear": (2 * M,), "conf_square": (), "conf_steps": ()}
+        for name, shape in shapes.items():
+            rule = "finite" if name in ("conf_quadratic", "conf_linear") else "nonneg"
+            check_array(prefix + name, getattr(self, name), shape, rule)
+
+    def to_arrays(self) -> dict[str, torch.Tensor]:
+        """The stored fields by name (not the E-step's ``log_likelihood``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.name != "log_likelihood"}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, torch.Tensor]) -> EMStatistics:
+        """The inverse of :meth:`to_arrays` (``log_likelihood`` 0)."""
+        return cls(**arrays, log_likelihood=torch.zeros((), dtype=arrays["agree"].dtype))
+
     def pair_visits(self, pairs: torch.Tensor) -> torch.Tensor:
         """``[P]`` expected visits of each valid pair over all steps, ``sum_t E[n_t(g)]``."""
         return self.counts.sum(0)[pairs[:, 0], pairs[:, 1]]
@@ -90,15 +114,19 @@ def e_step_and_map_pairs(hmm: PairHMM, batch: ObservedBatch, psi: torch.Tensor,
     return _e_step(hmm, batch, psi, num_steps, confidences, map_pairs=True)
 
 
+def expected_counts(post, num_steps: int) -> torch.Tensor:
+    """``E[n_t(s, a)]`` ``[num_steps, S, A]`` of a posterior (1 row: pooled over time)."""
+    counts = post.expected_counts(None if num_steps == 1 else num_steps)
+    return counts.sum(0, keepdim=True) if num_steps == 1 else counts
+
+
 def _e_step(hmm, batch, psi, num_steps, confidences, *, map_pairs):
     mdp = hmm.mdp
     S, A, M = mdp.num_states, mdp.num_actions, psi.shape[1]
     dtype = psi.dtype
 
     def statistics(post):
-        counts = post.expected_counts(None if num_steps == 1 else num_steps)
-        if num_steps == 1:
-            counts = counts.sum(0, keepdim=True)
+        counts = expected_counts(post, num_steps)
         agreement = expected_agreement_counts(post.pair_marginals, post.batch, psi)
         if confidences:
             Q, b = confidence_moments(post.pair_marginals, post.batch, psi)

@@ -41,30 +41,29 @@ oracle reports Lemma 1's ``log P(xi_o | theta^i, O)`` like RIMEO.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, NamedTuple
+from dataclasses import replace
+from typing import Any, ClassVar
 
 import torch
 
 from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..errors import LearnerOptionError
-from ..irl import maxent_irl
+from ..irl import maxent_irl, mlirl_fit, mlirl_log_likelihood
 from ..mdp import MDPValidationError, TabularMDP, as_tensor, mdp_type_error
 from ..models.observation import FeatureNoise, KnownObservation, ObservationModel
 from ..planning import discounted_feature_counts, soft_bellman
 from . import options as opt
 from .base import IncrementalLearner
 from .robust import RobustIncrementalLearner
+from .state import AIRLState, I2RLState, MLIRLState, count_rows
 
 __all__ = [
     "AIRL",
     "I2RL",
     "MLIRL",
     "KnownObservationMixin",
-    "MLIRLFit",
     "RobustI2RL",
     "airl_discriminator_loss",
-    "mlirl_fit",
-    "mlirl_log_likelihood",
     "observed_step_counts",
 ]
 
@@ -134,11 +133,9 @@ class _NoiseBlindLearner(IncrementalLearner):
     _options: ClassVar[dict[str, Any]] = {**IncrementalLearner._options, "horizon": None}
     _option_checks: ClassVar[dict[str, opt.Check]] = {"horizon": opt.horizon_option()}
 
-    def initial_state(self) -> dict[str, torch.Tensor]:
-        K = self.mdp.num_reward_features
-        return {"horizon": torch.tensor(self.horizon_code(self.options["horizon"])),
-                "num_sessions": torch.tensor(0), "num_trajectories": torch.tensor(0),
-                "theta": torch.zeros(K, dtype=self.mdp.dtype)}
+    def _base_state(self) -> dict:
+        return {"horizon": self.horizon_code(self.options["horizon"]),
+                "theta": torch.zeros(self.mdp.num_reward_features, dtype=self.mdp.dtype)}
 
     def _result(self, mdp: TabularMDP, theta: torch.Tensor, batch: ObservedBatch,
                 diagnostics: dict, log_policy: torch.Tensor | None = None) -> dict:
@@ -175,9 +172,8 @@ class I2RL(_NoiseBlindLearner):
                       "irl_tol": opt.real(0.0, low_open=True), "irl_max_iter": opt.integer(1)}
 
     def initial_state(self):
-        return {**super().initial_state(),
-                "feature_expectations": torch.zeros(self.mdp.num_reward_features,
-                                                    dtype=self.mdp.dtype)}
+        return I2RLState(**self._base_state(), feature_expectations=torch.zeros(
+            self.mdp.num_reward_features, dtype=self.mdp.dtype))
 
     def empirical_feature_expectations(self, mdp: TabularMDP,
                                        batch: ObservedBatch) -> torch.Tensor:
@@ -186,15 +182,15 @@ class I2RL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
+        state, mdp = self.fix_horizon(batch, state)
         N = batch.num_trajectories
         phi_i = self.empirical_feature_expectations(mdp, batch)
-        n_old = int(state["num_trajectories"])
-        cum = (n_old * state["feature_expectations"] + N * phi_i) / (n_old + N)  # Eq. 10
-        irl = maxent_irl(mdp, cum, init=state["theta"], l2=opts["irl_l2"], tol=opts["irl_tol"],
+        n_old = state.num_trajectories
+        cum = (n_old * state.feature_expectations + N * phi_i) / (n_old + N)  # Eq. 10
+        irl = maxent_irl(mdp, cum, init=state.theta, l2=opts["irl_l2"], tol=opts["irl_tol"],
                          max_iter=opts["irl_max_iter"])
-        state.update(num_trajectories=torch.tensor(n_old + N), theta=irl.theta,
-                     feature_expectations=cum)
+        state = replace(state, num_trajectories=n_old + N, theta=irl.theta,
+                        feature_expectations=cum)
         diag = {"irl_error": irl.error, "irl_iterations": irl.iterations,
                 "irl_converged": irl.converged}
         return state, self._result(mdp, irl.theta, batch, diag,
@@ -202,26 +198,6 @@ class I2RL(_NoiseBlindLearner):
 
 
 # ---------------------------------------------------------------- MLIRL
-def mlirl_log_likelihood(mdp: TabularMDP, theta: torch.Tensor,
-                         counts: torch.Tensor) -> torch.Tensor:
-    """``sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta)`` (MLIRL's objective).
-
-    ``pi`` is the soft-optimal (Boltzmann, temperature 1) policy of ``phi @ theta`` in
-    ``mdp``; ``counts`` is ``[H, S, A]`` for a finite horizon ``H`` or ``[1, S, A]`` for a
-    stationary policy.  Differentiable in ``theta`` (dense MDPs for the infinite horizon).
-    """
-    lp = _time_indexed(soft_bellman(mdp, theta).log_policy)
-    counts = as_tensor(counts, "counts", mdp.dtype)
-    if tuple(counts.shape) != tuple(lp.shape[-3:]) or lp.dim() != 3:
-        raise MDPValidationError("counts", f"expected [{lp.shape[0]}, {mdp.num_states}, "
-                                 f"{mdp.num_actions}] (theta [K] only)",
-                                 value=tuple(counts.shape))
-    if not torch.isfinite(counts).all() or (counts < 0).any():
-        raise MDPValidationError("counts", "must be finite and non-negative")
-    pos = counts > 0
-    return (torch.where(pos, lp, torch.zeros_like(lp)) * counts).sum()
-
-
 class MLIRL(_NoiseBlindLearner):
     """Maximum-likelihood IRL (Babes-Vroman et al. 2011) in batch mode on the accumulated
     observed data (as the paper runs it; observations taken as ground truth).
@@ -253,88 +229,34 @@ class MLIRL(_NoiseBlindLearner):
                                      "MDP (autograd through the linear solves)")
 
     def initial_state(self):
-        S, A = self.mdp.num_states, self.mdp.num_actions
-        h = self.horizon_code(self.options["horizon"])
-        rows = 1 if (h < 0 and self.mdp.horizon is None) else (
-            self.mdp.horizon if h < 0 else h)  # 0 until the first session fixes H
-        return {**super().initial_state(),
-                "counts": torch.zeros(rows, S, A, dtype=self.mdp.dtype)}
-
-    def expected_state_shape(self, name, state, initial):
-        """``counts`` has one row per step of the planning horizon (1 for an infinite one),
-        fixed by the first session."""
-        if name != "counts" or int(state["num_sessions"]) == 0:
-            return tuple(initial.shape)
-        mdp = self.planning_mdp(state)
-        rows = 1 if mdp.horizon is None else mdp.horizon
-        return (rows, self.mdp.num_states, self.mdp.num_actions)
+        base, (S, A) = self._base_state(), (self.mdp.num_states, self.mdp.num_actions)
+        rows = count_rows(self.mdp, base["horizon"])
+        return MLIRLState(**base, counts=torch.zeros(rows, S, A, dtype=self.mdp.dtype))
 
     def objective(self, theta: torch.Tensor, counts: torch.Tensor | None = None,
                   num_trajectories: int | None = None,
-                  state: dict | None = None) -> torch.Tensor:
+                  state: MLIRLState | None = None) -> torch.Tensor:
         """``L(theta)`` (class docs) for the accumulated ``counts`` of ``state``."""
         state = self.state if state is None else state
-        counts = state["counts"] if counts is None else counts
-        n = int(state["num_trajectories"]) if num_trajectories is None else num_trajectories
+        counts = state.counts if counts is None else counts
+        n = state.num_trajectories if num_trajectories is None else num_trajectories
         ll = mlirl_log_likelihood(self.planning_mdp(state), theta, counts)
         return ll / max(n, 1) - 0.5 * self.options["l2"] * (theta @ theta)
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
-        rows = 1 if mdp.horizon is None else mdp.horizon
-        counts = state["counts"]
+        state, mdp = self.fix_horizon(batch, state)
+        rows, counts = state.count_rows(self.mdp), state.counts
         if counts.shape[0] != rows:  # first session: the horizon is now known
             counts = torch.zeros(rows, *counts.shape[1:], dtype=counts.dtype)
         counts = counts + observed_step_counts(mdp, batch, rows)
-        n = int(state["num_trajectories"]) + batch.num_trajectories
-        state.update(counts=counts, num_trajectories=torch.tensor(n))
-        fit = mlirl_fit(mdp, counts / n, init=state["theta"], l2=opts["l2"], tol=opts["tol"],
+        n = state.num_trajectories + batch.num_trajectories
+        fit = mlirl_fit(mdp, counts / n, init=state.theta, l2=opts["l2"], tol=opts["tol"],
                         max_iter=opts["max_iter"])
-        state["theta"] = fit.theta
+        state = replace(state, counts=counts, num_trajectories=n, theta=fit.theta)
         diag = {"objective": fit.objective, "grad_norm": fit.grad_norm,
                 "iterations": fit.iterations, "converged": fit.converged}
         return state, self._result(mdp, fit.theta, batch, diag)
-
-
-class MLIRLFit(NamedTuple):
-    """Result of :func:`mlirl_fit`: ``theta``, the objective there, its gradient's sup
-    norm, the L-BFGS iterations and whether that norm is within ``10 tol``."""
-
-    theta: torch.Tensor
-    objective: float
-    grad_norm: float
-    iterations: int
-    converged: bool
-
-
-def mlirl_fit(mdp: TabularMDP, counts: torch.Tensor, *, init: torch.Tensor, l2: float,
-              tol: float, max_iter: int) -> MLIRLFit:
-    """``argmax_theta sum_{t,s,a} C[t, s, a] log pi_t(a | s; theta) - (l2 / 2) |theta|^2``
-    (:func:`mlirl_log_likelihood`; ``counts`` per trajectory, observed or expected) by
-    L-BFGS with a strong Wolfe line search, warm-started from ``init``."""
-    param = init.detach().clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([param], lr=1.0, max_iter=max_iter, max_eval=2 * max_iter,
-                            tolerance_grad=tol, tolerance_change=0.0, history_size=20,
-                            line_search_fn="strong_wolfe")
-
-    def objective(theta):
-        return mlirl_log_likelihood(mdp, theta, counts) - 0.5 * l2 * (theta @ theta)
-
-    def closure():
-        opt.zero_grad()
-        loss = -objective(param)
-        loss.backward()
-        return loss
-
-    opt.step(closure)
-    theta = param.detach().clone()
-    th = theta.clone().requires_grad_(True)
-    obj = objective(th)
-    (grad,) = torch.autograd.grad(obj, th)
-    g = float(grad.abs().max())
-    return MLIRLFit(theta, float(obj.detach()), g,
-                    int(opt.state[opt._params[0]].get("n_iter", 0)), g <= 10 * tol)
 
 
 # ---------------------------------------------------------------- AIRL
@@ -422,8 +344,8 @@ class AIRL(_NoiseBlindLearner):
                       "last_step": opt.choice("expected", "drop")}
 
     def initial_state(self):
-        return {**super().initial_state(),
-                "h": torch.zeros(self.mdp.num_states, dtype=self.mdp.dtype)}
+        return AIRLState(**self._base_state(),
+                         h=torch.zeros(self.mdp.num_states, dtype=self.mdp.dtype))
 
     def expert_weights(self, batch: ObservedBatch) -> torch.Tensor:
         """``E[t, s, a, s']`` ``[T, S, A, S]`` (sum 1): the observed transitions of the
@@ -467,12 +389,12 @@ class AIRL(_NoiseBlindLearner):
 
     def _session(self, batch, trajectories, state, generator):
         opts = self.options
-        mdp = self.fix_horizon(batch, state)
+        state, mdp = self.fix_horizon(batch, state)
         E = self.expert_weights(batch)
         time_w = E.sum((1, 2, 3))
-        theta = state["theta"].detach().clone().requires_grad_(True)
-        h = state["h"].detach().clone().requires_grad_(True)
-        index = int(state["num_sessions"]) + 1
+        theta = state.theta.detach().clone().requires_grad_(True)
+        h = state.h.detach().clone().requires_grad_(True)
+        index = state.num_sessions + 1
         lr = opts["lr"] * index ** -float(opts["lr_decay"])
         opt = (torch.optim.Adam([theta, h], lr=lr) if opts["optimizer"] == "adam"
                else torch.optim.SGD([theta, h], lr=lr))
@@ -499,8 +421,8 @@ class AIRL(_NoiseBlindLearner):
             with torch.no_grad():
                 losses.append((start, float(loss_fn(sol.log_policy, W))))
         theta, h = theta.detach().clone(), h.detach().clone()
-        n = int(state["num_trajectories"]) + batch.num_trajectories
-        state.update(theta=theta, h=h, num_trajectories=torch.tensor(n))
+        state = replace(state, theta=theta, h=h,
+                        num_trajectories=state.num_trajectories + batch.num_trajectories)
         diag = {"disc_loss": torch.tensor(losses, dtype=mdp.dtype),
                 "num_expert_steps": int(batch.mask.sum())}
         return state, self._result(mdp, theta, batch, diag)
@@ -547,14 +469,21 @@ def _pair_matrix() -> opt.Check:
     return check
 
 
-def _consumed() -> opt.Check:
+def _model_option() -> opt.Check:
     def check(value, name, mdp):
-        if value is not None:  # pragma: no cover - popped by __init__ before the checks
-            raise LearnerOptionError(name, "internal: should have been consumed", value=value)
-        return None
+        if value is None or isinstance(value, dict):  # the saved description of a model
+            return value
+        raise LearnerOptionError(name, "expected an ObservationModel", value=type(value).__name__)
 
-    check.doc = "ObservationModel (stored as obs_matrix)"
+    check.doc = "ObservationModel (saved as its description; pass it again to load)"
     return check
+
+
+def describe_model(model: ObservationModel) -> dict:
+    """What a file keeps of a model instance: its class and, if it has one, its own
+    ``describe()``."""
+    described = model.describe() if hasattr(model, "describe") else {}
+    return {"class": type(model).__name__, **described}
 
 
 class KnownObservationMixin:
@@ -566,26 +495,36 @@ class KnownObservationMixin:
     _known_options: ClassVar[dict[str, Any]] = {"reliability": None, "obs_model": None,
                                                 "obs_matrix": None}
     _option_checks = {"reliability": opt.optional(_reliability_vector()),
-                      "obs_model": _consumed(), "obs_matrix": opt.optional(_pair_matrix())}
+                      "obs_model": _model_option(), "obs_matrix": opt.optional(_pair_matrix())}
 
     def __init__(self, mdp: TabularMDP, *, seed: int = 0, **options):
         model = options.pop("obs_model", None)
+        self._known = None
+        if isinstance(model, dict):
+            raise LearnerOptionError("obs_model", "a model instance cannot be rebuilt from "
+                                     "its saved description: pass the same obs_model=... (to "
+                                     "load: IncrementalLearner.load(path, mdp, obs_model=...))",
+                                     value=model.get("class"))
         if model is not None:
             if not isinstance(model, ObservationModel):
                 raise LearnerOptionError("obs_model", "expected an ObservationModel",
                                          value=type(model).__name__)
-            if options.get("reliability") is not None or options.get("obs_matrix") is not None:
+            implied = (model.reliability.detach().tolist() if isinstance(model, FeatureNoise)
+                       else None)  # a file saves a FeatureNoise's reliability too
+            if options.get("reliability") not in (None, implied) or options.get(
+                    "obs_matrix") is not None:
                 raise LearnerOptionError("obs_model", "give one of obs_model, reliability, "
                                          "obs_matrix")
-            options["obs_matrix"] = model.log_matrix(mdp).exp().detach().tolist()
-            if isinstance(model, FeatureNoise):
-                options["reliability"] = model.reliability.detach().tolist()
-        if options.get("reliability") is None and options.get("obs_matrix") is None:
+            options["reliability"] = implied
+            self._known = model  # used as it is: log_prob per observed step
+        if options.get("reliability") is None and options.get("obs_matrix") is None \
+                and model is None:
             raise LearnerOptionError("reliability", "the oracle needs the true observation "
                                      "model: pass reliability=P(psi) [M] or obs_model=...")
         super().__init__(mdp, seed=seed, **options)
-        self._known = None
-        if self.options["obs_matrix"] is not None:
+        if model is not None:
+            self.options["obs_model"] = describe_model(model)
+        elif self.options["obs_matrix"] is not None:
             self._known = KnownObservation(torch.as_tensor(self.options["obs_matrix"],
                                                            dtype=mdp.dtype))
             self._known.log_prob(mdp, torch.zeros(1, dtype=torch.long))  # checks the shape
@@ -593,8 +532,8 @@ class KnownObservationMixin:
     def initial_state(self):
         state = super().initial_state()
         if self.options["reliability"] is not None:
-            state["reliability"] = torch.as_tensor(self.options["reliability"],
-                                                   dtype=self.mdp.dtype).clone()
+            state = replace(state, reliability=torch.as_tensor(
+                self.options["reliability"], dtype=self.mdp.dtype).clone())
         return state
 
     def observation_model(self, reliability: torch.Tensor | None = None, *,
@@ -604,7 +543,7 @@ class KnownObservationMixin:
         return super().observation_model(reliability, evidence=evidence)
 
     def _session(self, batch: ObservedBatch, trajectories: Sequence[Trajectory],
-                 state: dict, generator: torch.Generator):
+                 state, generator: torch.Generator):
         new_state, out = super()._session(batch, trajectories, state, generator)
         if self.options["reliability"] is None:
             out["reliability"] = None
@@ -621,11 +560,11 @@ class RobustI2RL(KnownObservationMixin, RobustIncrementalLearner):
       :class:`~rimeo_ppl.models.observation.FeatureNoise` (clipped to
       ``[CLIP, 1 - CLIP]`` for inference like RIMEO's estimate; the reported reliability
       is the given one, so its KL to the truth is 0); or
-    * ``obs_model``: any generative :class:`~rimeo_ppl.models.observation.ObservationModel`;
-      it is stored as its ``[P, P]`` matrix (option ``obs_matrix``, so that save/load
-      restore it exactly) and used as a
-      :class:`~rimeo_ppl.models.observation.KnownObservation`.  The reported reliability
-      is ``None`` unless the model is a ``FeatureNoise``.
+    * ``obs_model``: any :class:`~rimeo_ppl.models.observation.ObservationModel`, used as it
+      is (its ``log_prob`` of each observed step; never a ``[P, P]`` matrix); a file keeps
+      its description (pass the same instance to ``load``).  The reported reliability
+      is ``None`` unless the model is a ``FeatureNoise``; or
+    * ``obs_matrix``: a ``[P, P]`` confusion matrix over the valid pairs.
 
     Confidence scores are not needed (``requires_noisy = False``).  Other options as
     :class:`~rimeo_ppl.learners.robust.RobustIncrementalLearner`.
@@ -634,5 +573,5 @@ class RobustI2RL(KnownObservationMixin, RobustIncrementalLearner):
     method = "robust-oracle"
     _options = {**RobustIncrementalLearner._options, **KnownObservationMixin._known_options}
 
-    def _observation_step(self, batch, state, policy, conf):
-        return state["reliability"], {}, {}
+    def _observation_step(self, batch, state, policy):
+        return state.reliability, state, {}
