@@ -17,6 +17,7 @@ import torch
 
 from ..data import _as_path, _digest, atomic_write, read_npz
 from ..errors import CorruptFileError, LearnerStateError, MDPValidationError
+from ..jsonio import json_ready
 from ..mdp import TabularMDP, mdp_type_error
 
 __all__ = ["STATE_VERSION", "load", "save"]
@@ -32,7 +33,7 @@ def _header(learner) -> dict:
     mdp = learner.mdp
     return {"format_version": STATE_VERSION, "class": type(learner).__name__,
             "method": learner.method, "seed": learner.seed,
-            "options": _jsonable(learner.options),
+            "options": json_ready(learner.options, strict=True),
             "mdp": {**{k: getattr(mdp, k) for k in _MDP_SHAPES},
                     "fingerprint": mdp.fingerprint()}}
 
@@ -138,7 +139,7 @@ def _build(cls, header: dict, mdp: TabularMDP, objects: dict, fail):
     except (MDPValidationError, TypeError, ValueError) as exc:
         raise fail(f"the saved options or seed are not valid for {target.__name__} "
                    f"({exc})", "header.options") from exc
-    given = _jsonable(learner.options)
+    given = json_ready(learner.options, strict=True)
     for key in objects:
         if given[key] != header["options"][key]:
             raise fail(f"the given {key} differs from the saved one", f"header.options.{key}")
@@ -190,13 +191,3 @@ def _resolve_class(cls, name: str, fail):
     if not issubclass(target, cls):
         raise fail(f"holds a {name}, not a {cls.__name__}", "header.class")
     return target
-
-
-def _jsonable(options: dict) -> dict:
-    out = {}
-    for k, v in options.items():
-        if torch.is_tensor(v) or isinstance(v, np.ndarray):
-            v = v.tolist()
-        json.dumps(v)  # raises for options that cannot be saved
-        out[k] = v
-    return out
