@@ -10,6 +10,18 @@ adds the noise-free ceiling -- MLIRL on the same runs' *ground truth* -- and wri
 
     python benchmarks/noise_sweep.py onion-sim --out runs/noise-onion [--runs 50]
     python benchmarks/noise_sweep.py patrol-sim --out runs/noise-patrol --runs 20
+
+``--methods`` runs a subset of the methods (the table then has only those).  ``--outside``
+instead checks perception that no observation family contains (:func:`outside_family`):
+the same simulated ground truth seen through a camera that either confuses each pair with
+one specific wrong pair (``confusion``: all features wrong together, a state-dependent
+error no per-feature family has) or repeats the previous step's observed pair
+(``frozen``: a lagging frame, correlated over time, outside every per-step model
+``P(o_t | g_t)``), at each rate of ``--rates``, without confidence scores.  Final LBA per
+method goes to stdout and to ``docs/results.md`` between ``<!-- outside-family -->``
+markers:
+
+    python benchmarks/noise_sweep.py onion-sim --outside confusion,frozen --runs 20
 """
 
 from __future__ import annotations
@@ -19,14 +31,21 @@ import json
 import re
 import shutil
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
 METHODS = ("rimeo-ml", "rimeo", "rimeo-bayes", "mlirl", "i2rl", "airl", "robust-oracle",
            "rimeo-ml-oracle")
 NOISE_BLIND = ("mlirl", "i2rl", "airl")
 NOISES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.45)
+#: Methods of the outside-family check: name -> (method, options).
+OUTSIDE_METHODS = {"mlirl": ("mlirl", {}), "rimeo-ml": ("rimeo-ml", {}),
+                   "rimeo-ml asymmetric": ("rimeo-ml", {"obs_model": "asymmetric"}),
+                   "rimeo": ("rimeo", {})}
+OUTSIDE_RATES = (0.1, 0.2, 0.3)
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -50,6 +69,92 @@ def ground_truth_ceiling(experiment: str, noise: float, runs: int) -> np.ndarray
     return np.asarray(out)
 
 
+def confusion_map(mdp, seed: int = 0) -> torch.Tensor:
+    """``[P]``: for each valid pair one specific other valid pair (drawn once from
+    ``seed``, independent of the runs)."""
+    P = mdp.num_pairs
+    gen = torch.Generator().manual_seed(seed)
+    shift = torch.randint(1, P, (P,), generator=gen)
+    return (torch.arange(P) + shift) % P
+
+
+def outside_observations(mdp, truth, kind: str, rate: float, gen: torch.Generator,
+                         target: torch.Tensor) -> list:
+    """``truth`` seen through a perception outside every family (module docs), no scores."""
+    from rimeo_ppl.data import NoisyTrajectory
+
+    index = torch.full((mdp.num_states, mdp.num_actions), -1, dtype=torch.long)
+    index[mdp.valid_pairs[:, 0], mdp.valid_pairs[:, 1]] = torch.arange(mdp.num_pairs)
+    out = []
+    for traj in truth:
+        g = index[traj.states, traj.actions]
+        hit = torch.rand(len(g), generator=gen, dtype=torch.float64) < rate
+        if kind == "confusion":
+            o = torch.where(hit, target[g], g)
+        elif kind == "frozen":  # a lagging frame repeats the previous observed pair
+            o = g.clone()
+            for t in range(1, len(g)):
+                if hit[t]:
+                    o[t] = o[t - 1]
+        else:
+            raise ValueError(f"unknown outside-family perception {kind!r}")
+        pairs = mdp.valid_pairs[o]
+        out.append(NoisyTrajectory(pairs[:, 0], pairs[:, 1]))
+    return out
+
+
+def outside_family(experiment: str, kind: str, rates, runs: int) -> list[dict]:
+    """Final LBA of :data:`OUTSIDE_METHODS` on ``experiment``'s simulated ground truth seen
+    through the ``kind`` perception at each rate (the same truth and noise for every
+    method within a run)."""
+    from rimeo_ppl.experiments import experiment as named
+    from rimeo_ppl.experiments.runner import _data_stream, _first_step, _load_domain
+    from rimeo_ppl.learners import make_learner
+    from rimeo_ppl.metrics import learned_behavior_accuracy
+
+    spec = named(experiment, noise=0.0)
+    dom = _load_domain(spec.domain)
+    mdp, expert = dom.mdp(), _first_step(dom.expert_policy())
+    target = confusion_map(mdp)
+    rows = []
+    for rate in rates:
+        lba: dict[str, list[float]] = {m: [] for m in OUTSIDE_METHODS}
+        for run in range(runs):
+            truth, _ = _data_stream(spec, dom, run, ground_truth=True)
+            gen = torch.Generator().manual_seed(7919 * (spec.seed + run) + 3)
+            stream = [outside_observations(mdp, s, kind, rate, gen, target) for s in truth]
+            for name, (method, opts) in OUTSIDE_METHODS.items():
+                learner = make_learner(method, mdp, seed=spec.seed + run,
+                                       horizon=spec.length, **opts)
+                with warnings.catch_warnings():  # RIMEO's no-score warning: known here
+                    warnings.simplefilter("ignore")
+                    for data in stream:
+                        res = learner.session(data)
+                lba[name].append(float(learned_behavior_accuracy(_first_step(res.policy),
+                                                                 expert, mdp)))
+        for name, values in lba.items():
+            mean, half = band(np.asarray(values))
+            rows.append({"experiment": experiment, "perception": kind, "rate": rate,
+                         "method": name, "runs": runs, "lba": round(mean, 4),
+                         "lba_ci": round(half, 4)})
+    return rows
+
+
+def outside_markdown(rows: list[dict]) -> str:
+    cols = list(dict.fromkeys((r["perception"], r["rate"]) for r in rows))
+    at = {(r["method"], r["perception"], r["rate"]): r for r in rows}
+    lines = ["| method | " + " | ".join(f"{k} {q:g}" for k, q in cols) + " |",
+             "|---" * (len(cols) + 1) + "|"]
+    for m in dict.fromkeys(r["method"] for r in rows):
+        cells = [f"{at[m, k, q]['lba']:.3f} ± {at[m, k, q]['lba_ci']:.3f}" for k, q in cols]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    runs = sorted({r["runs"] for r in rows})
+    lines += ["", f"Final LBA, mean ± 95% Student-t half-width over {'/'.join(map(str, runs))} "
+              "runs, no confidence scores (rimeo-ml: Eq. 6; rimeo-ml asymmetric: the "
+              "asymmetric family)."]
+    return "\n".join(lines)
+
+
 def band(values: np.ndarray) -> tuple[float, float]:
     """Mean and 95% Student-t half-width."""
     from rimeo_ppl.experiments.runner import mean_ci
@@ -58,17 +163,19 @@ def band(values: np.ndarray) -> tuple[float, float]:
     return float(mean[0]), float(half[0])
 
 
-def summarize(sweep: Path, ceilings: dict[float, np.ndarray]) -> list[dict]:
+def summarize(sweep: Path, ceilings: dict[float, np.ndarray],
+              methods: tuple[str, ...] = METHODS) -> list[dict]:
     from rimeo_ppl.experiments.sweep import final_values, read_sweep_csv
 
     _, cols = read_sweep_csv(sweep / "results.csv")
     rows = []
     for noise in sorted({float(x) for x in cols["noise"]}):
         at = np.array([float(x) == noise for x in cols["noise"]])
-        lba = {m: final_values(cols, at & (cols["method"] == m), "lba") for m in METHODS}
-        kl = {m: final_values(cols, at & (cols["method"] == m), "kl") for m in METHODS}
-        ml_mean, ml_half = band(lba["rimeo-ml"]) if lba["rimeo-ml"].size > 1 else (np.nan, 0)
-        for m in METHODS:
+        lba = {m: final_values(cols, at & (cols["method"] == m), "lba") for m in methods}
+        kl = {m: final_values(cols, at & (cols["method"] == m), "kl") for m in methods}
+        ml = lba.get("rimeo-ml", np.zeros(0))
+        ml_mean, ml_half = band(ml) if ml.size > 1 else (np.nan, 0)
+        for m in methods:
             if lba[m].size < 2:
                 continue
             mean, half = band(lba[m])
@@ -115,13 +222,14 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def update_results(experiment: str, table: str, command: str) -> None:
+def update_results(experiment: str, table: str, command: str, tag: str = "noise-sweep",
+                   title: str | None = None, figures: bool = True) -> None:
     path = ROOT / "docs" / "results.md"
     text = path.read_text()
-    begin, end = f"<!-- noise-sweep:{experiment} -->", f"<!-- /noise-sweep:{experiment} -->"
-    block = (f"{begin}\n## Noise sweep: {experiment}\n\n{table}\n\n"
-             f"![LBA vs noise](figures/noise_sweep_{experiment}_lba.png)\n"
-             f"![KL vs noise](figures/noise_sweep_{experiment}_kl.png)\n\n"
+    begin, end = f"<!-- {tag}:{experiment} -->", f"<!-- /{tag}:{experiment} -->"
+    art = (f"![LBA vs noise](figures/noise_sweep_{experiment}_lba.png)\n"
+           f"![KL vs noise](figures/noise_sweep_{experiment}_kl.png)\n\n") if figures else ""
+    block = (f"{begin}\n## {title or 'Noise sweep: ' + experiment}\n\n{table}\n\n{art}"
              f"Reproduce: `{command}`.\n{end}")
     if begin in text:
         text = re.sub(re.escape(begin) + r".*?" + re.escape(end), lambda _: block, text,
@@ -135,16 +243,37 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("experiment", choices=("onion-sim", "patrol-sim"))
-    ap.add_argument("--out", required=True, help="the sweep folder (resumed if present)")
+    ap.add_argument("--out", help="the sweep folder (resumed if present; required "
+                    "without --outside)")
     ap.add_argument("--runs", type=int, default=50)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--no-docs", action="store_true", help="do not touch docs/")
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
+    ap.add_argument("--outside", default=None, help="comma-separated outside-family "
+                    "perceptions (confusion, frozen) instead of the sweep")
+    ap.add_argument("--rates", default=",".join(f"{q:g}" for q in OUTSIDE_RATES))
     args = ap.parse_args(argv)
+    if args.outside:
+        rows = [row for kind in args.outside.split(",") for row in outside_family(
+            args.experiment, kind, [float(q) for q in args.rates.split(",")], args.runs)]
+        for row in rows:
+            print(json.dumps(row))
+        if not args.no_docs:
+            command = (f"python benchmarks/noise_sweep.py {args.experiment} --outside "
+                       f"{args.outside} --rates {args.rates} --runs {args.runs}")
+            update_results(args.experiment, outside_markdown(rows), command,
+                           tag="outside-family",
+                           title=f"Perception outside every family: {args.experiment}",
+                           figures=False)
+        return 0
+    if not args.out:
+        ap.error("--out is required for the sweep")
+    methods = tuple(m for m in args.methods.split(",") if m)
 
     from rimeo_ppl.cli import main as rimeo
 
     sweep_args = ["sweep", args.experiment, "--grid",
-                  "noise=" + ",".join(f"{n:g}" for n in NOISES), "--methods", ",".join(METHODS),
+                  "noise=" + ",".join(f"{n:g}" for n in NOISES), "--methods", ",".join(methods),
                   "--runs", str(args.runs), "--jobs", str(args.jobs), "--no-progress",
                   "--out", args.out]
     code = rimeo(sweep_args)
@@ -160,7 +289,7 @@ def main(argv=None) -> int:
             known[key] = ground_truth_ceiling(args.experiment, noise, args.runs).tolist()
             cache.write_text(json.dumps(known))
         ceilings[noise] = np.asarray(known[key])
-    rows = summarize(out, ceilings)
+    rows = summarize(out, ceilings, methods)
     for row in rows:
         print(json.dumps({"experiment": args.experiment, **row}))
     if not args.no_docs:
@@ -170,7 +299,8 @@ def main(argv=None) -> int:
             if src.exists():
                 shutil.copyfile(src, figures / f"noise_sweep_{args.experiment}_{metric}.png")
         command = (f"python benchmarks/noise_sweep.py {args.experiment} --out DIR "
-                   f"--runs {args.runs}")
+                   f"--runs {args.runs}" + ("" if methods == METHODS else
+                                            f" --methods {','.join(methods)}"))
         update_results(args.experiment, markdown(rows), command)
     return 0
 

@@ -547,15 +547,23 @@ def evaluate_breach(patroller_policy: torch.Tensor, trials: int = 20, seed: int 
                     horizon: int = 120, threshold: float = 0.2, sight: int = SIGHT,
                     start: tuple[int, int] = START, goal: tuple[int, int] = GOAL,
                     true_policy: torch.Tensor | None = None,
-                    scene: PatrolScene | None = None) -> BreachResult:
+                    scene: PatrolScene | None = None, greedy: bool = False) -> BreachResult:
     """Success rate of the learner's breach S -> G planned against ``patroller_policy``
     (the *predicted* policy, e.g. the one learned by IRL) while the true patroller
-    (``true_policy``, default the expert) acts in the simulation (module docstring)."""
+    (``true_policy``, default the expert) acts in the simulation (module docstring).
+
+    The prediction follows ``patroller_policy`` as given: a soft (learned) policy spreads
+    the predicted patrol so widely that no timed path stays under ``threshold`` (success 0
+    whatever was learned).  ``greedy=True`` predicts with its most probable action in each
+    state (lowest index on ties), as the experiment runner does for ``evaluate="breach"``."""
     fm = factored()
     m = fm.mdp
     true_pol = check_policy(expert_policy() if true_policy is None else true_policy,
                              m).numpy()
     check_policy(patroller_policy, m)
+    if greedy:
+        patroller_policy = torch.nn.functional.one_hot(
+            patroller_policy.argmax(-1), patroller_policy.shape[-1]).to(patroller_policy.dtype)
     if trials <= 0 or horizon <= 0:
         raise MDPValidationError("trials/horizon", "must be positive", value=(trials, horizon))
     D = detection_matrix(sight)

@@ -125,7 +125,10 @@ class RobustMLIRL(RobustIncrementalLearner):
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
         prior_strength: ``c``: the prior ``Beta(1 + c p0_j, 1 + c (1 - p0_j))`` on each
-            ``p_j``, ``p0 = init_reliability`` (default 10; 0: uniform, maximum likelihood).
+            ``p_j``, ``p0 = init_reliability`` (default 10; 0: uniform, maximum likelihood);
+            for a family other than Eq. 6 its ``default_prior(mdp, c)`` centred on its
+            initial parameters (default 0: uniform ``Beta(1, 1)``, maximum likelihood;
+            ``docs/DESIGN.md``, issue 19).
         learn_scale, min_scale: learn the confidence scale (default True), at least
             ``min_scale`` (default 0.05); ``confidence_scale`` is its initial value.
         l2: the ridge ``(l2 / 2) |theta|^2`` on the whole data (a Gaussian prior; MLIRL's
@@ -181,6 +184,10 @@ class RobustMLIRL(RobustIncrementalLearner):
                                      "saved description: pass the same obs_model=... (to "
                                      "load: IncrementalLearner.load(path, mdp, obs_model=...))",
                                      value=model.get("class"))
+        other_family = (isinstance(model, str) and model != "eq6") or (
+            self._given is not None and not isinstance(self._given, Eq6))
+        if other_family and "prior_strength" in self._options and "prior_strength" not in options:
+            options["prior_strength"] = 0.0  # uniform: a weak prior (docstring)
         super().__init__(mdp, seed=seed, **options)
         name, conf = self.options.get("obs_model"), self.confidence_model
         if conf == "kernel" and (self._given is not None or name not in (None, "eq6")):

@@ -267,3 +267,10 @@ def test_another_vantage_point_sees_the_long_hallway():
     cells = {fm.states[s][:2] for steps in recs for r in steps if r.in_view
              for s in (r.true_state, r.next_state)}
     assert cells and cells <= {(r, 1) for r in range(9, 17)}
+
+
+def test_evaluate_breach_greedy_predicts_with_the_most_probable_action():
+    exp = expert_policy()
+    soft = 0.5 * exp + 0.5 * _uniform()  # the expert's action stays the most probable
+    greedy = sim.evaluate_breach(soft, trials=4, seed=1, greedy=True)
+    assert greedy == sim.evaluate_breach(exp, trials=4, seed=1)

@@ -280,3 +280,16 @@ def test_calibrate_checks_its_data(mdp, data):
         learner.calibrate(data[0][:2], short)
     assert e.value.field == "truth[1]"
     assert all(torch.equal(before[k], learner.state[k]) for k in before)
+
+
+def test_other_families_default_to_the_uniform_prior(mdp, data):
+    """Eq. 6 keeps its prior of 10 pseudo-steps; another family's default prior is the
+    uniform Beta(1, 1) (its normalized parameters are not observation rates)."""
+    assert make_learner("rimeo-ml", mdp).options["prior_strength"] == 10.0
+    default = make_learner("rimeo-ml", mdp, obs_model="asymmetric")
+    uniform = make_learner("rimeo-ml", mdp, obs_model="asymmetric", prior_strength=0.0)
+    strong = make_learner("rimeo-ml", mdp, obs_model="asymmetric", prior_strength=10.0)
+    for learner in (default, uniform, strong):
+        learner.session(data[0][:8])
+    assert torch.equal(default.state["obs_parameters"], uniform.state["obs_parameters"])
+    assert not torch.equal(default.state["obs_parameters"], strong.state["obs_parameters"])
