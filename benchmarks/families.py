@@ -133,7 +133,8 @@ def table(summary: list[dict], breach: bool) -> str:
     return "\n".join(lines)
 
 
-def figure(summary: list[dict], breach: bool, path: Path, title: str) -> None:
+def figure(summary: list[dict], breach: bool, path: Path, title: str,
+           labels: str = "labelled steps") -> None:
     """LBA and precision/recall (or breach success) by family, without and with labels."""
     import matplotlib
 
@@ -141,7 +142,7 @@ def figure(summary: list[dict], breach: bool, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     at = {r["variant"]: r for r in summary}
-    groups = ["mlirl", *FAMILIES]
+    groups = [g for g in ("mlirl", *FAMILIES) if g in at or g + " + labels" in at]
     metrics = [("lba", "LBA")] + ([("breach", "breach success")] if breach else
                                   [("precision", "sorting precision"),
                                    ("recall", "sorting recall")])
@@ -152,7 +153,7 @@ def figure(summary: list[dict], breach: bool, path: Path, title: str) -> None:
         for k, (suffix, shade) in enumerate((("", "C0"), (" + labels", "C1"))):
             vals = [at[g + suffix][key] if g + suffix in at else np.nan for g in groups]
             ax.bar(x + (k - 0.5) * 0.38, vals, 0.38, color=shade,
-                   label="30 labelled steps" if suffix else "no labels")
+                   label=f"+ {labels}" if suffix else "no labels")
         if "expert" in at and key != "lba":
             ax.axhline(at["expert"][key], color="k", ls="--", lw=1, label="expert")
         ax.set_xticks(x, [g.replace(", ", ",\n") for g in groups], fontsize=7)
@@ -166,6 +167,48 @@ def figure(summary: list[dict], breach: bool, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def summarize_log(args, spec) -> int:
+    """The table of the per-run JSON lines in ``args.summarize``."""
+    breach = spec.evaluate == "breach"
+    rows: dict[str, dict] = {}
+    runs = []
+    for line in args.summarize.read_text().splitlines():
+        if not line.startswith("{"):
+            continue
+        out = json.loads(line)
+        runs.append(out["run"])
+        for name, v in out.items():
+            if not isinstance(v, dict) or "lba" not in v:
+                continue
+            r = rows.setdefault(name, {"lba": [], "TP": 0, "FP": 0, "TN": 0, "FN": 0,
+                                       "seconds": math.nan, "breach": [], "fa_gap": []})
+            r["lba"].append(v["lba"])
+            if breach:
+                r["breach"].append(v["breach"])
+            else:
+                for k in ("TP", "FP", "TN", "FN"):
+                    r[k] += v[k]
+            if "false_alarm" in v:
+                r["fa_gap"].append(float(np.mean(np.abs(np.subtract(
+                    v["false_alarm"], out["counted"]["false_alarm"])))))
+    summary = summarize(rows, breach)
+    title = (f"{spec.name} recordings, runs {min(runs)}..{max(runs)} ({len(runs)} runs; "
+             f"{spec.sessions} sessions x {spec.trajectories} x {spec.length} steps; labels: "
+             f"{labelled_legend(args, spec)})")
+    print(title)
+    print(table(summary, breach))
+    if args.json is not None:
+        args.json.write_text(json.dumps({"title": title, "rows": summary}, indent=1))
+    if args.figure is not None:
+        figure(summary, breach, args.figure, title, labelled_legend(args, spec))
+    return 0
+
+
+def labelled_legend(args, spec) -> str:
+    return (f"{args.labelled * spec.length} labelled steps" if spec.evaluate != "breach" else
+            f"{args.labelled} labelled segments (<= {spec.length} steps)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=10)
@@ -177,9 +220,14 @@ def main(argv=None) -> int:
                     choices=["onion-sorting", "patrol-pybullet"])
     ap.add_argument("--json", type=Path, default=None, help="save the summary here")
     ap.add_argument("--figure", type=Path, default=None, help="draw the figure here (PNG)")
+    ap.add_argument("--summarize", type=Path, default=None, help="instead of running: the "
+                    "table (and --json, --figure) of the per-run lines of an earlier run's "
+                    "output, e.g. of runs that finished before it was stopped")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     spec = experiment(args.experiment, runs=args.runs)
+    if args.summarize is not None:
+        return summarize_log(args, spec)
     dom = importlib.import_module(spec.domain_name)
     recorded = importlib.import_module(f"{spec.domain_name}.recorded").recorded_demonstrations
     breach = spec.evaluate == "breach"
@@ -247,14 +295,14 @@ def main(argv=None) -> int:
         print(json.dumps(out), flush=True)
     summary = summarize(rows, breach)
     title = (f"{spec.name} recordings, runs {args.first}..{args.first + args.runs - 1} "
-             f"({spec.sessions} sessions x {spec.trajectories} x {spec.length} steps; labels: "
-             f"{args.labelled * spec.length} labelled steps)")
+             f"({spec.sessions} sessions x {spec.trajectories} x {spec.length} steps; "
+             f"labels: {labelled_legend(args, spec)})")
     print(f"\n{title}")
     print(table(summary, breach))
     if args.json is not None:
         args.json.write_text(json.dumps({"title": title, "rows": summary}, indent=1))
     if args.figure is not None:
-        figure(summary, breach, args.figure, title)
+        figure(summary, breach, args.figure, title, labelled_legend(args, spec))
     return 0
 
 

@@ -31,7 +31,6 @@ import json
 import re
 import shutil
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -43,9 +42,8 @@ NOISE_BLIND = ("mlirl", "i2rl", "airl")
 NOISES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.45)
 #: Methods of the outside-family check: name -> (method, options).
 OUTSIDE_METHODS = {"mlirl": ("mlirl", {}), "rimeo-ml": ("rimeo-ml", {}),
-                   "rimeo-ml asymmetric": ("rimeo-ml", {"obs_model": "asymmetric"}),
-                   "rimeo": ("rimeo", {})}
-OUTSIDE_RATES = (0.1, 0.2, 0.3)
+                   "rimeo-ml asymmetric": ("rimeo-ml", {"obs_model": "asymmetric"})}
+OUTSIDE_RATES = (0.2, 0.4)
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -126,10 +124,8 @@ def outside_family(experiment: str, kind: str, rates, runs: int) -> list[dict]:
             for name, (method, opts) in OUTSIDE_METHODS.items():
                 learner = make_learner(method, mdp, seed=spec.seed + run,
                                        horizon=spec.length, **opts)
-                with warnings.catch_warnings():  # RIMEO's no-score warning: known here
-                    warnings.simplefilter("ignore")
-                    for data in stream:
-                        res = learner.session(data)
+                for data in stream:
+                    res = learner.session(data)
                 lba[name].append(float(learned_behavior_accuracy(_first_step(res.policy),
                                                                  expert, mdp)))
         for name, values in lba.items():
