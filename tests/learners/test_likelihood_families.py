@@ -282,14 +282,16 @@ def test_calibrate_checks_its_data(mdp, data):
     assert all(torch.equal(before[k], learner.state[k]) for k in before)
 
 
-def test_other_families_default_to_the_uniform_prior(mdp, data):
-    """Eq. 6 keeps its prior of 10 pseudo-steps; another family's default prior is the
-    uniform Beta(1, 1) (its normalized parameters are not observation rates)."""
-    assert make_learner("rimeo-ml", mdp).options["prior_strength"] == 10.0
-    default = make_learner("rimeo-ml", mdp, obs_model="asymmetric")
-    uniform = make_learner("rimeo-ml", mdp, obs_model="asymmetric", prior_strength=0.0)
-    strong = make_learner("rimeo-ml", mdp, obs_model="asymmetric", prior_strength=10.0)
-    for learner in (default, uniform, strong):
-        learner.session(data[0][:8])
-    assert torch.equal(default.state["obs_parameters"], uniform.state["obs_parameters"])
-    assert not torch.equal(default.state["obs_parameters"], strong.state["obs_parameters"])
+
+def test_labelled_steps_replace_the_default_prior(mdp, data):
+    """On the family path the prior of ``prior_strength`` pseudo-steps holds until labelled
+    steps are given; then the prior is uniform (the labels centre it on the data)."""
+    def run(strength, labelled):
+        learner = make_learner("rimeo-ml", mdp, obs_model="asymmetric", prior_strength=strength)
+        if labelled:
+            learner.calibrate(data[0][:3], data[1][:3])
+        learner.session(data[0][3:11])
+        return learner.state["obs_parameters"]
+
+    assert torch.equal(run(10.0, True), run(0.0, True))
+    assert not torch.equal(run(10.0, False), run(0.0, False))
