@@ -8,10 +8,12 @@ from .data import (
     NoisyTrajectory,
     Trajectory,
     load_trajectories,
+    rollout,
     save_trajectories,
     validate_trajectories,
 )
 from .errors import (
+    CacheError,
     ConvergenceWarning,
     CorruptFileError,
     DemonstrationHorizonWarning,
@@ -22,9 +24,11 @@ from .errors import (
     RegularizedFitWarning,
     RimeoError,
     RimeoWarning,
+    SimulationError,
     UnattainableTargetError,
     UnknownMethodError,
     UnknownOptionError,
+    UnsupportedError,
 )
 from .irl import MaxEntIRLResult, empirical_feature_expectations, maxent_irl
 from .learners import (  # noqa: E402
@@ -35,7 +39,7 @@ from .learners import (  # noqa: E402
     SessionResult,
     make_learner,
 )
-from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp, rollout
+from .mdp import FactoredMDP, MDPValidationError, TabularMDP, factored_mdp
 from .planning import (
     ConvergenceError,
     SoftSolution,
@@ -46,10 +50,12 @@ from .planning import (
     soft_bellman,
     soft_policy,
 )
+from .problem import TabularProblem
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "TabularProblem",
     "RIFOM",
     "RIMEO",
     "BayesianRIMEO",
@@ -72,6 +78,9 @@ __all__ = [
     "UnattainableTargetError",
     "UnknownMethodError",
     "UnknownOptionError",
+    "SimulationError",
+    "CacheError",
+    "UnsupportedError",
     "FactoredMDP",
     "MDPValidationError",
     "MaxEntIRLResult",

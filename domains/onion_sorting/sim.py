@@ -1,81 +1,6 @@
 """PyBullet simulation of onion sorting: a Panda demonstrates, a camera watches.
 
-The tabular MDP (:mod:`rimeo_ppl.domains.onion_sorting.mdp`) is acted out by a Franka Panda
-in a headless PyBullet scene (``p.DIRECT``, TinyRenderer images).  Each MDP action is a
-motion primitive; the learner's camera perception (:mod:`.perception`) turns the rendered
-frames into observed (state, action) pairs with confidence scores, and the ground truth is
-logged beside them.
-
-Modules, by job: :mod:`.geometry` (the numbers below, shared by the scene and the camera
-model), :mod:`.textures` (procedural skins), :mod:`.arm` (the kinematic Panda),
-:mod:`.scene` (:class:`OnionScene`: world, onion bodies and belt, state, set-up),
-:mod:`.primitives` (one motion primitive per MDP action), :mod:`.perception` (camera ->
-observed pairs; it uses the packaged blemish classifier) and :mod:`.training` (fits that
-classifier).  This module records demonstrations and evaluates policies.
-
-Scene geometry
---------------
-Metres, world frame with the Panda's base at the origin, +x towards the conveyor and the
-camera, z up, table top at z = 0.
-
-* **Conveyor**: a dark belt ``x in [0.45, 0.63], y in [-0.42, 0.42]``, top at 0.04,
-  moving onions along +y.  Onions wait in a queue 0.12 apart upstream (y < 0); the
-  attended onion sits at the pick point (0.54, 0); sorted good onions are put back
-  downstream at (0.54, 0.18): the belt past y = 0.09 is the ``placed`` region.  The belt
-  is kinematic: claiming a new onion slides every onion on it 0.12 along +y (onions that
-  run off its end are removed).
-* **Bin** for blemished onions: an open box, inner ``x in [0.12, 0.34], y in [0.22,
-  0.44]``, walls 0.09 high, on the table behind the belt's downstream half.  A released
-  onion falls into it under physics.
-* **Home / hover** region: held onions wait at (0.45, 0, 0.23), just above the belt's
-  back edge.
-* **Eye / inspection** region: (0.53, 0, 0.31), raised and towards the camera.  Seen from
-  the camera the two regions lie almost on one viewing ray, 0.11 m apart in depth: the
-  hover / eye ambiguity of the paper's Fig. 1(b).
-* **Camera** (:class:`.perception.Camera`): at (1.10, 0.03, 0.78) looking at
-  (0.42, 0.03, 0.17), 48 degrees vertical field of view, 160 x 120 pixels.
-* **Onions**: spheres of radius 0.035 with procedurally generated skins (numpy -> PNG in
-  a temporary directory -> ``p.loadTexture``; 6 good and 12 blemished skins per scene):
-  golden-brown with veins and mottling, a darker root and neck; blemished onions carry
-  dark patches on one part of the surface only.  Every random choice (skins, onion
-  orientations, hand errors, failures) derives from the scene's seed.
-
-Motion primitives (:meth:`OnionScene.execute`, :mod:`.primitives`)
-----------------------------------------------
-The arm is driven kinematically for speed: inverse kinematics
-(``p.calculateInverseKinematics`` for the grasp point, gripper pointing down), then the
-joints are teleported along a linear joint-space path (a few sub-steps per segment); a
-held onion is rigidly attached to the hand (a fixed grasp transform, fingers closed).
-Releases run physics (the onion drops into the bin or onto the belt and settles).
-
-* ``ClaimNewOnion``: the belt advances one slot; the next onion arrives at the pick point.
-  The hand does not move (the MDP keeps the end effector where it was).
-* ``Pick``: over the onion, down, close the fingers, up to home.  The hand lands with a
-  Gaussian placement error; the grasp holds only if the grasp point is within
-  ``GRASP_TOLERANCE`` of the onion's centre, which happens with probability ``SUCCESS``
-  (0.95, the MDP's number) by the choice of the error's scale.  A slipped grasp leaves
-  the onion on the belt and the hand returns to where it started (state unchanged).
-* ``Inspect``: to the eye region; three views: the front, the onion rolled 120 degrees
-  between the fingers (its underside towards the camera), the back (the wrist turned half
-  a turn; also the frame after the action).  The outcome (bad / good) is the onion's true
-  quality; onions are blemished with probability 1/2, the MDP's number.
-* ``PlaceInBin`` / ``PlaceOnConveyor``: over the bin (release: the onion falls in) or down
-  to the belt's placed point (release).
-
-Outcomes that the simulation does not produce physically (the 5% failures of Inspect,
-the placements and Claim) are drawn with the MDP's success probability from the scene's
-seeded generator: the primitive then hesitates (part of the way and back; for Claim the
-belt jams) and the state is unchanged.  After every demonstrated action the scene's
-state is read back (where the onion and the hand are, the expert's prediction) and
-checked against the MDP: it must have positive probability under ``T(. | s, a)``.
-
-Demonstrations (:func:`record_demonstrations`) start from the MDP's initial distribution.
-A start state such as (eye, bad, eye) is reached by a short forced prefix (Pick, Inspect)
-that the learner watches but that is not recorded, so that its memory (which onion it
-tracks, whether it saw an inspection) is consistent with the state.  Onions waiting on
-the belt with an ``unknown`` prediction have their blemish facing away from the camera
-(not immediately visible); a start state (conveyor, bad, .) shows it.  The sorting
-evaluation (:func:`evaluate_sorting`) lets the robot act on its own perception.
+Design notes: ``domains/README.md``, "Onion sorting in PyBullet".
 """
 
 from __future__ import annotations
@@ -87,6 +12,7 @@ import numpy as np
 import torch
 
 from rimeo_ppl.data import NoisyTrajectory, Trajectory
+from rimeo_ppl.errors import SimulationError
 from rimeo_ppl.mdp import MDPValidationError
 
 from ..common import check_policy, save_recording, trajectories_from_steps
@@ -168,7 +94,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
                 res = scene.execute(a, force_success=True)
                 perceiver.observe_step(res.key_frames, res.after)
             if scene.state() != fm.states[s0]:
-                raise RuntimeError(f"setup reached {scene.state()}, wanted {fm.states[s0]}")
+                raise SimulationError(f"setup reached {scene.state()}, wanted {fm.states[s0]}")
             steps = []
             s = s0
             for _t in range(length):
@@ -177,7 +103,7 @@ def demonstration_steps(num_trajectories: int, length: int, seed: int = 0,
                 step = perceiver.observe_step(res.key_frames, res.after)
                 nxt = scene.state()
                 if nxt not in fm.index or T[s, a, fm.index[nxt]] <= 0:
-                    raise RuntimeError(f"simulation left the MDP: {fm.states[s]} --"
+                    raise SimulationError(f"simulation left the MDP: {fm.states[s]} --"
                                        f"{ACTIONS[a]}--> {nxt}")
                 s_next = fm.index[nxt]
                 steps.append(StepRecord(s, a, s_next, res.success, step))

@@ -35,6 +35,7 @@ from torch.distributions import Distribution
 from ..data import ObservedBatch
 from ..errors import MCMCDiagnosticsWarning
 from ..mdp import MDPValidationError, TabularMDP
+from ..models.families import LearnableObservation
 from ..models.pair_hmm import PairHMM, pair_hmm
 from ..models.program import (
     DenseChain,
@@ -47,6 +48,7 @@ from ..models.program import (
 )
 from ..planning import discounted_feature_counts, soft_policy
 from ..seeding import Seed, pyro_random_state
+from ..validate import positive_int
 from .forward_backward import GroundTruthSamples
 from .posterior import FeatureExpectations, log_likelihood
 
@@ -285,19 +287,13 @@ def _summary(chain_samples: dict[str, torch.Tensor],
     return out
 
 
-def _positive_int(x, field: str, allow_zero: bool = False) -> int:
-    if isinstance(x, bool) or not isinstance(x, int) or x < (0 if allow_zero else 1):
-        raise MDPValidationError(field, "must be a " + ("non-negative" if allow_zero
-                                                         else "positive") + " int", value=x)
-    return x
-
-
 def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
              reliability=None, num_samples: int, warmup_steps: int, num_chains: int = 1,
              seed: Seed = 0, enumerate: bool = True, draws_per_sample: int = 1,
              obs_model_factory=None, normalized: bool = True,
              target_accept_prob: float = 0.8, max_tree_depth: int = 10,
-             jit_compile: bool = False, progress_bar: bool = False) -> MCMCResult:
+             jit_compile: bool = False, progress_bar: bool = False,
+             obs_model: LearnableObservation | None = None) -> MCMCResult:
     """NUTS over the continuous latents of the RIMEO program, then ground-truth draws.
 
     Args:
@@ -313,19 +309,23 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
             ``DiscreteHMM`` program; same target density.
         draws_per_sample: ``infer_discrete`` ground-truth draws per posterior sample.
         obs_model_factory, normalized: as in :func:`~rimeo_ppl.models.program.rimeo_model`.
+        obs_model: a :class:`~rimeo_ppl.models.families.LearnableObservation` whose
+            ``parameter_vector()`` NUTS samples (``reliability``: their prior, e.g. Beta
+            priors on an asymmetric model's hit and false-alarm rates; sampled as the site
+            ``"reliability"``); for families with few parameters.
         target_accept_prob, max_tree_depth, jit_compile, progress_bar: NUTS settings.
     """
     t0 = time.perf_counter()
-    _positive_int(num_samples, "num_samples")
-    _positive_int(warmup_steps, "warmup_steps", allow_zero=True)
-    _positive_int(num_chains, "num_chains")
-    _positive_int(draws_per_sample, "draws_per_sample")
+    positive_int(num_samples, "num_samples")
+    positive_int(warmup_steps, "warmup_steps", minimum=0)
+    positive_int(num_chains, "num_chains")
+    positive_int(draws_per_sample, "draws_per_sample")
     obs = resolve_observed(mdp, trajectories)
     policy = None
     if not isinstance(theta, Distribution):
         theta = mdp.check_theta(theta)
         policy = soft_policy(mdp, theta).detach()
-    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized)
+    spec = _resolve(mdp, reliability, theta, policy, obs_model_factory, normalized, obs_model)
     rel_latent = isinstance(spec.reliability, Distribution)
     theta_latent = isinstance(spec.theta, Distribution)
     if not (rel_latent or theta_latent):
@@ -333,7 +333,8 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
                                  "latent for NUTS (use draw_ground_truth for the ground truth)")
     model = rimeo_model if enumerate else rimeo_marginal_model
     model_kwargs = dict(theta=spec.theta, reliability=spec.reliability, policy=policy,
-                        obs_model_factory=obs_model_factory, normalized=normalized)
+                        obs_model_factory=obs_model_factory, normalized=normalized,
+                        obs_model=obs_model)
     chains: list[dict[str, torch.Tensor]] = []
     divergences, accept, divergent = [], [], []
     t_mcmc = time.perf_counter()
