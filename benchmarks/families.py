@@ -53,12 +53,16 @@ LABELLED_SEED = 9999
 
 
 def variants(labelled: int) -> dict[str, tuple[str, dict, bool]]:
-    """``name -> (method, options, with labels)``."""
+    """``name -> (method, options, with labels)``.  With labels, a family other than Eq. 6
+    gets the uniform prior (``prior_strength=0``): the labelled steps are the prior
+    information, centred on the data, in place of the guess of 10 pseudo-steps at the
+    start (``docs/results.md``, issue 19)."""
     out = {"mlirl": ("mlirl", {}, False)}
     for name, opts in FAMILIES.items():
         out[name] = ("rimeo-ml", opts, False)
         if labelled:
-            out[f"{name} + labels"] = ("rimeo-ml", opts, True)
+            uniform = {"prior_strength": 0.0} if opts.get("obs_model", "eq6") != "eq6" else {}
+            out[f"{name} + labels"] = ("rimeo-ml", {**opts, **uniform}, True)
     return out
 
 

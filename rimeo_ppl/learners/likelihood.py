@@ -126,11 +126,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
         prior_strength: ``c``: the prior ``Beta(1 + c p0_j, 1 + c (1 - p0_j))`` on each
-            ``p_j``, ``p0 = init_reliability`` (default 10; 0: uniform, maximum likelihood);
-            any other family: its ``default_prior(mdp, c)``.  Once ``calibrate`` has given
-            labelled steps, they replace this guess on the family path: the prior is then
-            uniform and the labelled steps' complete-data likelihood centres it on the data
-            (``docs/results.md``, issue 19).
+            ``p_j``, ``p0 = init_reliability`` (default 10; 0: uniform, maximum likelihood).
         learn_scale, min_scale: learn the confidence scale (default True), at least
             ``min_scale`` (default 0.05); ``confidence_scale`` is its initial value.
         l2: the ridge ``(l2 / 2) |theta|^2`` on the whole data (a Gaussian prior; MLIRL's
@@ -243,12 +239,8 @@ class RobustMLIRL(RobustIncrementalLearner):
             return self.family().with_parameter_vector(state["obs_parameters"])
         return self.family().with_parameter_vector(state["reliability"])
 
-    def _obs_prior(self, state: dict):
-        """The family's prior: ``prior_strength`` pseudo-steps at the initial parameters,
-        uniform once labelled steps stand in for it (options docs)."""
-        labelled = float(state["labelled_steps"]) > 0
-        strength = 0.0 if labelled else float(self.options["prior_strength"])
-        return self.family().default_prior(self.mdp, strength)
+    def _obs_prior(self):
+        return self.family().default_prior(self.mdp, float(self.options["prior_strength"]))
 
     # ------------------------------------------------------------ state
     def initial_state(self):
@@ -468,7 +460,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         N, n_old = batch.num_trajectories, int(state["num_trajectories"])
         n = n_old + N
         weight = (N / n) ** opts["step_exponent"]
-        theta, model, prior = state["theta"], self.current_model(state), self._obs_prior(state)
+        theta, model, prior = state["theta"], self.current_model(state), self._obs_prior()
         S, A = mdp.num_states, mdp.num_actions
         trace, fit = [], None
         for _ in range(opts["em_iterations"]):
@@ -553,7 +545,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         n = int(state["num_trajectories"])
         if self.family_path:
             model = model.m_step(self.mdp, n * state["obs_statistics"] + labelled,
-                                 self._obs_prior(state), clip=self.CLIP)
+                                 self._obs_prior(), clip=self.CLIP)
             state["obs_parameters"] = model.parameter_vector().detach().to(self.mdp.dtype)
             summary = model.reliability_summary()
             if summary is not None:

@@ -280,18 +280,3 @@ def test_calibrate_checks_its_data(mdp, data):
         learner.calibrate(data[0][:2], short)
     assert e.value.field == "truth[1]"
     assert all(torch.equal(before[k], learner.state[k]) for k in before)
-
-
-
-def test_labelled_steps_replace_the_default_prior(mdp, data):
-    """On the family path the prior of ``prior_strength`` pseudo-steps holds until labelled
-    steps are given; then the prior is uniform (the labels centre it on the data)."""
-    def run(strength, labelled):
-        learner = make_learner("rimeo-ml", mdp, obs_model="asymmetric", prior_strength=strength)
-        if labelled:
-            learner.calibrate(data[0][:3], data[1][:3])
-        learner.session(data[0][3:11])
-        return learner.state["obs_parameters"]
-
-    assert torch.equal(run(10.0, True), run(0.0, True))
-    assert not torch.equal(run(10.0, False), run(0.0, False))
