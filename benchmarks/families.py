@@ -53,16 +53,14 @@ LABELLED_SEED = 9999
 
 
 def variants(labelled: int) -> dict[str, tuple[str, dict, bool]]:
-    """``name -> (method, options, with labels)``.  With labels, a family other than Eq. 6
-    gets the uniform prior (``prior_strength=0``): the labelled steps are the prior
-    information, centred on the data, in place of the guess of 10 pseudo-steps at the
-    start (``docs/results.md``, issue 19)."""
+    """``name -> (method, options, with labels)``, every learner at its defaults (with
+    labels, a family other than Eq. 6 then has the uniform prior: rimeo-ml's
+    ``prior_strength`` rule, ``docs/results.md``, issue 19)."""
     out = {"mlirl": ("mlirl", {}, False)}
     for name, opts in FAMILIES.items():
         out[name] = ("rimeo-ml", opts, False)
         if labelled:
-            uniform = {"prior_strength": 0.0} if opts.get("obs_model", "eq6") != "eq6" else {}
-            out[f"{name} + labels"] = ("rimeo-ml", {**opts, **uniform}, True)
+            out[f"{name} + labels"] = ("rimeo-ml", opts, True)
     return out
 
 

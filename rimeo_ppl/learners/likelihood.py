@@ -114,6 +114,10 @@ def as_learnable(model) -> LearnableObservation:
                              value=type(model).__name__)
 
 
+#: The default ``prior_strength``: pseudo-steps at the initial parameters.
+DEFAULT_STRENGTH = 10.0
+
+
 class RobustMLIRL(RobustIncrementalLearner):
     """``rimeo-ml``: robust MLIRL with a learned Eq. 6 observation model (module docs).
 
@@ -125,7 +129,11 @@ class RobustMLIRL(RobustIncrementalLearner):
         step_exponent: ``kappa`` of the online-EM weight (default 1: exact average).
         obs_step: ``"likelihood"`` (default: the exact M-step) or ``"maxent"`` (Eq. 8).
         prior_strength: ``c``: the prior ``Beta(1 + c p0_j, 1 + c (1 - p0_j))`` on each
-            ``p_j``, ``p0 = init_reliability`` (default 10; 0: uniform, maximum likelihood).
+            ``p_j``, ``p0 = init_reliability`` (0: uniform, maximum likelihood); a family
+            other than Eq. 6: its ``default_prior(mdp, c)``.  Default ``None``: ``c = 10``
+            pseudo-steps at the initial parameters, and, for a family other than Eq. 6,
+            uniform once ``calibrate`` has given labelled steps (they stand in for the
+            guess; ``docs/results.md``, issue 19).
         learn_scale, min_scale: learn the confidence scale (default True), at least
             ``min_scale`` (default 0.05); ``confidence_scale`` is its initial value.
         l2: the ridge ``(l2 / 2) |theta|^2`` on the whole data (a Gaussian prior; MLIRL's
@@ -148,7 +156,7 @@ class RobustMLIRL(RobustIncrementalLearner):
     _options = {**{k: v for k, v in RobustIncrementalLearner._options.items()
                    if k not in _NOT_USED},
                 "em_iterations": 1, "step_exponent": 1.0, "obs_step": "likelihood",
-                "prior_strength": 10.0, "learn_scale": True, "min_scale": 0.05, "l2": 0.05,
+                "prior_strength": None, "learn_scale": True, "min_scale": 0.05, "l2": 0.05,
                 "tol": 1e-7, "max_iter": 100,
                 "obs_options": {"max_iter": 100, "max_rounds": 5, "max_escapes": 0},
                 "obs_model": "eq6", "confidence_model": None}
@@ -158,7 +166,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         "em_iterations": opt.integer(1, 10_000),
         "step_exponent": opt.real(0.5, 1.0),
         "obs_step": opt.choice("likelihood", "maxent"),
-        "prior_strength": opt.real(0.0),
+        "prior_strength": opt.optional(opt.real(0.0)),
         "learn_scale": opt.boolean(),
         "min_scale": opt.real(0.0, low_open=True),
         "l2": opt.real(0.0), "tol": opt.real(0.0, low_open=True),
@@ -239,8 +247,19 @@ class RobustMLIRL(RobustIncrementalLearner):
         return self.family().with_parameter_vector(
             state.obs_parameters if self.family_path else state.reliability)
 
-    def _obs_prior(self):
-        return self.family().default_prior(self.mdp, float(self.options["prior_strength"]))
+    def _strength(self, state=None) -> float:
+        """``prior_strength``, or its default rule (options docs)."""
+        c = self.options["prior_strength"]
+        if c is not None:
+            return float(c)
+        if state is None or float(state.labelled_steps) <= 0:
+            return DEFAULT_STRENGTH
+        fam = self.family()
+        fam = fam.base if isinstance(fam, CalibratedConfidence) else fam
+        return DEFAULT_STRENGTH if isinstance(fam, Eq6) else 0.0
+
+    def _obs_prior(self, state):
+        return self.family().default_prior(self.mdp, self._strength(state))
 
     # ------------------------------------------------------------ state
     def initial_state(self) -> LikelihoodState | FamilyMLState:
@@ -298,7 +317,7 @@ class RobustMLIRL(RobustIncrementalLearner):
 
     def _prior(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``P*_0`` as ``c`` pseudo-steps: ``Beta(1 + c p0_j, 1 + c (1 - p0_j))``."""
-        c = float(self.options["prior_strength"])
+        c = self._strength()
         p0 = torch.as_tensor(self.options["init_reliability"], dtype=self.mdp.dtype)
         p0 = p0.expand(self.mdp.num_obs_features)
         return 1.0 + c * p0, 1.0 + c * (1.0 - p0)
@@ -428,7 +447,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         N, n_old = batch.num_trajectories, state.num_trajectories
         n = n_old + N
         weight = (N / n) ** opts["step_exponent"]
-        theta, model, prior = state.theta, self.current_model(state), self._obs_prior()
+        theta, model, prior = state.theta, self.current_model(state), self._obs_prior(state)
         S, A = mdp.num_states, mdp.num_actions
         trace, fit = [], None
         for _ in range(opts["em_iterations"]):
@@ -509,7 +528,7 @@ class RobustMLIRL(RobustIncrementalLearner):
         n = state.num_trajectories
         if self.family_path:
             model = model.m_step(self.mdp, n * state.obs_statistics + labelled,
-                                 self._obs_prior(), clip=self.CLIP)
+                                 self._obs_prior(state), clip=self.CLIP)
             summary = model.reliability_summary()
             state = replace(state, obs_parameters=model.parameter_vector().detach().to(
                 self.mdp.dtype), reliability=state.reliability if summary is None else

@@ -282,3 +282,26 @@ def test_calibrate_checks_its_data(mdp, data):
         learner.calibrate(data[0][:2], short)
     assert e.value.field == "truth[1]"
     assert all(torch.equal(before[k], learner.state.to_arrays()[k]) for k in before)
+
+
+@pytest.mark.parametrize("name, labelled_strength", [("asymmetric", 0.0), ("eq6", 10.0)])
+def test_default_prior_gives_way_to_labelled_steps(mdp, data, name, labelled_strength):
+    """``prior_strength=None`` (default): 10 pseudo-steps at the initial parameters; after
+    ``calibrate``, a family other than Eq. 6 has the uniform prior (Eq. 6 keeps its 10)."""
+    obs, truth = data
+    opts = {"obs_model": name, "confidence_model": "none"}
+
+    def run(strength, labelled):
+        learner = make_learner("rimeo-ml", mdp, seed=2, prior_strength=strength, **opts)
+        if labelled:
+            learner.calibrate(obs[:4], truth[:4])
+        learner.session(obs[4:10])
+        return learner.state.to_arrays()
+
+    for labelled, expected in ((False, 10.0), (True, labelled_strength)):
+        default, explicit = run(None, labelled), run(expected, labelled)
+        assert default.keys() == explicit.keys()
+        for k in default:
+            assert torch.equal(default[k], explicit[k]), (labelled, k)
+    other = run(10.0 if labelled_strength == 0.0 else 0.0, True)  # the rule matters
+    assert not torch.equal(other["theta"], run(None, True)["theta"])
