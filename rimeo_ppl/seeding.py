@@ -20,7 +20,7 @@ import torch
 
 from .validate import check_seed
 
-__all__ = ["Seed", "as_generator", "draw_seed", "pyro_random_state"]
+__all__ = ["Seed", "as_generator", "draw_seed", "inverse_cdf", "pyro_random_state"]
 
 Seed = int | torch.Generator | None
 
@@ -67,3 +67,12 @@ def pyro_random_state(seed: Seed = None):
             yield
         finally:
             del _PYRO_STACK[depth:]
+
+
+def inverse_cdf(weights: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Inverse-CDF draws: per row of non-negative ``weights`` ``[n, P]`` (some positive),
+    the index of each uniform of ``u`` ``[n, D]``, ``[n, D]``; never a zero-weight entry."""
+    cdf = weights.cumsum(-1)
+    total = cdf[:, -1:].contiguous()
+    idx = torch.searchsorted(cdf, u * total, right=True)
+    return torch.minimum(idx, torch.searchsorted(cdf, total, right=False))

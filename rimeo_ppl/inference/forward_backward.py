@@ -18,7 +18,7 @@ import torch
 
 from ..data import DataValidationError, ObservedBatch, Trajectory
 from ..models.pair_hmm import PairHMM, PairTransitions, _safe_log, emission_log_probs
-from ..seeding import Seed, as_generator
+from ..seeding import Seed, as_generator, inverse_cdf
 from ..validate import positive_int
 
 __all__ = [
@@ -450,12 +450,8 @@ def ffbs_sample(hmm: PairHMM, batch: ObservedBatch, filtering: FilterResult,
         ends = (lengths - 1 == t).nonzero().squeeze(1)
         if ends.numel():  # the last step of these trajectories: g ~ alpha_t
             w = torch.exp(la[t][:, ends] - la[t][:, ends].amax(0)).t()  # [n, P]
-            cdf = w.cumsum(-1)
-            total = cdf[:, -1:].contiguous()
             u = torch.rand(ends.numel(), D, generator=gen, dtype=la.dtype).to(dev)
-            g = torch.searchsorted(cdf, u * total, right=True)
-            g = torch.minimum(g, torch.searchsorted(cdf, total, right=False))
-            out[:, ends, t] = g.t()
+            out[:, ends, t] = inverse_cdf(w, u).t()
         cont = (lengths - 1 > t).nonzero().squeeze(1)
         if cont.numel():  # g_t | g_{t+1}: a predecessor of the next state
             nxt = state[out[:, cont, t + 1]].reshape(-1)  # [D * n]

@@ -287,6 +287,49 @@ def _summary(chain_samples: dict[str, torch.Tensor],
     return out
 
 
+def _run_chains(model, args: tuple, model_kwargs: dict, num_chains: int, num_samples: int,
+                warmup_steps: int, nuts: dict, progress_bar: bool):
+    """NUTS chains one after another: their samples, divergence counts, acceptance rates
+    and per-sample divergence flags."""
+    chains, divergences, accept, divergent = [], [], [], []
+    for _ in range(num_chains):
+        mcmc = MCMC(NUTS(model, **nuts), num_samples=num_samples, warmup_steps=warmup_steps,
+                    num_chains=1, disable_progbar=not progress_bar)
+        mcmc.run(*args, **model_kwargs)
+        chains.append({k: v.detach() for k, v in mcmc.get_samples().items()})
+        d = mcmc.diagnostics() if num_samples >= MIN_DIAGNOSTIC_SAMPLES else {
+            k: {"chain 0": v} for k, v in mcmc._diagnostics[0].items()}
+        divergences.append(len(d["divergences"]["chain 0"]))
+        flags = torch.zeros(num_samples, dtype=torch.bool)
+        flags[torch.as_tensor(d["divergences"]["chain 0"], dtype=torch.long)] = True
+        divergent.append(flags)
+        accept.append(float(d["acceptance rate"]["chain 0"]))
+    return chains, divergences, accept, divergent
+
+
+def _chain_diagnostics(chain_samples: dict, num_samples: int) -> dict:
+    """Pyro's n_eff and split R-hat per site; NaN (with a warning) below
+    ``MIN_DIAGNOSTIC_SAMPLES``."""
+    if num_samples >= MIN_DIAGNOSTIC_SAMPLES:
+        return {k: dict(v) for k, v in pyro_diagnostics(chain_samples).items()}
+    warnings.warn(MCMCDiagnosticsWarning(
+        f"run_mcmc: num_samples={num_samples} is below {MIN_DIAGNOSTIC_SAMPLES}, the "
+        "fewest split R-hat needs; n_eff and r_hat are NaN"), stacklevel=3)
+    return {k: {"n_eff": torch.full(v.shape[2:], float("nan"), dtype=v.dtype),
+                "r_hat": torch.full(v.shape[2:], float("nan"), dtype=v.dtype)}
+            for k, v in chain_samples.items()}
+
+
+def _sample_hmms(mdp: TabularMDP, spec, policy, theta: torch.Tensor, rel: torch.Tensor
+                 ) -> list[PairHMM]:
+    """The pair HMM of every posterior sample (``policy``: the fixed-theta one, shared)."""
+    if policy is None:
+        return [pair_hmm(mdp, p, spec.factory(r)) for p, r in zip(soft_policy(mdp, theta), rel)]
+    base = pair_hmm(mdp, policy, spec.factory(rel[0]))
+    return [PairHMM(base.log_initial, base.log_policy, base.transitions, spec.factory(r), mdp)
+            for r in rel]
+
+
 def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
              reliability=None, num_samples: int, warmup_steps: int, num_chains: int = 1,
              seed: Seed = 0, enumerate: bool = True, draws_per_sample: int = 1,
@@ -335,49 +378,24 @@ def run_mcmc(mdp: TabularMDP, trajectories: Sequence | ObservedBatch, *, theta,
     model_kwargs = dict(theta=spec.theta, reliability=spec.reliability, policy=policy,
                         obs_model_factory=obs_model_factory, normalized=normalized,
                         obs_model=obs_model)
-    chains: list[dict[str, torch.Tensor]] = []
-    divergences, accept, divergent = [], [], []
     t_mcmc = time.perf_counter()
     with pyro_random_state(seed):
-        for _ in range(num_chains):
-            kernel = NUTS(model, max_plate_nesting=1, target_accept_prob=target_accept_prob,
-                          max_tree_depth=max_tree_depth, jit_compile=bool(jit_compile),
-                          ignore_jit_warnings=True)
-            mcmc = MCMC(kernel, num_samples=num_samples, warmup_steps=warmup_steps,
-                        num_chains=1, disable_progbar=not progress_bar)
-            mcmc.run(mdp, obs, **model_kwargs)
-            chains.append({k: v.detach() for k, v in mcmc.get_samples().items()})
-            d = mcmc.diagnostics() if num_samples >= MIN_DIAGNOSTIC_SAMPLES else {
-                k: {"chain 0": v} for k, v in mcmc._diagnostics[0].items()}
-            divergences.append(len(d["divergences"]["chain 0"]))
-            flags = torch.zeros(num_samples, dtype=torch.bool)
-            flags[torch.as_tensor(d["divergences"]["chain 0"], dtype=torch.long)] = True
-            divergent.append(flags)
-            accept.append(float(d["acceptance rate"]["chain 0"]))
+        chains, divergences, accept, divergent = _run_chains(
+            model, (mdp, obs), model_kwargs, num_chains, num_samples, warmup_steps,
+            dict(max_plate_nesting=1, target_accept_prob=target_accept_prob,
+                 max_tree_depth=max_tree_depth, jit_compile=bool(jit_compile),
+                 ignore_jit_warnings=True), progress_bar)
         draw_seed = int(torch.randint(0, 2**62, (1,)))
     mcmc_seconds = time.perf_counter() - t_mcmc
 
     chain_samples = {k: torch.stack([c[k] for c in chains]) for k in chains[0]}
     samples = {k: v.reshape(-1, *v.shape[2:]) for k, v in chain_samples.items()}
-    if num_samples >= MIN_DIAGNOSTIC_SAMPLES:
-        diag = {k: dict(v) for k, v in pyro_diagnostics(chain_samples).items()}
-    else:
-        warnings.warn(MCMCDiagnosticsWarning(
-            f"run_mcmc: num_samples={num_samples} is below {MIN_DIAGNOSTIC_SAMPLES}, the "
-            "fewest split R-hat needs; n_eff and r_hat are NaN"), stacklevel=2)
-        diag = {k: {"n_eff": torch.full(v.shape[2:], float("nan"), dtype=v.dtype),
-                    "r_hat": torch.full(v.shape[2:], float("nan"), dtype=v.dtype)}
-                for k, v in chain_samples.items()}
+    diag = _chain_diagnostics(chain_samples, num_samples)
     total = num_chains * num_samples
     rel = samples["reliability"].to(mdp.dtype) if rel_latent else \
         spec.reliability.expand(total, -1)
     th = samples["theta"].to(mdp.dtype) if theta_latent else spec.theta.expand(total, -1)
-    if theta_latent:
-        hmms = [pair_hmm(mdp, p, spec.factory(r)) for p, r in zip(soft_policy(mdp, th), rel)]
-    else:
-        base = pair_hmm(mdp, policy, spec.factory(rel[0]))
-        hmms = [PairHMM(base.log_initial, base.log_policy, base.transitions, spec.factory(r),
-                        mdp) for r in rel]
+    hmms = _sample_hmms(mdp, spec, policy if not theta_latent else None, th, rel)
     draws = draw_ground_truth(hmms, obs, num_samples=draws_per_sample, seed=draw_seed)
     fe = feature_expectations(hmms[0], obs, draws)
     with torch.no_grad():  # pointwise log P(xi_o^n | theta, p) of every posterior draw

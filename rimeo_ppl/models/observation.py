@@ -29,7 +29,7 @@ import torch
 
 from ..errors import MDPValidationError
 from ..mdp import TabularMDP
-from ..seeding import Seed, as_generator
+from ..seeding import Seed, as_generator, inverse_cdf
 from ..validate import (
     DTYPE,
     RENORMALIZE_ABOVE,
@@ -117,14 +117,10 @@ def _draw(log_rows: torch.Tensor, seed: Seed, u: torch.Tensor | None = None, off
         g = offset + int(torch.isneginf(top).nonzero()[0, 0])
         raise MDPValidationError("reliability", "no valid observation has positive "
                                  "probability for this ground truth", g)
-    probs = torch.exp(log_rows - top)
-    cdf = probs.cumsum(-1)
-    total = cdf[:, -1:].contiguous()
     if u is None:
-        u = torch.rand(cdf.shape[0], 1, generator=as_generator(seed), dtype=cdf.dtype)
-    idx = torch.searchsorted(cdf, u * total, right=True).squeeze(-1)
-    last = torch.searchsorted(cdf, total, right=False).squeeze(-1)  # last positive entry
-    return torch.minimum(idx, last)
+        u = torch.rand(log_rows.shape[0], 1, generator=as_generator(seed),
+                       dtype=log_rows.dtype)
+    return inverse_cdf(torch.exp(log_rows - top), u).squeeze(-1)
 
 
 def _needs_graph(*tensors: torch.Tensor) -> bool:

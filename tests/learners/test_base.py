@@ -91,7 +91,7 @@ def _bad_values(M: int, P: int) -> dict[str, list]:
         "em_iterations": [0, 2.5, -1, True],
         "step_exponent": [0.4, 1.5, NAN, "1", None],
         "obs_step": ["eq8", None, 1],
-        "prior_strength": [-1, NAN, INF, "10", None],
+        "prior_strength": [-1, NAN, INF, "10"],
         "learn_scale": [1, "yes", None],
         "min_scale": [0, -1, NAN, "0.1", None],
         "l2": [-1, NAN, INF, "1"],

@@ -175,7 +175,8 @@ def brute_log_likelihood(pm, trajs, theta, p, *, normalized=True, scale=0.5):
 def beta_prior(options: dict, M: int):
     """``(alpha, beta)`` ``[M]`` of the P* prior: ``init_reliability`` as ``prior_strength``
     pseudo-steps on a uniform prior."""
-    c = float(options.get("prior_strength", 10.0))
+    c = options.get("prior_strength")
+    c = 10.0 if c is None else float(c)  # None: the default 10 (Eq. 6 keeps it with labels)
     p0 = torch.as_tensor(options.get("init_reliability", 0.9), dtype=D).expand(M)
     return 1.0 + c * p0, 1.0 + c * (1.0 - p0)
 
@@ -365,7 +366,7 @@ def test_save_load_mid_stream_is_exact(tmp_path, mdp, stream, method, options, m
     ("step_exponent", "1"), ("step_exponent", True),
     ("obs_step", "exact"), ("obs_step", None), ("obs_step", 1),
     ("prior_strength", -1.0), ("prior_strength", float("inf")), ("prior_strength", "10"),
-    ("prior_strength", None), ("prior_strength", True),
+    ("prior_strength", True),
     ("learn_scale", 1), ("learn_scale", "yes"), ("min_scale", 0.0), ("min_scale", -0.1),
     ("l2", -0.1), ("tol", 0.0), ("max_iter", 0),
     ("obs_options", {"no_such": 1}), ("obs_options", 3),
