@@ -37,8 +37,9 @@ import torch
 
 from rimeo_ppl.data import observed_batch
 from rimeo_ppl.experiments import experiment
-from rimeo_ppl.experiments.runner import _data_stream, _evaluate, _first_step
+from rimeo_ppl.experiments.runner import _data_stream, _evaluate
 from rimeo_ppl.learners import make_learner
+from rimeo_ppl.metrics import first_step_policy as _first_step
 from rimeo_ppl.metrics import learned_behavior_accuracy
 from rimeo_ppl.models.observation import pair_obs_features
 

@@ -50,8 +50,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def ground_truth_ceiling(experiment: str, noise: float, runs: int) -> np.ndarray:
     """Final LBA of MLIRL fed each run's ground-truth sessions, per run."""
     from rimeo_ppl.experiments import experiment as named
-    from rimeo_ppl.experiments.runner import _data_stream, _first_step, _load_domain
+    from rimeo_ppl.experiments.runner import _data_stream, _load_domain
     from rimeo_ppl.learners import make_learner
+    from rimeo_ppl.metrics import first_step_policy as _first_step
     from rimeo_ppl.metrics import learned_behavior_accuracy
 
     spec = named(experiment, noise=noise)
@@ -106,8 +107,9 @@ def outside_family(experiment: str, kind: str, rates, runs: int) -> list[dict]:
     through the ``kind`` perception at each rate (the same truth and noise for every
     method within a run)."""
     from rimeo_ppl.experiments import experiment as named
-    from rimeo_ppl.experiments.runner import _data_stream, _first_step, _load_domain
+    from rimeo_ppl.experiments.runner import _data_stream, _load_domain
     from rimeo_ppl.learners import make_learner
+    from rimeo_ppl.metrics import first_step_policy as _first_step
     from rimeo_ppl.metrics import learned_behavior_accuracy
 
     spec = named(experiment, noise=0.0)

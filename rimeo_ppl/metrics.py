@@ -31,6 +31,7 @@ __all__ = [
     "LikelihoodTrend",
     "Misperception",
     "expected_value_difference",
+    "first_step_policy",
     "inverse_learning_error",
     "kl_reliability",
     "learned_behavior_accuracy",
@@ -105,7 +106,9 @@ class Accuracy(float):
         return f"Accuracy({float(self)!r}, {self.note})"
 
 
-def _first_step_policy(x, field: str) -> torch.Tensor:
+def first_step_policy(x, field: str = "policy") -> torch.Tensor:
+    """The first step ``[S, A]`` of a policy ``[S, A]`` or ``[H, S, A]`` (what the
+    learners report and LBA compares), detached."""
     p = as_tensor(x, field).detach()
     p = p.to_dense() if p.is_sparse else p
     if p.dim() == 3 and p.shape[0] >= 1:
@@ -140,8 +143,8 @@ def learned_behavior_accuracy(learned_policy, expert_policy, mdp=None, *, states
         an :class:`Accuracy` (a float; ``.num_states`` and ``.excluded`` say what it
         averaged).
     """
-    learned = _first_step_policy(learned_policy, "learned_policy")
-    expert = _first_step_policy(expert_policy, "expert_policy")
+    learned = first_step_policy(learned_policy, "learned_policy")
+    expert = first_step_policy(expert_policy, "expert_policy")
     if learned.shape != expert.shape:
         raise MDPValidationError("learned_policy", "expected the same [S, A] as "
                                  "expert_policy (first steps)",

@@ -17,8 +17,9 @@ import numpy as np
 from ..data import atomic_write
 from ..errors import RimeoError
 from ..jsonio import write_json
+from ..metrics import first_step_policy
 from .grid import value_text
-from .spec import ExperimentSpec, first_step, load_domain
+from .spec import ExperimentSpec, load_domain
 from .summary import SORTING_COLUMNS, sorting_table
 
 __all__ = ["CSV_COLUMNS", "SESSION_METRICS", "ResultsFileError", "collect_results",
@@ -116,7 +117,7 @@ def run_arrays(spec: ExperimentSpec, per_run: Sequence) -> dict[str, np.ndarray]
            if all(k in r.arrays for r in per_run)}
     dom = load_domain(spec.domain)
     mdp = dom.mdp()
-    out["expert_policy"] = first_step(dom.expert_policy()).numpy()
+    out["expert_policy"] = first_step_policy(dom.expert_policy()).numpy()
     theta = getattr(dom, "true_theta", None)
     theta = theta() if callable(theta) else None
     if theta is not None:

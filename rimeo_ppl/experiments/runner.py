@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..metrics import first_step_policy
 from .plots import plot_dir
 from .results import EXPERT, SESSION_METRICS, collect_results, write_files
 from .spec import (
@@ -29,7 +30,6 @@ from .spec import (
     learner_kwargs,
     spec_from_config,
 )
-from .spec import first_step as _first_step
 from .spec import load_domain as _load_domain
 
 __all__ = ["ExperimentResult", "RunResult", "merge", "run_one", "write_results"]
@@ -145,7 +145,7 @@ def _run_method(spec: ExperimentSpec, method: str, learner, stream: list, labell
     arrays = {f"{method}.theta": np.stack(thetas)}
     if rels:
         arrays[f"{method}.reliability"] = np.stack(rels)
-    final = _first_step(res.policy).detach()
+    final = first_step_policy(res.policy)
     arrays[f"{method}.policy"] = final.numpy()
     return rec, arrays, final
 
@@ -162,7 +162,7 @@ def run_one(spec: ExperimentSpec, run: int) -> RunResult:
     warm_up()  # one-time costs paid before sessions are timed
     dom = _load_domain(spec.domain)
     mdp = dom.mdp()
-    expert = _first_step(dom.expert_policy())
+    expert = first_step_policy(dom.expert_policy())
     # A converted problem (interop.TabularProblem) scores LBA without its absorbing states.
     scorer = dom if hasattr(dom, "absorbing_states") else mdp
     stream, p_true = _data_stream(spec, dom, run)

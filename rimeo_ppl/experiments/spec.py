@@ -11,8 +11,6 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ..errors import LearnerOptionError, RimeoError
 from ..jsonio import json_ready
 
@@ -119,11 +117,6 @@ class Cell:
 def load_domain(domain):
     """The domain of a spec: its module imported, or the object itself."""
     return importlib.import_module(domain) if isinstance(domain, str) else domain
-
-
-def first_step(policy: torch.Tensor) -> torch.Tensor:
-    """A finite-horizon policy's first step ``[S, A]`` (the learners report that one)."""
-    return policy[0] if policy.dim() == 3 else policy
 
 
 def config_key(config: dict) -> str:
