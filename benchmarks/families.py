@@ -198,8 +198,14 @@ def summarize_log(args, spec) -> int:
     title = (f"{spec.name} recordings, runs {min(runs)}..{max(runs)} ({len(runs)} runs; "
              f"{spec.sessions} sessions x {spec.trajectories} x {spec.length} steps; labels: "
              f"{labelled_legend(args, spec)})")
+    return report(summary, breach, title, args, spec)
+
+
+def report(summary: list[dict], breach: bool, title: str, args, spec) -> int:
+    """Print the table; write ``--json`` and ``--figure`` if asked."""
     print(title)
     print(table(summary, breach))
+    title = title.strip()
     if args.json is not None:
         args.json.write_text(json.dumps({"title": title, "rows": summary}, indent=1))
     if args.figure is not None:
@@ -300,13 +306,7 @@ def main(argv=None) -> int:
     title = (f"{spec.name} recordings, runs {args.first}..{args.first + args.runs - 1} "
              f"({spec.sessions} sessions x {spec.trajectories} x {spec.length} steps; "
              f"labels: {labelled_legend(args, spec)})")
-    print(f"\n{title}")
-    print(table(summary, breach))
-    if args.json is not None:
-        args.json.write_text(json.dumps({"title": title, "rows": summary}, indent=1))
-    if args.figure is not None:
-        figure(summary, breach, args.figure, title, labelled_legend(args, spec))
-    return 0
+    return report(summary, breach, "\n" + title, args, spec)
 
 
 if __name__ == "__main__":

@@ -31,3 +31,32 @@ def test_check_identifiable_detects_shared_feature_vectors():
     with pytest.raises(MDPValidationError, match="share an observation feature"):
         check_identifiable(twin)
     check_identifiable(onion_sorting.mdp())
+
+
+@pytest.mark.parametrize("name, evaluation, hooks", [
+    ("onion_sorting", "sorting", ()), ("perimeter_patrol", "breach", ("figures",))])
+def test_each_domain_is_a_tabular_problem(name, evaluation, hooks):
+    """A paper domain is a TabularProblem: the module's functions are its methods, its
+    hooks resolve to the domain's functions, and it pickles by value."""
+    import importlib
+    import pickle
+
+    from rimeo_ppl import TabularProblem, optimal_policy
+
+    dom = importlib.import_module(f"rimeo_ppl.domains.{name}")
+    recorded = importlib.import_module(f"rimeo_ppl.domains.{name}.recorded")
+    sim = importlib.import_module(f"rimeo_ppl.domains.{name}.sim")
+    prob = dom.problem()
+    assert isinstance(prob, TabularProblem) and prob is dom.problem()
+    assert prob.mdp() is dom.mdp()
+    assert torch.equal(dom.expert_policy(), optimal_policy(dom.mdp(), dom.true_theta()))
+    assert torch.equal(prob.true_reliability(), dom.true_reliability(0.3))
+    noisy, truth = prob.simulate(2, 3, seed=torch.Generator().manual_seed(5))
+    assert (noisy, truth) == dom.simulate(2, 3, 0.3, torch.Generator().manual_seed(5))
+    assert prob.hook(f"evaluate:{evaluation}") is getattr(sim, f"evaluate_{evaluation}")
+    for hook in hooks:  # e.g. the figure hook of plot_dir
+        assert getattr(dom, hook) is getattr(prob, hook)
+    assert dom.recorded_sessions is prob.recorded_sessions is recorded.recorded_sessions
+    assert not prob.absorbing_states.any()  # LBA scores every state, as with the MDP
+    again = pickle.loads(pickle.dumps(prob))
+    assert again.simulate(2, 3, seed=1) == prob.simulate(2, 3, seed=1)

@@ -182,23 +182,3 @@ def test_patrol_figure_on_the_hallway(tmp_path):
     assert patrol.figures(arrays, tmp_path, "patrol-sim") == [path]  # the domain's hook
     assert path.name == "patrol.png" and path.stat().st_size > 10_000
     assert m.num_states == 124
-
-
-def test_the_domain_is_a_tabular_problem():
-    import pickle
-
-    from rimeo_ppl import TabularProblem, optimal_policy
-    from rimeo_ppl.domains.perimeter_patrol import recorded, sim
-
-    prob = D.problem()
-    assert isinstance(prob, TabularProblem) and prob is D.problem() and prob.mdp() is D.mdp()
-    assert torch.equal(D.expert_policy(), optimal_policy(D.mdp(), D.true_theta()))
-    assert torch.equal(prob.true_reliability(), D.true_reliability(0.3))
-    noisy, truth = prob.simulate(2, 3, seed=torch.Generator().manual_seed(5))
-    assert (noisy, truth) == D.simulate(2, 3, 0.3, torch.Generator().manual_seed(5))
-    assert prob.hook("evaluate:breach") is sim.evaluate_breach
-    assert D.figures is prob.figures  # the figure hook of plot_dir
-    assert D.recorded_sessions is prob.recorded_sessions is recorded.recorded_sessions
-    assert not prob.absorbing_states.any()  # LBA scores every state, as with the MDP
-    again = pickle.loads(pickle.dumps(prob))
-    assert again.simulate(2, 3, seed=1) == prob.simulate(2, 3, seed=1)
